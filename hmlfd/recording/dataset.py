@@ -1,0 +1,157 @@
+"""Demonstration datasets: HDF5 laid out like robomimic.
+
+  data/                       attrs: scenario (YAML), total (samples), env ("hmlfd-task2"),
+                                     hmlfd_version, rate_hz
+  data/demo_<i>/              attrs: seed, success, step_success (6), num_samples, message
+  data/demo_<i>/obs/<key>     ee_pose (T,7) joints (T,6) gripper (T,1) time (T,1)
+                              step_index (T,1) float64; rgb_left, rgb_right (T,128,128,3) uint8;
+                              depth (T,128,128,1) float32 metres
+  data/demo_<i>/actions       (T,7): next joint targets (6) + next gripper command (1)
+  data/demo_<i>/dones         (T,) uint8, 1 on the last sample
+  mask/train, mask/valid      demo names (every tenth demo is validation)
+
+Each finished episode is written atomically: the file is copied, the episode added to the
+copy, and the copy renamed over the original, so a run killed at any moment leaves a file
+holding every episode finished before it.
+"""
+
+import os
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from hmlfd import __version__
+from hmlfd.errors import HmlfdError
+from hmlfd.files import atomic_output
+
+OBS_KEYS = {
+    "ee_pose": ((7,), np.float64),
+    "joints": ((6,), np.float64),
+    "gripper": ((1,), np.float64),
+    "time": ((1,), np.float64),
+    "step_index": ((1,), np.float64),
+    "rgb_left": ((128, 128, 3), np.uint8),
+    "rgb_right": ((128, 128, 3), np.uint8),
+    "depth": ((128, 128, 1), np.float32),
+}
+IMAGE_KEYS = ("rgb_left", "rgb_right", "depth")
+ACTION_DIM = 7
+ENV_NAME = "hmlfd-task2"
+VALID_EVERY = 10
+
+
+def demo_name(i: int) -> str:
+    return f"demo_{i}"
+
+
+def episode_arrays(data: dict) -> tuple[dict, np.ndarray, np.ndarray]:
+    """Recorder log -> (obs, actions, dones). actions[t] = the commands of sample t+1 (the
+    next joint targets and gripper command); the last sample repeats its own."""
+    obs = {key: np.asarray(data[key], dtype=dtype) for key, (_, dtype) in OBS_KEYS.items()}
+    commands = np.concatenate([data["joint_command"], data["gripper_command"]], axis=1)
+    actions = np.concatenate([commands[1:], commands[-1:]], axis=0)
+    dones = np.zeros(len(actions), dtype=np.uint8)
+    dones[-1] = 1
+    return obs, actions, dones
+
+
+def check_writable(path: Path) -> None:
+    """Fails early, before any simulation, if `path` cannot be written."""
+    path = Path(path)
+    if path.is_dir():
+        raise HmlfdError(f"--out {path} is a directory, not a file")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise HmlfdError(f"--out {path}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise HmlfdError(f"--out {path}: not writable")
+
+
+def read_dataset_info(path: Path) -> dict:
+    """Opens an existing dataset read-only and checks its layout; returns scenario YAML and
+    demo names. A file that is not a readable hmlfd dataset raises a one-line HmlfdError."""
+    try:
+        with h5py.File(path, "r") as f:
+            if "data" not in f:
+                raise HmlfdError(f"{path} is an HDF5 file but not an hmlfd dataset (no 'data' group)")
+            data = f["data"]
+            names = sorted(data.keys(), key=lambda n: int(n.split("_")[-1]))
+            for name in names:
+                missing = [k for k in OBS_KEYS if k not in data[name].get("obs", {})]
+                if missing or "actions" not in data[name]:
+                    raise HmlfdError(f"{path}: {name} is incomplete (missing {missing or ['actions']})")
+            return {"scenario": data.attrs.get("scenario", ""), "demos": names}
+    except HmlfdError:
+        raise
+    except (OSError, ValueError, KeyError) as e:
+        raise HmlfdError(f"{path} is not a readable HDF5 dataset ({' '.join(str(e).split())})") from None
+
+
+def append_episode(path: Path, scenario_yaml: str, rate_hz: float, result) -> str:
+    """Adds one finished episode to `path` atomically; returns its demo name."""
+    path = Path(path)
+    with atomic_output(path) as tmp:
+        if path.exists():
+            shutil.copyfile(path, tmp)
+        with h5py.File(tmp, "a" if path.exists() else "w") as f:
+            data = f.require_group("data")
+            if "scenario" not in data.attrs:
+                data.attrs["scenario"] = scenario_yaml
+                data.attrs["env"] = ENV_NAME
+                data.attrs["hmlfd_version"] = __version__
+                data.attrs["rate_hz"] = rate_hz
+                data.attrs["total"] = 0
+            name = demo_name(len(data.keys()))
+            _write_demo(data.create_group(name), result)
+            data.attrs["total"] = int(data.attrs["total"]) + int(result.data["time"].shape[0])
+            _write_masks(f, sorted(data.keys(), key=lambda n: int(n.split("_")[-1])))
+    return name
+
+
+def _write_demo(group, result) -> None:
+    obs, actions, dones = episode_arrays(result.data)
+    group.attrs["seed"] = result.spec.seed
+    group.attrs["success"] = bool(result.success)
+    group.attrs["step_success"] = np.asarray(result.step_success, dtype=np.int8)
+    group.attrs["num_samples"] = int(actions.shape[0])
+    group.attrs["message"] = result.message
+    group.attrs["sim_time"] = float(result.sim_time)
+    og = group.create_group("obs")
+    for key, value in obs.items():
+        if key in IMAGE_KEYS:
+            og.create_dataset(key, data=value, compression="gzip", compression_opts=4,
+                              chunks=(1,) + value.shape[1:])
+        else:
+            og.create_dataset(key, data=value)
+    group.create_dataset("actions", data=actions)
+    group.create_dataset("dones", data=dones)
+
+
+def _write_masks(f, names) -> None:
+    if "mask" in f:
+        del f["mask"]
+    mask = f.create_group("mask")
+    valid = [n for i, n in enumerate(names) if i % VALID_EVERY == VALID_EVERY - 1]
+    train = [n for n in names if n not in valid]
+    mask.create_dataset("train", data=np.array(train, dtype="S"))
+    mask.create_dataset("valid", data=np.array(valid, dtype="S"))
+
+
+def load_demo(path: Path, name: str, keys=None) -> dict:
+    """Reads one demo into memory: {'obs': {key: array}, 'actions', 'dones', 'attrs'}."""
+    try:
+        with h5py.File(path, "r") as f:
+            g = f["data"][name]
+            wanted = keys or list(g["obs"].keys())
+            return {
+                "obs": {k: g["obs"][k][()] for k in wanted},
+                "actions": g["actions"][()],
+                "dones": g["dones"][()],
+                "attrs": dict(g.attrs),
+            }
+    except KeyError:
+        raise HmlfdError(f"{path} has no demo {name!r}") from None
+    except OSError as e:
+        raise HmlfdError(f"{path} is not a readable HDF5 dataset ({' '.join(str(e).split())})") from None

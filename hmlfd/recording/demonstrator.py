@@ -1,0 +1,350 @@
+"""The scripted demonstrator of task 2 (Algorithm 1 of the thesis), as a Drake LeafSystem.
+
+At the start of each step it queries the true pose of the object the step is about, asks IK
+for the joint configurations of a few waypoints, and drives the arm there along minimum-jerk
+joint-space segments whose peak speeds stay within a fraction of the UR10 limits. Injected
+randomness, all drawn from the episode's seed: object start poses, the box and table targets,
+a joint-limit set (which fixes the wrist branch of every IK solution), the speed, approach
+and lift heights, and which of the cheapest grasp candidates is taken.
+"""
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.systems.framework import EventStatus, LeafSystem
+
+from hmlfd.kinematics.ur10_ik import JOINT_WEIGHTS, VELOCITY_LIMITS, Ur10Kinematics
+from hmlfd.world.models import load_grasp_points
+from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES
+from hmlfd.world.scenario import Scenario
+
+MIN_SEGMENT_TIME = 0.5  # s
+SLOW_SEGMENT_TIME = 1.0  # s, the least time for a move into or out of contact
+CLOSE_TIME = 1.2  # s of closing (the first 2/3 ramps the command, the rest lets it settle)
+OPEN_TIME = 0.8  # s
+SETTLE_TIME = 0.6  # s held still at the very end, before the last step is scored
+GRIP_MARGIN = 0.006  # m of opening beyond the grasp points' spacing
+
+RUNNING, DONE, FAILED = 0, 1, -1
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """Everything random about one demonstration. The same spec gives the same episode."""
+
+    seed: int
+    cup_pose: tuple  # (x, y, yaw) on the table
+    nut_pose: tuple
+    place_xy: tuple  # where the cup with the nut goes at the end
+    box_offset: tuple  # (dx, dy) of the cup's target from the box centre
+    joint_limit_set: int
+    speed_fraction: float
+    approach_height: float
+    lift_height: float
+    demo_seed: int  # grasp choices; differs from `seed` only when a test asks
+
+
+def sample_episode(scenario: Scenario, seed: int) -> EpisodeSpec:
+    """Draws an episode from `seed` (numpy Generator). Object placement and the teacher's own
+    randomness use separate streams, so a test can vary one and keep the other."""
+    task, demo = scenario.task, scenario.demonstrator
+    world = np.random.default_rng([seed, 0])
+
+    def in_region(region):
+        return tuple(float(v) for v in world.uniform(region.low, region.high))
+
+    cup = in_region(task.cup_region) + (float(world.uniform(-np.pi, np.pi)),)
+    nut = in_region(task.nut_region) + (float(world.uniform(-np.pi, np.pi)),)
+    place = in_region(task.place_region)
+    teacher = np.random.default_rng([seed, 1])
+    j = demo.box_target_jitter
+    return EpisodeSpec(
+        seed=int(seed),
+        cup_pose=cup,
+        nut_pose=nut,
+        place_xy=place,
+        box_offset=tuple(float(v) for v in teacher.uniform(-j, j, 2)),
+        joint_limit_set=int(teacher.integers(len(demo.joint_limit_sets))),
+        speed_fraction=float(teacher.uniform(*demo.speed_fraction)),
+        approach_height=float(teacher.uniform(*demo.approach_height)),
+        lift_height=float(teacher.uniform(*demo.lift_height)),
+        demo_seed=int(seed),
+    )
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Minimum-jerk joint motion q0 -> q1 and a linear gripper ramp g0 -> g1 (over the first
+    `ramp` fraction of the segment), from time t0 for T seconds."""
+
+    t0: float
+    T: float
+    q0: np.ndarray
+    q1: np.ndarray
+    g0: float
+    g1: float
+    ramp: float = 1.0
+
+    def at(self, t):
+        s = np.clip((t - self.t0) / self.T, 0.0, 1.0)
+        blend = s**3 * (10 - 15 * s + 6 * s * s)
+        r = np.clip(s / self.ramp, 0.0, 1.0)
+        return self.q0 + blend * (self.q1 - self.q0), self.g0 + r * (self.g1 - self.g0)
+
+    @property
+    def t_end(self):
+        return self.t0 + self.T
+
+
+@dataclass(frozen=True)
+class DemoState:
+    step: int = 0  # 0..5, NUM_STEPS when finished
+    phase: int = -1  # index into the step's phases; -1 = not started
+    segment: Segment | None = None
+    status: int = RUNNING
+    message: str = ""
+    memory: dict = field(default_factory=dict)  # waypoints carried between phases
+
+
+PICK_PHASES = ("above", "descend", "close", "lift")
+PLACE_PHASES = ("transit", "lower", "open", "retreat")
+# (kind, object) per step: the object picked, or the object held and where it goes.
+STEPS = (
+    ("pick", "cup"),
+    ("place", "box"),
+    ("pick", "nut"),
+    ("place", "cup_rim"),
+    ("pick", "cup"),
+    ("place", "table"),
+)
+assert len(STEPS) == NUM_STEPS
+
+
+class ScriptedDemonstrator(LeafSystem):
+    """Inputs: joints (6), body_poses (abstract). Outputs: joint_command (6, rad),
+    gripper_command (1, m), step_index (1: 0..5, 6 when done), status (1: 0 running,
+    1 done, -1 failed). The plan lives in the context's abstract state; set the episode's
+    randomness with `set_episode` before simulating."""
+
+    def __init__(self, plant, scenario: Scenario, kinematics: Ur10Kinematics, drake_ik=None):
+        super().__init__()
+        self._scenario = scenario
+        self._kin = kinematics
+        self._drake_ik = drake_ik
+        task = scenario.task
+        self._body = {
+            "cup": int(plant.GetBodyByName(task.cup_model).index()),
+            "nut": int(plant.GetBodyByName(task.nut_model).index()),
+            "box": int(plant.GetBodyByName(task.box_model).index()),
+        }
+        gripper = plant.GetModelInstanceByName(scenario.gripper.model_instance)
+        tcp = plant.GetFrameByName(scenario.gripper.tcp_frame, gripper)
+        self._tcp_body = int(tcp.body().index())
+        self._X_BTcp = tcp.GetFixedPoseInBodyFrame()
+        self._grasps = {"cup": load_grasp_points(task.cup_model).pairs(),
+                        "nut": load_grasp_points(task.nut_model).pairs()}
+        self._home = np.asarray(scenario.arm.home, float)
+
+        self.DeclareVectorInputPort("joints", 6)
+        self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
+        self._plan = self.DeclareAbstractState(AbstractValue.Make(DemoState()))
+        self._spec = self.DeclareAbstractParameter(AbstractValue.Make(sample_episode(scenario, 0)))
+        period = scenario.demonstrator.update_period
+        self.DeclarePeriodicUnrestrictedUpdateEvent(period, 0.0, self._update)
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
+        plan_ticket = {self.abstract_state_ticket(self._plan)}
+        self.DeclareVectorOutputPort("joint_command", 6, self._calc_joints, plan_ticket | {self.time_ticket()})
+        self.DeclareVectorOutputPort("gripper_command", 1, self._calc_gripper, plan_ticket | {self.time_ticket()})
+        self.DeclareVectorOutputPort("step_index", 1, self._calc_step, plan_ticket)
+        self.DeclareVectorOutputPort("status", 1, self._calc_status, plan_ticket)
+
+    # ---- public helpers -------------------------------------------------------------------
+    def set_episode(self, context, spec: EpisodeSpec) -> None:
+        context.get_mutable_abstract_parameter(self._spec).set_value(spec)
+
+    def plan(self, context) -> DemoState:
+        return context.get_abstract_state(self._plan).get_value()
+
+    # ---- outputs --------------------------------------------------------------------------
+    def _command(self, context):
+        st = self.plan(context)
+        if st.segment is None:
+            return self._home, self._scenario.gripper.max_opening
+        return st.segment.at(context.get_time())
+
+    def _calc_joints(self, context, output):
+        output.SetFromVector(self._command(context)[0])
+
+    def _calc_gripper(self, context, output):
+        output.SetFromVector([self._command(context)[1]])
+
+    def _calc_step(self, context, output):
+        output.SetFromVector([self.plan(context).step])
+
+    def _calc_status(self, context, output):
+        output.SetFromVector([self.plan(context).status])
+
+    # ---- planning -------------------------------------------------------------------------
+    def _update(self, context, state):
+        st = self.plan(context)
+        t = context.get_time()
+        if st.status != RUNNING or (st.segment is not None and t < st.segment.t_end):
+            return EventStatus.DidNothing()
+        spec = context.get_abstract_parameter(self._spec).get_value()
+        try:
+            new = self._next(context, st, spec, t)
+        except _PlanningFailure as e:
+            new = replace(st, step=e.step, status=FAILED, message=f"step {e.step + 1} ({STEP_NAMES[e.step]}): {e}")
+        state.get_mutable_abstract_state(self._plan).set_value(new)
+        return EventStatus.Succeeded()
+
+    def _next(self, context, st: DemoState, spec: EpisodeSpec, t: float) -> DemoState:
+        if st.segment is None:  # first call: start from home, gripper open
+            q, g = np.asarray(self.get_input_port(0).Eval(context), float), self._scenario.gripper.max_opening
+            st = replace(st, segment=Segment(t, 0.0, q, q, g, g))
+        step, phase = st.step, st.phase + 1
+        if step >= NUM_STEPS:  # the final settle has elapsed
+            return replace(st, status=DONE)
+        kind, target = STEPS[step]
+        phases = PICK_PHASES if kind == "pick" else PLACE_PHASES
+        if phase >= len(phases):
+            step, phase = step + 1, 0
+            if step >= NUM_STEPS:
+                seg = st.segment
+                hold = Segment(t, SETTLE_TIME, seg.q1, seg.q1, seg.g1, seg.g1)
+                return replace(st, step=step, phase=0, segment=hold)
+            kind, target = STEPS[step]
+            phases = PICK_PHASES if kind == "pick" else PLACE_PHASES
+        poses = self.get_input_port(1).Eval(context)
+        rng = np.random.default_rng([spec.demo_seed, step, phase])
+        plan = _PhasePlanner(self, spec, poses, st.segment, dict(st.memory), rng, t)
+        try:
+            segment, memory = getattr(plan, f"{kind}_{phases[phase]}")(target)
+        except _PlanningFailure as e:
+            raise _PlanningFailure(str(e), step) from None
+        return replace(st, step=step, phase=phase, segment=segment, memory=memory)
+
+
+class _PlanningFailure(Exception):
+    def __init__(self, message, step=0):
+        super().__init__(message)
+        self.step = step
+
+
+class _PhasePlanner:
+    """Computes one phase's segment from the world as it is now. Short-lived helper."""
+
+    def __init__(self, demo: ScriptedDemonstrator, spec, poses, last: Segment, memory, rng, t):
+        self.d, self.spec, self.poses, self.last, self.memory, self.rng, self.t = demo, spec, poses, last, memory, rng, t
+        limits = demo._scenario.demonstrator.joint_limit_sets[spec.joint_limit_set]
+        self.lower, self.upper = np.asarray(limits.lower), np.asarray(limits.upper)
+        self.cfg = demo._scenario.demonstrator
+
+    # -- helpers --
+    def pose(self, name) -> RigidTransform:
+        return self.poses[self.d._body[name]]
+
+    def tcp(self) -> RigidTransform:
+        return self.poses[self.d._tcp_body] @ self.d._X_BTcp
+
+    def ik(self, X_WTcp, q_ref, what):
+        result = self.d._kin.solve(X_WTcp, q_ref, self.lower, self.upper, self.d._drake_ik)
+        if result.q is None:
+            p = np.round(X_WTcp.translation(), 3)
+            raise _PlanningFailure(f"unreachable {what} pose at {p.tolist()}: {result.reason}")
+        return result.q
+
+    def move(self, q1, g1=None, min_time=MIN_SEGMENT_TIME):
+        q0, g0 = self.last.q1, self.last.g1
+        speed = self.spec.speed_fraction * VELOCITY_LIMITS
+        T = max(min_time, float(np.max(1.875 * np.abs(q1 - q0) / speed)))  # min-jerk peak
+        return Segment(self.t, T, q0, q1, g0, g0 if g1 is None else g1)
+
+    def hold(self, g1, T, ramp):
+        q = self.last.q1
+        return Segment(self.t, T, q, q, self.last.g1, g1, ramp)
+
+    @staticmethod
+    def raised(X: RigidTransform, dz: float) -> RigidTransform:
+        return RigidTransform(X.rotation(), X.translation() + [0.0, 0.0, dz])
+
+    # -- pick --
+    def pick_above(self, obj):
+        X_WO = self.pose(obj)
+        grasps = self.d._grasps[obj]
+        candidates = []
+        for a, b in grasps:
+            for fa, fb in ((a, b), (b, a)):
+                X = top_down_grasp(X_WO, fa, fb)
+                r = self.d._kin.solve(X, self.last.q1, self.lower, self.upper, None)
+                if r.q is not None:
+                    cost = float(np.sum(JOINT_WEIGHTS * np.abs(r.q - self.last.q1)))
+                    candidates.append((cost, X, r.q, float(np.linalg.norm(fb - fa))))
+        if not candidates:
+            raise _PlanningFailure(f"no reachable grasp of the {obj} at {np.round(X_WO.translation(), 3).tolist()}")
+        candidates.sort(key=lambda c: c[0])
+        _, X_grasp, q_grasp, width = candidates[int(self.rng.integers(min(self.cfg.grasp_choices, len(candidates))))]
+        X_pre = self.raised(X_grasp, self.spec.approach_height)
+        q_pre = self.ik(X_pre, q_grasp, "pre-grasp")
+        opening = min(self.d._scenario.gripper.max_opening, width + GRIP_MARGIN)
+        self.memory.update(X_grasp=X_grasp, q_grasp=q_grasp, opening=opening)
+        return self.move(q_pre, opening), self.memory
+
+    def pick_descend(self, obj):
+        return self.move(self.memory["q_grasp"], min_time=SLOW_SEGMENT_TIME), self.memory
+
+    def pick_close(self, obj):
+        return self.hold(0.0, CLOSE_TIME, 2 / 3), self.memory
+
+    def pick_lift(self, obj):
+        X_lift = self.raised(self.memory["X_grasp"], self.spec.lift_height)
+        q_lift = self.ik(X_lift, self.last.q1, "lift")
+        return self.move(q_lift, min_time=SLOW_SEGMENT_TIME), self.memory
+
+    # -- place --
+    def place_transit(self, where):
+        held = "nut" if where == "cup_rim" else "cup"
+        X_WO = self.pose(held)
+        X_OTcp = X_WO.inverse() @ self.tcp()  # how the object hangs in the gripper now
+        yaw = float(RollPitchYaw(X_WO.rotation()).yaw_angle())
+        task = self.d._scenario.task
+        if where == "box":
+            X_WBox = self.pose("box")
+            p = X_WBox @ np.array([*self.spec.box_offset, task.box_floor_height + self.cfg.place_clearance])
+        elif where == "cup_rim":
+            X_WCup = self.pose("cup")
+            p = X_WCup @ np.array([0.0, 0.0, task.cup_height + self.cfg.drop_clearance])
+        else:  # table
+            p = np.array([*self.spec.place_xy, self.cfg.place_clearance])
+        X_WTarget = RigidTransform(RotationMatrix.MakeZRotation(yaw), np.ravel(p))
+        X_release = X_WTarget @ X_OTcp
+        q_release = self.ik(X_release, self.last.q1, f"release over the {where}")
+        X_above = self.raised(X_release, self.spec.approach_height)
+        q_above = self.ik(X_above, q_release, f"approach to the {where}")
+        self.memory.update(q_release=q_release, q_above=q_above)
+        return self.move(q_above), self.memory
+
+    def place_lower(self, where):
+        return self.move(self.memory["q_release"], min_time=SLOW_SEGMENT_TIME), self.memory
+
+    def place_open(self, where):
+        return self.hold(self.memory["opening"], OPEN_TIME, 0.5), self.memory
+
+    def place_retreat(self, where):
+        return self.move(self.memory["q_above"], min_time=SLOW_SEGMENT_TIME), self.memory
+
+
+def top_down_grasp(X_WO: RigidTransform, fingertip_a, fingertip_b) -> RigidTransform:
+    """The tcp pose that puts the fingertips on a grasp point pair, approaching straight down:
+    tcp at their midpoint, gripper x along a->b (flattened to horizontal), z pointing down."""
+    pa, pb = X_WO @ np.asarray(fingertip_a), X_WO @ np.asarray(fingertip_b)
+    pa, pb = np.ravel(pa), np.ravel(pb)
+    x = pb - pa
+    x[2] = 0.0
+    x /= np.linalg.norm(x)
+    z = np.array([0.0, 0.0, -1.0])
+    y = np.cross(z, x)
+    R = RotationMatrix(np.column_stack([x, y, z]))
+    return RigidTransform(R, (pa + pb) / 2)

@@ -1,0 +1,134 @@
+"""The record diagram (station + ScriptedDemonstrator + DemonstrationRecorder + TaskMonitor)
+and one demonstration run on it."""
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder, EventStatus
+
+from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
+from hmlfd.recording.demonstrator import DONE, FAILED, EpisodeSpec, ScriptedDemonstrator
+from hmlfd.recording.recorder import DEPTH_INPUTS, RGB_INPUTS, VECTOR_INPUTS, DemonstrationRecorder
+from hmlfd.world.predicates import NUM_STEPS, TaskMonitor
+from hmlfd.world.scenario import Scenario
+from hmlfd.world.station import build_station, set_robot_configuration, station_handles
+
+
+@dataclass
+class RecordDiagram:
+    scenario: Scenario
+    diagram: object
+    station: object
+    demonstrator: ScriptedDemonstrator
+    recorder: DemonstrationRecorder
+    monitor: TaskMonitor
+    meshcat: object = None
+
+
+def build_record_diagram(scenario: Scenario, meshcat=None) -> RecordDiagram:
+    """One function wires the whole record diagram; MeshCat is optional."""
+    builder = DiagramBuilder()
+    station = builder.AddSystem(build_station(scenario, meshcat))
+    h = station_handles(station, scenario)
+    plant = h.plant
+    plant_context = plant.CreateDefaultContext()
+    kinematics = Ur10Kinematics.from_plant(plant, plant_context, h.arm, h.gripper, scenario.gripper.tcp_frame)
+    demonstrator = builder.AddNamedSystem(
+        "scripted_demonstrator",
+        ScriptedDemonstrator(plant, scenario, kinematics, DrakeIk(plant, h.arm, h.gripper, scenario.gripper.tcp_frame)),
+    )
+    recorder = builder.AddNamedSystem(
+        "demonstration_recorder", DemonstrationRecorder(scenario.recorder.rate_hz, scenario.recorder.max_depth)
+    )
+    tcp = plant.GetFrameByName(scenario.gripper.tcp_frame, h.gripper)
+    monitor = builder.AddNamedSystem(
+        "task_monitor", TaskMonitor(plant, scenario.task, tcp.body().index(), tcp.GetFixedPoseInBodyFrame())
+    )
+
+    builder.Connect(station.GetOutputPort("joints"), demonstrator.GetInputPort("joints"))
+    builder.Connect(station.GetOutputPort("body_poses"), demonstrator.GetInputPort("body_poses"))
+    builder.Connect(demonstrator.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
+    builder.Connect(demonstrator.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
+    builder.Connect(station.GetOutputPort("body_poses"), monitor.GetInputPort("body_poses"))
+    builder.Connect(demonstrator.GetOutputPort("step_index"), monitor.GetInputPort("step_index"))
+    for name in VECTOR_INPUTS:
+        source = demonstrator if name in ("step_index", "joint_command", "gripper_command") else station
+        builder.Connect(source.GetOutputPort(name), recorder.GetInputPort(name))
+    for name in RGB_INPUTS + DEPTH_INPUTS:
+        builder.Connect(station.GetOutputPort(name), recorder.GetInputPort(name))
+    diagram = builder.Build()
+    diagram.set_name("record_demonstrations")
+    return RecordDiagram(scenario, diagram, station, demonstrator, recorder, monitor, meshcat)
+
+
+@dataclass
+class EpisodeResult:
+    spec: EpisodeSpec
+    success: bool
+    step_success: np.ndarray  # (6,) int: 1 passed, 0 failed, -1 never reached
+    message: str
+    sim_time: float
+    wall_time: float
+    data: dict  # key -> array (samples first); see recorder.py
+
+
+def initial_object_poses(spec: EpisodeSpec) -> dict:
+    def on_table(x, y, yaw):
+        return RigidTransform(RotationMatrix.MakeZRotation(yaw), [x, y, 0.0])
+
+    return {"cup": on_table(*spec.cup_pose), "nut": on_table(*spec.nut_pose)}
+
+
+def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = False) -> EpisodeResult:
+    """Simulates one demonstration from a fresh context. Ends when the demonstrator is done
+    or fails, or at the scenario's max_episode_time."""
+    scenario = rd.scenario
+    context = rd.diagram.CreateDefaultContext()
+    station_context = rd.station.GetMyMutableContextFromRoot(context)
+    set_robot_configuration(rd.station, station_context, scenario, scenario.arm.home, scenario.gripper.max_opening)
+    plant = station_handles(rd.station, scenario).plant
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    for name, X in initial_object_poses(spec).items():
+        plant.SetFreeBodyPose(plant_context, plant.GetBodyByName(name), X)
+    rd.demonstrator.set_episode(rd.demonstrator.GetMyMutableContextFromRoot(context), spec)
+
+    simulator = Simulator(rd.diagram, context)
+    demo_context = rd.demonstrator.GetMyContextFromRoot(context)
+    status_port = rd.demonstrator.GetOutputPort("status")
+
+    def monitor(root_context):
+        status = status_port.Eval(demo_context)[0]
+        if status != 0:
+            return EventStatus.ReachedTermination(rd.demonstrator, "demonstrator finished")
+        return EventStatus.Succeeded()
+
+    simulator.set_monitor(monitor)
+    if record_meshcat and rd.meshcat is not None:
+        rd.meshcat.Delete()
+        rd.meshcat.DeleteRecording()
+        rd.meshcat.StartRecording(frames_per_second=32, set_visualizations_while_recording=False)
+    start = time.perf_counter()
+    simulator.Initialize()
+    simulator.AdvanceTo(scenario.max_episode_time)
+    wall = time.perf_counter() - start
+    if record_meshcat and rd.meshcat is not None:
+        rd.meshcat.StopRecording()
+        rd.meshcat.PublishRecording()
+
+    plan = rd.demonstrator.plan(demo_context)
+    step_success = rd.monitor.final_scores(rd.monitor.GetMyContextFromRoot(context))
+    if plan.status == DONE:
+        message = "ok"
+    elif plan.status == FAILED:
+        message = plan.message
+    else:
+        message = f"timed out after {scenario.max_episode_time:.0f} s in step {plan.step + 1}"
+    failed_steps = [i + 1 for i in range(NUM_STEPS) if step_success[i] == 0]
+    if failed_steps and plan.status == DONE:
+        message = f"step predicate failed for step(s) {failed_steps}"
+    success = bool(plan.status == DONE and np.all(step_success == 1))
+    data = rd.recorder.log(rd.recorder.GetMyContextFromRoot(context)).arrays()
+    return EpisodeResult(spec, success, step_success, message, context.get_time(), wall, data)

@@ -1,0 +1,73 @@
+"""DemonstrationRecorder: samples the robot's observations and the teacher's commands at a
+fixed rate (10 Hz by default) into an episode log kept in the context.
+
+Observation keys (robomimic-style, Table 3.1 of the thesis plus bookkeeping):
+  ee_pose (7: xyz + wxyz), joints (6), gripper (1, opening m), rgb_left, rgb_right
+  (HxWx3 uint8), depth (HxWx1 float32 m), time (1, s), step_index (1).
+Commands: joint_command (6), gripper_command (1); the dataset's `actions` are the commands of
+the next sample (next joint targets + gripper command).
+"""
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import LeafSystem
+from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
+
+VECTOR_INPUTS = {"ee_pose": 7, "joints": 6, "gripper": 1, "step_index": 1, "joint_command": 6, "gripper_command": 1}
+RGB_INPUTS = ("rgb_left", "rgb_right")
+DEPTH_INPUTS = ("depth",)
+
+
+class EpisodeLog:
+    """Samples as lists of arrays; one per context (a fresh context starts empty)."""
+
+    def __init__(self):
+        self.samples: dict[str, list] = {}
+
+    def append(self, sample: dict) -> None:
+        for key, value in sample.items():
+            self.samples.setdefault(key, []).append(value)
+
+    def __len__(self):
+        return len(self.samples.get("time", []))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {key: np.stack(values) for key, values in self.samples.items()}
+
+    def __deepcopy__(self, memo):
+        # Drake clones the model value into each new context: start empty, share nothing.
+        copy = EpisodeLog()
+        copy.samples = {k: list(v) for k, v in self.samples.items()}
+        return copy
+
+
+class DemonstrationRecorder(LeafSystem):
+    def __init__(self, rate_hz: float = 10.0, max_depth: float = 2.0):
+        super().__init__()
+        self._max_depth = float(max_depth)
+        for name, size in VECTOR_INPUTS.items():
+            self.DeclareVectorInputPort(name, size)
+        for name in RGB_INPUTS:
+            self.DeclareAbstractInputPort(name, AbstractValue.Make(ImageRgba8U()))
+        for name in DEPTH_INPUTS:
+            self.DeclareAbstractInputPort(name, AbstractValue.Make(ImageDepth32F()))
+        # The log is an abstract state that only this publish event appends to, the way Drake's
+        # own VectorLogSink keeps its log per context; copying it at every sample would cost
+        # O(samples^2), which an unrestricted update would do.
+        self._log = self.DeclareAbstractState(AbstractValue.Make(EpisodeLog()))
+        self.DeclarePeriodicPublishEvent(1.0 / rate_hz, 0.0, self._sample)
+
+    def log(self, context) -> EpisodeLog:
+        return context.get_abstract_state(self._log).get_value()
+
+    def _sample(self, context):
+        sample = {"time": np.array([context.get_time()])}
+        for name in VECTOR_INPUTS:
+            sample[name] = np.array(self.GetInputPort(name).Eval(context), dtype=np.float64)
+        for name in RGB_INPUTS:
+            sample[name] = np.array(self.GetInputPort(name).Eval(context).data[:, :, :3], dtype=np.uint8)
+        for name in DEPTH_INPUTS:
+            depth = np.array(self.GetInputPort(name).Eval(context).data, dtype=np.float32)
+            depth[~np.isfinite(depth) | (depth > self._max_depth)] = self._max_depth
+            sample[name] = depth
+        self.log(context).append(sample)

@@ -1,0 +1,58 @@
+"""Our model files (models/) as the Drake package `hmlfd`, and the objects' grasp points."""
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.yaml import yaml_load_typed
+from pydrake.multibody.parsing import Parser
+
+from hmlfd import MODELS_DIR
+from hmlfd.errors import HmlfdError
+
+PACKAGE_NAME = "hmlfd"
+
+
+def make_parser(plant) -> Parser:
+    """A Parser that resolves package://hmlfd/... to models/ (nothing is fetched online)."""
+    parser = Parser(plant)
+    parser.package_map().Add(PACKAGE_NAME, str(MODELS_DIR))
+    return parser
+
+
+@dataclass
+class GraspPoint:
+    """One user-defined grasp: where the two fingertip pads go, in the object's frame."""
+
+    name: str = ""
+    fingertip_a: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    fingertip_b: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+@dataclass
+class GraspPoints:
+    """The contents of models/objects/<object>.grasps.yaml."""
+
+    cube_size: float = 0.01
+    grasps: list[GraspPoint] = field(default_factory=list)
+
+    def pairs(self) -> np.ndarray:
+        """All grasps as an array (num_grasps, 2, 3): fingertip a and b, object frame."""
+        return np.array([[g.fingertip_a, g.fingertip_b] for g in self.grasps], dtype=float)
+
+
+def grasp_points_path(object_name: str) -> Path:
+    return MODELS_DIR / "objects" / f"{object_name}.grasps.yaml"
+
+
+def load_grasp_points(object_name: str) -> GraspPoints:
+    path = grasp_points_path(object_name)
+    if not path.is_file():
+        raise HmlfdError(f"object {object_name!r} has no grasp points file {path}")
+    try:
+        points = yaml_load_typed(schema=GraspPoints, filename=str(path))
+    except Exception as e:
+        raise HmlfdError(f"grasp points {path}: {' '.join(str(e).split())}") from None
+    if not points.grasps:
+        raise HmlfdError(f"grasp points {path}: no grasps listed")
+    return points

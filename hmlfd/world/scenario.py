@@ -1,0 +1,163 @@
+"""A scenario is data: a YAML file in diagrams/ loaded into these typed dataclasses.
+
+Loading goes through Drake's `yaml_load_typed`, so an unknown key or a wrong type is an error,
+never silently ignored. Drake's own schema types are used where they exist
+(`MultibodyPlantConfig`, `ModelDirective`, `CameraConfig`).
+"""
+
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+from pydrake.multibody.parsing import ModelDirective
+from pydrake.multibody.plant import MultibodyPlantConfig
+from pydrake.systems.sensors import CameraConfig
+
+from hmlfd.errors import HmlfdError
+
+
+@dataclass
+class StationCamera:
+    """One RgbdSensor and the names of the station ports that export its images."""
+
+    config: CameraConfig = field(default_factory=CameraConfig)
+    rgb_port: str = ""  # exported colour image port (HxWx4 uint8 RGBA), "" for none
+    depth_port: str = ""  # exported depth image port (HxWx1 float32 metres), "" for none
+    label_port: str = ""  # exported label image port (HxWx1 int16), "" for none
+
+
+@dataclass
+class ArmConfig:
+    model_instance: str = "ur10"
+    # Joint-space PD gains of the plant's implicit PD controllers (SAP), per joint.
+    kp: list[float] = field(default_factory=lambda: [4000.0, 4000.0, 3000.0, 800.0, 800.0, 500.0])
+    kd: list[float] = field(default_factory=lambda: [400.0, 400.0, 300.0, 60.0, 60.0, 40.0])
+    home: list[float] = field(default_factory=lambda: [0.0, -1.9, 1.9, -1.571, -1.571, 0.0])
+
+
+@dataclass
+class GripperConfig:
+    model_instance: str = "rg2"
+    body: str = "rg2_base"
+    tcp_frame: str = "tcp"
+    # Per-finger PD: with kp * (half opening error) above the 40 N effort limit, a closed
+    # gripper squeezes with its full rated force.
+    kp: float = 2000.0
+    kd: float = 20.0
+    max_opening: float = 0.11
+
+
+@dataclass
+class Region:
+    """An axis-aligned box in the world frame: low and high corners, metres."""
+
+    low: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    high: list[float] = field(default_factory=lambda: [0.0, 0.0])
+
+
+@dataclass
+class TaskConfig:
+    cup_model: str = "cup"
+    nut_model: str = "nut"
+    box_model: str = "box"
+    cup_region: Region = field(default_factory=Region)
+    nut_region: Region = field(default_factory=Region)
+    place_region: Region = field(default_factory=Region)
+    # Geometry the predicates need (the models' own numbers; see models/objects/*.sdf).
+    cup_height: float = 0.10
+    cup_inner_radius: float = 0.0315
+    cup_outer_radius: float = 0.0375
+    box_inner_half_size: float = 0.10
+    box_outer_half_size: float = 0.11
+    box_floor_height: float = 0.01
+    upright_tolerance_deg: float = 15.0
+
+
+@dataclass
+class JointLimitSet:
+    """A named set of joint limits that restricts which IK branch the demonstrator takes."""
+
+    name: str = "full"
+    lower: list[float] = field(default_factory=lambda: [-6.283] * 6)
+    upper: list[float] = field(default_factory=lambda: [6.283] * 6)
+
+
+@dataclass
+class DemonstratorConfig:
+    joint_limit_sets: list[JointLimitSet] = field(default_factory=lambda: [JointLimitSet()])
+    speed_fraction: list[float] = field(default_factory=lambda: [0.35, 0.5])  # of UR10 limits
+    approach_height: list[float] = field(default_factory=lambda: [0.08, 0.14])  # m above grasp
+    lift_height: list[float] = field(default_factory=lambda: [0.18, 0.26])  # m above grasp
+    box_target_jitter: float = 0.015  # m, where in the box the cup goes
+    drop_clearance: float = 0.03  # m between the nut and the cup rim when it is released
+    place_clearance: float = 0.01  # m above the support when an object is released
+    grasp_choices: int = 3  # pick at random among this many cheapest grasp candidates
+    update_period: float = 0.02  # s, how often the demonstrator checks its plan
+
+
+@dataclass
+class RecorderConfig:
+    rate_hz: float = 10.0
+    max_depth: float = 2.0  # m; depth pixels beyond range are stored as this value
+
+
+@dataclass
+class Scenario:
+    plant_config: MultibodyPlantConfig = field(default_factory=MultibodyPlantConfig)
+    directives: list[ModelDirective] = field(default_factory=list)
+    cameras: list[StationCamera] = field(default_factory=list)
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    gripper: GripperConfig = field(default_factory=GripperConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    demonstrator: DemonstratorConfig = field(default_factory=DemonstratorConfig)
+    recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    max_episode_time: float = 90.0  # s of simulated time before an episode is called failed
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Loads a scenario YAML file; any problem becomes a one-line HmlfdError."""
+    path = Path(path)
+    if not path.is_file():
+        raise HmlfdError(f"scenario file not found: {path}")
+    try:
+        scenario = yaml_load_typed(schema=Scenario, filename=str(path))
+    except Exception as e:  # Drake raises RuntimeError with a multi-line message
+        detail = " ".join(str(e).split()) or type(e).__name__
+        raise HmlfdError(f"scenario {path}: {detail}") from None
+    _check(scenario, path)
+    return scenario
+
+
+def scenario_to_yaml(scenario: Scenario) -> str:
+    return yaml_dump_typed(scenario)
+
+
+def scenario_from_yaml(text: str) -> Scenario:
+    return yaml_load_typed(schema=Scenario, data=text)
+
+
+def _check(s: Scenario, path: Path) -> None:
+    def bad(msg):
+        raise HmlfdError(f"scenario {path}: {msg}")
+
+    if len(s.arm.kp) != 6 or len(s.arm.kd) != 6 or len(s.arm.home) != 6:
+        bad("arm.kp, arm.kd and arm.home need 6 values each")
+    for name in ("cup_region", "nut_region", "place_region"):
+        r = getattr(s.task, name)
+        if len(r.low) != 2 or len(r.high) != 2 or any(h < lo for lo, h in zip(r.low, r.high)):
+            bad(f"task.{name} needs low and high [x, y] with low <= high")
+    if not s.demonstrator.joint_limit_sets:
+        bad("demonstrator.joint_limit_sets is empty")
+    for js in s.demonstrator.joint_limit_sets:
+        if len(js.lower) != 6 or len(js.upper) != 6:
+            bad(f"joint limit set {js.name!r} needs 6 lower and 6 upper values")
+    for key in ("speed_fraction", "approach_height", "lift_height"):
+        lo_hi = getattr(s.demonstrator, key)
+        if len(lo_hi) != 2 or lo_hi[0] > lo_hi[1] or lo_hi[0] <= 0:
+            bad(f"demonstrator.{key} needs [low, high] with 0 < low <= high")
+    if s.recorder.rate_hz <= 0:
+        bad("recorder.rate_hz must be positive")
+    ports = [p for c in s.cameras for p in (c.rgb_port, c.depth_port, c.label_port) if p]
+    if len(ports) != len(set(ports)):
+        bad("two cameras export the same port name")

@@ -1,0 +1,244 @@
+"""The station: one function builds plant, scene graph, cameras, arm and gripper controllers
+(and optionally MeshCat) from a Scenario, as one Drake Diagram with named ports.
+
+Input ports
+  joint_command     6   rad      desired UR10 joint positions (velocities by discrete derivative)
+  gripper_command   1   m        desired RG2 opening, 0 (closed) .. 0.11 (open)
+Output ports
+  joints            6   rad      measured UR10 joint positions
+  joint_velocities  6   rad/s
+  gripper           1   m        measured opening (sum of the two finger strokes)
+  ee_pose           7   m, wxyz  pose of the gripper's tcp frame in the world
+  body_poses        abstract     every body's RigidTransform (the teacher's view of the world)
+  plant_state       nq+nv        full plant state
+  query_object      abstract     SceneGraph queries (collision checks)
+  <camera ports>    abstract     as named in the scenario (rgb_left, rgb_right, depth, ...)
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.geometry import (
+    CollisionFilterDeclaration,
+    MakeRenderEngineVtk,
+    MeshcatVisualizer,
+    MeshcatVisualizerParams,
+    RenderEngineVtkParams,
+    Role,
+)
+from pydrake.math import RigidTransform
+from pydrake.multibody.parsing import ModelDirectives, ProcessModelDirectives
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlant
+from pydrake.systems.controllers import InverseDynamics
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import (
+    Demultiplexer,
+    MatrixGain,
+    StateInterpolatorWithDiscreteDerivative,
+)
+from pydrake.systems.sensors import RgbdSensor
+from pydrake.multibody.tree import JointActuatorIndex, PdControllerGains
+
+from hmlfd.errors import HmlfdError
+from hmlfd.world.models import make_parser
+from hmlfd.world.scenario import Scenario
+
+ARM_DOF = 6
+
+
+class FramePoseSystem(LeafSystem):
+    """body_poses -> pose (7: xyz + wxyz) of a frame fixed on one body."""
+
+    def __init__(self, body_index, X_BF: RigidTransform):
+        super().__init__()
+        self._body_index = int(body_index)
+        self._X_BF = X_BF
+        self.DeclareAbstractInputPort("body_poses", _body_poses_model())
+        self.DeclareVectorOutputPort("pose", 7, self._calc)
+
+    def _calc(self, context, output):
+        X_WB = self.get_input_port(0).Eval(context)[self._body_index]
+        X_WF = X_WB @ self._X_BF
+        output.SetFromVector(np.concatenate([X_WF.translation(), X_WF.rotation().ToQuaternion().wxyz()]))
+
+
+def _body_poses_model():
+    from pydrake.common.value import AbstractValue
+
+    return AbstractValue.Make([RigidTransform()])
+
+
+@dataclass
+class StationHandles:
+    """What a caller needs besides the ports: the plant and named subsystems."""
+
+    plant: MultibodyPlant
+    scene_graph: object
+    arm: object  # ModelInstanceIndex
+    gripper: object
+    interpolator: StateInterpolatorWithDiscreteDerivative
+
+
+def build_station(scenario: Scenario, meshcat=None, visualizer_period: float = 1 / 32) -> Diagram:
+    """Builds the station Diagram. Get the plant with `station.GetSubsystemByName("plant")`."""
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlant(scenario.plant_config, builder)
+    parser = make_parser(plant)
+    try:
+        ProcessModelDirectives(ModelDirectives(directives=scenario.directives), parser)
+    except Exception as e:
+        raise HmlfdError(f"model directives: {' '.join(str(e).split())}") from None
+    arm = _model_instance(plant, scenario.arm.model_instance)
+    gripper = _model_instance(plant, scenario.gripper.model_instance)
+
+    arm_actuators = _actuators(plant, arm)
+    if len(arm_actuators) != ARM_DOF:
+        raise HmlfdError(f"arm {scenario.arm.model_instance!r} has {len(arm_actuators)} actuators, need 6")
+    for actuator, kp, kd in zip(arm_actuators, scenario.arm.kp, scenario.arm.kd):
+        actuator.set_controller_gains(PdControllerGains(p=kp, d=kd))
+    finger_actuators = _actuators(plant, gripper)
+    if len(finger_actuators) != 2:
+        raise HmlfdError(f"gripper {scenario.gripper.model_instance!r} needs 2 finger actuators")
+    for actuator in finger_actuators:
+        actuator.set_controller_gains(PdControllerGains(p=scenario.gripper.kp, d=scenario.gripper.kd))
+    # Couple the fingers (equal strokes) or they close unevenly and shove the object aside.
+    left, right = (a.joint() for a in finger_actuators)
+    plant.AddCouplerConstraint(joint0=left, joint1=right, gear_ratio=1.0, offset=0.0)
+    plant.Finalize()
+
+    # The robot never collides with itself: its links are filtered, fingers included.
+    robot_bodies = [plant.get_body(b) for m in (arm, gripper) for b in plant.GetBodyIndices(m)]
+    scene_graph.collision_filter_manager().Apply(
+        CollisionFilterDeclaration().ExcludeWithin(plant.CollectRegisteredGeometries(robot_bodies))
+    )
+
+    # Arm: joint_command -> desired state (positions + discrete-derivative velocities) for the
+    # plant's implicit PD, plus gravity compensation as feed-forward torque.
+    interpolator = builder.AddNamedSystem(
+        "joint_command_interpolator",
+        StateInterpolatorWithDiscreteDerivative(ARM_DOF, scenario.plant_config.time_step, True),
+    )
+    builder.Connect(interpolator.get_output_port(), plant.get_desired_state_input_port(arm))
+    builder.ExportInput(interpolator.get_input_port(), "joint_command")
+    gravity = builder.AddNamedSystem(
+        "gravity_compensation",
+        InverseDynamics(plant, InverseDynamics.InverseDynamicsMode.kGravityCompensation),
+    )
+    builder.Connect(plant.get_state_output_port(), gravity.get_input_port_estimated_state())
+    arm_v = _velocity_selector(plant, arm)
+    select_arm = builder.AddNamedSystem("arm_gravity_torque", MatrixGain(arm_v))
+    builder.Connect(gravity.get_output_port_generalized_force(), select_arm.get_input_port())
+    builder.Connect(select_arm.get_output_port(), plant.get_actuation_input_port(arm))
+
+    # Gripper: opening -> each finger's stroke (half the opening), zero desired velocity.
+    to_fingers = builder.AddNamedSystem("gripper_command_to_fingers", MatrixGain(np.array([[0.5], [0.5], [0.0], [0.0]])))
+    builder.Connect(to_fingers.get_output_port(), plant.get_desired_state_input_port(gripper))
+    builder.ExportInput(to_fingers.get_input_port(), "gripper_command")
+
+    arm_state = builder.AddNamedSystem("arm_state", Demultiplexer([ARM_DOF, ARM_DOF]))
+    builder.Connect(plant.get_state_output_port(arm), arm_state.get_input_port())
+    builder.ExportOutput(arm_state.get_output_port(0), "joints")
+    builder.ExportOutput(arm_state.get_output_port(1), "joint_velocities")
+    opening = builder.AddNamedSystem("gripper_opening", MatrixGain(np.array([[1.0, 1.0, 0.0, 0.0]])))
+    builder.Connect(plant.get_state_output_port(gripper), opening.get_input_port())
+    builder.ExportOutput(opening.get_output_port(), "gripper")
+
+    tcp = plant.GetFrameByName(scenario.gripper.tcp_frame, gripper)
+    ee = builder.AddNamedSystem("ee_pose", FramePoseSystem(tcp.body().index(), tcp.GetFixedPoseInBodyFrame()))
+    builder.Connect(plant.get_body_poses_output_port(), ee.get_input_port())
+    builder.ExportOutput(ee.get_output_port(), "ee_pose")
+    builder.ExportOutput(plant.get_body_poses_output_port(), "body_poses")
+    builder.ExportOutput(plant.get_state_output_port(), "plant_state")
+    builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
+
+    if scenario.cameras:
+        scene_graph.AddRenderer("default", MakeRenderEngineVtk(RenderEngineVtkParams()))
+    for camera in scenario.cameras:
+        _add_camera(builder, plant, scene_graph, camera)
+
+    if meshcat is not None:
+        params = MeshcatVisualizerParams(publish_period=visualizer_period, role=Role.kIllustration)
+        MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat, params)
+
+    station = builder.Build()
+    station.set_name("station")
+    return station
+
+
+def station_handles(station: Diagram, scenario: Scenario) -> StationHandles:
+    plant = station.GetSubsystemByName("plant")
+    return StationHandles(
+        plant=plant,
+        scene_graph=station.GetSubsystemByName("scene_graph"),
+        arm=plant.GetModelInstanceByName(scenario.arm.model_instance),
+        gripper=plant.GetModelInstanceByName(scenario.gripper.model_instance),
+        interpolator=station.GetSubsystemByName("joint_command_interpolator"),
+    )
+
+
+def set_robot_configuration(station, station_context, scenario, q_arm, opening) -> None:
+    """Puts the arm at q_arm and the gripper at `opening`, at rest, with the command filter
+    primed so that the first joint command produces no velocity spike."""
+    h = station_handles(station, scenario)
+    plant_context = station.GetMutableSubsystemContext(h.plant, station_context)
+    h.plant.SetPositions(plant_context, h.arm, np.asarray(q_arm, float))
+    h.plant.SetVelocities(plant_context, h.arm, np.zeros(ARM_DOF))
+    h.plant.SetPositions(plant_context, h.gripper, np.full(2, opening / 2))
+    h.interpolator.set_initial_position(
+        station.GetMutableSubsystemContext(h.interpolator, station_context), np.asarray(q_arm, float)
+    )
+
+
+def _model_instance(plant, name):
+    if not plant.HasModelInstanceNamed(name):
+        raise HmlfdError(f"the scenario's directives add no model named {name!r}")
+    return plant.GetModelInstanceByName(name)
+
+
+def _actuators(plant, model_instance):
+    # GetJointActuatorIndices(model_instance) is empty until Finalize(); gains must come before.
+    everything = (plant.get_joint_actuator(JointActuatorIndex(i)) for i in range(plant.num_actuators()))
+    return [a for a in everything if a.model_instance() == model_instance]
+
+
+def _velocity_selector(plant, model_instance) -> np.ndarray:
+    """Matrix (6 x nv) that picks one model instance's velocities out of the full vector."""
+    nv = plant.num_velocities()
+    index = np.arange(nv, dtype=float)
+    picked = plant.GetVelocitiesFromArray(model_instance, index).astype(int)
+    selector = np.zeros((len(picked), nv))
+    selector[np.arange(len(picked)), picked] = 1.0
+    return selector
+
+
+def _add_camera(builder, plant, scene_graph, camera) -> None:
+    config = camera.config
+    frame_name = config.X_PB.base_frame or "world"
+    try:
+        frame = plant.GetFrameByName(frame_name) if "::" not in frame_name else _scoped_frame(plant, frame_name)
+    except Exception:
+        raise HmlfdError(f"camera {config.name!r}: no frame named {frame_name!r}") from None
+    X_PB = config.X_PB.GetDeterministicValue()
+    color, depth = config.MakeCameras()
+    sensor = builder.AddNamedSystem(
+        f"camera_{config.name}",
+        RgbdSensor(
+            parent_id=plant.GetBodyFrameIdOrThrow(frame.body().index()),
+            X_PB=frame.GetFixedPoseInBodyFrame() @ X_PB,
+            color_camera=color,
+            depth_camera=depth,
+        ),
+    )
+    builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
+    if camera.rgb_port:
+        builder.ExportOutput(sensor.color_image_output_port(), camera.rgb_port)
+    if camera.depth_port:
+        builder.ExportOutput(sensor.depth_image_32F_output_port(), camera.depth_port)
+    if camera.label_port:
+        builder.ExportOutput(sensor.label_image_output_port(), camera.label_port)
+    builder.ExportOutput(sensor.body_pose_in_world_output_port(), f"{config.name}_pose")
+
+
+def _scoped_frame(plant, scoped_name):
+    instance_name, frame_name = scoped_name.rsplit("::", 1)
+    return plant.GetFrameByName(frame_name, plant.GetModelInstanceByName(instance_name))
