@@ -17,6 +17,7 @@ holding every episode finished before it.
 
 import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import h5py
@@ -57,16 +58,21 @@ def episode_arrays(data: dict) -> tuple[dict, np.ndarray, np.ndarray]:
     return obs, actions, dones
 
 
-def check_writable(path: Path) -> None:
+def check_writable(path: Path, option: str = "--out") -> None:
     """Fails early, before any simulation, if `path` cannot be written."""
     path = Path(path)
     if path.is_dir():
-        raise HmlfdError(f"--out {path} is a directory, not a file")
+        raise HmlfdError(f"{option} {path} is a directory, not a file")
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
-        raise HmlfdError(f"--out {path}: folder {parent} does not exist")
-    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
-        raise HmlfdError(f"--out {path}: not writable")
+        raise HmlfdError(f"{option} {path}: folder {parent} does not exist")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise HmlfdError(f"{option} {path}: not writable")
+    try:  # os.access says yes to root even on read-only mounts: try for real
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as e:
+        raise HmlfdError(f"{option} {path}: cannot write in {parent} ({e.strerror})") from None
 
 
 def read_dataset_info(path: Path) -> dict:

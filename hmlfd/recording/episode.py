@@ -82,9 +82,9 @@ def initial_object_poses(spec: EpisodeSpec) -> dict:
     return {"cup": on_table(*spec.cup_pose), "nut": on_table(*spec.nut_pose)}
 
 
-def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = False) -> EpisodeResult:
+def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = False, until: float | None = None) -> EpisodeResult:
     """Simulates one demonstration from a fresh context. Ends when the demonstrator is done
-    or fails, or at the scenario's max_episode_time."""
+    or fails, or at the scenario's max_episode_time (or `until` seconds, for a partial run)."""
     scenario = rd.scenario
     context = rd.diagram.CreateDefaultContext()
     station_context = rd.station.GetMyMutableContextFromRoot(context)
@@ -112,7 +112,7 @@ def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = Fal
         rd.meshcat.StartRecording(frames_per_second=32, set_visualizations_while_recording=False)
     start = time.perf_counter()
     simulator.Initialize()
-    simulator.AdvanceTo(scenario.max_episode_time)
+    simulator.AdvanceTo(until if until is not None else scenario.max_episode_time)
     wall = time.perf_counter() - start
     if record_meshcat and rd.meshcat is not None:
         rd.meshcat.StopRecording()

@@ -48,10 +48,12 @@ def start_meshcat(port=None):
     from pydrake.geometry import Meshcat
 
     try:
-        return Meshcat(port) if port else Meshcat()
+        meshcat = Meshcat(port) if port else Meshcat()
     except RuntimeError as e:
         where = f"port {port}" if port else "any port from 7000"
         raise HmlfdError(f"MeshCat could not listen on {where} (in use?): {' '.join(str(e).split())}") from None
+    meshcat.SetCameraPose([1.9, 1.3, 1.1], [0.5, -0.1, 0.1])  # looking at the work area
+    return meshcat
 
 
 def main(argv=None) -> int:
@@ -60,7 +62,7 @@ def main(argv=None) -> int:
     scenario_yaml = scenario_to_yaml(scenario)
     check_writable(args.out)
     if args.html:
-        check_writable(args.html)
+        check_writable(args.html, "--html")
     if args.out.exists():
         if args.append:
             info = read_dataset_info(args.out)

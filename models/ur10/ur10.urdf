@@ -6,12 +6,13 @@
      torque limits 330, 330, 150, 56, 56, 56 Nm.
      Link i frame = DH frame i-1 rotated by theta_i, so joint i+1 sits at (a_i, 0, d_i) with
      roll alpha_i, and tool0 is DH frame 6 (the flange). Geometry is primitive: cylinders along
-     each link, sized like the real arm. Only the wrist links collide (the arm never needs to). -->
+     each link, sized like the real arm. Only the wrist links collide (the arm never needs to).
+     base_link carries no inertia: it is welded to the table, and KDL (trac-IK) rejects a root
+     link with one. -->
 <robot name="ur10">
   <material name="ur_blue"><color rgba="0.25 0.45 0.7 1"/></material>
   <material name="ur_grey"><color rgba="0.75 0.75 0.78 1"/></material>
   <link name="base_link">
-    <inertial><origin xyz="0 0 0.04"/><mass value="4.0"/><inertia ixx="0.0061" ixy="0" ixz="0" iyy="0.0061" iyz="0" izz="0.0072"/></inertial>
     <visual><origin xyz="0 0 0.04"/><geometry><cylinder radius="0.08" length="0.08"/></geometry><material name="ur_grey"/></visual>
   </link>
   <link name="shoulder_link">

@@ -1,0 +1,39 @@
+#!/usr/bin/env python3
+"""Draw the record diagram (station, demonstrator, recorder, task monitor) and the station
+inside it from diagram.GetGraphvizString() into diagrams/{record,station}_diagram.{dot,svg}.
+SVG needs Graphviz's `dot` (Debian package graphviz)."""
+import shutil
+import subprocess
+from pathlib import Path
+
+from hmlfd import DEFAULT_SCENARIO, DIAGRAMS_DIR
+from hmlfd.cli import ArgumentParser, run
+from hmlfd.errors import HmlfdError
+from hmlfd.files import atomic_output, write_text_atomically
+from hmlfd.recording.episode import build_record_diagram
+from hmlfd.world.scenario import load_scenario
+
+
+def main(argv=None):
+    p = ArgumentParser(prog="draw_diagrams.py", description=__doc__)
+    p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO)
+    p.add_argument("--out-dir", type=Path, default=DIAGRAMS_DIR)
+    p.add_argument("--depth", type=int, default=1, help="how many levels of subdiagrams to open (default 1)")
+    args = p.parse_args(argv)
+    rd = build_record_diagram(load_scenario(args.scenario))
+    pictures = {"record_diagram": rd.diagram.GetGraphvizString(max_depth=args.depth),
+                "station_diagram": rd.station.GetGraphvizString(max_depth=1)}
+    have_dot = shutil.which("dot") is not None
+    for name, dot_text in pictures.items():
+        dot_path = args.out_dir / f"{name}.dot"
+        write_text_atomically(dot_path, dot_text)
+        print(dot_path)
+        if have_dot:
+            with atomic_output(args.out_dir / f"{name}.svg") as tmp:
+                subprocess.run(["dot", "-Tsvg", str(dot_path), "-o", str(tmp)], check=True)
+            print(args.out_dir / f"{name}.svg")
+    if not have_dot:
+        raise HmlfdError("Graphviz 'dot' not found (apt-get install graphviz); wrote only the .dot files")
+
+if __name__ == "__main__":
+    run(main)
