@@ -1,0 +1,37 @@
+# hmlfd: the two commands of the README.
+#   make demo   set up .venv (first time) and run the main job on the embedded default scene
+#   make test   set up .venv (first time) and run the test suite
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+RUN    ?= runs/demo
+DEMOS  ?= 20
+
+.PHONY: demo test bench setup clean-runs
+
+setup: $(STAMP)
+
+# torch==2.13.0 is the CPU build that lies on these machines' disk; the pin in pyproject.toml
+# keeps pip from pulling a multi-GB CUDA build.
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --disable-pip-version-check -e '.[test,bench]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	mkdir -p $(RUN)
+	$(BIN)/python scripts/record_demonstrations.py --num-demos $(DEMOS) --seed 0 --out $(RUN)/demos.h5 \
+		--html $(RUN)/demo.html --overwrite --json | tee $(RUN)/record_summary.txt
+	$(BIN)/python scripts/plot_demonstrations.py --data $(RUN)/demos.h5 --out $(RUN)/plots
+	@echo "main job done: $(RUN)/demos.h5, $(RUN)/demo.html (open in a browser), $(RUN)/plots/"
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/ik.py
+	$(BIN)/python benchmarks/record.py
+
+clean-runs:
+	rm -rf runs

@@ -1,0 +1,46 @@
+"""Shared fixtures: the real scenario, the real station, and one real recorded dataset (made
+once per test session by the real command line, reused by the schema, plot and HTML tests)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hmlfd import DEFAULT_SCENARIO, REPO_ROOT
+from hmlfd.world.scenario import load_scenario
+
+SCRIPTS = REPO_ROOT / "scripts"
+
+
+def run_script(name, *args, timeout=600, check=False):
+    """Runs scripts/<name> with this interpreter; returns the CompletedProcess."""
+    proc = subprocess.run([sys.executable, str(SCRIPTS / name), *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, cwd=REPO_ROOT)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{name} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def last_json(stdout: str) -> dict:
+    return json.loads(stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="session")
+def scenario():
+    return load_scenario(DEFAULT_SCENARIO)
+
+
+@pytest.fixture(scope="session")
+def recorded(tmp_path_factory):
+    """One demonstration recorded by scripts/record_demonstrations.py, with its HTML."""
+    out = tmp_path_factory.mktemp("recorded")
+    proc = run_script("record_demonstrations.py", "--num-demos", 1, "--seed", 3, "--out", out / "demos.h5",
+                      "--html", out / "demo.html", "--json", check=True)
+    return {"dir": out, "h5": out / "demos.h5", "html": out / "demo.html", "summary": last_json(proc.stdout)}
+
+
+def in_ci() -> bool:
+    return os.environ.get("CI", "").lower() in ("1", "true", "yes")

@@ -1,0 +1,96 @@
+"""The scripted demonstrator in the real physics: a full task 2 episode, its predicates, its
+smoothness, and the injected randomness."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform
+
+from hmlfd.kinematics.ur10_ik import VELOCITY_LIMITS
+from hmlfd.recording.demonstrator import sample_episode
+from hmlfd.recording.episode import build_record_diagram, run_episode
+from hmlfd.world.predicates import NUM_STEPS, TaskPoses, nut_in_cup, step_passed
+
+
+@pytest.fixture(scope="module")
+def record_diagram(scenario):
+    return build_record_diagram(scenario)
+
+
+@pytest.fixture(scope="module")
+def full_episode(record_diagram, scenario):
+    return run_episode(record_diagram, sample_episode(scenario, 5))
+
+
+def test_full_demonstration_passes_all_six_steps(full_episode):
+    r = full_episode
+    assert r.message == "ok"
+    assert r.success and r.step_success.tolist() == [1] * NUM_STEPS
+    steps = np.round(r.data["step_index"][:, 0]).astype(int)
+    assert set(range(NUM_STEPS)) <= set(steps.tolist())  # every step was recorded
+    assert np.all(np.diff(steps) >= 0)
+
+
+def test_recording_rate_and_shapes(full_episode, scenario):
+    d = full_episode.data
+    t = d["time"][:, 0]
+    assert np.allclose(np.diff(t), 1.0 / scenario.recorder.rate_hz)
+    n = len(t)
+    assert d["rgb_left"].shape == (n, 128, 128, 3) and d["rgb_left"].dtype == np.uint8
+    assert d["depth"].shape == (n, 128, 128, 1) and d["depth"].dtype == np.float32
+    assert d["ee_pose"].shape == (n, 7) and d["joints"].shape == (n, 6) and d["gripper"].shape == (n, 1)
+    assert np.all(np.isfinite(d["depth"]))
+
+
+def test_joint_motion_is_smooth_and_within_velocity_limits(full_episode, scenario):
+    d = full_episode.data
+    dt = 1.0 / scenario.recorder.rate_hz
+    v_cmd = np.diff(d["joint_command"], axis=0) / dt
+    assert np.all(np.abs(v_cmd) <= VELOCITY_LIMITS)
+    v = np.diff(d["joints"], axis=0) / dt
+    assert np.all(np.abs(v) <= VELOCITY_LIMITS)
+    a_cmd = np.diff(v_cmd, axis=0) / dt
+    assert np.abs(a_cmd).max() < 5.0  # rad/s^2: minimum-jerk segments, no jumps
+
+
+def test_same_objects_different_teacher_randomness_differ(record_diagram, scenario):
+    spec = sample_episode(scenario, 11)
+    other = dataclasses.replace(spec, demo_seed=12, joint_limit_set=1 - spec.joint_limit_set,
+                                approach_height=spec.approach_height + 0.03)
+    a = run_episode(record_diagram, spec, until=6.0).data["joints"]
+    b = run_episode(record_diagram, other, until=6.0).data["joints"]
+    again = run_episode(record_diagram, spec, until=6.0).data["joints"]
+    assert np.array_equal(a, again)  # same spec, same trajectory
+    n = min(len(a), len(b))
+    assert np.abs(a[:n] - b[:n]).max() > 0.1
+
+
+def test_episode_sampling_covers_the_thesis_regions(scenario):
+    specs = [sample_episode(scenario, s) for s in range(300)]
+    cup = np.array([s.cup_pose for s in specs])
+    nut = np.array([s.nut_pose for s in specs])
+    place = np.array([s.place_xy for s in specs])
+    assert np.ptp(cup[:, 0]) > 0.28 and np.ptp(cup[:, 1]) > 0.28 and np.ptp(cup[:, 2]) > 5.5
+    assert np.ptp(nut[:, 0]) > 0.18 and np.ptp(nut[:, 1]) > 0.18
+    assert np.ptp(place[:, 0]) > 0.18 and np.ptp(place[:, 1]) > 0.18
+    assert sample_episode(scenario, 7) == sample_episode(scenario, 7)
+    assert len({s.joint_limit_set for s in specs}) == len(scenario.demonstrator.joint_limit_sets)
+
+
+def test_predicates_reject_wrong_worlds(scenario):
+    task = scenario.task
+    box = RigidTransform([0.6, -0.5, 0.0])
+    tcp = RigidTransform([0.0, 0.0, 1.0])
+    cup_in_box = RigidTransform([0.6, -0.5, 0.01])
+    nut_in = RigidTransform([0.6, -0.5, 0.02])
+    ok = TaskPoses(cup=cup_in_box, nut=nut_in, box=box, tcp=tcp)
+    assert step_passed(1, ok, task) and nut_in_cup(ok, task)
+    tipped = TaskPoses(cup=RigidTransform(RigidTransform().rotation().MakeXRotation(0.6), [0.6, -0.5, 0.01]),
+                       nut=nut_in, box=box, tcp=tcp)
+    assert not step_passed(1, tipped, task)
+    nut_outside = TaskPoses(cup=cup_in_box, nut=RigidTransform([0.7, -0.5, 0.0]), box=box, tcp=tcp)
+    assert not step_passed(3, nut_outside, task)
+    on_table_in_box_area = TaskPoses(cup=RigidTransform([0.6, -0.5, 0.0]), nut=nut_in, box=box, tcp=tcp)
+    assert not step_passed(5, on_table_in_box_area, task)
+    assert not step_passed(0, ok, task)  # the cup is not in the gripper

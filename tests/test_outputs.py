@@ -1,0 +1,66 @@
+"""What people look at: the MeshCat HTML in a real browser, the plots, the diagram picture."""
+
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+from matplotlib import image
+
+from conftest import in_ci, run_script
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def screenshot(html, png, tmp_path):
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader",
+           "--enable-unsafe-swiftshader", "--disable-background-networking", "--disable-component-update",
+           "--disable-sync", "--no-first-run", f"--user-data-dir={tmp_path / 'chromium-profile'}",
+           "--window-size=800,600", "--virtual-time-budget=10000", f"--screenshot={png}", f"file://{html}"]
+    subprocess.run(cmd, capture_output=True, timeout=120)
+    return image.imread(png)[..., :3]
+
+
+def test_meshcat_html_shows_the_scene(recorded, tmp_path):
+    if CHROMIUM is None:
+        if in_ci():
+            pytest.fail("CI=true but Chromium is not installed (.ci/run installs the Debian package)")
+        pytest.skip("Chromium not installed (apt-get install chromium); CI always runs this test")
+    html = recorded["html"]
+    assert html.stat().st_size > 100_000
+    png = tmp_path / "shot.png"
+    rgb = screenshot(html, png, tmp_path)
+    assert rgb.shape[0] > 100
+    # the wooden table top: reddish-brown pixels, well away from the grey background
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    table = (r - b > 0.15) & (r > g) & (g > b)
+    assert table.mean() > 0.01, f"only {table.mean():.3%} table-coloured pixels"
+    assert rgb.std() > 0.05
+
+
+def test_plots_of_the_dataset(recorded, tmp_path):
+    proc = run_script("plot_demonstrations.py", "--data", recorded["h5"], "--out", tmp_path, check=True)
+    written = proc.stdout.split()
+    assert {p.rsplit("/", 1)[-1] for p in written} == {"ee_paths_3d.png", "ee_pose.png", "joints.png", "gripper.png", "cameras.png"}
+    for p in written:
+        img = image.imread(p)
+        assert img.shape[0] > 200 and np.std(img) > 0.02
+
+
+def test_plot_bad_input(tmp_path):
+    proc = run_script("plot_demonstrations.py", "--data", tmp_path / "none.h5")
+    assert proc.returncode == 2 and "no such file" in proc.stderr
+    bad = tmp_path / "bad.h5"
+    bad.write_text("not hdf5")
+    proc = run_script("plot_demonstrations.py", "--data", bad)
+    assert proc.returncode == 2 and "not a readable HDF5" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_diagram_pictures_are_regenerated(tmp_path):
+    if shutil.which("dot") is None and not in_ci():
+        pytest.skip("Graphviz not installed (apt-get install graphviz)")
+    run_script("draw_diagrams.py", "--out-dir", tmp_path, check=True)
+    svg = (tmp_path / "record_diagram.svg").read_text()
+    for name in ("scripted_demonstrator", "demonstration_recorder", "task_monitor", "station"):
+        assert name in svg
+    assert "joint_command" in (tmp_path / "station_diagram.svg").read_text()

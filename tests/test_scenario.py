@@ -1,0 +1,49 @@
+"""Scenario YAML: typed loading, clear errors."""
+
+import pytest
+
+from hmlfd.errors import HmlfdError
+from hmlfd.world.scenario import load_scenario, scenario_from_yaml, scenario_to_yaml
+
+from conftest import run_script
+
+
+def test_default_scenario_loads_and_round_trips(scenario):
+    assert len(scenario.cameras) == 3
+    assert {c.rgb_port or c.depth_port for c in scenario.cameras} == {"rgb_left", "rgb_right", "depth"}
+    again = scenario_from_yaml(scenario_to_yaml(scenario))
+    assert scenario_to_yaml(again) == scenario_to_yaml(scenario)
+
+
+def test_unknown_key_is_a_one_line_error(tmp_path):
+    from hmlfd import DEFAULT_SCENARIO
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(DEFAULT_SCENARIO.read_text().replace("recorder:\n", "recorder:\n  frame_rate_typo: 3\n"))
+    with pytest.raises(HmlfdError) as e:
+        load_scenario(bad)
+    assert "frame_rate_typo" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_scenario_with_unknown_key_fails_the_command_cleanly(tmp_path):
+    from hmlfd import DEFAULT_SCENARIO
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(DEFAULT_SCENARIO.read_text() + "cameras_typo: []\n")
+    out = tmp_path / "demos.h5"
+    proc = run_script("record_demonstrations.py", "--num-demos", 1, "--out", out, "--scenario", bad)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cameras_typo" in lines[0] and "Traceback" not in proc.stderr
+    assert not out.exists()
+
+
+def test_bad_values_are_reported(tmp_path):
+    from hmlfd import DEFAULT_SCENARIO
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(DEFAULT_SCENARIO.read_text().replace("rate_hz: 10.0", "rate_hz: -1.0"))
+    with pytest.raises(HmlfdError, match="rate_hz"):
+        load_scenario(bad)
+    with pytest.raises(HmlfdError, match="not found"):
+        load_scenario(tmp_path / "missing.yaml")
