@@ -35,7 +35,7 @@ class EpisodeLog:
         return {key: np.stack(values) for key, values in self.samples.items()}
 
     def __deepcopy__(self, memo):
-        # Drake clones the model value into each new context: start empty, share nothing.
+        # Drake clones the model value into each new context; copy the lists, share no state.
         copy = EpisodeLog()
         copy.samples = {k: list(v) for k, v in self.samples.items()}
         return copy

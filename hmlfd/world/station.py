@@ -18,6 +18,7 @@ Output ports
 from dataclasses import dataclass
 
 import numpy as np
+from pydrake.common.value import AbstractValue
 from pydrake.geometry import (
     CollisionFilterDeclaration,
     MakeRenderEngineVtk,
@@ -53,19 +54,13 @@ class FramePoseSystem(LeafSystem):
         super().__init__()
         self._body_index = int(body_index)
         self._X_BF = X_BF
-        self.DeclareAbstractInputPort("body_poses", _body_poses_model())
+        self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
         self.DeclareVectorOutputPort("pose", 7, self._calc)
 
     def _calc(self, context, output):
         X_WB = self.get_input_port(0).Eval(context)[self._body_index]
         X_WF = X_WB @ self._X_BF
         output.SetFromVector(np.concatenate([X_WF.translation(), X_WF.rotation().ToQuaternion().wxyz()]))
-
-
-def _body_poses_model():
-    from pydrake.common.value import AbstractValue
-
-    return AbstractValue.Make([RigidTransform()])
 
 
 @dataclass
