@@ -12,7 +12,7 @@ from pydrake.systems.framework import DiagramBuilder, EventStatus
 from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
 from hmlfd.recording.demonstrator import DONE, FAILED, EpisodeSpec, ScriptedDemonstrator
 from hmlfd.recording.recorder import DEPTH_INPUTS, RGB_INPUTS, VECTOR_INPUTS, DemonstrationRecorder
-from hmlfd.world.predicates import NUM_STEPS, TaskMonitor
+from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES, TaskMonitor
 from hmlfd.world.scenario import Scenario
 from hmlfd.world.station import build_station, set_robot_configuration, station_handles
 
@@ -120,15 +120,15 @@ def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = Fal
 
     plan = rd.demonstrator.plan(demo_context)
     step_success = rd.monitor.final_scores(rd.monitor.GetMyContextFromRoot(context))
-    if plan.status == DONE:
-        message = "ok"
-    elif plan.status == FAILED:
+    failed = [f"{i + 1} ({STEP_NAMES[i]})" for i in range(NUM_STEPS) if step_success[i] == 0]
+    if plan.status == FAILED:
         message = plan.message
+    elif plan.status != DONE:
+        message = f"stopped at {context.get_time():.0f} s in step {plan.step + 1}"
+    elif failed:
+        message = f"step predicate failed for step {', '.join(failed)}"
     else:
-        message = f"timed out after {scenario.max_episode_time:.0f} s in step {plan.step + 1}"
-    failed_steps = [i + 1 for i in range(NUM_STEPS) if step_success[i] == 0]
-    if failed_steps and plan.status == DONE:
-        message = f"step predicate failed for step(s) {failed_steps}"
+        message = "ok"
     success = bool(plan.status == DONE and np.all(step_success == 1))
     data = rd.recorder.log(rd.recorder.GetMyContextFromRoot(context)).arrays()
     return EpisodeResult(spec, success, step_success, message, context.get_time(), wall, data)
