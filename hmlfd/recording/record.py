@@ -77,7 +77,10 @@ def main(argv=None) -> int:
     meshcat = start_meshcat(args.meshcat_port) if (args.meshcat or args.html) else None
     if meshcat is not None and args.meshcat:
         print(f"MeshCat: {meshcat.web_url()}", flush=True)
-    rd = build_record_diagram(scenario, meshcat)
+    # MeshCat costs about a third of the wall time: once the HTML is saved (and unless the user
+    # watches live), the remaining episodes run on a diagram without it. Results are identical.
+    rd_viewed = build_record_diagram(scenario, meshcat) if meshcat is not None else None
+    rd_plain = None
 
     start = time.perf_counter()
     attempted, succeeded, failures = 0, 0, []
@@ -89,6 +92,10 @@ def main(argv=None) -> int:
         while succeeded < args.num_demos and attempted < max_attempts:
             seed = args.seed + attempted
             attempted += 1
+            if args.meshcat or (args.html and not html_saved):
+                rd = rd_viewed
+            else:
+                rd = rd_plain = rd_plain or build_record_diagram(scenario)
             result = run_episode(rd, sample_episode(scenario, seed), record_meshcat=bool(args.html and not html_saved))
             step_passes += result.step_success == 1
             if not result.success:
