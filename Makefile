@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	mkdir -p $(RUN)
 	$(BIN)/python scripts/record_demonstrations.py --num-demos $(DEMOS) --seed 0 --out $(RUN)/demos.h5 \
-		--html $(RUN)/demo.html --overwrite --json | tee $(RUN)/record_summary.txt
+		--html $(RUN)/demo.html --workers 2 --overwrite --json | tee $(RUN)/record_summary.txt
 	$(BIN)/python scripts/plot_demonstrations.py --data $(RUN)/demos.h5 --out $(RUN)/plots
 	@echo "main job done: $(RUN)/demos.h5, $(RUN)/demo.html (open in a browser), $(RUN)/plots/"
 

@@ -14,7 +14,7 @@ import pytest
 from hmlfd.recording.dataset import OBS_KEYS, load_demo, read_dataset_info
 from hmlfd.world.predicates import STEP_NAMES
 
-from conftest import SCRIPTS, run_script
+from conftest import SCRIPTS, last_json, run_script
 
 
 def test_summary_json(recorded):
@@ -127,3 +127,33 @@ def test_meshcat_port_in_use(tmp_path):
                                           "--meshcat", "--meshcat-port", port))
     assert "MeshCat" in line and str(port) in line
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_workers_give_the_same_dataset(recorded, tmp_path):
+    out = tmp_path / "pooled.h5"
+    proc = run_script("record_demonstrations.py", "--num-demos", 2, "--seed", 3, "--out", out, "--workers", 2,
+                      "--json", check=True)
+    assert last_json(proc.stdout)["attempted"] == 2
+    a = load_demo(recorded["h5"], "demo_0")
+    b = load_demo(out, "demo_0")
+    for key in ("joints", "rgb_left", "depth"):
+        assert np.array_equal(a["obs"][key], b["obs"][key]), key
+    assert int(load_demo(out, "demo_1")["attrs"]["seed"]) == 4
+
+
+def test_failed_attempts_are_reported_and_retried(tmp_path):
+    from hmlfd import DEFAULT_SCENARIO
+
+    unreachable = tmp_path / "far_cup.yaml"
+    unreachable.write_text(DEFAULT_SCENARIO.read_text().replace(
+        "cup_region: {low: [0.50, -0.15], high: [0.80, 0.15]}", "cup_region: {low: [2.0, 2.0], high: [2.1, 2.1]}"))
+    out = tmp_path / "none.h5"
+    proc = run_script("record_demonstrations.py", "--num-demos", 1, "--seed", 0, "--out", out, "--scenario",
+                      unreachable, "--max-attempts", 3, "--json")
+    assert proc.returncode == 1
+    summary = last_json(proc.stdout)
+    assert summary["attempted"] == 3 and summary["succeeded"] == 0
+    assert [f["seed"] for f in summary["failed"]] == [0, 1, 2]
+    assert all("no reachable grasp of the cup" in f["message"] for f in summary["failed"])
+    assert "retrying with seed 1" in proc.stdout and "Traceback" not in proc.stderr
+    assert not out.exists()

@@ -73,6 +73,7 @@ class EpisodeResult:
     sim_time: float
     wall_time: float
     data: dict  # key -> array (samples first); see recorder.py
+    recorded_meshcat: bool = False  # whether this run is the one in the MeshCat recording
 
 
 def initial_object_poses(spec: EpisodeSpec) -> dict:
@@ -131,4 +132,5 @@ def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = Fal
         message = "ok"
     success = bool(plan.status == DONE and np.all(step_success == 1))
     data = rd.recorder.log(rd.recorder.GetMyContextFromRoot(context)).arrays()
-    return EpisodeResult(spec, success, step_success, message, context.get_time(), wall, data)
+    return EpisodeResult(spec, success, step_success, message, context.get_time(), wall, data,
+                         recorded_meshcat=bool(record_meshcat and rd.meshcat is not None))

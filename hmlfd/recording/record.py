@@ -3,8 +3,14 @@
 Attempt k uses seed S + k. A failed attempt (an IK target out of reach, a step predicate that
 does not hold, a timeout) is reported and the next seed is tried, up to --max-attempts
 (default 2N + 5) attempts in all.
+
+With --workers K, K episodes run at once in worker processes. Results are taken in seed order,
+and a seed is started only when the sequential run would start it too. So the dataset, the
+attempts and the summary are the same for any K.
 """
 
+import multiprocessing
+import signal
 import time
 from pathlib import Path
 
@@ -19,7 +25,7 @@ from hmlfd.recording.dataset import append_episode, check_writable, read_dataset
 from hmlfd.recording.demonstrator import sample_episode
 from hmlfd.recording.episode import build_record_diagram, run_episode
 from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES
-from hmlfd.world.scenario import load_scenario, scenario_to_yaml
+from hmlfd.world.scenario import load_scenario, scenario_from_yaml, scenario_to_yaml
 
 
 def make_parser() -> ArgumentParser:
@@ -28,6 +34,10 @@ def make_parser() -> ArgumentParser:
         description="Record scripted demonstrations of task 2 (pick the cup, place it in the box, "
         "pick the nut, drop it in the cup, pick the cup with the nut, place it on the table) "
         "into an HDF5 dataset laid out like robomimic.",
+        epilog="Attempt k uses seed S + k. A failed attempt is reported with its reason and retried with "
+        "the next seed, up to --max-attempts. Each finished episode is written atomically, so an interrupted "
+        "run keeps every episode it finished. Exit status: 0 when all N were recorded, 1 when it gave up, "
+        "2 on bad input. Example: record_demonstrations.py --num-demos 20 --seed 0 --out demos.h5 --workers 2 --json",
     )
     p.add_argument("--num-demos", type=positive_int, required=True, help="successful demonstrations wanted")
     p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the first attempt (default 0)")
@@ -40,6 +50,9 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--html", type=Path, help="save the MeshCat playback of the first demonstration as static HTML")
     p.add_argument("--meshcat", action="store_true", help="show the demonstrations live in MeshCat")
     p.add_argument("--meshcat-port", type=positive_int, help="MeshCat port (default: the first free one from 7000)")
+    p.add_argument("--workers", type=positive_int, default=1,
+                   help="simulate this many episodes at once in worker processes (default 1); the "
+                   "dataset is the same for any number of workers")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
     return p
 
@@ -74,13 +87,14 @@ def main(argv=None) -> int:
         raise HmlfdError(f"--append: {args.out} does not exist")
     max_attempts = args.max_attempts or 2 * args.num_demos + 5
 
+    if args.meshcat and args.workers > 1:
+        raise HmlfdError("--meshcat shows one simulation at a time; use it with --workers 1")
     meshcat = start_meshcat(args.meshcat_port) if (args.meshcat or args.html) else None
     if meshcat is not None and args.meshcat:
         print(f"MeshCat: {meshcat.web_url()}", flush=True)
-    # MeshCat costs about a third of the wall time: once the HTML is saved (and unless the user
-    # watches live), the remaining episodes run on a diagram without it. Results are identical.
+    # MeshCat costs about a third of the wall time, so only the episodes that are watched or
+    # saved as HTML run on a diagram with it. Results are identical either way.
     rd_viewed = build_record_diagram(scenario, meshcat) if meshcat is not None else None
-    rd_plain = None
 
     start = time.perf_counter()
     attempted, succeeded, failures = 0, 0, []
@@ -88,15 +102,14 @@ def main(argv=None) -> int:
     replace_existing = args.overwrite
     html_saved = None
     bar = tqdm(total=args.num_demos, desc="demonstrations", unit="demo", dynamic_ncols=True)
+    if args.workers > 1:
+        attempts = _pooled_attempts(scenario, args.seed, max_attempts, args.num_demos, args.workers)
+    else:
+        attempts = _sequential_attempts(scenario, args.seed, max_attempts, args.num_demos, rd_viewed,
+                                        watch=args.meshcat, record_html=bool(args.html))
     try:
-        while succeeded < args.num_demos and attempted < max_attempts:
-            seed = args.seed + attempted
+        for seed, result in attempts:
             attempted += 1
-            if args.meshcat or (args.html and not html_saved):
-                rd = rd_viewed
-            else:
-                rd = rd_plain = rd_plain or build_record_diagram(scenario)
-            result = run_episode(rd, sample_episode(scenario, seed), record_meshcat=bool(args.html and not html_saved))
             step_passes += result.step_success == 1
             if not result.success:
                 failures.append({"seed": seed, "message": result.message, "step_success": result.step_success.tolist()})
@@ -108,11 +121,14 @@ def main(argv=None) -> int:
             append_episode(args.out, scenario_yaml, scenario.recorder.rate_hz, result)
             succeeded += 1
             if args.html and not html_saved:
+                if not result.recorded_meshcat:  # ran in a worker: replay it here, it is deterministic
+                    run_episode(rd_viewed, result.spec, record_meshcat=True)
                 write_text_atomically(args.html, meshcat.StaticHtml())
                 html_saved = str(args.html)
             bar.update(1)
             bar.set_postfix(seed=seed, samples=int(result.data["time"].shape[0]), sim_s=round(result.sim_time, 1), wall_s=round(result.wall_time, 1))
     finally:
+        attempts.close()
         bar.close()
     wall = time.perf_counter() - start
 
@@ -122,6 +138,8 @@ def main(argv=None) -> int:
         print(f"  seed {f['seed']}: {f['message']}")
     if html_saved:
         print(f"MeshCat playback: {html_saved}")
+    if succeeded < args.num_demos:
+        print(f"gave up after {attempted} attempts (--max-attempts {max_attempts})")
     if args.json:
         print_json({
             "attempted": attempted,
@@ -132,10 +150,59 @@ def main(argv=None) -> int:
             "out": str(args.out),
             "html": html_saved,
         })
-    if succeeded < args.num_demos:
-        print(f"gave up after {attempted} attempts (--max-attempts)")
-        return 1
-    return 0
+    return 0 if succeeded == args.num_demos else 1
+
+
+def _sequential_attempts(scenario, first_seed, max_attempts, needed, rd_viewed, watch, record_html):
+    """Runs attempts one after the other in this process; yields (seed, result)."""
+    rd_plain = None
+    successes = 0
+    for seed in range(first_seed, first_seed + max_attempts):
+        if successes >= needed:
+            return
+        viewed = rd_viewed is not None and (watch or (record_html and successes == 0))
+        if not viewed:
+            rd_plain = rd_plain or build_record_diagram(scenario)
+        result = run_episode(rd_viewed if viewed else rd_plain, sample_episode(scenario, seed),
+                             record_meshcat=viewed and record_html and successes == 0)
+        successes += result.success
+        yield seed, result
+
+
+_WORKER_DIAGRAM = None
+
+
+def _init_worker(scenario_yaml: str) -> None:
+    global _WORKER_DIAGRAM
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops the pool
+    _WORKER_DIAGRAM = build_record_diagram(scenario_from_yaml(scenario_yaml))
+
+
+def _worker_episode(seed: int):
+    return run_episode(_WORKER_DIAGRAM, sample_episode(_WORKER_DIAGRAM.scenario, seed))
+
+
+def _pooled_attempts(scenario, first_seed, max_attempts, needed, workers):
+    """Runs attempts in `workers` processes; yields (seed, result) in seed order, starting a
+    seed only if the successes so far plus the attempts under way could still fall short."""
+    context = multiprocessing.get_context("spawn")  # no fork of a process holding VTK state
+    pool = context.Pool(workers, initializer=_init_worker, initargs=(scenario_to_yaml(scenario),))
+    try:
+        pending, next_seed, successes = {}, first_seed, 0
+        while True:
+            while (len(pending) < workers and next_seed < first_seed + max_attempts
+                   and successes + len(pending) < needed):
+                pending[next_seed] = pool.apply_async(_worker_episode, (next_seed,))
+                next_seed += 1
+            if not pending:
+                return
+            seed = min(pending)
+            result = pending.pop(seed).get()
+            successes += result.success
+            yield seed, result
+    finally:
+        pool.terminate()
+        pool.join()
 
 
 def cli() -> None:
