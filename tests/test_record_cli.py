@@ -147,13 +147,16 @@ def test_failed_attempts_are_reported_and_retried(tmp_path):
     unreachable = tmp_path / "far_cup.yaml"
     unreachable.write_text(DEFAULT_SCENARIO.read_text().replace(
         "cup_region: {low: [0.50, -0.15], high: [0.80, 0.15]}", "cup_region: {low: [2.0, 2.0], high: [2.1, 2.1]}"))
-    out = tmp_path / "none.h5"
+    out = tmp_path / "old.h5"
+    out.write_bytes(b"an older file that --overwrite replaces only once an episode is ready")
+    before = out.read_bytes()
     proc = run_script("record_demonstrations.py", "--num-demos", 1, "--seed", 0, "--out", out, "--scenario",
-                      unreachable, "--max-attempts", 3, "--json")
+                      unreachable, "--max-attempts", 3, "--overwrite", "--json")
     assert proc.returncode == 1
     summary = last_json(proc.stdout)
     assert summary["attempted"] == 3 and summary["succeeded"] == 0
     assert [f["seed"] for f in summary["failed"]] == [0, 1, 2]
     assert all("no reachable grasp of the cup" in f["message"] for f in summary["failed"])
     assert "retrying with seed 1" in proc.stdout and "Traceback" not in proc.stderr
-    assert not out.exists()
+    assert out.read_bytes() == before
+    assert not list(tmp_path.glob(".*partial"))

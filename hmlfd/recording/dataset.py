@@ -95,13 +95,15 @@ def read_dataset_info(path: Path) -> dict:
         raise HmlfdError(f"{path} is not a readable HDF5 dataset ({' '.join(str(e).split())})") from None
 
 
-def append_episode(path: Path, scenario_yaml: str, rate_hz: float, result) -> str:
-    """Adds one finished episode to `path` atomically; returns its demo name."""
+def append_episode(path: Path, scenario_yaml: str, rate_hz: float, result, start_new: bool = False) -> str:
+    """Adds one finished episode to `path` atomically (or, with start_new, replaces `path` by a
+    dataset holding just this episode); returns its demo name."""
     path = Path(path)
+    extend = path.exists() and not start_new
     with atomic_output(path) as tmp:
-        if path.exists():
+        if extend:
             shutil.copyfile(path, tmp)
-        with h5py.File(tmp, "a" if path.exists() else "w") as f:
+        with h5py.File(tmp, "a" if extend else "w") as f:
             data = f.require_group("data")
             if "scenario" not in data.attrs:
                 data.attrs["scenario"] = scenario_yaml

@@ -115,10 +115,9 @@ def main(argv=None) -> int:
                 failures.append({"seed": seed, "message": result.message, "step_success": result.step_success.tolist()})
                 tqdm.write(f"attempt {attempted} (seed {seed}) failed: {result.message}; retrying with seed {seed + 1}")
                 continue
-            if replace_existing and args.out.exists():
-                args.out.unlink()  # --overwrite: the old file goes only once a new episode is ready
+            # --overwrite: the old file is replaced, in one rename, only once a new episode is ready
+            append_episode(args.out, scenario_yaml, scenario.recorder.rate_hz, result, start_new=replace_existing)
             replace_existing = False
-            append_episode(args.out, scenario_yaml, scenario.recorder.rate_hz, result)
             succeeded += 1
             if args.html and not html_saved:
                 if not result.recorded_meshcat:  # ran in a worker: replay it here, it is deterministic
