@@ -149,7 +149,7 @@ def build_station(scenario: Scenario, meshcat=None, visualizer_period: float = 1
     if scenario.cameras:
         scene_graph.AddRenderer("default", MakeRenderEngineVtk(RenderEngineVtkParams()))
     for camera in scenario.cameras:
-        _add_camera(builder, plant, scene_graph, camera)
+        add_camera(builder, plant, scene_graph, camera)
 
     if meshcat is not None:
         params = MeshcatVisualizerParams(publish_period=visualizer_period, role=Role.kIllustration)
@@ -206,7 +206,8 @@ def _velocity_selector(plant, model_instance) -> np.ndarray:
     return selector
 
 
-def _add_camera(builder, plant, scene_graph, camera) -> None:
+def add_camera(builder, plant, scene_graph, camera) -> None:
+    """Adds one scenario camera (an RgbdSensor on its parent frame) and exports its ports."""
     config = camera.config
     frame_name = config.X_PB.base_frame or "world"
     try:

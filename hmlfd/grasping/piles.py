@@ -1,0 +1,164 @@
+"""Random piles of one kind of object in the bin (Algorithm 2 of the thesis).
+
+N objects are dropped from random cells of a 3D grid above the bin with random orientations,
+simulated until every object is still (a velocity criterion, not a fixed time), and objects that
+ended outside the bin are removed (parked far away, out of every camera and every label). The
+overhead depth and label cameras then image the pile.
+
+Contact: compliant hydroelastic (the object models carry the properties) at 5 ms steps settles a
+pile; point contact never does (DESIGN.md; measured here: 15 nuts still move at 0.46 m/s after 4 s).
+"""
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.yaml import yaml_load_typed
+from pydrake.math import RigidTransform, RollPitchYaw
+from pydrake.multibody.parsing import ModelDirectives, ProcessModelDirectives
+from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
+from pydrake.multibody.parsing import ModelDirective
+from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+
+from hmlfd.errors import HmlfdError
+from hmlfd.world.models import make_parser
+from hmlfd.world.scenario import StationCamera
+from hmlfd.world.station import add_camera
+
+PARKING_Z = -10.0  # m: where objects that fell outside the bin are put, far from every camera
+
+
+@dataclass
+class PileConfig:
+    counts: dict[str, int] = field(default_factory=lambda: {"cup": 8, "nut": 15})
+    grid_low: list[float] = field(default_factory=lambda: [-0.15, -0.10, 0.25])  # bin frame, m
+    grid_high: list[float] = field(default_factory=lambda: [0.15, 0.10, 0.45])
+    grid_shape: list[int] = field(default_factory=lambda: [4, 3, 3])
+    settle_speed: float = 0.03  # m/s and rad/s: every generalized velocity below this ...
+    settle_hold: float = 0.2  # ... for this long counts as settled
+    check_period: float = 0.05  # s between checks
+    max_time: float = 6.0  # s of simulated time before the pile is taken as it is
+
+
+@dataclass
+class PileScenario:
+    plant_config: MultibodyPlantConfig = field(default_factory=MultibodyPlantConfig)
+    directives: list[ModelDirective] = field(default_factory=list)
+    cameras: list[StationCamera] = field(default_factory=list)
+    bin_model: str = "bin"
+    bin_inner_half_size: list[float] = field(default_factory=lambda: [0.20, 0.15])
+    bin_height: float = 0.15
+    pile: PileConfig = field(default_factory=PileConfig)
+
+
+def load_pile_scenario(path: str | Path) -> PileScenario:
+    path = Path(path)
+    if not path.is_file():
+        raise HmlfdError(f"pile scenario file not found: {path}")
+    try:
+        return yaml_load_typed(schema=PileScenario, filename=str(path))
+    except Exception as e:
+        raise HmlfdError(f"pile scenario {path}: {' '.join(str(e).split()) or type(e).__name__}") from None
+
+
+@dataclass
+class PileDiagram:
+    scenario: PileScenario
+    object_name: str
+    diagram: object
+    plant: object
+    objects: list  # body of each object instance
+    bin_pose: RigidTransform
+
+
+def build_pile_diagram(scenario: PileScenario, object_name: str) -> PileDiagram:
+    """Plant (bin + counts[object_name] instances of the object) with the overhead cameras."""
+    if object_name not in scenario.pile.counts:
+        known = ", ".join(sorted(scenario.pile.counts))
+        raise HmlfdError(f"unknown object {object_name!r} (the pile scenario knows: {known})")
+    builder = DiagramBuilder()
+    plant, scene_graph = AddMultibodyPlant(scenario.plant_config, builder)
+    parser = make_parser(plant)
+    ProcessModelDirectives(ModelDirectives(directives=scenario.directives), parser)
+    parser.SetAutoRenaming(True)
+    objects = []
+    for _ in range(scenario.pile.counts[object_name]):
+        (instance,) = parser.AddModels(url=f"package://hmlfd/objects/{object_name}.sdf")
+        objects.append(plant.GetBodyByName(object_name, instance))
+    plant.Finalize()
+    scene_graph.AddRenderer("default", MakeRenderEngineVtk(RenderEngineVtkParams()))
+    for camera in scenario.cameras:
+        add_camera(builder, plant, scene_graph, camera)
+    diagram = builder.Build()
+    bin_body = plant.GetBodyByName(scenario.bin_model)
+    bin_pose = plant.EvalBodyPoseInWorld(plant.CreateDefaultContext(), bin_body)
+    return PileDiagram(scenario, object_name, diagram, plant, objects, bin_pose)
+
+
+@dataclass
+class Pile:
+    seed: int
+    object_name: str
+    poses: np.ndarray  # (N, 7) xyz + wxyz of every object, world frame (parked ones too)
+    in_bin: np.ndarray  # (N,) bool
+    settle_time: float  # s simulated until settled (max_time if it never did)
+    settled: bool
+    images: dict  # port name -> image array (depth HxWx1 float32 m, label HxWx1 int16)
+    body_labels: np.ndarray  # (N,) the render label of each object's body
+
+
+def drop_poses(config: PileConfig, count: int, rng: np.random.Generator, X_WBin: RigidTransform) -> list:
+    """Random distinct grid cells above the bin and random orientations (Algorithm 2)."""
+    axes = [np.linspace(lo, hi, n) for lo, hi, n in zip(config.grid_low, config.grid_high, config.grid_shape)]
+    cells = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    if count > len(cells):
+        raise HmlfdError(f"{count} objects but only {len(cells)} grid cells to drop them from")
+    chosen = cells[rng.choice(len(cells), count, replace=False)]
+    return [X_WBin @ RigidTransform(RollPitchYaw(rng.uniform(-np.pi, np.pi, 3)), p) for p in chosen]
+
+
+def generate_pile(pd: PileDiagram, seed: int) -> Pile:
+    cfg = pd.scenario.pile
+    rng = np.random.default_rng([seed, 2])
+    context = pd.diagram.CreateDefaultContext()
+    plant_context = pd.plant.GetMyMutableContextFromRoot(context)
+    for body, X in zip(pd.objects, drop_poses(cfg, len(pd.objects), rng, pd.bin_pose)):
+        pd.plant.SetFreeBodyPose(plant_context, body, X)
+    simulator = Simulator(pd.diagram, context)
+    still_since, settled = None, False
+    while context.get_time() < cfg.max_time:
+        simulator.AdvanceTo(context.get_time() + cfg.check_period)
+        if np.abs(pd.plant.GetVelocities(plant_context)).max() < cfg.settle_speed:
+            still_since = context.get_time() if still_since is None else still_since
+            if context.get_time() - still_since >= cfg.settle_hold - 1e-9:
+                settled = True
+                break
+        else:
+            still_since = None
+    settle_time = context.get_time()
+
+    in_bin = np.array([_inside_bin(pd, pd.plant.EvalBodyPoseInWorld(plant_context, b)) for b in pd.objects])
+    for k, body in enumerate(pd.objects):
+        if not in_bin[k]:  # removed: out of sight and out of every label
+            pd.plant.SetFreeBodyPose(plant_context, body, RigidTransform([3.0 * k, 0.0, PARKING_Z]))
+    pd.plant.SetVelocities(plant_context, np.zeros(pd.plant.num_velocities()))
+    poses = np.array([_pose7(pd.plant.EvalBodyPoseInWorld(plant_context, b)) for b in pd.objects])
+    images = {}
+    for camera in pd.scenario.cameras:
+        for port in (camera.depth_port, camera.label_port, camera.rgb_port):
+            if port:
+                images[port] = np.array(pd.diagram.GetOutputPort(port).Eval(context).data)
+    labels = np.array([int(b.index()) for b in pd.objects])
+    return Pile(int(seed), pd.object_name, poses, in_bin, settle_time, settled, images, labels)
+
+
+def _inside_bin(pd: PileDiagram, X_WO: RigidTransform) -> bool:
+    p = pd.bin_pose.inverse() @ X_WO.translation()
+    hx, hy = pd.scenario.bin_inner_half_size
+    return bool(abs(p[0]) < hx and abs(p[1]) < hy and -0.01 < p[2] < pd.scenario.bin_height)
+
+
+def _pose7(X: RigidTransform) -> np.ndarray:
+    return np.concatenate([X.translation(), X.rotation().ToQuaternion().wxyz()])

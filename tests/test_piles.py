@@ -1,0 +1,42 @@
+"""Random piles (Algorithm 2) in the real physics: settling, removal, reproducibility, images."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from hmlfd import DIAGRAMS_DIR
+from hmlfd.errors import HmlfdError
+from hmlfd.grasping.piles import build_pile_diagram, generate_pile, load_pile_scenario
+
+
+@pytest.fixture(scope="module")
+def small_nut_piles():
+    scenario = load_pile_scenario(DIAGRAMS_DIR / "piles.yaml")
+    scenario = dataclasses.replace(scenario, pile=dataclasses.replace(scenario.pile, counts={"nut": 5, "cup": 3}))
+    return build_pile_diagram(scenario, "nut")
+
+
+def test_pile_settles_inside_the_bin_and_is_imaged(small_nut_piles):
+    pile = generate_pile(small_nut_piles, 1)
+    assert pile.settled and pile.settle_time < small_nut_piles.scenario.pile.max_time
+    assert pile.in_bin.all() and pile.poses.shape == (5, 7)
+    assert np.all(pile.poses[:, 2] < 0.1)  # resting on the floor of the bin, not in the air
+    depth, label = pile.images["depth"], pile.images["label"]
+    assert depth.shape == (128, 128, 1) and depth.dtype == np.float32
+    assert label.shape == (128, 128, 1)
+    seen = set(np.unique(label).tolist())
+    assert set(pile.body_labels.tolist()) <= seen  # every nut is visible in the label image
+
+
+def test_same_seed_same_pile(small_nut_piles):
+    a, b = generate_pile(small_nut_piles, 7), generate_pile(small_nut_piles, 7)
+    assert np.array_equal(a.poses, b.poses) and np.array_equal(a.images["depth"], b.images["depth"])
+    c = generate_pile(small_nut_piles, 8)
+    assert not np.allclose(a.poses, c.poses)
+
+
+def test_unknown_object_is_a_clear_error():
+    scenario = load_pile_scenario(DIAGRAMS_DIR / "piles.yaml")
+    with pytest.raises(HmlfdError, match="unknown object 'bolt'.*cup, nut"):
+        build_pile_diagram(scenario, "bolt")
