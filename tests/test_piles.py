@@ -40,3 +40,31 @@ def test_unknown_object_is_a_clear_error():
     scenario = load_pile_scenario(DIAGRAMS_DIR / "piles.yaml")
     with pytest.raises(HmlfdError, match="unknown object 'bolt'.*cup, nut"):
         build_pile_diagram(scenario, "bolt")
+
+
+def test_fingertip_cube_labels(small_nut_piles):
+    from pydrake.math import RigidTransform
+
+    from hmlfd.grasping.piles import free_grasps
+
+    pd = small_nut_piles
+    context = pd.diagram.CreateDefaultContext()
+    plant_context = pd.plant.GetMyMutableContextFromRoot(context)
+    far = [RigidTransform([0.5 * (k + 1), 1.0, 0.01]) for k in range(len(pd.objects))]
+    for body, X in zip(pd.objects, far):
+        pd.plant.SetFreeBodyPose(plant_context, body, X)
+    a, b = pd.objects[0], pd.objects[1]
+    pd.plant.SetFreeBodyPose(plant_context, a, RigidTransform([0.0, 0.0, 0.01]))
+    free = free_grasps(pd, context)
+    assert free[0].all(), "an isolated nut lying flat: every grasp is free"
+    # a neighbour whose flat sits inside the +x fingertip cube of grasp 0 blocks that grasp only
+    pd.plant.SetFreeBodyPose(plant_context, b, RigidTransform([0.04, 0.0, 0.01]))
+    free = free_grasps(pd, context)
+    assert free[0].tolist() == [False, True, True]
+    assert not free[1][0], "and the neighbour's own grasp facing back is blocked too"
+    # a nut standing on its edge: the cubes reach into the bin floor
+    from pydrake.math import RotationMatrix
+
+    pd.plant.SetFreeBodyPose(plant_context, a, RigidTransform(RotationMatrix.MakeYRotation(np.pi / 2), [0.0, 0.0, 0.03]))
+    pd.plant.SetFreeBodyPose(plant_context, b, far[1])
+    assert not free_grasps(pd, context)[0].all()

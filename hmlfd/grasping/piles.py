@@ -18,12 +18,20 @@ from pydrake.math import RigidTransform, RollPitchYaw
 from pydrake.multibody.parsing import ModelDirectives, ProcessModelDirectives
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.multibody.parsing import ModelDirective
-from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams
+from pydrake.geometry import (
+    Box,
+    CollisionFilterDeclaration,
+    GeometrySet,
+    MakeRenderEngineVtk,
+    RenderEngineVtkParams,
+    Role,
+)
+from pydrake.multibody.plant import CoulombFriction
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
 from hmlfd.errors import HmlfdError
-from hmlfd.world.models import make_parser
+from hmlfd.world.models import GraspPoints, load_grasp_points, make_parser
 from hmlfd.world.scenario import StationCamera
 from hmlfd.world.station import add_camera
 
@@ -71,6 +79,9 @@ class PileDiagram:
     plant: object
     objects: list  # body of each object instance
     bin_pose: RigidTransform
+    scene_graph: object
+    probes: np.ndarray  # (objects, grasps, 2) GeometryId of each fingertip cube
+    grasp_points: GraspPoints
 
 
 def build_pile_diagram(scenario: PileScenario, object_name: str) -> PileDiagram:
@@ -83,18 +94,31 @@ def build_pile_diagram(scenario: PileScenario, object_name: str) -> PileDiagram:
     parser = make_parser(plant)
     ProcessModelDirectives(ModelDirectives(directives=scenario.directives), parser)
     parser.SetAutoRenaming(True)
-    objects = []
-    for _ in range(scenario.pile.counts[object_name]):
+    objects, probes = [], []
+    points = load_grasp_points(object_name)
+    cube = Box(points.cube_size, points.cube_size, points.cube_size)
+    for k in range(scenario.pile.counts[object_name]):
         (instance,) = parser.AddModels(url=f"package://hmlfd/objects/{object_name}.sdf")
-        objects.append(plant.GetBodyByName(object_name, instance))
+        body = plant.GetBodyByName(object_name, instance)
+        objects.append(body)
+        # The fingertip cubes ride on the object as collision geometry that physics never sees
+        # (filtered against everything below); labelling lifts that filter for one query.
+        probes.append([[plant.RegisterCollisionGeometry(body, RigidTransform(tip), cube, f"probe_{g}_{side}",
+                                                        CoulombFriction(0.0, 0.0))
+                        for side, tip in (("a", grasp.fingertip_a), ("b", grasp.fingertip_b))]
+                       for g, grasp in enumerate(points.grasps)])
     plant.Finalize()
+    probe_set = GeometrySet([i for per_object in probes for pair in per_object for i in pair])
+    everything = GeometrySet(scene_graph.model_inspector().GetAllGeometryIds(Role.kProximity))
+    scene_graph.collision_filter_manager().Apply(CollisionFilterDeclaration().ExcludeBetween(probe_set, everything))
     scene_graph.AddRenderer("default", MakeRenderEngineVtk(RenderEngineVtkParams()))
     for camera in scenario.cameras:
         add_camera(builder, plant, scene_graph, camera)
     diagram = builder.Build()
     bin_body = plant.GetBodyByName(scenario.bin_model)
     bin_pose = plant.EvalBodyPoseInWorld(plant.CreateDefaultContext(), bin_body)
-    return PileDiagram(scenario, object_name, diagram, plant, objects, bin_pose)
+    return PileDiagram(scenario, object_name, diagram, plant, objects, bin_pose, scene_graph, np.array(probes, dtype=object),
+                       points)
 
 
 @dataclass
@@ -107,6 +131,7 @@ class Pile:
     settled: bool
     images: dict  # port name -> image array (depth HxWx1 float32 m, label HxWx1 int16)
     body_labels: np.ndarray  # (N,) the render label of each object's body
+    free: np.ndarray  # (N, grasps) bool: collision-free user-defined grasp points
 
 
 def drop_poses(config: PileConfig, count: int, rng: np.random.Generator, X_WBin: RigidTransform) -> list:
@@ -151,7 +176,30 @@ def generate_pile(pd: PileDiagram, seed: int) -> Pile:
             if port:
                 images[port] = np.array(pd.diagram.GetOutputPort(port).Eval(context).data)
     labels = np.array([int(b.index()) for b in pd.objects])
-    return Pile(int(seed), pd.object_name, poses, in_bin, settle_time, settled, images, labels)
+    free = free_grasps(pd, context) & in_bin[:, None]
+    return Pile(int(seed), pd.object_name, poses, in_bin, settle_time, settled, images, labels, free)
+
+
+def free_grasps(pd: PileDiagram, context) -> np.ndarray:
+    """(objects, grasps) bool: a grasp is free when neither of its fingertip cubes penetrates
+    any other geometry (other objects, the bin). Only probe-vs-world pairs are computed."""
+    sg_context = pd.scene_graph.GetMyMutableContextFromRoot(context)
+    manager = pd.scene_graph.collision_filter_manager(sg_context)
+    probe_ids = list(pd.probes.ravel())
+    inspector = pd.scene_graph.model_inspector()
+    others = [g for g in inspector.GetAllGeometryIds(Role.kProximity) if g not in set(probe_ids)]
+    lift = (CollisionFilterDeclaration()
+            .AllowBetween(GeometrySet(probe_ids), GeometrySet(others))
+            .ExcludeWithin(GeometrySet(others))
+            .ExcludeWithin(GeometrySet(probe_ids)))
+    filter_id = manager.ApplyTransient(lift)
+    try:
+        query = pd.scene_graph.get_query_output_port().Eval(sg_context)
+        hits = {g for pair in query.ComputePointPairPenetration() for g in (pair.id_A, pair.id_B)}
+    finally:
+        manager.RemoveDeclaration(filter_id)
+    blocked = np.vectorize(lambda g: g in hits, otypes=[bool])(pd.probes)
+    return ~blocked.any(axis=2)
 
 
 def _inside_bin(pd: PileDiagram, X_WO: RigidTransform) -> bool:
