@@ -68,3 +68,31 @@ def test_fingertip_cube_labels(small_nut_piles):
     pd.plant.SetFreeBodyPose(plant_context, a, RigidTransform(RotationMatrix.MakeYRotation(np.pi / 2), [0.0, 0.0, 0.03]))
     pd.plant.SetFreeBodyPose(plant_context, b, far[1])
     assert not free_grasps(pd, context)[0].all()
+
+
+def test_stage_labels_of_a_known_grasp():
+    from pydrake.math import RigidTransform, RotationMatrix
+
+    from hmlfd.grasping.labels import (GRID, NUM_CLASSES, cell_of, decode_class, grasp_geometry, pile_labels,
+                                       stage2_class, usable)
+
+    assert NUM_CLASSES == 486
+    half = (0.20, 0.15)
+    pairs = np.array([[[0.026, 0.0, 0.012], [-0.026, 0.0, 0.012]]])  # one grasp along the object's x
+    X_WBin = RigidTransform()
+    flat = np.array([[0.05, -0.03, 0.01, *RotationMatrix.MakeZRotation(np.pi / 4).ToQuaternion().wxyz()]])
+    geo = grasp_geometry(flat, pairs, X_WBin)
+    assert np.allclose(geo.centres[0, 0], [0.05, -0.03, 0.022]) and abs(geo.yaws[0, 0] - np.pi / 4) < 1e-9
+    free = np.array([[True]])
+    labels = pile_labels(usable(free, geo), geo, half)
+    row, col, frac = cell_of(np.array([0.05, -0.03]), half)
+    assert labels.grid.shape == (GRID, GRID) and labels.grid.sum() == 1 and labels.grid[row, col] == 1
+    assert labels.classes.tolist() == [stage2_class(frac, np.pi / 4)]
+    xy, yaw = decode_class(labels.classes[0], row, col, half)
+    assert np.linalg.norm(xy - [0.05, -0.03]) < 0.003 and abs(yaw - np.pi / 4) <= np.pi / 12
+    # the same grasp turned by 180 degrees is the same class; a blocked one gives no label
+    assert stage2_class(frac, np.pi / 4 + np.pi) == labels.classes[0]
+    assert pile_labels(usable(np.array([[False]]), geo), geo, half).grid.sum() == 0
+    # a nut standing on its edge: the fingertip axis is vertical, not a top-down grasp
+    edge = np.array([[0.0, 0.0, 0.03, *RotationMatrix.MakeYRotation(np.pi / 2).ToQuaternion().wxyz()]])
+    assert not usable(free, grasp_geometry(edge, pairs, X_WBin))[0, 0]

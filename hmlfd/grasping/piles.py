@@ -132,6 +132,7 @@ class Pile:
     images: dict  # port name -> image array (depth HxWx1 float32 m, label HxWx1 int16)
     body_labels: np.ndarray  # (N,) the render label of each object's body
     free: np.ndarray  # (N, grasps) bool: collision-free user-defined grasp points
+    cameras: dict  # camera name -> {"X_WC": 4x4 pose in world, "K": 3x3 intrinsics}
 
 
 def drop_poses(config: PileConfig, count: int, rng: np.random.Generator, X_WBin: RigidTransform) -> list:
@@ -175,9 +176,26 @@ def generate_pile(pd: PileDiagram, seed: int) -> Pile:
         for port in (camera.depth_port, camera.label_port, camera.rgb_port):
             if port:
                 images[port] = np.array(pd.diagram.GetOutputPort(port).Eval(context).data)
+        if camera.depth_port:  # out of range -> the far plane, so every pixel is a finite depth
+            depth = images[camera.depth_port]
+            depth[~np.isfinite(depth)] = camera.config.z_far
     labels = np.array([int(b.index()) for b in pd.objects])
     free = free_grasps(pd, context) & in_bin[:, None]
-    return Pile(int(seed), pd.object_name, poses, in_bin, settle_time, settled, images, labels, free)
+    cameras = {}
+    for camera in pd.scenario.cameras:
+        X_WB = pd.diagram.GetOutputPort(f"{camera.config.name}_pose").Eval(context)
+        X_WC = X_WB @ camera.config.X_BD.GetDeterministicValue()
+        K = camera.config.MakeCameras()[1].core().intrinsics().intrinsic_matrix()
+        cameras[camera.config.name] = {"X_WC": X_WC.GetAsMatrix4(), "K": np.array(K)}
+    return Pile(int(seed), pd.object_name, poses, in_bin, settle_time, settled, images, labels, free, cameras)
+
+
+def project(points_W: np.ndarray, X_WC: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixel (u, v) of world points (..., 3) in a Drake camera (x right, y down, z forward)."""
+    X_CW = np.linalg.inv(X_WC)
+    p = points_W @ X_CW[:3, :3].T + X_CW[:3, 3]
+    uvw = p @ K.T
+    return uvw[..., :2] / uvw[..., 2:3]
 
 
 def free_grasps(pd: PileDiagram, context) -> np.ndarray:

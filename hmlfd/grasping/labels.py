@@ -1,0 +1,114 @@
+"""GPN labels from a pile's free grasp points (thesis §4.1-4.2).
+
+Stage 1: a 15 x 15 multi-hot grid over the bin's inside. A cell is positive when the centre of
+a usable grasp (both fingertip cubes free, see piles.free_grasps) lies in it.
+Stage 2: for a positive cell, one of 486 classes = 9 x 9 offsets of the grasp centre inside the
+cell x 6 orientation bins of 30 degrees for the fingertip axis (a parallel grasp is the same
+grasp turned by 180 degrees, so 6 bins cover it). Class = (row * 9 + col) * 6 + yaw_bin.
+
+Our addition: a grasp is usable only if its fingertip axis is within `max_tilt_deg` of horizontal,
+because the gripper comes straight down; the thesis' 2D grasps assume the same.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.math import RigidTransform
+
+GRID = 15
+OFFSETS = 9
+YAW_BINS = 6
+NUM_CLASSES = OFFSETS * OFFSETS * YAW_BINS  # 486
+
+
+@dataclass
+class GraspGeometry:
+    centres: np.ndarray  # (N, G, 3) midpoint of the fingertips, bin frame
+    yaws: np.ndarray  # (N, G) angle of the fingertip axis in the bin's xy plane, [0, pi)
+    tilts: np.ndarray  # (N, G) angle of the fingertip axis above the horizontal, rad
+    tips: np.ndarray  # (N, G, 2, 3) fingertip points, world frame
+
+
+def grasp_geometry(poses7: np.ndarray, pairs: np.ndarray, X_WBin: RigidTransform) -> GraspGeometry:
+    """Where each object's grasp points are, given object poses (N, 7: xyz + wxyz)."""
+    from pydrake.common.eigen_geometry import Quaternion
+
+    X_BinW = X_WBin.inverse()
+    tips = np.zeros((len(poses7), len(pairs), 2, 3))
+    for n, pose in enumerate(poses7):
+        X_WO = RigidTransform(Quaternion(pose[3:] / np.linalg.norm(pose[3:])), pose[:3])
+        for g, (a, b) in enumerate(pairs):
+            tips[n, g, 0] = X_WO @ a
+            tips[n, g, 1] = X_WO @ b
+    tips_bin = np.einsum("ij,ngkj->ngki", X_BinW.rotation().matrix(), tips) + X_BinW.translation()
+    centres = tips_bin.mean(axis=2)
+    axis = tips_bin[:, :, 1] - tips_bin[:, :, 0]
+    yaws = np.mod(np.arctan2(axis[..., 1], axis[..., 0]), np.pi)
+    tilts = np.arctan2(np.abs(axis[..., 2]), np.hypot(axis[..., 0], axis[..., 1]))
+    return GraspGeometry(centres, yaws, tilts, tips)
+
+
+def usable(free: np.ndarray, geometry: GraspGeometry, max_tilt_deg: float = 30.0) -> np.ndarray:
+    return free & (geometry.tilts <= np.radians(max_tilt_deg))
+
+
+def cell_of(xy: np.ndarray, half_size) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Grid row (along bin x), column (along bin y) and the fractional position inside the cell
+    (0..1 each) of bin-frame points xy (..., 2). Rows/cols outside the grid are -1."""
+    hx, hy = half_size
+    u = (xy[..., 0] + hx) / (2 * hx) * GRID
+    v = (xy[..., 1] + hy) / (2 * hy) * GRID
+    inside = (u >= 0) & (u < GRID) & (v >= 0) & (v < GRID)
+    row = np.where(inside, np.floor(u), -1).astype(int)
+    col = np.where(inside, np.floor(v), -1).astype(int)
+    frac = np.stack([u - np.floor(u), v - np.floor(v)], axis=-1)
+    return row, col, frac
+
+
+def cell_centre(row: int, col: int, half_size) -> np.ndarray:
+    hx, hy = half_size
+    return np.array([(row + 0.5) / GRID * 2 * hx - hx, (col + 0.5) / GRID * 2 * hy - hy])
+
+
+def stage2_class(frac: np.ndarray, yaw: float) -> int:
+    i, j = np.minimum((np.asarray(frac) * OFFSETS).astype(int), OFFSETS - 1)
+    k = int(np.mod(yaw, np.pi) // (np.pi / YAW_BINS)) % YAW_BINS
+    return int((i * OFFSETS + j) * YAW_BINS + k)
+
+
+def decode_class(cls: int, row: int, col: int, half_size) -> tuple[np.ndarray, float]:
+    """Inverse of stage2_class: the bin-frame xy of the bin centre and the yaw bin's centre."""
+    cell_ij, k = divmod(int(cls), YAW_BINS)
+    i, j = divmod(cell_ij, OFFSETS)
+    hx, hy = half_size
+    size = np.array([2 * hx / GRID, 2 * hy / GRID])
+    corner = cell_centre(row, col, half_size) - size / 2
+    xy = corner + (np.array([i, j]) + 0.5) / OFFSETS * size
+    return xy, (k + 0.5) * np.pi / YAW_BINS
+
+
+@dataclass
+class PileLabels:
+    grid: np.ndarray  # (15, 15) uint8 multi-hot
+    cells: np.ndarray  # (K, 2) int rows, cols of the positive cells
+    classes: np.ndarray  # (K,) int stage-2 class of each positive cell
+    grasp_of_cell: np.ndarray  # (K, 2) int (object, grasp) that each cell's class describes
+
+
+def pile_labels(free_usable: np.ndarray, geometry: GraspGeometry, half_size) -> PileLabels:
+    """Stage-1 grid and stage-2 classes. When several usable grasps share a cell, the one
+    nearest the cell's centre names its class."""
+    row, col, frac = cell_of(geometry.centres[..., :2], half_size)
+    grid = np.zeros((GRID, GRID), dtype=np.uint8)
+    best = {}
+    for n, g in zip(*np.nonzero(free_usable & (row >= 0))):
+        r, c = row[n, g], col[n, g]
+        grid[r, c] = 1
+        d = np.linalg.norm(frac[n, g] - 0.5)
+        if (r, c) not in best or d < best[(r, c)][0]:
+            best[(r, c)] = (d, n, g)
+    keys = sorted(best)
+    cells = np.array(keys, dtype=int).reshape(-1, 2)
+    chosen = np.array([best[k][1:] for k in keys], dtype=int).reshape(-1, 2)
+    classes = np.array([stage2_class(frac[n, g], geometry.yaws[n, g]) for n, g in chosen], dtype=int)
+    return PileLabels(grid, cells, classes, chosen)
