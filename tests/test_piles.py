@@ -96,3 +96,55 @@ def test_stage_labels_of_a_known_grasp():
     # a nut standing on its edge: the fingertip axis is vertical, not a top-down grasp
     edge = np.array([[0.0, 0.0, 0.03, *RotationMatrix.MakeYRotation(np.pi / 2).ToQuaternion().wxyz()]])
     assert not usable(free, grasp_geometry(edge, pairs, X_WBin))[0, 0]
+
+
+def _small_scenario(tmp_path):
+    text = (DIAGRAMS_DIR / "piles.yaml").read_text().replace("counts: {cup: 8, nut: 15}", "counts: {cup: 3, nut: 4}")
+    path = tmp_path / "small_piles.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_generate_piles_command(tmp_path):
+    import h5py
+
+    from conftest import last_json, run_script
+    from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
+
+    scenario = _small_scenario(tmp_path)
+    one, two = tmp_path / "one.h5", tmp_path / "two.h5"
+    proc = run_script("generate_piles.py", "--object", "nut", "--num-piles", 3, "--seed", 5, "--out", one,
+                      "--scenario", scenario, "--flush-every", 2, "--figure", tmp_path / "labels.png", "--json",
+                      check=True)
+    summary = last_json(proc.stdout)
+    assert summary["num_piles"] == 3 and summary["settled_fraction"] == 1.0 and summary["piles_per_minute"] > 0
+    assert (tmp_path / "labels.png").stat().st_size > 10_000
+    run_script("generate_piles.py", "--object", "nut", "--num-piles", 3, "--seed", 5, "--out", two,
+               "--scenario", scenario, "--workers", 2, check=True)
+    info = read_pile_file(one)
+    assert info["piles"] == ["pile_0", "pile_1", "pile_2"] and info["attrs"]["object"] == "nut"
+    for name in info["piles"]:
+        a, b = load_pile(one, name), load_pile(two, name)
+        assert a["seed"] == b["seed"]
+        for key in ("poses", "free", "usable", "grid", "cells", "classes"):
+            assert np.array_equal(a[key], b[key]), key
+        # VTK's depth may differ in the last float bit between processes
+        assert np.allclose(a["depth"], b["depth"], atol=1e-5)
+        assert a["grid"].shape == (15, 15) and a["depth"].shape == (128, 128, 1)
+        assert np.all((a["classes"] >= 0) & (a["classes"] < 486))
+        assert a["grid"].sum() == len(a["cells"])
+    with h5py.File(one, "r") as f:
+        assert f["piles/pile_0/depth"].compression == "gzip"
+
+
+def test_generate_piles_bad_input(tmp_path):
+    from conftest import run_script
+
+    proc = run_script("generate_piles.py", "--object", "bolt", "--num-piles", 1, "--out", tmp_path / "x.h5")
+    assert proc.returncode == 2 and "unknown object 'bolt'" in proc.stderr and "Traceback" not in proc.stderr
+    existing = tmp_path / "existing.h5"
+    existing.write_bytes(b"keep me")
+    proc = run_script("generate_piles.py", "--object", "nut", "--num-piles", 1, "--out", existing)
+    assert proc.returncode == 2 and "already exists" in proc.stderr and existing.read_bytes() == b"keep me"
+    proc = run_script("generate_piles.py", "--object", "nut", "--num-piles", "-2", "--out", tmp_path / "y.h5")
+    assert proc.returncode == 2 and "--num-piles" in proc.stderr

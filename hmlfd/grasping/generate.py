@@ -1,0 +1,154 @@
+"""generate_piles: random piles of one object kind with their GPN labels, into HDF5.
+
+Pile i uses seed S + i, so the same seed gives the same piles, with any number of workers.
+"""
+
+import multiprocessing
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.yaml import yaml_dump_typed
+from tqdm import tqdm
+
+from hmlfd import DIAGRAMS_DIR
+from hmlfd.cli import ArgumentParser, non_negative_int, positive_int, print_json, run
+from hmlfd.errors import HmlfdError
+from hmlfd.grasping.figures import plot_pile_labels
+from hmlfd.grasping.labels import GRID, OFFSETS, YAW_BINS, PileLabels, grasp_geometry, pile_labels, usable
+from hmlfd.grasping.pile_dataset import append_piles, read_pile_file
+from hmlfd.grasping.piles import build_pile_diagram, generate_pile, load_pile_scenario
+from hmlfd.recording.dataset import check_writable
+
+DEFAULT_PILE_SCENARIO = DIAGRAMS_DIR / "piles.yaml"
+
+
+def make_parser() -> ArgumentParser:
+    p = ArgumentParser(
+        prog="generate_piles.py",
+        description="Generate random piles of cups or nuts in the bin (Algorithm 2), image them with the "
+        "overhead depth and label cameras, and label the collision-free grasp points for the two-stage GPN.",
+        epilog="Pile i uses seed S + i. Piles are written in batches of --flush-every, each batch atomically. "
+        "Example: generate_piles.py --object nut --num-piles 200 --seed 0 --out nut_piles.h5 --workers 2",
+    )
+    p.add_argument("--object", required=True, help="object kind, e.g. cup or nut (see diagrams/piles.yaml)")
+    p.add_argument("--num-piles", type=positive_int, required=True)
+    p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the first pile (default 0)")
+    p.add_argument("--out", type=Path, required=True, help="HDF5 file to write")
+    p.add_argument("--scenario", type=Path, default=DEFAULT_PILE_SCENARIO, help="pile scenario YAML")
+    p.add_argument("--workers", type=positive_int, default=1, help="worker processes (default 1)")
+    p.add_argument("--flush-every", type=positive_int, default=20, help="piles per atomic write (default 20)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    p.add_argument("--figure", type=Path, help="draw the first pile's labels (thesis fig. 4.2) to this PNG")
+    p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
+    return p
+
+
+def pile_record(pd, seed: int) -> dict:
+    pile = generate_pile(pd, seed)
+    geometry = grasp_geometry(pile.poses, pd.grasp_points.pairs(), pd.bin_pose)
+    ok = usable(pile.free, geometry)
+    labels = pile_labels(ok, geometry, pd.scenario.bin_inner_half_size)
+    camera = next(iter(pile.cameras.values()))
+    return {
+        "seed": seed, "settle_time": pile.settle_time, "settled": pile.settled,
+        "depth": pile.images["depth"], "label": pile.images["label"], "poses": pile.poses,
+        "in_bin": pile.in_bin, "free": pile.free, "usable": ok, "grid": labels.grid, "cells": labels.cells,
+        "classes": labels.classes, "grasp_of_cell": labels.grasp_of_cell,
+        "_tips": geometry.tips, "_camera": camera,
+    }
+
+
+_WORKER = None
+
+
+def _init_worker(scenario_path: str, object_name: str) -> None:
+    global _WORKER
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
+    _WORKER = build_pile_diagram(load_pile_scenario(scenario_path), object_name)
+
+
+def _worker_pile(seed: int) -> dict:
+    return pile_record(_WORKER, seed)
+
+
+def _records(scenario_path, object_name, seeds, workers, pd):
+    if workers == 1:
+        for seed in seeds:
+            yield pile_record(pd, seed)
+        return
+    pool = multiprocessing.get_context("spawn").Pool(workers, _init_worker, (str(scenario_path), object_name))
+    try:
+        yield from pool.imap(_worker_pile, seeds)  # in seed order
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+def main(argv=None) -> int:
+    args = make_parser().parse_args(argv)
+    scenario = load_pile_scenario(args.scenario)
+    check_writable(args.out)
+    if args.figure:
+        check_writable(args.figure, "--figure")
+    if args.out.exists() and not args.overwrite:
+        raise HmlfdError(f"--out {args.out} already exists; pass --overwrite to replace it")
+    pd = build_pile_diagram(scenario, args.object)  # also checks the object name
+    camera = scenario.cameras[0]
+    header = {
+        "scenario": yaml_dump_typed(scenario), "object": args.object, "grid": GRID, "offsets": OFFSETS,
+        "yaw_bins": YAW_BINS, "bin_pose": pd.bin_pose.GetAsMatrix4(),
+        "bin_inner_half_size": np.asarray(scenario.bin_inner_half_size), "camera": camera.config.name,
+        "grasp_pairs": pd.grasp_points.pairs(), "cube_size": pd.grasp_points.cube_size,
+    }
+    seeds = list(range(args.seed, args.seed + args.num_piles))
+    start = time.perf_counter()
+    batch, stats = [], {"cells": [], "usable": [], "settled": [], "in_bin": []}
+    start_new = args.overwrite
+    figure = None
+    bar = tqdm(total=args.num_piles, desc=f"{args.object} piles", unit="pile", dynamic_ncols=True)
+    records = _records(args.scenario, args.object, seeds, args.workers, pd)
+    try:
+        for record in records:
+            if args.figure and figure is None:
+                labels = PileLabels(record["grid"], record["cells"], record["classes"], record["grasp_of_cell"])
+                figure = plot_pile_labels(record["depth"], record["_tips"], record["free"], labels, record["_camera"],
+                                          pd.bin_pose, scenario.bin_inner_half_size, args.figure,
+                                          f"{args.object} pile, seed {record['seed']}")
+            header.setdefault("camera_X_WC", record["_camera"]["X_WC"])
+            header.setdefault("camera_K", record["_camera"]["K"])
+            stats["cells"].append(len(record["cells"]))
+            stats["usable"].append(record["usable"].mean())
+            stats["settled"].append(record["settled"])
+            stats["in_bin"].append(record["in_bin"].mean())
+            batch.append(record)
+            bar.update(1)
+            bar.set_postfix(seed=record["seed"], cells=len(record["cells"]), settle_s=round(record["settle_time"], 2))
+            if len(batch) >= args.flush_every:
+                append_piles(args.out, batch, header, start_new)
+                batch, start_new = [], False
+    finally:
+        records.close()
+        if batch:  # an interrupted run still keeps every pile it finished
+            append_piles(args.out, batch, header, start_new)
+        bar.close()
+    wall = time.perf_counter() - start
+    info = read_pile_file(args.out)
+    summary = {
+        "object": args.object, "num_piles": len(info["piles"]), "out": str(args.out), "wall_s": round(wall, 2),
+        "piles_per_minute": round(60.0 * args.num_piles / wall, 2),
+        "mean_positive_cells": float(np.mean(stats["cells"])), "usable_grasp_fraction": float(np.mean(stats["usable"])),
+        "settled_fraction": float(np.mean(stats["settled"])), "in_bin_fraction": float(np.mean(stats["in_bin"])),
+        "figure": str(figure) if figure else None,
+    }
+    print(f"{summary['num_piles']} {args.object} piles in {wall:.0f} s ({summary['piles_per_minute']} per minute) "
+          f"-> {args.out}; {summary['mean_positive_cells']:.1f} positive cells per pile, "
+          f"{summary['settled_fraction']:.0%} settled")
+    if args.json:
+        print_json(summary)
+    return 0
+
+
+def cli() -> None:
+    run(main)

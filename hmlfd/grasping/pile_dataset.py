@@ -1,0 +1,86 @@
+"""Pile datasets (HDF5): depth images, labels, object poses and seeds of generated piles.
+
+  attrs                      scenario (YAML), object, grid, offsets, yaw_bins, bin_pose (4x4),
+                             bin_inner_half_size, camera_X_WC (4x4), camera_K (3x3), hmlfd_version
+  piles/pile_<i>/depth       (H,W,1) float32 metres, gzip
+  piles/pile_<i>/label       (H,W,1) int16 render labels (object body labels), gzip
+  piles/pile_<i>/poses       (N,7) object poses xyz + wxyz;  in_bin (N,) bool
+  piles/pile_<i>/free        (N,G) bool: both fingertip cubes collision-free; usable (N,G) bool
+  piles/pile_<i>/grid        (15,15) uint8 stage-1 label
+  piles/pile_<i>/cells       (K,2) int positive cells; classes (K,) int stage-2 labels;
+                             grasp_of_cell (K,2) int (object, grasp)
+  pile attrs                 seed, settle_time, settled
+
+Piles are written in batches (every `flush_every` piles and at the end), each batch atomically
+(copy, add, rename), so an interrupted run keeps every batch it finished.
+"""
+
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from hmlfd import __version__
+from hmlfd.errors import HmlfdError
+from hmlfd.files import atomic_output
+
+PILE_KEYS = ("depth", "label", "poses", "in_bin", "free", "usable", "grid", "cells", "classes", "grasp_of_cell")
+IMAGE_KEYS = ("depth", "label")
+
+
+def append_piles(path: Path, records: list, header: dict, start_new: bool = False) -> int:
+    """Adds pile records (dicts with PILE_KEYS + seed, settle_time, settled) atomically.
+    Returns the number of piles in the file afterwards."""
+    path = Path(path)
+    extend = path.exists() and not start_new
+    with atomic_output(path) as tmp:
+        if extend:
+            shutil.copyfile(path, tmp)
+        with h5py.File(tmp, "a" if extend else "w") as f:
+            if not extend:
+                for key, value in header.items():
+                    f.attrs[key] = value
+                f.attrs["hmlfd_version"] = __version__
+            piles = f.require_group("piles")
+            for record in records:
+                g = piles.create_group(f"pile_{len(piles)}")
+                for key in PILE_KEYS:
+                    value = np.asarray(record[key])
+                    if key in IMAGE_KEYS:
+                        g.create_dataset(key, data=value, compression="gzip", compression_opts=4)
+                    else:
+                        g.create_dataset(key, data=value)
+                for key in ("seed", "settle_time", "settled"):
+                    g.attrs[key] = record[key]
+            count = len(piles)
+    return count
+
+
+def read_pile_file(path: Path) -> dict:
+    """Header attrs and pile names of a pile dataset; a file that is not one is a one-line error."""
+    path = Path(path)
+    if not path.is_file():
+        raise HmlfdError(f"pile dataset not found: {path}")
+    try:
+        with h5py.File(path, "r") as f:
+            if "piles" not in f or "object" not in f.attrs:
+                raise HmlfdError(f"{path} is an HDF5 file but not an hmlfd pile dataset")
+            names = sorted(f["piles"].keys(), key=lambda n: int(n.split("_")[-1]))
+            for name in names:
+                missing = [k for k in PILE_KEYS if k not in f["piles"][name]]
+                if missing:
+                    raise HmlfdError(f"{path}: {name} is incomplete (missing {missing})")
+            return {"attrs": dict(f.attrs), "piles": names}
+    except HmlfdError:
+        raise
+    except (OSError, ValueError, KeyError) as e:
+        raise HmlfdError(f"{path} is not a readable HDF5 pile dataset ({' '.join(str(e).split())})") from None
+
+
+def load_pile(path: Path, name: str) -> dict:
+    with h5py.File(path, "r") as f:
+        g = f["piles"][name]
+        out = {key: g[key][()] for key in PILE_KEYS}
+        out.update({key: g.attrs[key] for key in ("seed", "settle_time", "settled")})
+        return out
