@@ -28,6 +28,7 @@ cameras:
 bin_model: bin
 bin_inner_half_size: [0.20, 0.15]
 bin_height: 0.15
+bin_floor_height: 0.01
 pile:
   counts: {cup: 8, nut: 15}
   grid_low: [-0.15, -0.10, 0.25]

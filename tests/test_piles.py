@@ -136,6 +136,20 @@ def test_generate_piles_command(tmp_path):
     with h5py.File(one, "r") as f:
         assert f["piles/pile_0/depth"].compression == "gzip"
 
+    # the same files train a grasp skill end to end (a smoke run: two epochs)
+    from hmlfd.grasping.gpn import load_gpn
+
+    proc = run_script("train_gpn.py", "--data", one, "--out", tmp_path / "skills" / "nut", "--epochs", 2, "--json",
+                      check=True)
+    metrics = last_json(proc.stdout)
+    assert metrics["object"] == "nut" and metrics["train_piles"] == 2 and metrics["valid_piles"] == 1
+    assert {"stage1_precision", "stage1_recall"} <= set(metrics["valid"])
+    assert (tmp_path / "skills" / "nut" / "metrics.json").is_file()
+    cfg, stage1, stage2, meta = load_gpn(tmp_path / "skills" / "nut", "nut")
+    assert meta["object"] == "nut" and cfg.preset == "default"
+    proc = run_script("train_gpn.py", "--data", tmp_path / "labels.png", "--out", tmp_path / "skills" / "x")
+    assert proc.returncode == 2 and "not a readable HDF5 pile dataset" in proc.stderr and "Traceback" not in proc.stderr
+
 
 def test_generate_piles_bad_input(tmp_path):
     from conftest import run_script

@@ -118,6 +118,8 @@ def main(argv=None) -> int:
                                           f"{args.object} pile, seed {record['seed']}")
             header.setdefault("camera_X_WC", record["_camera"]["X_WC"])
             header.setdefault("camera_K", record["_camera"]["K"])
+            header.setdefault("floor_distance", float(record["_camera"]["X_WC"][2, 3] - pd.bin_pose.translation()[2]
+                                                      - scenario.bin_floor_height))
             stats["cells"].append(len(record["cells"]))
             stats["usable"].append(record["usable"].mean())
             stats["settled"].append(record["settled"])

@@ -58,6 +58,7 @@ class PileScenario:
     bin_model: str = "bin"
     bin_inner_half_size: list[float] = field(default_factory=lambda: [0.20, 0.15])
     bin_height: float = 0.15
+    bin_floor_height: float = 0.01  # m, top of the bin's floor above its frame
     pile: PileConfig = field(default_factory=PileConfig)
 
 

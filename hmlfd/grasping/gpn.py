@@ -1,0 +1,133 @@
+"""GPN, the two-stage grasp proposal network of the thesis (§4.3), in torch.
+
+Stage 1: the overhead depth image (as heights above the bin floor) -> 225 logits, one per cell
+of the 15 x 15 grid over the bin; multi-label, sigmoid cross-entropy; ELU activations.
+Stage 2: a square crop of the height map centred on one cell -> 486 logits (9 x 9 centre
+offsets x 6 yaw bins, see labels.py); single label, softmax cross-entropy; ELU.
+The thesis' figures 4.7 and 4.8 (the layer tables) are lost, so both presets are ours:
+`default` trains in minutes on a CPU, `thesis` is wider and deeper.
+
+A checkpoint is {"config": dict, "stage1": state_dict, "stage2": state_dict, "meta": dict},
+plain tensors and primitives only, and is loaded with torch.load(weights_only=True).
+"""
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from hmlfd.errors import HmlfdError
+from hmlfd.grasping.labels import GRID, NUM_CLASSES
+
+CHECKPOINT_NAME = "gpn.pt"
+FORMAT_VERSION = 1
+
+
+@dataclass
+class GpnConfig:
+    preset: str = "default"
+    image_size: int = 128
+    crop_size: int = 32
+    stage1_channels: list[int] = field(default_factory=lambda: [16, 32, 64, 64])
+    stage1_hidden: int = 256
+    stage2_channels: list[int] = field(default_factory=lambda: [32, 64, 64])
+    stage2_hidden: int = 256
+    height_scale: float = 0.1  # m: heights are divided by this before the network
+    threshold: float = 0.5  # stage-1 probability above which a cell is cropped for stage 2
+
+
+PRESETS = {
+    "default": GpnConfig(),
+    "thesis": GpnConfig(preset="thesis", stage1_channels=[32, 64, 128, 128, 256], stage1_hidden=1024,
+                        stage2_channels=[64, 128, 128, 256], stage2_hidden=1024),
+}
+
+
+def conv_tower(channels: list[int], in_channels: int = 1) -> nn.Sequential:
+    layers, c = [], in_channels
+    for out in channels:
+        layers += [nn.Conv2d(c, out, 3, stride=2, padding=1), nn.ELU()]
+        c = out
+    return nn.Sequential(*layers)
+
+
+class Stage1Net(nn.Module):
+    def __init__(self, cfg: GpnConfig):
+        super().__init__()
+        self.features = conv_tower(cfg.stage1_channels)
+        side = cfg.image_size // 2 ** len(cfg.stage1_channels)
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(cfg.stage1_channels[-1] * side * side, cfg.stage1_hidden),
+                                  nn.ELU(), nn.Linear(cfg.stage1_hidden, GRID * GRID))
+
+    def forward(self, heights):  # (B, 1, H, W) -> (B, 225)
+        return self.head(self.features(heights))
+
+
+class Stage2Net(nn.Module):
+    def __init__(self, cfg: GpnConfig):
+        super().__init__()
+        self.features = conv_tower(cfg.stage2_channels)
+        side = cfg.crop_size // 2 ** len(cfg.stage2_channels)
+        self.head = nn.Sequential(nn.Flatten(), nn.Linear(cfg.stage2_channels[-1] * side * side, cfg.stage2_hidden),
+                                  nn.ELU(), nn.Linear(cfg.stage2_hidden, NUM_CLASSES))
+
+    def forward(self, crops):  # (B, 1, c, c) -> (B, 486)
+        return self.head(self.features(crops))
+
+
+def height_map(depth: np.ndarray, floor_distance: float, scale: float) -> np.ndarray:
+    """Depth (H, W, 1) m from a camera looking straight down -> (1, H, W) float32 heights above
+    the bin floor, divided by `scale`. Anything below the floor (or out of range) reads 0."""
+    h = np.clip(floor_distance - depth[..., 0], 0.0, None) / scale
+    return h[None].astype(np.float32)
+
+
+def crop(heights: np.ndarray, uv, size: int) -> np.ndarray:
+    """A size x size crop of (1, H, W) centred on pixel (u, v) = (column, row), zero-padded."""
+    half = size // 2
+    padded = np.pad(heights, ((0, 0), (half, half), (half, half)))
+    u, v = int(round(uv[0])), int(round(uv[1]))
+    return padded[:, v:v + size, u:u + size]
+
+
+def save_gpn(directory: Path, cfg: GpnConfig, stage1: nn.Module, stage2: nn.Module, meta: dict) -> Path:
+    from hmlfd.files import atomic_output
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / CHECKPOINT_NAME
+    with atomic_output(path) as tmp:
+        torch.save({"format": FORMAT_VERSION, "config": asdict(cfg), "stage1": stage1.state_dict(),
+                    "stage2": stage2.state_dict(), "meta": meta}, tmp)
+    return path
+
+
+def load_gpn(directory: Path, object_name: str | None = None):
+    """(cfg, stage1, stage2, meta) from `<directory>/gpn.pt`; every problem is a one-line error."""
+    path = Path(directory) / CHECKPOINT_NAME if Path(directory).is_dir() else Path(directory)
+    if not path.is_file():
+        raise HmlfdError(f"no GPN checkpoint at {path} (train one with scripts/train_gpn.py --out {directory})")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise HmlfdError(f"{path} is not a readable GPN checkpoint ({' '.join(str(e).split())[:200]})") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT_VERSION or "config" not in blob:
+        raise HmlfdError(f"{path} is not a GPN checkpoint of format {FORMAT_VERSION}")
+    try:
+        cfg = GpnConfig(**blob["config"])
+    except TypeError as e:
+        raise HmlfdError(f"{path}: config does not match this version of hmlfd ({e})") from None
+    meta = blob.get("meta", {})
+    if object_name is not None and meta.get("object") != object_name:
+        raise HmlfdError(f"{path} is the grasp skill for {meta.get('object')!r}, not {object_name!r}")
+    stage1, stage2 = Stage1Net(cfg), Stage2Net(cfg)
+    try:
+        stage1.load_state_dict(blob["stage1"])
+        stage2.load_state_dict(blob["stage2"])
+    except (RuntimeError, KeyError) as e:
+        raise HmlfdError(f"{path}: weights do not match its config ({' '.join(str(e).split())[:200]})") from None
+    stage1.eval()
+    stage2.eval()
+    return cfg, stage1, stage2, meta

@@ -1,0 +1,193 @@
+"""train_gpn: train both GPN stages on pile datasets and write a grasp skill folder.
+
+The folder (`--out <library>/<object>`) holds gpn.pt (weights + config, see gpn.py) and
+metrics.json. Validation: every tenth pile (the last one when there are fewer than ten), never trained on.
+"""
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from hmlfd.cli import ArgumentParser, positive_int, print_json, run
+from hmlfd.errors import HmlfdError
+from hmlfd.files import write_text_atomically
+from hmlfd.grasping.gpn import PRESETS, Stage1Net, Stage2Net, crop, height_map, save_gpn
+from hmlfd.grasping.labels import GRID, cell_centre, decode_class, grasp_geometry
+from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
+from hmlfd.grasping.piles import project
+
+VALID_EVERY = 10
+
+
+def cell_pixels(attrs) -> np.ndarray:
+    """(15, 15, 2) pixel (u, v) of every grid cell's centre on the bin floor."""
+    half = attrs["bin_inner_half_size"]
+    X_WBin = attrs["bin_pose"]
+    floor_z = attrs["camera_X_WC"][2, 3] - attrs["floor_distance"]
+    xy = np.array([[cell_centre(r, c, half) for c in range(GRID)] for r in range(GRID)])
+    pts_bin = np.concatenate([xy, np.zeros(xy.shape[:2] + (1,))], axis=-1)
+    pts_W = pts_bin @ X_WBin[:3, :3].T + X_WBin[:3, 3]
+    pts_W[..., 2] = floor_z
+    return project(pts_W, attrs["camera_X_WC"], attrs["camera_K"])
+
+
+def load_training_data(paths, cfg):
+    """Stage-1 and stage-2 arrays from pile files, split into train and validation piles."""
+    split = {"train": {"x1": [], "y1": [], "x2": [], "y2": [], "truth": []},
+             "valid": {"x1": [], "y1": [], "x2": [], "y2": [], "truth": []}}
+    object_name = None
+    infos = [(path, read_pile_file(path)) for path in paths]
+    total = sum(len(info["piles"]) for _, info in infos)
+    count = 0
+    for path, info in infos:
+        attrs = info["attrs"]
+        if object_name not in (None, attrs["object"]):
+            raise HmlfdError(f"{path} holds {attrs['object']} piles, the others {object_name}: one object per skill")
+        object_name = attrs["object"]
+        if not info["piles"]:
+            raise HmlfdError(f"{path} holds no piles")
+        pixels = cell_pixels(attrs)
+        half = attrs["bin_inner_half_size"]
+        for name in info["piles"]:
+            pile = load_pile(path, name)
+            if pile["depth"].shape[:2] != (cfg.image_size, cfg.image_size):
+                raise HmlfdError(f"{path}:{name}: depth image is {pile['depth'].shape[:2]}, "
+                                 f"the {cfg.preset} preset expects {cfg.image_size}x{cfg.image_size}")
+            if not np.all(np.isfinite(pile["depth"])):
+                raise HmlfdError(f"{path}:{name}: depth image has NaN or inf")
+            held_out = count % VALID_EVERY == VALID_EVERY - 1 or (total < VALID_EVERY and count == total - 1)
+            part = split["valid" if held_out else "train"]
+            count += 1
+            heights = height_map(pile["depth"], attrs["floor_distance"], cfg.height_scale)
+            part["x1"].append(heights)
+            part["y1"].append(pile["grid"].reshape(-1).astype(np.float32))
+            geometry = grasp_geometry(pile["poses"], attrs["grasp_pairs"], _transform(attrs["bin_pose"]))
+            for (r, c), cls, (n, g) in zip(pile["cells"], pile["classes"], pile["grasp_of_cell"]):
+                part["x2"].append(crop(heights, pixels[r, c], cfg.crop_size))
+                part["y2"].append(int(cls))
+                part["truth"].append((r, c, *geometry.centres[n, g, :2], geometry.yaws[n, g]))
+    if count < 2:
+        raise HmlfdError("need at least 2 piles to train and validate")
+    for part in split.values():
+        part["x1"] = torch.from_numpy(np.stack(part["x1"])) if part["x1"] else torch.zeros(0, 1, cfg.image_size, cfg.image_size)
+        part["y1"] = torch.from_numpy(np.stack(part["y1"])) if part["y1"] else torch.zeros(0, GRID * GRID)
+        part["x2"] = torch.from_numpy(np.stack(part["x2"])) if part["x2"] else torch.zeros(0, 1, cfg.crop_size, cfg.crop_size)
+        part["y2"] = torch.tensor(part["y2"], dtype=torch.long)
+        part["truth"] = np.array(part["truth"], dtype=float).reshape(-1, 5)
+    return object_name, split, half
+
+
+def _transform(matrix):
+    from pydrake.math import RigidTransform
+
+    return RigidTransform(np.asarray(matrix))
+
+
+def fit(model, x, y, loss_fn, epochs, batch, lr, desc, seed):
+    torch.manual_seed(seed)
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    model.train()
+    losses = []
+    bar = tqdm(range(epochs), desc=desc, unit="epoch", dynamic_ncols=True)
+    for _ in bar:
+        order = torch.randperm(len(x))
+        total = 0.0
+        for i in range(0, len(x), batch):
+            idx = order[i:i + batch]
+            optimizer.zero_grad()
+            loss = loss_fn(model(x[idx]), y[idx])
+            loss.backward()
+            optimizer.step()
+            total += float(loss) * len(idx)
+        losses.append(total / max(len(x), 1))
+        bar.set_postfix(loss=f"{losses[-1]:.4f}")
+    model.eval()
+    return losses
+
+
+@torch.no_grad()
+def evaluate(stage1, stage2, part, cfg, half) -> dict:
+    out = {}
+    if len(part["x1"]):
+        predicted = torch.sigmoid(stage1(part["x1"])) > cfg.threshold
+        truth = part["y1"] > 0.5
+        tp = int((predicted & truth).sum())
+        out["stage1_precision"] = tp / max(int(predicted.sum()), 1)
+        out["stage1_recall"] = tp / max(int(truth.sum()), 1)
+    if len(part["x2"]):
+        classes = stage2(part["x2"]).argmax(dim=1).numpy()
+        out["stage2_top1"] = float(np.mean(classes == part["y2"].numpy()))
+        centre_err, yaw_err = [], []
+        for cls, (r, c, x, y, yaw) in zip(classes, part["truth"]):
+            xy, yaw_hat = decode_class(cls, int(r), int(c), half)
+            centre_err.append(np.hypot(xy[0] - x, xy[1] - y))
+            d = abs(yaw_hat - yaw) % np.pi
+            yaw_err.append(min(d, np.pi - d))
+        out["stage2_centre_error_mm"] = 1000 * float(np.mean(centre_err))
+        out["stage2_yaw_error_deg"] = float(np.degrees(np.mean(yaw_err)))
+    return out
+
+
+def train_gpn(paths, out_dir, preset="default", epochs=40, batch=32, lr=1e-3, seed=0) -> dict:
+    if preset not in PRESETS:
+        raise HmlfdError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+    cfg = PRESETS[preset]
+    start = time.perf_counter()
+    object_name, split, half = load_training_data(paths, cfg)
+    train, valid = split["train"], split["valid"]
+    if len(train["x2"]) == 0:
+        raise HmlfdError("the training piles have no free grasp at all: nothing for stage 2 to learn")
+    torch.manual_seed(seed)
+    stage1, stage2 = Stage1Net(cfg), Stage2Net(cfg)
+    # positives are rare (a few of 225 cells): weight them up so recall does not collapse
+    pos = float(train["y1"].mean().clamp(min=1e-3))
+    bce = nn.BCEWithLogitsLoss(pos_weight=torch.tensor((1 - pos) / pos).clamp(max=20.0))
+    losses1 = fit(stage1, train["x1"], train["y1"], bce, epochs, batch, lr, "GPN stage 1", seed)
+    losses2 = fit(stage2, train["x2"], train["y2"], nn.CrossEntropyLoss(), epochs, batch, lr, "GPN stage 2", seed)
+    metrics = {
+        "object": object_name, "preset": preset, "epochs": epochs,
+        "train_piles": len(train["x1"]), "valid_piles": len(valid["x1"]),
+        "train_crops": len(train["x2"]), "valid_crops": len(valid["x2"]),
+        "final_loss": {"stage1": losses1[-1], "stage2": losses2[-1]},
+        "train": evaluate(stage1, stage2, train, cfg, half),
+        "valid": evaluate(stage1, stage2, valid, cfg, half),
+        "train_s": round(time.perf_counter() - start, 2),
+    }
+    meta = {"object": object_name, "bin_inner_half_size": [float(v) for v in half],
+            "data": [str(p) for p in paths], "metrics": json.loads(json.dumps(metrics))}
+    save_gpn(out_dir, replace(cfg), stage1, stage2, meta)
+    write_text_atomically(Path(out_dir) / "metrics.json", json.dumps(metrics, indent=2, sort_keys=True))
+    return metrics
+
+
+def main(argv=None) -> int:
+    p = ArgumentParser(prog="train_gpn.py", description="Train the two-stage grasp proposal network (GPN) on "
+                       "pile datasets from generate_piles.py and write a grasp skill folder (gpn.pt, metrics.json).",
+                       epilog="Example: train_gpn.py --data nut_piles.h5 --out skills/nut")
+    p.add_argument("--data", type=Path, action="append", required=True, help="pile dataset (repeatable)")
+    p.add_argument("--out", type=Path, required=True, help="skill folder to write, e.g. skills/nut")
+    p.add_argument("--preset", default="default", choices=sorted(PRESETS))
+    p.add_argument("--epochs", type=positive_int, default=40)
+    p.add_argument("--batch", type=positive_int, default=32)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
+    args = p.parse_args(argv)
+    if args.out.exists() and not args.out.is_dir():
+        raise HmlfdError(f"--out {args.out} exists and is not a folder")
+    metrics = train_gpn(args.data, args.out, args.preset, args.epochs, args.batch, seed=args.seed)
+    v = metrics["valid"]
+    print(f"{metrics['object']} GPN ({args.preset}) on {metrics['train_piles']} piles in {metrics['train_s']:.0f} s -> "
+          f"{args.out}; validation: " + ", ".join(f"{k} {val:.3g}" for k, val in v.items()))
+    if args.json:
+        print_json(metrics)
+    return 0
+
+
+def cli() -> None:
+    run(main)

@@ -1,0 +1,77 @@
+"""The GPN networks, a training step, checkpoints and their errors."""
+
+import numpy as np
+import pytest
+import torch
+
+from hmlfd.errors import HmlfdError
+from hmlfd.grasping.gpn import PRESETS, Stage1Net, Stage2Net, crop, height_map, load_gpn, save_gpn
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+def test_output_shapes(preset):
+    cfg = PRESETS[preset]
+    assert Stage1Net(cfg)(torch.zeros(2, 1, cfg.image_size, cfg.image_size)).shape == (2, 225)
+    assert Stage2Net(cfg)(torch.zeros(3, 1, cfg.crop_size, cfg.crop_size)).shape == (3, 486)
+
+
+def test_a_training_step_lowers_the_loss_on_a_fixed_batch():
+    cfg = PRESETS["default"]
+    torch.manual_seed(0)
+    x = torch.rand(4, 1, cfg.image_size, cfg.image_size)
+    y = (torch.rand(4, 225) > 0.9).float()
+    net = Stage1Net(cfg)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    loss_fn = torch.nn.BCEWithLogitsLoss()
+    before = loss_fn(net(x), y).item()
+    for _ in range(5):
+        opt.zero_grad()
+        loss = loss_fn(net(x), y)
+        loss.backward()
+        opt.step()
+    assert loss_fn(net(x), y).item() < before
+    net2, xs, ys = Stage2Net(cfg), torch.rand(6, 1, cfg.crop_size, cfg.crop_size), torch.randint(0, 486, (6,))
+    opt = torch.optim.Adam(net2.parameters(), lr=1e-3)
+    before = torch.nn.functional.cross_entropy(net2(xs), ys).item()
+    for _ in range(5):
+        opt.zero_grad()
+        torch.nn.functional.cross_entropy(net2(xs), ys).backward()
+        opt.step()
+    assert torch.nn.functional.cross_entropy(net2(xs), ys).item() < before
+
+
+def test_height_map_and_crop():
+    depth = np.full((128, 128, 1), 0.74, np.float32)
+    depth[60:70, 60:70] = 0.70  # a 4 cm object
+    h = height_map(depth, 0.74, 0.1)
+    assert h.shape == (1, 128, 128) and abs(h.max() - 0.4) < 1e-5 and h.min() == 0.0
+    c = crop(h, (64.0, 64.0), 32)
+    assert c.shape == (1, 32, 32) and abs(c.max() - 0.4) < 1e-5
+    assert crop(h, (0.0, 0.0), 32).shape == (1, 32, 32)  # padded at the border
+
+
+def test_checkpoint_round_trip_and_errors(tmp_path):
+    cfg = PRESETS["default"]
+    s1, s2 = Stage1Net(cfg), Stage2Net(cfg)
+    save_gpn(tmp_path / "nut", cfg, s1, s2, {"object": "nut"})
+    cfg2, t1, t2, meta = load_gpn(tmp_path / "nut", "nut")
+    assert cfg2 == cfg and meta["object"] == "nut"
+    x = torch.rand(1, 1, 128, 128)
+    assert torch.equal(s1(x), t1(x))
+    with pytest.raises(HmlfdError, match="grasp skill for 'nut', not 'cup'"):
+        load_gpn(tmp_path / "nut", "cup")
+    with pytest.raises(HmlfdError, match="no GPN checkpoint"):
+        load_gpn(tmp_path / "missing")
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "gpn.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(HmlfdError, match="not a readable GPN checkpoint"):
+        load_gpn(tmp_path / "bad")
+    # weights that do not fit the config: a thesis config with default weights
+    blob = torch.load(tmp_path / "nut" / "gpn.pt", weights_only=True)
+    from dataclasses import asdict
+
+    blob["config"] = asdict(PRESETS["thesis"])
+    (tmp_path / "mismatch").mkdir()
+    torch.save(blob, tmp_path / "mismatch" / "gpn.pt")
+    with pytest.raises(HmlfdError, match="weights do not match its config"):
+        load_gpn(tmp_path / "mismatch")
