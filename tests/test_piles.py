@@ -162,3 +162,64 @@ def test_generate_piles_bad_input(tmp_path):
     assert proc.returncode == 2 and "already exists" in proc.stderr and existing.read_bytes() == b"keep me"
     proc = run_script("generate_piles.py", "--object", "nut", "--num-piles", "-2", "--out", tmp_path / "y.h5")
     assert proc.returncode == 2 and "--num-piles" in proc.stderr
+
+
+@pytest.fixture(scope="module")
+def tiny_nut_skill(tmp_path_factory, small_nut_piles):
+    """A real (if barely trained) grasp skill: 3 small nut piles, two epochs."""
+    from pydrake.common.yaml import yaml_dump_typed
+
+    from hmlfd.grasping.generate import pile_record
+    from hmlfd.grasping.pile_dataset import append_piles
+    from hmlfd.grasping.train import train_gpn
+
+    pd = small_nut_piles
+    root = tmp_path_factory.mktemp("skill")
+    records = [pile_record(pd, seed) for seed in (30, 31, 32)]
+    cam = records[0]["_camera"]
+    header = {"scenario": yaml_dump_typed(pd.scenario), "object": "nut", "bin_pose": pd.bin_pose.GetAsMatrix4(),
+              "bin_inner_half_size": np.asarray(pd.scenario.bin_inner_half_size), "camera_X_WC": cam["X_WC"],
+              "camera_K": cam["K"], "grasp_pairs": pd.grasp_points.pairs(),
+              "floor_distance": float(cam["X_WC"][2, 3] - pd.bin_pose.translation()[2] - pd.scenario.bin_floor_height)}
+    append_piles(root / "piles.h5", records, header)
+    train_gpn([root / "piles.h5"], root / "library" / "nut", epochs=2)
+    return root / "library", records
+
+
+def test_grasp_proposal_system_in_a_diagram(small_nut_piles, tiny_nut_skill):
+    from pydrake.systems.framework import DiagramBuilder
+
+    from hmlfd.grasping.proposal import GraspProposalSystem
+
+    library, _ = tiny_nut_skill
+    pd = small_nut_piles
+    builder = DiagramBuilder()
+    world = builder.AddSystem(pd.diagram)
+    gpn = builder.AddSystem(GraspProposalSystem(library, "nut"))
+    gpn.set_name("grasp_proposal")
+    builder.Connect(world.GetOutputPort("depth"), gpn.GetInputPort("depth"))
+    builder.Connect(world.GetOutputPort("overhead_pose"), gpn.GetInputPort("camera_pose"))
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    plant_context = pd.plant.GetMyMutableContextFromRoot(context)
+    from pydrake.math import RigidTransform
+
+    for k, body in enumerate(pd.objects):
+        pd.plant.SetFreeBodyPose(plant_context, body, RigidTransform([-0.12 + 0.06 * k, 0.0, 0.01]))
+    score = gpn.GetOutputPort("grasp_score").Eval(gpn.GetMyContextFromRoot(context))[0]
+    X = gpn.GetOutputPort("grasp_pose").Eval(gpn.GetMyContextFromRoot(context))
+    assert 0.0 <= score <= 1.0 and np.all(np.isfinite(X.GetAsMatrix4()))
+    if score > 0:  # a proposal lies in the bin, gripper pointing down
+        p = X.translation()
+        assert abs(p[0]) < 0.2 and abs(p[1]) < 0.15 and 0.0 < p[2] < 0.15
+        assert X.rotation().matrix()[2, 2] < -0.99
+
+
+def test_skill_library_finds_skills_by_name(tiny_nut_skill):
+    from hmlfd.grasping.proposal import load_skill
+
+    library, _ = tiny_nut_skill
+    cfg, _, _, meta = load_skill(library, "nut")
+    assert meta["object"] == "nut" and "grasp_depth" in meta
+    with pytest.raises(HmlfdError, match=r"no grasp skill for 'cup' in .* \(it has: nut\)"):
+        load_skill(library, "cup")

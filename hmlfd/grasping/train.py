@@ -41,7 +41,7 @@ def load_training_data(paths, cfg):
     """Stage-1 and stage-2 arrays from pile files, split into train and validation piles."""
     split = {"train": {"x1": [], "y1": [], "x2": [], "y2": [], "truth": []},
              "valid": {"x1": [], "y1": [], "x2": [], "y2": [], "truth": []}}
-    object_name = None
+    object_name, grasp_depths, header = None, [], None
     infos = [(path, read_pile_file(path)) for path in paths]
     total = sum(len(info["piles"]) for _, info in infos)
     count = 0
@@ -50,6 +50,8 @@ def load_training_data(paths, cfg):
         if object_name not in (None, attrs["object"]):
             raise HmlfdError(f"{path} holds {attrs['object']} piles, the others {object_name}: one object per skill")
         object_name = attrs["object"]
+        header = header or {key: np.asarray(attrs[key]).tolist() for key in
+                            ("bin_pose", "bin_inner_half_size", "camera_K", "floor_distance", "camera_X_WC")}
         if not info["piles"]:
             raise HmlfdError(f"{path} holds no piles")
         pixels = cell_pixels(attrs)
@@ -68,10 +70,15 @@ def load_training_data(paths, cfg):
             part["x1"].append(heights)
             part["y1"].append(pile["grid"].reshape(-1).astype(np.float32))
             geometry = grasp_geometry(pile["poses"], attrs["grasp_pairs"], _transform(attrs["bin_pose"]))
+            floor_in_bin = attrs["camera_X_WC"][2, 3] - attrs["floor_distance"] - attrs["bin_pose"][2, 3]
             for (r, c), cls, (n, g) in zip(pile["cells"], pile["classes"], pile["grasp_of_cell"]):
                 part["x2"].append(crop(heights, pixels[r, c], cfg.crop_size))
                 part["y2"].append(int(cls))
                 part["truth"].append((r, c, *geometry.centres[n, g, :2], geometry.yaws[n, g]))
+                # how far below the visible surface the fingertips go, for the proposal's height
+                uv = project(geometry.tips[n, g].mean(axis=0), attrs["camera_X_WC"], attrs["camera_K"])
+                window = crop(heights, uv, 3) * cfg.height_scale
+                grasp_depths.append(float(window.max()) - (geometry.centres[n, g, 2] - floor_in_bin))
     if count < 2:
         raise HmlfdError("need at least 2 piles to train and validate")
     for part in split.values():
@@ -80,7 +87,8 @@ def load_training_data(paths, cfg):
         part["x2"] = torch.from_numpy(np.stack(part["x2"])) if part["x2"] else torch.zeros(0, 1, cfg.crop_size, cfg.crop_size)
         part["y2"] = torch.tensor(part["y2"], dtype=torch.long)
         part["truth"] = np.array(part["truth"], dtype=float).reshape(-1, 5)
-    return object_name, split, half
+    header["grasp_depth"] = float(np.median(grasp_depths)) if grasp_depths else 0.0
+    return object_name, split, half, header
 
 
 def _transform(matrix):
@@ -104,7 +112,7 @@ def fit(model, x, y, loss_fn, epochs, batch, lr, desc, seed):
             loss = loss_fn(model(x[idx]), y[idx])
             loss.backward()
             optimizer.step()
-            total += float(loss) * len(idx)
+            total += loss.item() * len(idx)
         losses.append(total / max(len(x), 1))
         bar.set_postfix(loss=f"{losses[-1]:.4f}")
     model.eval()
@@ -139,7 +147,7 @@ def train_gpn(paths, out_dir, preset="default", epochs=40, batch=32, lr=1e-3, se
         raise HmlfdError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
     cfg = PRESETS[preset]
     start = time.perf_counter()
-    object_name, split, half = load_training_data(paths, cfg)
+    object_name, split, half, header = load_training_data(paths, cfg)
     train, valid = split["train"], split["valid"]
     if len(train["x2"]) == 0:
         raise HmlfdError("the training piles have no free grasp at all: nothing for stage 2 to learn")
@@ -159,8 +167,8 @@ def train_gpn(paths, out_dir, preset="default", epochs=40, batch=32, lr=1e-3, se
         "valid": evaluate(stage1, stage2, valid, cfg, half),
         "train_s": round(time.perf_counter() - start, 2),
     }
-    meta = {"object": object_name, "bin_inner_half_size": [float(v) for v in half],
-            "data": [str(p) for p in paths], "metrics": json.loads(json.dumps(metrics))}
+    # what the GraspProposalSystem needs to turn a class into a pose: the bin, the camera
+    meta = {"object": object_name, **header, "data": [str(p) for p in paths], "metrics": json.loads(json.dumps(metrics))}
     save_gpn(out_dir, replace(cfg), stage1, stage2, meta)
     write_text_atomically(Path(out_dir) / "metrics.json", json.dumps(metrics, indent=2, sort_keys=True))
     return metrics

@@ -1,0 +1,121 @@
+"""GraspProposalSystem: the GPN as a Drake LeafSystem, and the grasp skill library.
+
+Inputs:  depth (ImageDepth32F from the overhead camera), camera_pose (RigidTransform X_WC).
+Outputs: grasp_pose (RigidTransform: tcp pose in the world, approaching straight down),
+         grasp_score (1: stage-1 probability x stage-2 probability of the chosen grasp, 0 if none).
+Coarse to fine as in the thesis: stage 1 scores the 15 x 15 cells, the best cells above the
+threshold are cropped, stage 2 refines each to a centre and yaw, the best product wins.
+
+The skill library is a folder with one sub-folder per object kind, each what
+`train_gpn.py --out <library>/<object>` writes; `load_skill(library, object)` finds one by name.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.framework import LeafSystem, ValueProducer
+from pydrake.systems.sensors import ImageDepth32F
+
+from hmlfd.errors import HmlfdError
+from hmlfd.grasping.gpn import crop, height_map, load_gpn
+from hmlfd.grasping.labels import GRID, cell_centre, decode_class
+from hmlfd.grasping.piles import project
+
+MAX_CELLS = 8  # stage-1 cells refined by stage 2, best first
+
+
+def skill_folder(library: Path, object_name: str) -> Path:
+    folder = Path(library) / object_name
+    if not folder.is_dir():
+        have = sorted(p.name for p in Path(library).iterdir() if (p / "gpn.pt").is_file()) if Path(library).is_dir() else []
+        raise HmlfdError(f"no grasp skill for {object_name!r} in {library} (it has: {', '.join(have) or 'none'})")
+    return folder
+
+
+def load_skill(library: Path, object_name: str):
+    return load_gpn(skill_folder(library, object_name), object_name)
+
+
+class GraspProposal:
+    """The GPN's inference on one depth image, outside any diagram (the system wraps it)."""
+
+    def __init__(self, cfg, stage1, stage2, meta):
+        self.cfg, self.stage1, self.stage2, self.meta = cfg, stage1, stage2, meta
+        for key in ("bin_pose", "bin_inner_half_size", "camera_K", "floor_distance", "grasp_depth"):
+            if key not in meta:
+                raise HmlfdError(f"grasp skill for {meta.get('object')!r} lacks {key!r}; retrain it with train_gpn.py")
+        self.X_WBin = RigidTransform(np.asarray(meta["bin_pose"]))
+        self.half = np.asarray(meta["bin_inner_half_size"])
+        self.K = np.asarray(meta["camera_K"])
+
+    @torch.no_grad()
+    def propose(self, depth: np.ndarray, X_WC: RigidTransform):
+        """(X_WTcp, score) of the best grasp, or (None, 0.0)."""
+        if depth.shape[:2] != (self.cfg.image_size, self.cfg.image_size):
+            raise HmlfdError(f"depth image is {depth.shape[:2]}, the skill expects {self.cfg.image_size}^2")
+        depth = np.where(np.isfinite(depth), depth, 10.0)
+        floor_distance = float(self.meta["floor_distance"])
+        heights = height_map(depth, floor_distance, self.cfg.height_scale)
+        p1 = torch.sigmoid(self.stage1(torch.from_numpy(heights[None])))[0].numpy().reshape(GRID, GRID)
+        order = np.argsort(p1.ravel())[::-1][:MAX_CELLS]
+        cells = [divmod(int(i), GRID) for i in order if p1.ravel()[i] >= self.cfg.threshold]
+        if not cells:
+            return None, 0.0
+        floor_z = X_WC.translation()[2] - floor_distance
+        pixels = [self._pixel(cell_centre(r, c, self.half), floor_z, X_WC) for r, c in cells]
+        crops = torch.from_numpy(np.stack([crop(heights, uv, self.cfg.crop_size) for uv in pixels]))
+        p2 = torch.softmax(self.stage2(crops), dim=1).numpy()
+        best = int(np.argmax([p1[r, c] * p2[k].max() for k, (r, c) in enumerate(cells)]))
+        r, c = cells[best]
+        cls = int(p2[best].argmax())
+        xy, yaw = decode_class(cls, r, c, self.half)
+        surface = self._surface_height(heights, xy, floor_z, X_WC)
+        z_bin = surface - float(self.meta["grasp_depth"])
+        p_W = self.X_WBin @ np.array([xy[0], xy[1], 0.0])
+        p_W = np.ravel(p_W)
+        p_W[2] = floor_z + max(z_bin, 0.005)
+        yaw_W = yaw + float(RotationMatrix(self.X_WBin.rotation()).ToRollPitchYaw().yaw_angle())
+        R = RotationMatrix.MakeZRotation(yaw_W) @ RotationMatrix.MakeXRotation(np.pi)  # z down, x along the grasp
+        return RigidTransform(R, p_W), float(p1[r, c] * p2[best, cls])
+
+    def _pixel(self, xy_bin, floor_z, X_WC):
+        p = np.ravel(self.X_WBin @ np.array([xy_bin[0], xy_bin[1], 0.0]))
+        p[2] = floor_z
+        return project(p, X_WC.GetAsMatrix4(), self.K)
+
+    def _surface_height(self, heights, xy_bin, floor_z, X_WC):
+        u, v = np.round(self._pixel(xy_bin, floor_z, X_WC)).astype(int)
+        h, w = heights.shape[1:]
+        window = heights[0, max(v - 1, 0):min(v + 2, h), max(u - 1, 0):min(u + 2, w)]
+        return float(window.max() if window.size else 0.0) * self.cfg.height_scale
+
+
+class GraspProposalSystem(LeafSystem):
+    def __init__(self, library: Path, object_name: str):
+        super().__init__()
+        self._gpn = GraspProposal(*load_skill(library, object_name))
+        self.DeclareAbstractInputPort("depth", AbstractValue.Make(ImageDepth32F()))
+        self.DeclareAbstractInputPort("camera_pose", AbstractValue.Make(RigidTransform()))
+        # One GPN inference per new image, shared by both outputs (a cache entry, not a member).
+        self._proposal = self.DeclareCacheEntry(
+            "gpn proposal",
+            ValueProducer(allocate=lambda: AbstractValue.Make((RigidTransform(), 0.0)), calc=self._calc_proposal),
+            {self.all_input_ports_ticket()},
+        )
+        ticket = {self._proposal.ticket()}
+        self.DeclareAbstractOutputPort("grasp_pose", lambda: AbstractValue.Make(RigidTransform()), self._calc_pose, ticket)
+        self.DeclareVectorOutputPort("grasp_score", 1, self._calc_score, ticket)
+
+    def _calc_proposal(self, context, value):
+        depth = np.array(self.get_input_port(0).Eval(context).data)
+        X, score = self._gpn.propose(depth, self.get_input_port(1).Eval(context))
+        value.set_value((X if X is not None else RigidTransform(), score))
+
+    def _calc_pose(self, context, output):
+        output.set_value(self._proposal.Eval(context)[0])
+
+    def _calc_score(self, context, output):
+        output.SetFromVector([self._proposal.Eval(context)[1]])
