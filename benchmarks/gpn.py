@@ -8,7 +8,6 @@ import argparse
 import json
 import time
 
-import numpy as np
 import torch
 from pydrake.math import RigidTransform
 

@@ -1,9 +1,12 @@
 """Writing files so that a crash never leaves a half-written one in place."""
 
 import os
+import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
+
+from hmlfd.errors import HmlfdError
 
 
 @contextmanager
@@ -30,3 +33,35 @@ def atomic_output(path):
 def write_text_atomically(path, text: str) -> None:
     with atomic_output(path) as tmp:
         Path(tmp).write_text(text)
+
+
+@contextmanager
+def updated_hdf5(path, start_new: bool = False):
+    """Yields (h5py.File, extends) on a copy of `path` (or on a new file when it does not exist
+    or start_new is set); when the block ends, the copy replaces `path` in one rename."""
+    import h5py
+
+    path = Path(path)
+    extends = path.exists() and not start_new
+    with atomic_output(path) as tmp:
+        if extends:
+            shutil.copyfile(path, tmp)
+        with h5py.File(tmp, "a" if extends else "w") as f:
+            yield f, extends
+
+
+def check_writable(path: Path, option: str = "--out") -> None:
+    """Fails early, before any simulation, if `path` cannot be written."""
+    path = Path(path)
+    if path.is_dir():
+        raise HmlfdError(f"{option} {path} is a directory, not a file")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise HmlfdError(f"{option} {path}: folder {parent} does not exist")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise HmlfdError(f"{option} {path}: not writable")
+    try:  # os.access says yes to root even on read-only mounts: try for real
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as e:
+        raise HmlfdError(f"{option} {path}: cannot write in {parent} ({e.strerror})") from None

@@ -15,11 +15,11 @@ from tqdm import tqdm
 from hmlfd import DIAGRAMS_DIR
 from hmlfd.cli import ArgumentParser, non_negative_int, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
+from hmlfd.files import check_writable
 from hmlfd.grasping.figures import plot_pile_labels
 from hmlfd.grasping.labels import GRID, OFFSETS, YAW_BINS, PileLabels, grasp_geometry, pile_labels, usable
 from hmlfd.grasping.pile_dataset import append_piles, read_pile_file
 from hmlfd.grasping.piles import build_pile_diagram, generate_pile, load_pile_scenario
-from hmlfd.recording.dataset import check_writable
 
 DEFAULT_PILE_SCENARIO = DIAGRAMS_DIR / "piles.yaml"
 

@@ -15,7 +15,6 @@ Piles are written in batches (every `flush_every` piles and at the end), each ba
 (copy, add, rename), so an interrupted run keeps every batch it finished.
 """
 
-import shutil
 from pathlib import Path
 
 import h5py
@@ -23,7 +22,7 @@ import numpy as np
 
 from hmlfd import __version__
 from hmlfd.errors import HmlfdError
-from hmlfd.files import atomic_output
+from hmlfd.files import updated_hdf5
 
 PILE_KEYS = ("depth", "label", "poses", "in_bin", "free", "usable", "grid", "cells", "classes", "grasp_of_cell")
 IMAGE_KEYS = ("depth", "label")
@@ -32,28 +31,23 @@ IMAGE_KEYS = ("depth", "label")
 def append_piles(path: Path, records: list, header: dict, start_new: bool = False) -> int:
     """Adds pile records (dicts with PILE_KEYS + seed, settle_time, settled) atomically.
     Returns the number of piles in the file afterwards."""
-    path = Path(path)
-    extend = path.exists() and not start_new
-    with atomic_output(path) as tmp:
-        if extend:
-            shutil.copyfile(path, tmp)
-        with h5py.File(tmp, "a" if extend else "w") as f:
-            if not extend:
-                for key, value in header.items():
-                    f.attrs[key] = value
-                f.attrs["hmlfd_version"] = __version__
-            piles = f.require_group("piles")
-            for record in records:
-                g = piles.create_group(f"pile_{len(piles)}")
-                for key in PILE_KEYS:
-                    value = np.asarray(record[key])
-                    if key in IMAGE_KEYS:
-                        g.create_dataset(key, data=value, compression="gzip", compression_opts=4)
-                    else:
-                        g.create_dataset(key, data=value)
-                for key in ("seed", "settle_time", "settled"):
-                    g.attrs[key] = record[key]
-            count = len(piles)
+    with updated_hdf5(path, start_new) as (f, extends):
+        if not extends:
+            for key, value in header.items():
+                f.attrs[key] = value
+            f.attrs["hmlfd_version"] = __version__
+        piles = f.require_group("piles")
+        for record in records:
+            g = piles.create_group(f"pile_{len(piles)}")
+            for key in PILE_KEYS:
+                value = np.asarray(record[key])
+                if key in IMAGE_KEYS:
+                    g.create_dataset(key, data=value, compression="gzip", compression_opts=4)
+                else:
+                    g.create_dataset(key, data=value)
+            for key in ("seed", "settle_time", "settled"):
+                g.attrs[key] = record[key]
+        count = len(piles)
     return count
 
 

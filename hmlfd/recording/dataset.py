@@ -15,9 +15,6 @@ copy, and the copy renamed over the original, so a run killed at any moment leav
 holding every episode finished before it.
 """
 
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import h5py
@@ -25,7 +22,7 @@ import numpy as np
 
 from hmlfd import __version__
 from hmlfd.errors import HmlfdError
-from hmlfd.files import atomic_output
+from hmlfd.files import updated_hdf5
 
 OBS_KEYS = {
     "ee_pose": ((7,), np.float64),
@@ -58,23 +55,6 @@ def episode_arrays(data: dict) -> tuple[dict, np.ndarray, np.ndarray]:
     return obs, actions, dones
 
 
-def check_writable(path: Path, option: str = "--out") -> None:
-    """Fails early, before any simulation, if `path` cannot be written."""
-    path = Path(path)
-    if path.is_dir():
-        raise HmlfdError(f"{option} {path} is a directory, not a file")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise HmlfdError(f"{option} {path}: folder {parent} does not exist")
-    if path.exists() and not os.access(path, os.W_OK):
-        raise HmlfdError(f"{option} {path}: not writable")
-    try:  # os.access says yes to root even on read-only mounts: try for real
-        with tempfile.TemporaryFile(dir=parent):
-            pass
-    except OSError as e:
-        raise HmlfdError(f"{option} {path}: cannot write in {parent} ({e.strerror})") from None
-
-
 def read_dataset_info(path: Path) -> dict:
     """Opens an existing dataset read-only and checks its layout; returns scenario YAML and
     demo names. A file that is not a readable hmlfd dataset raises a one-line HmlfdError."""
@@ -98,23 +78,18 @@ def read_dataset_info(path: Path) -> dict:
 def append_episode(path: Path, scenario_yaml: str, rate_hz: float, result, start_new: bool = False) -> str:
     """Adds one finished episode to `path` atomically (or, with start_new, replaces `path` by a
     dataset holding just this episode); returns its demo name."""
-    path = Path(path)
-    extend = path.exists() and not start_new
-    with atomic_output(path) as tmp:
-        if extend:
-            shutil.copyfile(path, tmp)
-        with h5py.File(tmp, "a" if extend else "w") as f:
-            data = f.require_group("data")
-            if "scenario" not in data.attrs:
-                data.attrs["scenario"] = scenario_yaml
-                data.attrs["env"] = ENV_NAME
-                data.attrs["hmlfd_version"] = __version__
-                data.attrs["rate_hz"] = rate_hz
-                data.attrs["total"] = 0
-            name = demo_name(len(data.keys()))
-            _write_demo(data.create_group(name), result)
-            data.attrs["total"] = int(data.attrs["total"]) + int(result.data["time"].shape[0])
-            _write_masks(f, sorted(data.keys(), key=lambda n: int(n.split("_")[-1])))
+    with updated_hdf5(path, start_new) as (f, _):
+        data = f.require_group("data")
+        if "scenario" not in data.attrs:
+            data.attrs["scenario"] = scenario_yaml
+            data.attrs["env"] = ENV_NAME
+            data.attrs["hmlfd_version"] = __version__
+            data.attrs["rate_hz"] = rate_hz
+            data.attrs["total"] = 0
+        name = demo_name(len(data.keys()))
+        _write_demo(data.create_group(name), result)
+        data.attrs["total"] = int(data.attrs["total"]) + int(result.data["time"].shape[0])
+        _write_masks(f, sorted(data.keys(), key=lambda n: int(n.split("_")[-1])))
     return name
 
 

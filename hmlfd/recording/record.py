@@ -20,8 +20,8 @@ from tqdm import tqdm
 from hmlfd import DEFAULT_SCENARIO
 from hmlfd.cli import ArgumentParser, non_negative_int, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
-from hmlfd.files import write_text_atomically
-from hmlfd.recording.dataset import append_episode, check_writable, read_dataset_info
+from hmlfd.files import check_writable, write_text_atomically
+from hmlfd.recording.dataset import append_episode, read_dataset_info
 from hmlfd.recording.demonstrator import sample_episode
 from hmlfd.recording.episode import build_record_diagram, run_episode
 from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES
