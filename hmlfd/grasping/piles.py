@@ -6,7 +6,7 @@ ended outside the bin are removed (parked far away, out of every camera and ever
 overhead depth and label cameras then image the pile.
 
 Contact: compliant hydroelastic (the object models carry the properties) at 5 ms steps settles a
-pile; point contact never does (DESIGN.md; measured here: 15 nuts still move at 0.46 m/s after 4 s).
+pile; point contact never does (DESIGN.md; measured here: 15 nuts still jitter, max |v| 0.46, after 4 s).
 """
 
 from dataclasses import dataclass, field
@@ -14,10 +14,6 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.common.yaml import yaml_load_typed
-from pydrake.math import RigidTransform, RollPitchYaw
-from pydrake.multibody.parsing import ModelDirectives, ProcessModelDirectives
-from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
-from pydrake.multibody.parsing import ModelDirective
 from pydrake.geometry import (
     Box,
     CollisionFilterDeclaration,
@@ -26,7 +22,9 @@ from pydrake.geometry import (
     RenderEngineVtkParams,
     Role,
 )
-from pydrake.multibody.plant import CoulombFriction
+from pydrake.math import RigidTransform, RollPitchYaw
+from pydrake.multibody.parsing import ModelDirective, ModelDirectives, ProcessModelDirectives
+from pydrake.multibody.plant import AddMultibodyPlant, CoulombFriction, MultibodyPlantConfig
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
