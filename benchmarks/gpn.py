@@ -12,7 +12,7 @@ import torch
 from pydrake.math import RigidTransform
 
 from hmlfd import DIAGRAMS_DIR
-from hmlfd.grasping.generate import pile_record
+from hmlfd.grasping.generate import pile_header, pile_record
 from hmlfd.grasping.gpn import PRESETS, Stage1Net, Stage2Net, load_gpn
 from hmlfd.grasping.piles import build_pile_diagram, load_pile_scenario
 from hmlfd.grasping.proposal import GraspProposal
@@ -33,9 +33,7 @@ def main():
     records = [pile_record(pd, 5000 + k) for k in range(args.piles)]
     piles_per_minute = 60.0 * args.piles / (time.perf_counter() - t0)
     cam = records[0]["_camera"]
-    meta = {"object": args.object, "bin_pose": pd.bin_pose.GetAsMatrix4(), "camera_K": cam["K"],
-            "bin_inner_half_size": scenario.bin_inner_half_size, "grasp_depth": 0.008,
-            "floor_distance": float(cam["X_WC"][2, 3] - pd.bin_pose.translation()[2] - scenario.bin_floor_height)}
+    meta = {**pile_header(pd, records[0]), "grasp_depth": 0.008}
     results = {}
     presets = {"skill": load_gpn(args.skill)[:3]} if args.skill else {n: (c, Stage1Net(c), Stage2Net(c)) for n, c in PRESETS.items()}
     for name, (cfg, s1, s2) in presets.items():

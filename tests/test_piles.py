@@ -167,20 +167,14 @@ def test_generate_piles_bad_input(tmp_path):
 @pytest.fixture(scope="module")
 def tiny_nut_skill(tmp_path_factory, small_nut_piles):
     """A real (if barely trained) grasp skill: 3 small nut piles, two epochs."""
-    from pydrake.common.yaml import yaml_dump_typed
-
-    from hmlfd.grasping.generate import pile_record
+    from hmlfd.grasping.generate import pile_header, pile_record
     from hmlfd.grasping.pile_dataset import append_piles
     from hmlfd.grasping.train import train_gpn
 
     pd = small_nut_piles
     root = tmp_path_factory.mktemp("skill")
     records = [pile_record(pd, seed) for seed in (30, 31, 32)]
-    cam = records[0]["_camera"]
-    header = {"scenario": yaml_dump_typed(pd.scenario), "object": "nut", "bin_pose": pd.bin_pose.GetAsMatrix4(),
-              "bin_inner_half_size": np.asarray(pd.scenario.bin_inner_half_size), "camera_X_WC": cam["X_WC"],
-              "camera_K": cam["K"], "grasp_pairs": pd.grasp_points.pairs(),
-              "floor_distance": float(cam["X_WC"][2, 3] - pd.bin_pose.translation()[2] - pd.scenario.bin_floor_height)}
+    header = pile_header(pd, records[0])
     append_piles(root / "piles.h5", records, header)
     train_gpn([root / "piles.h5"], root / "library" / "nut", epochs=2)
     return root / "library", records

@@ -3,8 +3,6 @@
 Pile i uses seed S + i, so the same seed gives the same piles, with any number of workers.
 """
 
-import multiprocessing
-import signal
 import time
 from pathlib import Path
 
@@ -20,6 +18,7 @@ from hmlfd.grasping.figures import plot_pile_labels
 from hmlfd.grasping.labels import GRID, OFFSETS, YAW_BINS, PileLabels, grasp_geometry, pile_labels, usable
 from hmlfd.grasping.pile_dataset import append_piles, read_pile_file
 from hmlfd.grasping.piles import build_pile_diagram, generate_pile, load_pile_scenario
+from hmlfd.parallel import worker_pool
 
 DEFAULT_PILE_SCENARIO = DIAGRAMS_DIR / "piles.yaml"
 
@@ -65,7 +64,6 @@ _WORKER = None
 
 def _init_worker(scenario_path: str, object_name: str) -> None:
     global _WORKER
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
     _WORKER = build_pile_diagram(load_pile_scenario(scenario_path), object_name)
 
 
@@ -78,12 +76,23 @@ def _records(scenario_path, object_name, seeds, workers, pd):
         for seed in seeds:
             yield pile_record(pd, seed)
         return
-    pool = multiprocessing.get_context("spawn").Pool(workers, _init_worker, (str(scenario_path), object_name))
-    try:
+    with worker_pool(workers, _init_worker, (str(scenario_path), object_name)) as pool:
         yield from pool.imap(_worker_pile, seeds)  # in seed order
-    finally:
-        pool.terminate()
-        pool.join()
+
+
+def pile_header(pd, record) -> dict:
+    """The file attributes of a pile dataset: what the GPN and its proposals need to map
+    between grid cells, pixels and the world (camera, bin, floor), from the first pile."""
+    camera = record["_camera"]
+    scenario = pd.scenario
+    return {
+        "scenario": yaml_dump_typed(scenario), "object": pd.object_name, "grid": GRID, "offsets": OFFSETS,
+        "yaw_bins": YAW_BINS, "bin_pose": pd.bin_pose.GetAsMatrix4(),
+        "bin_inner_half_size": np.asarray(scenario.bin_inner_half_size), "camera": scenario.cameras[0].config.name,
+        "camera_X_WC": camera["X_WC"], "camera_K": camera["K"],
+        "floor_distance": float(camera["X_WC"][2, 3] - pd.bin_pose.translation()[2] - scenario.bin_floor_height),
+        "grasp_pairs": pd.grasp_points.pairs(), "cube_size": pd.grasp_points.cube_size,
+    }
 
 
 def main(argv=None) -> int:
@@ -95,13 +104,7 @@ def main(argv=None) -> int:
     if args.out.exists() and not args.overwrite:
         raise HmlfdError(f"--out {args.out} already exists; pass --overwrite to replace it")
     pd = build_pile_diagram(scenario, args.object)  # also checks the object name
-    camera = scenario.cameras[0]
-    header = {
-        "scenario": yaml_dump_typed(scenario), "object": args.object, "grid": GRID, "offsets": OFFSETS,
-        "yaw_bins": YAW_BINS, "bin_pose": pd.bin_pose.GetAsMatrix4(),
-        "bin_inner_half_size": np.asarray(scenario.bin_inner_half_size), "camera": camera.config.name,
-        "grasp_pairs": pd.grasp_points.pairs(), "cube_size": pd.grasp_points.cube_size,
-    }
+    header = None
     seeds = list(range(args.seed, args.seed + args.num_piles))
     start = time.perf_counter()
     batch, stats = [], {"cells": [], "usable": [], "settled": [], "in_bin": []}
@@ -116,10 +119,7 @@ def main(argv=None) -> int:
                 figure = plot_pile_labels(record["depth"], record["_tips"], record["free"], labels, record["_camera"],
                                           pd.bin_pose, scenario.bin_inner_half_size, args.figure,
                                           f"{args.object} pile, seed {record['seed']}")
-            header.setdefault("camera_X_WC", record["_camera"]["X_WC"])
-            header.setdefault("camera_K", record["_camera"]["K"])
-            header.setdefault("floor_distance", float(record["_camera"]["X_WC"][2, 3] - pd.bin_pose.translation()[2]
-                                                      - scenario.bin_floor_height))
+            header = header or pile_header(pd, record)
             stats["cells"].append(len(record["cells"]))
             stats["usable"].append(record["usable"].mean())
             stats["settled"].append(record["settled"])

@@ -77,7 +77,7 @@ class GraspProposal:
         p_W = self.X_WBin @ np.array([xy[0], xy[1], 0.0])
         p_W = np.ravel(p_W)
         p_W[2] = floor_z + max(z_bin, 0.005)
-        yaw_W = yaw + float(RotationMatrix(self.X_WBin.rotation()).ToRollPitchYaw().yaw_angle())
+        yaw_W = yaw + float(self.X_WBin.rotation().ToRollPitchYaw().yaw_angle())
         R = RotationMatrix.MakeZRotation(yaw_W) @ RotationMatrix.MakeXRotation(np.pi)  # z down, x along the grasp
         return RigidTransform(R, p_W), float(p1[r, c] * p2[best, cls])
 

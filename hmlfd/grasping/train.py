@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from pydrake.math import RigidTransform
 from torch import nn
 from tqdm import tqdm
 
@@ -69,7 +70,7 @@ def load_training_data(paths, cfg):
             heights = height_map(pile["depth"], attrs["floor_distance"], cfg.height_scale)
             part["x1"].append(heights)
             part["y1"].append(pile["grid"].reshape(-1).astype(np.float32))
-            geometry = grasp_geometry(pile["poses"], attrs["grasp_pairs"], _transform(attrs["bin_pose"]))
+            geometry = grasp_geometry(pile["poses"], attrs["grasp_pairs"], RigidTransform(np.asarray(attrs["bin_pose"])))
             floor_in_bin = attrs["camera_X_WC"][2, 3] - attrs["floor_distance"] - attrs["bin_pose"][2, 3]
             for (r, c), cls, (n, g) in zip(pile["cells"], pile["classes"], pile["grasp_of_cell"]):
                 part["x2"].append(crop(heights, pixels[r, c], cfg.crop_size))
@@ -89,12 +90,6 @@ def load_training_data(paths, cfg):
         part["truth"] = np.array(part["truth"], dtype=float).reshape(-1, 5)
     header["grasp_depth"] = float(np.median(grasp_depths)) if grasp_depths else 0.0
     return object_name, split, half, header
-
-
-def _transform(matrix):
-    from pydrake.math import RigidTransform
-
-    return RigidTransform(np.asarray(matrix))
 
 
 def fit(model, x, y, loss_fn, epochs, batch, lr, desc, seed):

@@ -9,8 +9,6 @@ and a seed is started only when the sequential run would start it too. So the da
 attempts and the summary are the same for any K.
 """
 
-import multiprocessing
-import signal
 import time
 from pathlib import Path
 
@@ -21,6 +19,7 @@ from hmlfd import DEFAULT_SCENARIO
 from hmlfd.cli import ArgumentParser, non_negative_int, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable, write_text_atomically
+from hmlfd.parallel import worker_pool
 from hmlfd.recording.dataset import append_episode, read_dataset_info
 from hmlfd.recording.demonstrator import sample_episode
 from hmlfd.recording.episode import build_record_diagram, run_episode
@@ -173,7 +172,6 @@ _WORKER_DIAGRAM = None
 
 def _init_worker(scenario_yaml: str) -> None:
     global _WORKER_DIAGRAM
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops the pool
     _WORKER_DIAGRAM = build_record_diagram(scenario_from_yaml(scenario_yaml))
 
 
@@ -184,9 +182,7 @@ def _worker_episode(seed: int):
 def _pooled_attempts(scenario, first_seed, max_attempts, needed, workers):
     """Runs attempts in `workers` processes; yields (seed, result) in seed order, starting a
     seed only if the successes so far plus the attempts under way could still fall short."""
-    context = multiprocessing.get_context("spawn")  # no fork of a process holding VTK state
-    pool = context.Pool(workers, initializer=_init_worker, initargs=(scenario_to_yaml(scenario),))
-    try:
+    with worker_pool(workers, _init_worker, (scenario_to_yaml(scenario),)) as pool:
         pending, next_seed, successes = {}, first_seed, 0
         while True:
             while (len(pending) < workers and next_seed < first_seed + max_attempts
@@ -199,9 +195,6 @@ def _pooled_attempts(scenario, first_seed, max_attempts, needed, workers):
             result = pending.pop(seed).get()
             successes += result.success
             yield seed, result
-    finally:
-        pool.terminate()
-        pool.join()
 
 
 def cli() -> None:
