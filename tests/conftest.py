@@ -41,5 +41,34 @@ def recorded(tmp_path_factory):
     return {"dir": out, "h5": out / "demos.h5", "html": out / "demo.html", "summary": last_json(proc.stdout)}
 
 
+@pytest.fixture(scope="session")
+def small_nut_piles():
+    """The real pile diagram with 5 nuts instead of 15 (fast to settle)."""
+    import dataclasses
+
+    from hmlfd import DIAGRAMS_DIR
+    from hmlfd.grasping.piles import build_pile_diagram, load_pile_scenario
+
+    scenario = load_pile_scenario(DIAGRAMS_DIR / "piles.yaml")
+    scenario = dataclasses.replace(scenario, pile=dataclasses.replace(scenario.pile, counts={"nut": 5, "cup": 3}))
+    return build_pile_diagram(scenario, "nut")
+
+
+@pytest.fixture(scope="session")
+def tiny_nut_skill(tmp_path_factory, small_nut_piles):
+    """A real (if barely trained) grasp skill: 3 small nut piles, two epochs."""
+    from hmlfd.grasping.generate import pile_header, pile_record
+    from hmlfd.grasping.pile_dataset import append_piles
+    from hmlfd.grasping.train import train_gpn
+
+    pd = small_nut_piles
+    root = tmp_path_factory.mktemp("skill")
+    records = [pile_record(pd, seed) for seed in (30, 31, 32)]
+    header = pile_header(pd, records[0])
+    append_piles(root / "piles.h5", records, header)
+    train_gpn([root / "piles.h5"], root / "library" / "nut", epochs=2)
+    return root / "library", records
+
+
 def in_ci() -> bool:
     return os.environ.get("CI", "").lower() in ("1", "true", "yes")

@@ -1,20 +1,11 @@
 """Random piles (Algorithm 2) in the real physics: settling, removal, reproducibility, images."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 
 from hmlfd import DIAGRAMS_DIR
 from hmlfd.errors import HmlfdError
 from hmlfd.grasping.piles import build_pile_diagram, generate_pile, load_pile_scenario
-
-
-@pytest.fixture(scope="module")
-def small_nut_piles():
-    scenario = load_pile_scenario(DIAGRAMS_DIR / "piles.yaml")
-    scenario = dataclasses.replace(scenario, pile=dataclasses.replace(scenario.pile, counts={"nut": 5, "cup": 3}))
-    return build_pile_diagram(scenario, "nut")
 
 
 def test_pile_settles_inside_the_bin_and_is_imaged(small_nut_piles):
@@ -162,22 +153,6 @@ def test_generate_piles_bad_input(tmp_path):
     assert proc.returncode == 2 and "already exists" in proc.stderr and existing.read_bytes() == b"keep me"
     proc = run_script("generate_piles.py", "--object", "nut", "--num-piles", "-2", "--out", tmp_path / "y.h5")
     assert proc.returncode == 2 and "--num-piles" in proc.stderr
-
-
-@pytest.fixture(scope="module")
-def tiny_nut_skill(tmp_path_factory, small_nut_piles):
-    """A real (if barely trained) grasp skill: 3 small nut piles, two epochs."""
-    from hmlfd.grasping.generate import pile_header, pile_record
-    from hmlfd.grasping.pile_dataset import append_piles
-    from hmlfd.grasping.train import train_gpn
-
-    pd = small_nut_piles
-    root = tmp_path_factory.mktemp("skill")
-    records = [pile_record(pd, seed) for seed in (30, 31, 32)]
-    header = pile_header(pd, records[0])
-    append_piles(root / "piles.h5", records, header)
-    train_gpn([root / "piles.h5"], root / "library" / "nut", epochs=2)
-    return root / "library", records
 
 
 def test_grasp_proposal_system_in_a_diagram(small_nut_piles, tiny_nut_skill):

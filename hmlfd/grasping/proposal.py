@@ -27,16 +27,22 @@ from hmlfd.grasping.piles import project
 MAX_CELLS = 8  # stage-1 cells refined by stage 2, best first
 
 
-def skill_folder(library: Path, object_name: str) -> Path:
-    folder = Path(library) / object_name
+def skill_folder(path: Path, object_name: str) -> Path:
+    """The skill for `object_name`: `path` itself if it holds a gpn.pt, else `<path>/<object>`
+    of a skill library."""
+    path = Path(path)
+    if (path / "gpn.pt").is_file():
+        return path
+    folder = path / object_name
     if not folder.is_dir():
-        have = sorted(p.name for p in Path(library).iterdir() if (p / "gpn.pt").is_file()) if Path(library).is_dir() else []
-        raise HmlfdError(f"no grasp skill for {object_name!r} in {library} (it has: {', '.join(have) or 'none'})")
+        have = sorted(p.name for p in path.iterdir() if (p / "gpn.pt").is_file()) if path.is_dir() else []
+        raise HmlfdError(f"no grasp skill for {object_name!r} in {path} (it has: {', '.join(have) or 'none'})")
     return folder
 
 
-def load_skill(library: Path, object_name: str):
-    return load_gpn(skill_folder(library, object_name), object_name)
+def load_skill(path: Path, object_name: str):
+    """(cfg, stage1, stage2, meta) of a skill library's (or a skill folder's) skill."""
+    return load_gpn(skill_folder(path, object_name), object_name)
 
 
 class GraspProposal:
@@ -44,10 +50,11 @@ class GraspProposal:
 
     def __init__(self, cfg, stage1, stage2, meta):
         self.cfg, self.stage1, self.stage2, self.meta = cfg, stage1, stage2, meta
-        for key in ("bin_pose", "bin_inner_half_size", "camera_K", "floor_distance", "grasp_depth"):
+        for key in ("bin_pose", "bin_inner_half_size", "camera_X_WC", "camera_K", "floor_distance", "grasp_depth"):
             if key not in meta:
                 raise HmlfdError(f"grasp skill for {meta.get('object')!r} lacks {key!r}; retrain it with train_gpn.py")
-        self.X_WBin = RigidTransform(np.asarray(meta["bin_pose"]))
+        # The camera is fixed to the bin: wherever the bin stands, it sits where it did in training.
+        self.X_CBin = RigidTransform(np.asarray(meta["camera_X_WC"])).inverse() @ RigidTransform(np.asarray(meta["bin_pose"]))
         self.half = np.asarray(meta["bin_inner_half_size"])
         self.K = np.asarray(meta["camera_K"])
 
@@ -65,38 +72,39 @@ class GraspProposal:
         if not cells:
             return None, 0.0
         floor_z = X_WC.translation()[2] - floor_distance
-        pixels = [self._pixel(cell_centre(r, c, self.half), floor_z, X_WC) for r, c in cells]
+        X_WBin = X_WC @ self.X_CBin
+        pixels = [self._pixel(cell_centre(r, c, self.half), floor_z, X_WC, X_WBin) for r, c in cells]
         crops = torch.from_numpy(np.stack([crop(heights, uv, self.cfg.crop_size) for uv in pixels]))
         p2 = torch.softmax(self.stage2(crops), dim=1).numpy()
         best = int(np.argmax([p1[r, c] * p2[k].max() for k, (r, c) in enumerate(cells)]))
         r, c = cells[best]
         cls = int(p2[best].argmax())
         xy, yaw = decode_class(cls, r, c, self.half)
-        surface = self._surface_height(heights, xy, floor_z, X_WC)
+        surface = self._surface_height(heights, xy, floor_z, X_WC, X_WBin)
         z_bin = surface - float(self.meta["grasp_depth"])
-        p_W = self.X_WBin @ np.array([xy[0], xy[1], 0.0])
-        p_W = np.ravel(p_W)
+        p_W = np.ravel(X_WBin @ np.array([xy[0], xy[1], 0.0]))
         p_W[2] = floor_z + max(z_bin, 0.005)
-        yaw_W = yaw + float(self.X_WBin.rotation().ToRollPitchYaw().yaw_angle())
+        yaw_W = yaw + float(X_WBin.rotation().ToRollPitchYaw().yaw_angle())
         R = RotationMatrix.MakeZRotation(yaw_W) @ RotationMatrix.MakeXRotation(np.pi)  # z down, x along the grasp
         return RigidTransform(R, p_W), float(p1[r, c] * p2[best, cls])
 
-    def _pixel(self, xy_bin, floor_z, X_WC):
-        p = np.ravel(self.X_WBin @ np.array([xy_bin[0], xy_bin[1], 0.0]))
+    def _pixel(self, xy_bin, floor_z, X_WC, X_WBin):
+        p = np.ravel(X_WBin @ np.array([xy_bin[0], xy_bin[1], 0.0]))
         p[2] = floor_z
         return project(p, X_WC.GetAsMatrix4(), self.K)
 
-    def _surface_height(self, heights, xy_bin, floor_z, X_WC):
-        u, v = np.round(self._pixel(xy_bin, floor_z, X_WC)).astype(int)
+    def _surface_height(self, heights, xy_bin, floor_z, X_WC, X_WBin):
+        u, v = np.round(self._pixel(xy_bin, floor_z, X_WC, X_WBin)).astype(int)
         h, w = heights.shape[1:]
         window = heights[0, max(v - 1, 0):min(v + 2, h), max(u - 1, 0):min(u + 2, w)]
         return float(window.max() if window.size else 0.0) * self.cfg.height_scale
 
 
 class GraspProposalSystem(LeafSystem):
-    def __init__(self, library: Path, object_name: str):
+    def __init__(self, skill: Path, object_name: str):
+        """`skill`: a skill library or one skill's folder (see skill_folder)."""
         super().__init__()
-        self._gpn = GraspProposal(*load_skill(library, object_name))
+        self._gpn = GraspProposal(*load_skill(skill, object_name))
         self.DeclareAbstractInputPort("depth", AbstractValue.Make(ImageDepth32F()))
         self.DeclareAbstractInputPort("camera_pose", AbstractValue.Make(RigidTransform()))
         # One GPN inference per new image, shared by both outputs (a cache entry, not a member).

@@ -15,7 +15,8 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.systems.framework import EventStatus, LeafSystem
 
-from hmlfd.kinematics.ur10_ik import JOINT_WEIGHTS, VELOCITY_LIMITS, Ur10Kinematics
+from hmlfd.kinematics.motion import Segment, move_duration
+from hmlfd.kinematics.ur10_ik import JOINT_WEIGHTS, Ur10Kinematics
 from hmlfd.world.models import load_grasp_points
 from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES
 from hmlfd.world.scenario import Scenario
@@ -72,30 +73,6 @@ def sample_episode(scenario: Scenario, seed: int) -> EpisodeSpec:
         lift_height=float(teacher.uniform(*demo.lift_height)),
         demo_seed=int(seed),
     )
-
-
-@dataclass(frozen=True)
-class Segment:
-    """Minimum-jerk joint motion q0 -> q1 and a linear gripper ramp g0 -> g1 (over the first
-    `ramp` fraction of the segment), from time t0 for T seconds."""
-
-    t0: float
-    T: float
-    q0: np.ndarray
-    q1: np.ndarray
-    g0: float
-    g1: float
-    ramp: float = 1.0
-
-    def at(self, t):
-        s = np.clip((t - self.t0) / self.T, 0.0, 1.0)
-        blend = s**3 * (10 - 15 * s + 6 * s * s)
-        r = np.clip(s / self.ramp, 0.0, 1.0)
-        return self.q0 + blend * (self.q1 - self.q0), self.g0 + r * (self.g1 - self.g0)
-
-    @property
-    def t_end(self):
-        return self.t0 + self.T
 
 
 @dataclass(frozen=True)
@@ -258,8 +235,7 @@ class _PhasePlanner:
 
     def move(self, q1, g1=None, min_time=MIN_SEGMENT_TIME):
         q0, g0 = self.last.q1, self.last.g1
-        speed = self.spec.speed_fraction * VELOCITY_LIMITS
-        T = max(min_time, float(np.max(1.875 * np.abs(q1 - q0) / speed)))  # min-jerk peak
+        T = move_duration(q0, q1, self.spec.speed_fraction, min_time)
         return Segment(self.t, T, q0, q1, g0, g0 if g1 is None else g1)
 
     def hold(self, g1, T, ramp):

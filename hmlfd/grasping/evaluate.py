@@ -1,0 +1,241 @@
+"""evaluate_grasping: executed grasps, one per pile, for the GPN skill and two baselines on the
+same piles, in the same run.
+
+  gpn     the grasp skill (GraspProposalSystem on the overhead depth image, wired in the diagram)
+  random  a random object in the bin, gripper centred on its centre of mass from above, random yaw
+  oracle  the flattest ground-truth collision-free grasp point (the labels the GPN learns from)
+
+Piles are generated from seeds (pile i: seed S + i; use seeds never used in training) or read
+from a pile dataset (--piles FILE, e.g. held-out piles from generate_piles.py).
+"""
+
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+from pydrake.math import RigidTransform, RotationMatrix
+from tqdm import tqdm
+
+from hmlfd.cli import ArgumentParser, non_negative_int, positive_int, print_json, run
+from hmlfd.errors import HmlfdError
+from hmlfd.files import check_writable, write_text_atomically
+from hmlfd.grasping.generate import pile_record
+from hmlfd.grasping.labels import grasp_geometry
+from hmlfd.grasping.pick import DEFAULT_PICK_SCENARIO, build_pick_diagram, load_pick_scenario, pile_in_pick_world, run_pick
+from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
+from hmlfd.grasping.piles import build_pile_diagram
+from hmlfd.grasping.proposal import load_skill
+from hmlfd.parallel import worker_pool
+from hmlfd.recording.demonstrator import top_down_grasp
+
+METHODS = ("gpn", "random", "oracle")
+DEFAULT_SEED = 900_000  # far from the training seeds the README uses (0 and up)
+
+
+def make_parser():
+    p = ArgumentParser(
+        prog="evaluate_grasping.py",
+        description="Execute one grasp per pile with the UR10 + RG2 in physics, for the GPN grasp skill and, on the "
+        "same piles, the random and oracle baselines. A grasp succeeds when an object is lifted at least 10 cm "
+        "and still held after 1 s (diagrams/pick.yaml).",
+        epilog="Example: evaluate_grasping.py --object nut --skill skills --num-piles 50 --seed 900000 --workers 2",
+    )
+    p.add_argument("--object", required=True, help="object kind, e.g. cup or nut")
+    p.add_argument("--skill", type=Path, required=True,
+                   help="grasp skill library (with <object>/gpn.pt) or one skill folder, as train_gpn.py --out writes")
+    p.add_argument("--num-piles", type=positive_int, default=50, help="piles, one grasp per method each (default 50)")
+    p.add_argument("--seed", type=non_negative_int, default=DEFAULT_SEED,
+                   help=f"seed of the first generated pile (default {DEFAULT_SEED}); use seeds never used in training")
+    p.add_argument("--piles", type=Path, help="take the piles from this pile dataset instead of generating them")
+    p.add_argument("--scenario", type=Path, default=DEFAULT_PICK_SCENARIO, help="pick scenario YAML")
+    p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {','.join(METHODS)}")
+    p.add_argument("--workers", type=positive_int, default=1, help="worker processes (default 1)")
+    p.add_argument("--html", type=Path, help="save the first pile's GPN pick as a MeshCat HTML replay")
+    p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
+    return p
+
+
+class PileEvaluator:
+    """The pile generator and the two pick diagrams (GPN wired in; grasp given), built once."""
+
+    def __init__(self, scenario_path: Path, object_name: str, skill: Path | None, methods, meshcat=None):
+        scenario, pile_scenario = load_pick_scenario(scenario_path)
+        self.object_name, self.methods = object_name, tuple(methods)
+        self.piles = build_pile_diagram(pile_scenario, object_name)  # checks the object name
+        self.with_skill = (build_pick_diagram(scenario, pile_scenario, object_name, skill, meshcat)
+                           if "gpn" in self.methods else None)
+        self.given = (build_pick_diagram(scenario, pile_scenario, object_name)
+                      if set(self.methods) - {"gpn"} else None)
+
+    def evaluate(self, pile: dict, X_WBin_pile: RigidTransform, record_meshcat=False) -> dict:
+        """One pick per method on one pile record (generated or loaded)."""
+        out = {"seed": int(pile["seed"])}
+        for method in self.methods:
+            pd = self.with_skill if method == "gpn" else self.given
+            poses = pile_in_pick_world(pd, pile["poses"], X_WBin_pile)
+            if method == "gpn":
+                result = run_pick(pd, poses, record_meshcat=record_meshcat)
+            else:
+                grasp = (random_grasp(pd, poses, pile["in_bin"], int(pile["seed"])) if method == "random"
+                         else oracle_grasp(poses, pile["usable"], self.piles.grasp_points.pairs(), X_WBin_pile,
+                                           pile["poses"]))
+                if grasp is None:
+                    out[method] = {"success": False, "message": "no collision-free grasp point in the pile",
+                                   "wall_s": 0.0}
+                    continue
+                result = run_pick(pd, poses, grasp)
+            out[method] = {"success": result.success, "message": result.message, "score": result.score,
+                           "grasp": np.round(result.grasp_pose[:3, 3], 4).tolist(), "wall_s": round(result.wall_time, 2)}
+        return out
+
+
+def random_grasp(pd, poses: list, in_bin: np.ndarray, seed: int) -> RigidTransform:
+    """The random baseline: a random object in the bin, tcp on its centre of mass, random yaw."""
+    rng = np.random.default_rng([seed, 3])
+    candidates = np.flatnonzero(in_bin)
+    if len(candidates) == 0:
+        raise HmlfdError(f"pile {seed} has no object in the bin")
+    k = int(rng.choice(candidates))
+    p = np.ravel(poses[k] @ pd.objects[k].default_com())
+    R = RotationMatrix.MakeZRotation(rng.uniform(0, np.pi)) @ RotationMatrix.MakeXRotation(np.pi)
+    return RigidTransform(R, p)
+
+
+def oracle_grasp(poses: list, usable_grasps: np.ndarray, pairs: np.ndarray, X_WBin_pile, poses7) -> RigidTransform | None:
+    """The oracle: of the usable (collision-free, near-horizontal) labelled grasp points, the one
+    whose fingertip axis is nearest horizontal (a tilted object deflects straight-down fingers)."""
+    if not usable_grasps.any():
+        return None
+    geometry = grasp_geometry(poses7, pairs, X_WBin_pile)
+    n, g = min(zip(*np.nonzero(usable_grasps)), key=lambda ng: geometry.tilts[ng[0], ng[1]])
+    a, b = pairs[g]
+    return top_down_grasp(poses[n], a, b)
+
+
+_WORKER = None
+
+
+def _init_worker(scenario_path, object_name, skill, methods, pile_file):
+    global _WORKER
+    _WORKER = (PileEvaluator(Path(scenario_path), object_name, Path(skill), methods), pile_file)
+
+
+def _worker_evaluate(job):
+    evaluator, pile_file = _WORKER
+    return _evaluate_job(evaluator, pile_file, job)
+
+
+def _evaluate_job(evaluator: PileEvaluator, pile_file, job, record_meshcat=False):
+    if pile_file is None:
+        pile = pile_record(evaluator.piles, job)
+        X_WBin_pile = evaluator.piles.bin_pose
+    else:
+        pile = load_pile(pile_file, job)
+        X_WBin_pile = RigidTransform(np.asarray(read_pile_file(pile_file)["attrs"]["bin_pose"]))
+    return evaluator.evaluate(pile, X_WBin_pile, record_meshcat)
+
+
+def _reason(message: str) -> str:
+    return re.sub(r"\s+", " ", re.sub(r"\[[^\]]*\]", "", message)).strip() or "success"
+
+
+def main(argv=None) -> int:
+    args = make_parser().parse_args(argv)
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = sorted(set(methods) - set(METHODS))
+    if unknown or not methods:
+        raise HmlfdError(f"--methods: unknown {unknown or 'empty'}; choose from {', '.join(METHODS)}")
+    if args.html:
+        check_writable(args.html, "--html")
+    _, pile_scenario = load_pick_scenario(args.scenario)
+    if args.object not in pile_scenario.pile.counts:
+        known = ", ".join(sorted(pile_scenario.pile.counts))
+        raise HmlfdError(f"unknown object {args.object!r} (the pile scenario knows: {known})")
+    if "gpn" in methods:
+        load_skill(args.skill, args.object)  # a missing or mismatched skill fails now, not in a worker
+    if args.piles is not None:
+        info = read_pile_file(args.piles)
+        if info["attrs"]["object"] != args.object:
+            raise HmlfdError(f"--piles {args.piles} holds {info['attrs']['object']} piles, not {args.object}")
+        if len(info["piles"]) < args.num_piles:
+            raise HmlfdError(f"--piles {args.piles} has {len(info['piles'])} piles, --num-piles asks for {args.num_piles}")
+        jobs = info["piles"][:args.num_piles]
+    else:
+        jobs = list(range(args.seed, args.seed + args.num_piles))
+
+    meshcat = None
+    if args.html:
+        from hmlfd.recording.record import start_meshcat
+
+        meshcat = start_meshcat()
+    start = time.perf_counter()
+    evaluator = PileEvaluator(args.scenario, args.object, args.skill, methods, meshcat)
+    results = []
+    bar = tqdm(total=len(jobs), desc=f"{args.object} picks", unit="pile", dynamic_ncols=True)
+    try:
+        if args.workers == 1:
+            stream = (_evaluate_job(evaluator, args.piles, job, record_meshcat=(k == 0 and meshcat is not None))
+                      for k, job in enumerate(jobs))
+            for result in stream:
+                results.append(result)
+                _progress(bar, results, methods)
+        else:
+            initargs = (str(args.scenario), args.object, str(args.skill), methods, args.piles)
+            with worker_pool(args.workers, _init_worker, initargs) as pool:
+                for result in pool.imap(_worker_evaluate, jobs):
+                    results.append(result)
+                    _progress(bar, results, methods)
+            if meshcat is not None and "gpn" in methods:  # the replay, in this process
+                _evaluate_job(evaluator, args.piles, jobs[0], record_meshcat=True)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - start
+    if meshcat is not None:
+        write_text_atomically(args.html, meshcat.StaticHtml())
+
+    summary = summarize(results, methods, args.object, wall)
+    if args.html:
+        summary["html"] = str(args.html)
+    print(report(summary, methods))
+    if args.json:
+        print_json(summary)
+    return 0
+
+
+def _progress(bar, results, methods):
+    bar.update(1)
+    bar.set_postfix({m: f"{sum(r[m]['success'] for r in results)}/{len(results)}" for m in methods})
+
+
+def summarize(results: list, methods, object_name: str, wall: float) -> dict:
+    n = len(results)
+    per_method = {}
+    for m in methods:
+        ok = [r[m]["success"] for r in results]
+        reasons = {}
+        for r in results:
+            if not r[m]["success"]:
+                key = _reason(r[m]["message"])
+                reasons[key] = reasons.get(key, 0) + 1
+        per_method[m] = {"successes": int(sum(ok)), "success_rate": float(np.mean(ok)) if n else 0.0,
+                         "failures": reasons, "mean_wall_s": float(np.mean([r[m]["wall_s"] for r in results]))}
+    summary = {"object": object_name, "n": n, "methods": per_method, "wall_s": round(wall, 1),
+               "piles": results, "baselines": {m: per_method[m]["success_rate"] for m in ("random", "oracle")
+                                               if m in per_method}}
+    if "gpn" in per_method:
+        summary["success_rate"] = per_method["gpn"]["success_rate"]
+    return summary
+
+
+def report(summary: dict, methods) -> str:
+    lines = [f"{summary['n']} {summary['object']} piles, one executed grasp per method each ({summary['wall_s']:.0f} s):"]
+    for m in methods:
+        s = summary["methods"][m]
+        why = ", ".join(f"{k}: {v}" for k, v in sorted(s["failures"].items(), key=lambda kv: -kv[1])) or "-"
+        lines.append(f"  {m:<7} {s['successes']:>3}/{summary['n']:<3} {s['success_rate']:6.1%}   failures: {why}")
+    return "\n".join(lines)
+
+
+def cli() -> None:
+    run(main)

@@ -1,0 +1,368 @@
+"""The pick-from-pile diagram: UR10 + RG2 over the bin, one grasp executed in physics.
+
+    overhead depth camera -> GraspProposalSystem -> PickController (IK) -> station
+                                                   approach, descend, close, lift, hold
+
+A pick succeeds when some object rises at least `success_lift` above where it lay and is still
+that high after `hold_time` s with the gripper closed. Baselines (random, oracle) feed the same
+controller through the diagram's exported `grasp_pose` / `grasp_score` inputs instead of the GPN.
+"""
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from pydrake.common.eigen_geometry import Quaternion
+from pydrake.common.value import AbstractValue
+from pydrake.common.yaml import yaml_load_typed
+from pydrake.geometry import CollisionFilterDeclaration, GeometrySet
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.parsing import AddModel, ModelDirective
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
+
+from hmlfd import DIAGRAMS_DIR
+from hmlfd.errors import HmlfdError
+from hmlfd.grasping.piles import PileScenario, load_pile_scenario
+from hmlfd.kinematics.motion import Segment, move_duration
+from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
+from hmlfd.world.models import load_grasp_points
+from hmlfd.world.scenario import Scenario
+from hmlfd.world.station import build_station, set_robot_configuration, station_handles
+
+DEFAULT_PICK_SCENARIO = DIAGRAMS_DIR / "pick.yaml"
+GRIP_MARGIN = 0.012  # m of opening beyond the widest grasp point pair
+CLOSE_TIME = 0.9  # s: the command ramps to closed over the first 2/3, the rest lets it settle
+SLOW_SEGMENT_TIME = 0.8  # s, the least time for the descent and the lift
+
+PHASES = ("above", "descend", "close", "lift", "hold")
+RUNNING, DONE, FAILED = 0, 1, -1
+
+
+@dataclass
+class PickConfig:
+    approach_height: float = 0.10
+    lift_height: float = 0.20
+    speed_fraction: float = 0.5
+    success_lift: float = 0.10
+    hold_time: float = 1.0
+    max_time: float = 15.0
+    # Objects whose centre lies farther than this (xy, m) from the grasp are locked where they lie
+    # and stop colliding with each other and the bin: they would not move anyway, and their
+    # contact surfaces are most of the simulation's cost. Neighbours, gripper contact included,
+    # stay fully simulated. 0 simulates every object.
+    free_radius: float = 0.12
+    # The RG2 fingers reach 10 mm below the tcp: a grasp lower than this above the bin floor
+    # is raised to it, so the fingertips never dig into the floor.
+    min_tcp_height: float = 0.012
+    update_period: float = 0.02  # s between the controller's plan checks
+
+
+@dataclass
+class PickScenario:
+    pile_scenario: str = "piles.yaml"  # relative to the pick scenario file
+    station: Scenario = field(default_factory=Scenario)
+    pick: PickConfig = field(default_factory=PickConfig)
+    bin_model: str = "bin"
+
+
+def load_pick_scenario(path: str | Path = DEFAULT_PICK_SCENARIO) -> tuple[PickScenario, PileScenario]:
+    """The pick scenario and the pile scenario it names; problems are one-line errors."""
+    path = Path(path)
+    if not path.is_file():
+        raise HmlfdError(f"pick scenario file not found: {path}")
+    try:
+        scenario = yaml_load_typed(schema=PickScenario, filename=str(path))
+    except Exception as e:
+        raise HmlfdError(f"pick scenario {path}: {' '.join(str(e).split()) or type(e).__name__}") from None
+    if scenario.pick.success_lift >= scenario.pick.lift_height:
+        raise HmlfdError(f"pick scenario {path}: pick.lift_height must exceed pick.success_lift")
+    return scenario, load_pile_scenario(path.parent / scenario.pile_scenario)
+
+
+# ---- the controller -------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PickState:
+    phase: int = -1  # index into PHASES; -1 = not started, len(PHASES) = finished
+    segment: Segment | None = None
+    status: int = RUNNING
+    message: str = ""
+    q_grasp: np.ndarray | None = None
+    grasp: RigidTransform | None = None  # what the pick went for, as read when it started
+    score: float = 0.0
+
+
+class PickController(LeafSystem):
+    """Inputs: joints (6, rad), grasp_pose (RigidTransform: tcp in the world, z down),
+    grasp_score (1; 0 means no grasp was found). Outputs: joint_command (6), gripper_command
+    (1, m), phase (1: index into PHASES, 5 when finished), status (1: 0 running, 1 done,
+    -1 failed). The grasp is read once, when the pick starts; the plan lives in abstract state."""
+
+    def __init__(self, kinematics: Ur10Kinematics, config: PickConfig, opening: float, home,
+                 lower, upper, floor_z: float, drake_ik=None):
+        super().__init__()
+        self._kin, self._cfg, self._opening = kinematics, config, float(opening)
+        self._min_z = float(floor_z) + config.min_tcp_height
+        self._home = np.asarray(home, float)
+        self._lower, self._upper = np.asarray(lower, float), np.asarray(upper, float)
+        self._drake_ik = drake_ik
+        self.DeclareVectorInputPort("joints", 6)
+        self.DeclareAbstractInputPort("grasp_pose", AbstractValue.Make(RigidTransform()))
+        self.DeclareVectorInputPort("grasp_score", 1)
+        self._plan = self.DeclareAbstractState(AbstractValue.Make(PickState()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(config.update_period, 0.0, self._update)
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
+        plan = {self.abstract_state_ticket(self._plan)}
+        self.DeclareVectorOutputPort("joint_command", 6, self._calc_joints, plan | {self.time_ticket()})
+        self.DeclareVectorOutputPort("gripper_command", 1, self._calc_gripper, plan | {self.time_ticket()})
+        self.DeclareVectorOutputPort("phase", 1, lambda c, o: o.SetFromVector([self.plan(c).phase]), plan)
+        self.DeclareVectorOutputPort("status", 1, lambda c, o: o.SetFromVector([self.plan(c).status]), plan)
+
+    def plan(self, context) -> PickState:
+        return context.get_abstract_state(self._plan).get_value()
+
+    def _command(self, context):
+        st = self.plan(context)
+        if st.segment is None:
+            return self._home, self._opening
+        return st.segment.at(context.get_time())
+
+    def _calc_joints(self, context, output):
+        output.SetFromVector(self._command(context)[0])
+
+    def _calc_gripper(self, context, output):
+        output.SetFromVector([self._command(context)[1]])
+
+    def _update(self, context, state):
+        st = self.plan(context)
+        t = context.get_time()
+        if st.status != RUNNING or (st.segment is not None and t < st.segment.t_end):
+            return EventStatus.DidNothing()
+        state.get_mutable_abstract_state(self._plan).set_value(self._next(context, st, t))
+        return EventStatus.Succeeded()
+
+    def _next(self, context, st: PickState, t: float) -> PickState:
+        phase = st.phase + 1
+        if phase >= len(PHASES):
+            return replace(st, phase=len(PHASES), status=DONE)
+        if phase == 0:
+            return self._plan_approach(context, t)
+        seg = st.segment
+        if PHASES[phase] == "descend":
+            q1 = st.q_grasp
+            T = move_duration(seg.q1, q1, self._cfg.speed_fraction, SLOW_SEGMENT_TIME)
+            return replace(st, phase=phase, segment=Segment(t, T, seg.q1, q1, seg.g1, seg.g1))
+        if PHASES[phase] == "close":
+            return replace(st, phase=phase, segment=Segment(t, CLOSE_TIME, seg.q1, seg.q1, seg.g1, 0.0, 2 / 3))
+        if PHASES[phase] == "lift":
+            X = self._kin.tcp_pose(seg.q1)
+            q1 = self._ik(RigidTransform(X.rotation(), X.translation() + [0, 0, self._cfg.lift_height]), seg.q1)
+            if q1 is None:
+                return replace(st, phase=phase, status=FAILED, message="lift pose unreachable")
+            T = move_duration(seg.q1, q1, self._cfg.speed_fraction, SLOW_SEGMENT_TIME)
+            return replace(st, phase=phase, segment=Segment(t, T, seg.q1, q1, 0.0, 0.0))
+        return replace(st, phase=phase, segment=Segment(t, self._cfg.hold_time, seg.q1, seg.q1, 0.0, 0.0))
+
+    def _plan_approach(self, context, t) -> PickState:
+        q0 = np.asarray(self.get_input_port(0).Eval(context), float)
+        start = Segment(t, 0.0, q0, q0, self._opening, self._opening)
+        score = float(self.get_input_port(2).Eval(context)[0])
+        X_grasp = self.get_input_port(1).Eval(context)
+        if score <= 0.0:
+            return PickState(0, start, FAILED, "no grasp proposed", None, X_grasp, score)
+        p = X_grasp.translation()
+        X_grasp = RigidTransform(X_grasp.rotation(), [p[0], p[1], max(p[2], self._min_z)])
+        # A parallel gripper grasps the same way turned by 180 degrees: take the nearer IK.
+        best = None
+        for turn in (0.0, np.pi):
+            X = RigidTransform(X_grasp.rotation() @ RotationMatrix.MakeZRotation(turn), X_grasp.translation())
+            q_pre = self._ik(_raised(X, self._cfg.approach_height), q0)
+            q_grasp = self._ik(X, q_pre) if q_pre is not None else None
+            if q_grasp is not None:
+                cost = float(np.abs(q_pre - q0).sum())
+                if best is None or cost < best[0]:
+                    best = (cost, q_pre, q_grasp)
+        if best is None:
+            p = np.round(X_grasp.translation(), 3).tolist()
+            return PickState(0, start, FAILED, f"grasp at {p} unreachable", None, X_grasp, score)
+        _, q_pre, q_grasp = best
+        T = move_duration(q0, q_pre, self._cfg.speed_fraction, SLOW_SEGMENT_TIME)
+        return PickState(0, Segment(t, T, q0, q_pre, self._opening, self._opening), RUNNING, "", q_grasp,
+                         X_grasp, score)
+
+    def _ik(self, X, q_ref):
+        return self._kin.solve(X, q_ref, self._lower, self._upper, self._drake_ik).q
+
+
+def _raised(X: RigidTransform, dz: float) -> RigidTransform:
+    return RigidTransform(X.rotation(), X.translation() + [0.0, 0.0, dz])
+
+
+# ---- the diagram ----------------------------------------------------------------------------
+@dataclass
+class PickDiagram:
+    scenario: PickScenario
+    pile_scenario: PileScenario
+    object_name: str
+    diagram: object
+    station: object
+    controller: PickController
+    objects: list  # body of each pile object
+    X_WBin: RigidTransform
+    uses_skill: bool  # GPN wired in; else grasp_pose / grasp_score are diagram inputs
+    meshcat: object = None
+
+
+def build_pick_diagram(scenario: PickScenario, pile_scenario: PileScenario, object_name: str,
+                       skill: Path | None = None, meshcat=None) -> PickDiagram:
+    """One function wires the pick diagram. With `skill` (a library or one skill folder) the overhead depth image feeds
+    the object's GraspProposalSystem; without, the grasp is a diagram input (the baselines)."""
+    if object_name not in pile_scenario.pile.counts:
+        known = ", ".join(sorted(pile_scenario.pile.counts))
+        raise HmlfdError(f"unknown object {object_name!r} (the pile scenario knows: {known})")
+    station_scenario = replace(scenario.station, directives=list(scenario.station.directives) + [
+        ModelDirective(add_model=AddModel(name=f"{object_name}_{k}", file=f"package://hmlfd/objects/{object_name}.sdf"))
+        for k in range(pile_scenario.pile.counts[object_name])
+    ])
+    builder = DiagramBuilder()
+    station = builder.AddNamedSystem("station", build_station(station_scenario, meshcat))
+    h = station_handles(station, station_scenario)
+    plant = h.plant
+    kin = Ur10Kinematics.from_plant(plant, plant.CreateDefaultContext(), h.arm, h.gripper,
+                                    station_scenario.gripper.tcp_frame)
+    widths = np.linalg.norm(np.diff(load_grasp_points(object_name).pairs(), axis=1), axis=-1)
+    opening = min(station_scenario.gripper.max_opening, float(widths.max()) + GRIP_MARGIN)
+    limits = station_scenario.demonstrator.joint_limit_sets[0]
+    X_WBin = plant.EvalBodyPoseInWorld(plant.CreateDefaultContext(), plant.GetBodyByName(scenario.bin_model))
+    floor_z = X_WBin.translation()[2] + pile_scenario.bin_floor_height
+    controller = builder.AddNamedSystem("pick_controller", PickController(
+        kin, scenario.pick, opening, station_scenario.arm.home, limits.lower, limits.upper, floor_z,
+        DrakeIk(plant, h.arm, h.gripper, station_scenario.gripper.tcp_frame)))
+    builder.Connect(station.GetOutputPort("joints"), controller.GetInputPort("joints"))
+    builder.Connect(controller.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
+    builder.Connect(controller.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
+    if skill is not None:
+        from hmlfd.grasping.proposal import GraspProposalSystem
+
+        camera = station_scenario.cameras[0]
+        gpn = builder.AddNamedSystem("grasp_proposal", GraspProposalSystem(skill, object_name))
+        builder.Connect(station.GetOutputPort(camera.depth_port), gpn.GetInputPort("depth"))
+        builder.Connect(station.GetOutputPort(f"{camera.config.name}_pose"), gpn.GetInputPort("camera_pose"))
+        builder.Connect(gpn.GetOutputPort("grasp_pose"), controller.GetInputPort("grasp_pose"))
+        builder.Connect(gpn.GetOutputPort("grasp_score"), controller.GetInputPort("grasp_score"))
+    else:
+        builder.ExportInput(controller.GetInputPort("grasp_pose"), "grasp_pose")
+        builder.ExportInput(controller.GetInputPort("grasp_score"), "grasp_score")
+    for name in ("phase", "status"):
+        builder.ExportOutput(controller.GetOutputPort(name), name)
+    for name in ("body_poses", "ee_pose", "gripper"):
+        builder.ExportOutput(station.GetOutputPort(name), name)
+    diagram = builder.Build()
+    diagram.set_name("pick_from_pile")
+    objects = [plant.GetBodyByName(object_name, plant.GetModelInstanceByName(f"{object_name}_{k}"))
+               for k in range(pile_scenario.pile.counts[object_name])]
+    return PickDiagram(scenario, pile_scenario, object_name, diagram, station, controller, objects, X_WBin,
+                       skill is not None, meshcat)
+
+
+def pile_in_pick_world(pd: PickDiagram, poses7: np.ndarray, X_WBin_pile: RigidTransform) -> list[RigidTransform]:
+    """A pile's object poses (N, 7: xyz + wxyz, pile world) moved with its bin onto the pick
+    station's bin."""
+    X = pd.X_WBin @ X_WBin_pile.inverse()
+    return [X @ RigidTransform(Quaternion(p[3:] / np.linalg.norm(p[3:])), p[:3]) for p in poses7]
+
+
+@dataclass
+class PickResult:
+    success: bool
+    message: str  # why it failed ("" on success)
+    grasp_pose: np.ndarray  # 4x4 tcp pose the controller went for
+    score: float
+    lifted_object: int  # index of the object held up, -1 if none
+    sim_time: float
+    wall_time: float
+
+
+def run_pick(pd: PickDiagram, object_poses: list[RigidTransform], grasp: RigidTransform | None = None,
+             score: float = 1.0, record_meshcat: bool = False) -> PickResult:
+    """One pick from a fresh context: arm at home, gripper open, the pile as given. With the
+    GPN wired in, `grasp` must be None; otherwise it is the grasp to execute."""
+    if pd.uses_skill != (grasp is None):
+        raise HmlfdError("run_pick: give a grasp exactly when the diagram has no grasp skill")
+    wall0 = time.perf_counter()
+    context = pd.diagram.CreateDefaultContext()
+    station_context = pd.station.GetMyMutableContextFromRoot(context)
+    h = station_handles(pd.station, pd.scenario.station)
+    plant_context = h.plant.GetMyMutableContextFromRoot(context)
+    for body, X in zip(pd.objects, object_poses):
+        h.plant.SetFreeBodyPose(plant_context, body, X)
+    set_robot_configuration(pd.station, station_context, pd.scenario.station, pd.scenario.station.arm.home,
+                            pd.controller._opening)
+    if grasp is not None:
+        pd.diagram.GetInputPort("grasp_pose").FixValue(context, grasp)
+        pd.diagram.GetInputPort("grasp_score").FixValue(context, [score])
+    cfg = pd.scenario.pick
+    if cfg.free_radius > 0:
+        target = grasp if grasp is not None else _proposed_grasp(pd, context)
+        _lock_far_objects(pd, context, object_poses, target.translation(), cfg.free_radius)
+    start_z = np.array([X.translation()[2] for X in object_poses])
+    simulator = Simulator(pd.diagram, context)
+    recording = record_meshcat and pd.meshcat is not None
+    if recording:
+        pd.meshcat.Delete()
+        pd.meshcat.DeleteRecording()
+        pd.meshcat.StartRecording(frames_per_second=32, set_visualizations_while_recording=False)
+    simulator.Initialize()
+    controller_context = pd.controller.GetMyContextFromRoot(context)
+    lifted_at_hold = None
+    while context.get_time() < cfg.max_time:
+        simulator.AdvanceTo(context.get_time() + 0.05)
+        st = pd.controller.plan(controller_context)
+        if st.status != RUNNING:
+            break
+        if st.phase == PHASES.index("hold") and lifted_at_hold is None:
+            lifted_at_hold = _lifted(h.plant, plant_context, pd.objects, start_z, cfg.success_lift)
+    if recording:
+        pd.meshcat.StopRecording()
+        pd.meshcat.PublishRecording()
+    st = pd.controller.plan(controller_context)
+    lifted_now = _lifted(h.plant, plant_context, pd.objects, start_z, cfg.success_lift)
+    held = sorted(set(lifted_now) & set(lifted_at_hold or []))
+    if st.status == FAILED:
+        message = st.message
+    elif st.status == RUNNING:
+        message = f"not finished after {cfg.max_time:.0f} s"
+    elif lifted_at_hold is None or not lifted_at_hold:
+        message = "nothing lifted"
+    elif not held:
+        message = "dropped during the hold"
+    else:
+        message = ""
+    X_grasp = st.grasp if st.grasp is not None else RigidTransform()
+    return PickResult(not message, message, X_grasp.GetAsMatrix4(), st.score, held[0] if held else -1,
+                      float(context.get_time()), time.perf_counter() - wall0)
+
+
+def _proposed_grasp(pd: PickDiagram, context) -> RigidTransform:
+    gpn = pd.diagram.GetSubsystemByName("grasp_proposal")
+    return gpn.GetOutputPort("grasp_pose").Eval(gpn.GetMyContextFromRoot(context))
+
+
+def _lock_far_objects(pd: PickDiagram, context, object_poses, p_grasp, radius) -> None:
+    h = station_handles(pd.station, pd.scenario.station)
+    plant_context = h.plant.GetMyMutableContextFromRoot(context)
+    far = [b for b, X in zip(pd.objects, object_poses)
+           if np.linalg.norm((X @ b.default_com())[:2] - p_grasp[:2]) > radius]
+    for body in far:
+        for j in h.plant.GetJointIndices(body.model_instance()):
+            h.plant.get_joint(j).Lock(plant_context)
+    still = [g for body in far + [h.plant.GetBodyByName(pd.scenario.bin_model)]
+             for g in h.plant.GetCollisionGeometriesForBody(body)]
+    manager = h.scene_graph.collision_filter_manager(h.scene_graph.GetMyMutableContextFromRoot(context))
+    manager.Apply(CollisionFilterDeclaration().ExcludeWithin(GeometrySet(still)))
+
+
+def _lifted(plant, plant_context, bodies, start_z, min_lift) -> list[int]:
+    return [k for k, b in enumerate(bodies)
+            if plant.EvalBodyPoseInWorld(plant_context, b).translation()[2] - start_z[k] >= min_lift]

@@ -1,0 +1,109 @@
+"""The pick-from-pile diagram in real physics, and the evaluate_grasping command."""
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform, RotationMatrix
+
+from conftest import last_json, run_script
+from hmlfd import DIAGRAMS_DIR
+from hmlfd.errors import HmlfdError
+from hmlfd.grasping.evaluate import oracle_grasp
+from hmlfd.grasping.generate import pile_record
+from hmlfd.grasping.pick import build_pick_diagram, load_pick_scenario, pile_in_pick_world, run_pick
+
+
+def _small_pick_scenario(tmp_path):
+    """diagrams/pick.yaml, its piles made of 4 nuts or 3 cups (fast), as files in tmp_path."""
+    piles = (DIAGRAMS_DIR / "piles.yaml").read_text().replace("counts: {cup: 8, nut: 15}", "counts: {cup: 3, nut: 4}")
+    (tmp_path / "small_piles.yaml").write_text(piles)
+    pick = (DIAGRAMS_DIR / "pick.yaml").read_text().replace("pile_scenario: piles.yaml", "pile_scenario: small_piles.yaml")
+    assert "small_piles.yaml" in pick
+    (tmp_path / "small_pick.yaml").write_text(pick)
+    return tmp_path / "small_pick.yaml"
+
+
+@pytest.fixture(scope="module")
+def small_pick(tmp_path_factory):
+    from hmlfd.grasping.piles import build_pile_diagram
+
+    path = _small_pick_scenario(tmp_path_factory.mktemp("pick"))
+    scenario, pile_scenario = load_pick_scenario(path)
+    piles = build_pile_diagram(pile_scenario, "nut")
+    return path, piles, build_pick_diagram(scenario, pile_scenario, "nut")
+
+
+def test_oracle_pick_lifts_a_nut_and_an_empty_grasp_lifts_nothing(small_pick):
+    _, piles, pd = small_pick
+    pile = pile_record(piles, 7)
+    assert pile["usable"].any()
+    poses = pile_in_pick_world(pd, pile["poses"], piles.bin_pose)
+    # the pile moved onto the pick station's bin keeps its place relative to the bin
+    rel = [(pd.X_WBin.inverse() @ X).translation() for X in poses]
+    assert np.allclose(rel, [(piles.bin_pose.inverse() @ RigidTransform(p[:3])).translation() for p in pile["poses"]])
+
+    grasp = oracle_grasp(poses, pile["usable"], piles.grasp_points.pairs(), piles.bin_pose, pile["poses"])
+    result = run_pick(pd, poses, grasp)
+    assert result.success, result.message
+    assert 0 <= result.lifted_object < len(poses) and pile["in_bin"][result.lifted_object]
+    assert result.sim_time > pd.scenario.pick.hold_time and np.allclose(result.grasp_pose[:3, 3], grasp.translation(), atol=2e-3)
+
+    # straight down onto an empty corner of the bin floor: the gripper closes on nothing
+    occupied = np.array([X.translation()[:2] for X in poses])
+    corners = [pd.X_WBin @ np.array([sx * 0.15, sy * 0.10, 0.02]) for sx in (-1, 1) for sy in (-1, 1)]
+    empty = max(corners, key=lambda c: np.min(np.linalg.norm(occupied - np.ravel(c)[:2], axis=1)))
+    down = RotationMatrix.MakeXRotation(np.pi)
+    result = run_pick(pd, poses, RigidTransform(down, np.ravel(empty)))
+    assert not result.success and result.message == "nothing lifted"
+
+
+def test_unreachable_or_missing_grasp_fails_cleanly(small_pick):
+    _, piles, pd = small_pick
+    pile = pile_record(piles, 8)
+    poses = pile_in_pick_world(pd, pile["poses"], piles.bin_pose)
+    far = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [3.0, 0.0, 0.05])
+    result = run_pick(pd, poses, far)
+    assert not result.success and "unreachable" in result.message
+    result = run_pick(pd, poses, far, score=0.0)
+    assert not result.success and result.message == "no grasp proposed"
+    with pytest.raises(HmlfdError, match="give a grasp exactly when"):
+        run_pick(pd, poses)
+
+
+def test_evaluate_grasping_command(tmp_path, tiny_nut_skill):
+    library, _ = tiny_nut_skill
+    scenario = _small_pick_scenario(tmp_path)
+    proc = run_script("evaluate_grasping.py", "--object", "nut", "--skill", library, "--num-piles", 1, "--seed", 900000,
+                      "--scenario", scenario, "--html", tmp_path / "pick.html", "--json", check=True)
+    summary = last_json(proc.stdout)
+    assert summary["n"] == 1 and 0.0 <= summary["success_rate"] <= 1.0
+    assert set(summary["baselines"]) == {"random", "oracle"}
+    for method in ("gpn", "random", "oracle"):
+        s = summary["methods"][method]
+        assert s["successes"] + sum(s["failures"].values()) == 1
+        assert summary["baselines"].get(method, summary["success_rate"]) == s["success_rate"]
+    assert summary["piles"][0]["seed"] == 900000 and "gpn" in proc.stdout
+    html = (tmp_path / "pick.html").read_text()
+    assert len(html) > 100_000 and "meshcat" in html.lower()
+
+
+def test_evaluate_grasping_bad_input(tmp_path, tiny_nut_skill):
+    library, records = tiny_nut_skill
+
+    def fails(*args, expect):
+        proc = run_script("evaluate_grasping.py", *map(str, args))
+        assert proc.returncode == 2 and expect in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+
+    fails("--object", "bolt", "--skill", library, expect="unknown object 'bolt'")
+    fails("--object", "nut", "--skill", tmp_path / "nowhere", expect="no grasp skill for 'nut'")
+    mismatched = tmp_path / "library"
+    (mismatched / "cup").mkdir(parents=True)
+    (mismatched / "cup" / "gpn.pt").write_bytes((library / "nut" / "gpn.pt").read_bytes())
+    fails("--object", "cup", "--skill", mismatched, expect="is the grasp skill for 'nut', not 'cup'")
+    (mismatched / "nut").mkdir()
+    (mismatched / "nut" / "gpn.pt").write_bytes(b"not a checkpoint")
+    fails("--object", "nut", "--skill", mismatched, expect="gpn.pt")
+    corrupt = tmp_path / "piles.h5"
+    corrupt.write_bytes(b"\x89HDF\r\n garbage")
+    fails("--object", "nut", "--skill", library, "--piles", corrupt, expect="not a readable HDF5 pile dataset")
+    fails("--object", "nut", "--skill", library, "--methods", "gpn,psychic", expect="--methods")
+    fails("--object", "nut", "--skill", library, "--num-piles", 0, expect="--num-piles")
