@@ -75,3 +75,36 @@ def test_checkpoint_round_trip_and_errors(tmp_path):
     torch.save(blob, tmp_path / "mismatch" / "gpn.pt")
     with pytest.raises(HmlfdError, match="weights do not match its config"):
         load_gpn(tmp_path / "mismatch")
+
+
+def test_mirror_augmentation_matches_the_mirrored_geometry():
+    """A mirrored bin's labels: stage-2 classes of mirrored grasps, and the grid flips the image
+    axes that the real overhead camera maps the grid onto."""
+    from hmlfd.grasping.labels import stage2_class
+    from hmlfd.grasping.train import augment_with_mirrors, mirror_class, mirror_flips
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        frac, yaw = rng.uniform(0.01, 0.99, 2), rng.uniform(0.01, np.pi - 0.01)
+        if np.any(np.abs(frac * 9 - np.round(frac * 9)) < 1e-3) or abs(yaw / (np.pi / 6) - round(yaw / (np.pi / 6))) < 1e-3:
+            continue  # a bin boundary: either side is right
+        cls = stage2_class(frac, yaw)
+        assert mirror_class(cls, True, False) == stage2_class([1 - frac[0], frac[1]], np.pi - yaw)
+        assert mirror_class(cls, False, True) == stage2_class([frac[0], 1 - frac[1]], np.pi - yaw)
+        assert mirror_class(cls, True, True) == stage2_class(1 - frac, yaw)
+
+    # a synthetic camera whose grid rows run along image rows: the flips found are (rows: 0, cols: 1)
+    u, v = np.meshgrid(np.linspace(20, 107, 15), np.linspace(30, 97, 15))  # (15, 15): [row, col]
+    pixels = np.stack([u, v], axis=-1)  # pixel of cell (r, c): u along cols, v along rows
+    assert mirror_flips(pixels, 128) == {"rows": 0, "cols": 1}
+    assert mirror_flips(pixels + [5.0, 0.0], 128) == {}  # off-centre camera: no augmentation
+
+    part = {"x1": torch.arange(2 * 128 * 128, dtype=torch.float32).reshape(2, 1, 128, 128),
+            "y1": torch.zeros(2, 225), "x2": torch.rand(3, 1, 32, 32), "y2": torch.tensor([0, 100, 485])}
+    part["y1"][0, 0] = 1.0  # cell (0, 0)
+    big = augment_with_mirrors(part, {"rows": 0, "cols": 1})
+    assert big["x1"].shape == (8, 1, 128, 128) and big["y2"].shape == (12,)
+    grids = big["y1"].reshape(-1, 15, 15)
+    assert grids[2, 14, 0] == 1 and grids[4, 0, 14] == 1 and grids[6, 14, 14] == 1  # each mirror moves the cell
+    assert torch.equal(big["x1"][2], torch.flip(part["x1"][0], [1]))  # image rows reversed
+    assert torch.equal(big["x2"][9], torch.flip(part["x2"][0], [1, 2]))

@@ -122,6 +122,11 @@ class PickController(LeafSystem):
     def plan(self, context) -> PickState:
         return context.get_abstract_state(self._plan).get_value()
 
+    @property
+    def opening(self) -> float:
+        """m: how far the gripper opens for this object (its widest grasp plus a margin)."""
+        return self._opening
+
     def _command(self, context):
         st = self.plan(context)
         if st.segment is None:
@@ -298,7 +303,7 @@ def run_pick(pd: PickDiagram, object_poses: list[RigidTransform], grasp: RigidTr
     for body, X in zip(pd.objects, object_poses):
         h.plant.SetFreeBodyPose(plant_context, body, X)
     set_robot_configuration(pd.station, station_context, pd.scenario.station, pd.scenario.station.arm.home,
-                            pd.controller._opening)
+                            pd.controller.opening)
     if grasp is not None:
         pd.diagram.GetInputPort("grasp_pose").FixValue(context, grasp)
         pd.diagram.GetInputPort("grasp_score").FixValue(context, [score])

@@ -19,7 +19,7 @@ from hmlfd.cli import ArgumentParser, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import write_text_atomically
 from hmlfd.grasping.gpn import PRESETS, Stage1Net, Stage2Net, crop, height_map, save_gpn
-from hmlfd.grasping.labels import GRID, cell_centre, decode_class, grasp_geometry
+from hmlfd.grasping.labels import GRID, OFFSETS, YAW_BINS, cell_centre, decode_class, grasp_geometry
 from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
 from hmlfd.grasping.piles import project
 
@@ -36,6 +36,47 @@ def cell_pixels(attrs) -> np.ndarray:
     pts_W = pts_bin @ X_WBin[:3, :3].T + X_WBin[:3, 3]
     pts_W[..., 2] = floor_z
     return project(pts_W, attrs["camera_X_WC"], attrs["camera_K"])
+
+
+def mirror_flips(pixels: np.ndarray, image_size: int, tolerance: float = 0.75) -> dict:
+    """Which image axis (0: rows, 1: columns) mirrors the grid's rows and which its columns, when
+    the camera looks straight down on the bin's centre (else {}): the flips that augmentation may use."""
+    flips = {}
+    for name, mirrored in (("rows", pixels[::-1, :]), ("cols", pixels[:, ::-1])):
+        for axis, coord in ((1, 0), (0, 1)):  # image axis 1 is u (pixels[..., 0]), axis 0 is v
+            other = 1 - coord
+            if (np.abs(mirrored[..., coord] - (image_size - 1 - pixels[..., coord])).max() < tolerance + 0.5
+                    and np.abs(mirrored[..., other] - pixels[..., other]).max() < tolerance):
+                flips[name] = axis
+    return flips if len(flips) == 2 and flips["rows"] != flips["cols"] else {}
+
+
+def mirror_class(cls: np.ndarray, flip_rows: bool, flip_cols: bool) -> np.ndarray:
+    """Stage-2 classes of the mirrored crops: offsets mirror, and one mirror turns a yaw into -yaw."""
+    cell_ij, k = np.divmod(np.asarray(cls), YAW_BINS)
+    i, j = np.divmod(cell_ij, OFFSETS)
+    if flip_rows:
+        i = OFFSETS - 1 - i
+    if flip_cols:
+        j = OFFSETS - 1 - j
+    if flip_rows != flip_cols:
+        k = YAW_BINS - 1 - k
+    return (i * OFFSETS + j) * YAW_BINS + k
+
+
+def augment_with_mirrors(part: dict, flips: dict) -> dict:
+    """The training split plus its three mirror images of the bin (x, y and both): 4x the data."""
+    if not flips:
+        return part
+    out = {key: [part[key]] for key in ("x1", "y1", "x2", "y2")}
+    for flip_rows, flip_cols in ((True, False), (False, True), (True, True)):
+        image_axes = [2 + flips[name] for name, on in (("rows", flip_rows), ("cols", flip_cols)) if on]
+        grid_axes = [1 + k for k, on in enumerate((flip_rows, flip_cols)) if on]
+        out["x1"].append(torch.flip(part["x1"], image_axes))
+        out["y1"].append(torch.flip(part["y1"].reshape(-1, GRID, GRID), grid_axes).reshape(-1, GRID * GRID))
+        out["x2"].append(torch.flip(part["x2"], image_axes))
+        out["y2"].append(torch.from_numpy(mirror_class(part["y2"].numpy(), flip_rows, flip_cols)))
+    return {**part, **{key: torch.cat(values) for key, values in out.items()}}
 
 
 def load_training_data(paths, cfg):
@@ -56,6 +97,7 @@ def load_training_data(paths, cfg):
         if not info["piles"]:
             raise HmlfdError(f"{path} holds no piles")
         pixels = cell_pixels(attrs)
+        header.setdefault("mirror_flips", mirror_flips(pixels, cfg.image_size))
         half = attrs["bin_inner_half_size"]
         for name in info["piles"]:
             pile = load_pile(path, name)
@@ -137,7 +179,7 @@ def evaluate(stage1, stage2, part, cfg, half) -> dict:
     return out
 
 
-def train_gpn(paths, out_dir, preset="default", epochs=40, batch=32, lr=1e-3, seed=0) -> dict:
+def train_gpn(paths, out_dir, preset="default", epochs=40, batch=32, lr=1e-3, seed=0, augment=True) -> dict:
     if preset not in PRESETS:
         raise HmlfdError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
     cfg = PRESETS[preset]
@@ -146,6 +188,10 @@ def train_gpn(paths, out_dir, preset="default", epochs=40, batch=32, lr=1e-3, se
     train, valid = split["train"], split["valid"]
     if len(train["x2"]) == 0:
         raise HmlfdError("the training piles have no free grasp at all: nothing for stage 2 to learn")
+    flips = header.pop("mirror_flips") if augment else {}
+    header.pop("mirror_flips", None)
+    evaluated = dict(train)
+    train = augment_with_mirrors(train, flips)
     torch.manual_seed(seed)
     stage1, stage2 = Stage1Net(cfg), Stage2Net(cfg)
     # positives are rare (a few of 225 cells): weight them up so recall does not collapse
@@ -155,10 +201,11 @@ def train_gpn(paths, out_dir, preset="default", epochs=40, batch=32, lr=1e-3, se
     losses2 = fit(stage2, train["x2"], train["y2"], nn.CrossEntropyLoss(), epochs, batch, lr, "GPN stage 2", seed)
     metrics = {
         "object": object_name, "preset": preset, "epochs": epochs,
-        "train_piles": len(train["x1"]), "valid_piles": len(valid["x1"]),
-        "train_crops": len(train["x2"]), "valid_crops": len(valid["x2"]),
+        "train_piles": len(evaluated["x1"]), "valid_piles": len(valid["x1"]),
+        "train_crops": len(evaluated["x2"]), "valid_crops": len(valid["x2"]),
+        "augmented_mirrors": bool(flips),
         "final_loss": {"stage1": losses1[-1], "stage2": losses2[-1]},
-        "train": evaluate(stage1, stage2, train, cfg, half),
+        "train": evaluate(stage1, stage2, evaluated, cfg, half),
         "valid": evaluate(stage1, stage2, valid, cfg, half),
         "train_s": round(time.perf_counter() - start, 2),
     }
@@ -179,11 +226,14 @@ def main(argv=None) -> int:
     p.add_argument("--epochs", type=positive_int, default=40)
     p.add_argument("--batch", type=positive_int, default=32)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-augment", action="store_true",
+                   help="train on the piles as they are (default: also on the bin's three mirror images)")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
     args = p.parse_args(argv)
     if args.out.exists() and not args.out.is_dir():
         raise HmlfdError(f"--out {args.out} exists and is not a folder")
-    metrics = train_gpn(args.data, args.out, args.preset, args.epochs, args.batch, seed=args.seed)
+    metrics = train_gpn(args.data, args.out, args.preset, args.epochs, args.batch, seed=args.seed,
+                        augment=not args.no_augment)
     v = metrics["valid"]
     print(f"{metrics['object']} GPN ({args.preset}) on {metrics['train_piles']} piles in {metrics['train_s']:.0f} s -> "
           f"{args.out}; validation: " + ", ".join(f"{k} {val:.3g}" for k, val in v.items()))
