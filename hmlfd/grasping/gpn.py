@@ -84,6 +84,22 @@ def height_map(depth: np.ndarray, floor_distance: float, scale: float) -> np.nda
     return h[None].astype(np.float32)
 
 
+def surface_height(heights: np.ndarray, uv, radius_px: float, scale: float) -> float:
+    """m above the floor: the highest point of the height map (1, H, W) in a square window of
+    half-width radius_px around pixel (u, v). The window spans the object around a grasp centre,
+    which may itself be a hole (a nut's) that shows the floor."""
+    r = max(int(round(radius_px)), 1)
+    u, v = int(round(uv[0])), int(round(uv[1]))
+    h, w = heights.shape[1:]
+    window = heights[0, max(v - r, 0):min(v + r + 1, h), max(u - r, 0):min(u + r + 1, w)]
+    return float(window.max() if window.size else 0.0) * scale
+
+
+def surface_radius_px(meta_or_attrs, radius_m: float) -> float:
+    """A length on the bin floor in pixels of the overhead camera (focal length / distance)."""
+    return radius_m * float(np.asarray(meta_or_attrs["camera_K"])[0, 0]) / float(meta_or_attrs["floor_distance"])
+
+
 def crop(heights: np.ndarray, uv, size: int) -> np.ndarray:
     """A size x size crop of (1, H, W) centred on pixel (u, v) = (column, row), zero-padded."""
     half = size // 2

@@ -20,7 +20,7 @@ from pydrake.systems.framework import LeafSystem, ValueProducer
 from pydrake.systems.sensors import ImageDepth32F
 
 from hmlfd.errors import HmlfdError
-from hmlfd.grasping.gpn import crop, height_map, load_gpn
+from hmlfd.grasping.gpn import crop, height_map, load_gpn, surface_height, surface_radius_px
 from hmlfd.grasping.labels import GRID, cell_centre, decode_class
 from hmlfd.grasping.piles import project
 
@@ -50,7 +50,8 @@ class GraspProposal:
 
     def __init__(self, cfg, stage1, stage2, meta):
         self.cfg, self.stage1, self.stage2, self.meta = cfg, stage1, stage2, meta
-        for key in ("bin_pose", "bin_inner_half_size", "camera_X_WC", "camera_K", "floor_distance", "grasp_depth"):
+        for key in ("bin_pose", "bin_inner_half_size", "camera_X_WC", "camera_K", "floor_distance", "grasp_depth",
+                    "surface_radius"):
             if key not in meta:
                 raise HmlfdError(f"grasp skill for {meta.get('object')!r} lacks {key!r}; retrain it with train_gpn.py")
         # The camera is fixed to the bin: wherever the bin stands, it sits where it did in training.
@@ -80,7 +81,8 @@ class GraspProposal:
         r, c = cells[best]
         cls = int(p2[best].argmax())
         xy, yaw = decode_class(cls, r, c, self.half)
-        surface = self._surface_height(heights, xy, floor_z, X_WC, X_WBin)
+        uv = self._pixel(xy, floor_z, X_WC, X_WBin)
+        surface = surface_height(heights, uv, surface_radius_px(self.meta, self.meta["surface_radius"]), self.cfg.height_scale)
         z_bin = surface - float(self.meta["grasp_depth"])
         p_W = np.ravel(X_WBin @ np.array([xy[0], xy[1], 0.0]))
         p_W[2] = floor_z + max(z_bin, 0.005)
@@ -92,12 +94,6 @@ class GraspProposal:
         p = np.ravel(X_WBin @ np.array([xy_bin[0], xy_bin[1], 0.0]))
         p[2] = floor_z
         return project(p, X_WC.GetAsMatrix4(), self.K)
-
-    def _surface_height(self, heights, xy_bin, floor_z, X_WC, X_WBin):
-        u, v = np.round(self._pixel(xy_bin, floor_z, X_WC, X_WBin)).astype(int)
-        h, w = heights.shape[1:]
-        window = heights[0, max(v - 1, 0):min(v + 2, h), max(u - 1, 0):min(u + 2, w)]
-        return float(window.max() if window.size else 0.0) * self.cfg.height_scale
 
 
 class GraspProposalSystem(LeafSystem):

@@ -18,12 +18,13 @@ from tqdm import tqdm
 from hmlfd.cli import ArgumentParser, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import write_text_atomically
-from hmlfd.grasping.gpn import PRESETS, Stage1Net, Stage2Net, crop, height_map, save_gpn
+from hmlfd.grasping.gpn import PRESETS, Stage1Net, Stage2Net, crop, height_map, save_gpn, surface_height, surface_radius_px
 from hmlfd.grasping.labels import GRID, OFFSETS, YAW_BINS, cell_centre, decode_class, grasp_geometry
 from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
 from hmlfd.grasping.piles import project
 
 VALID_EVERY = 10
+SURFACE_RADIUS = 0.35  # x the widest grasp: the window around a grasp centre that spans the object
 
 
 def cell_pixels(attrs) -> np.ndarray:
@@ -98,6 +99,9 @@ def load_training_data(paths, cfg):
             raise HmlfdError(f"{path} holds no piles")
         pixels = cell_pixels(attrs)
         header.setdefault("mirror_flips", mirror_flips(pixels, cfg.image_size))
+        widths = np.linalg.norm(np.diff(np.asarray(attrs["grasp_pairs"]), axis=1), axis=-1)
+        header.setdefault("surface_radius", SURFACE_RADIUS * float(widths.max()))
+        radius_px = surface_radius_px(attrs, header["surface_radius"])
         half = attrs["bin_inner_half_size"]
         for name in info["piles"]:
             pile = load_pile(path, name)
@@ -120,8 +124,8 @@ def load_training_data(paths, cfg):
                 part["truth"].append((r, c, *geometry.centres[n, g, :2], geometry.yaws[n, g]))
                 # how far below the visible surface the fingertips go, for the proposal's height
                 uv = project(geometry.tips[n, g].mean(axis=0), attrs["camera_X_WC"], attrs["camera_K"])
-                window = crop(heights, uv, 3) * cfg.height_scale
-                grasp_depths.append(float(window.max()) - (geometry.centres[n, g, 2] - floor_in_bin))
+                surface = surface_height(heights, uv, radius_px, cfg.height_scale)
+                grasp_depths.append(surface - (geometry.centres[n, g, 2] - floor_in_bin))
     if count < 2:
         raise HmlfdError("need at least 2 piles to train and validate")
     for part in split.values():
