@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import signal
 import sys
 
 from hmlfd.errors import HmlfdError
@@ -37,6 +38,9 @@ def non_negative_int(text: str) -> int:
 def run(main, argv=None) -> None:
     """Runs main(argv); an HmlfdError becomes one line on stderr and exit status 2."""
     prog = sys.argv[0].rsplit("/", 1)[-1]
+    # `kill` stops a command the way Ctrl-C does, so that its finally blocks write what it finished
+    # (a shell starts background jobs with SIGINT ignored, which leaves SIGTERM the way to stop them).
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         code = main(argv)
     except HmlfdError as e:
@@ -46,6 +50,10 @@ def run(main, argv=None) -> None:
         print(f"{prog}: interrupted", file=sys.stderr)
         sys.exit(130)
     sys.exit(code or 0)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 def print_json(obj) -> None:

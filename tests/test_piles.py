@@ -192,3 +192,31 @@ def test_skill_library_finds_skills_by_name(tiny_nut_skill):
     assert meta["object"] == "nut" and "grasp_depth" in meta
     with pytest.raises(HmlfdError, match=r"no grasp skill for 'cup' in .* \(it has: nut\)"):
         load_skill(library, "cup")
+
+
+def test_terminated_generator_keeps_every_finished_pile(tmp_path):
+    """SIGTERM (what `kill` sends) mid-run: the piles finished so far are written, the file is valid."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from hmlfd import REPO_ROOT
+    from hmlfd.grasping.pile_dataset import read_pile_file
+
+    out = tmp_path / "piles.h5"
+    cmd = [sys.executable, str(REPO_ROOT / "scripts" / "generate_piles.py"), "--object", "nut", "--num-piles", 50,
+           "--seed", 40, "--out", out, "--scenario", _small_scenario(tmp_path), "--flush-every", 100]
+    proc = subprocess.Popen(list(map(str, cmd)), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 300
+        stderr = ""
+        while "| 2/50" not in stderr and time.time() < deadline:  # two piles done (tqdm on stderr)
+            stderr += proc.stderr.read(16)
+        proc.send_signal(signal.SIGTERM)
+        _, rest = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130 and "interrupted" in rest
+    assert len(read_pile_file(out)["piles"]) >= 2  # one batch of 100 never filled: the partial one was flushed
