@@ -10,6 +10,7 @@ from a pile dataset (--piles FILE, e.g. held-out piles from generate_piles.py).
 """
 
 import re
+import sys
 import time
 from pathlib import Path
 
@@ -171,14 +172,12 @@ def main(argv=None) -> int:
         meshcat = start_meshcat()
     start = time.perf_counter()
     evaluator = PileEvaluator(args.scenario, args.object, args.skill, methods, meshcat)
-    results = []
+    results, interrupted = [], False
     bar = tqdm(total=len(jobs), desc=f"{args.object} picks", unit="pile", dynamic_ncols=True)
     try:
         if args.workers == 1:
-            stream = (_evaluate_job(evaluator, args.piles, job, record_meshcat=(k == 0 and meshcat is not None))
-                      for k, job in enumerate(jobs))
-            for result in stream:
-                results.append(result)
+            for k, job in enumerate(jobs):
+                results.append(_evaluate_job(evaluator, args.piles, job, record_meshcat=(k == 0 and meshcat is not None)))
                 _progress(bar, results, methods)
         else:
             initargs = (str(args.scenario), args.object, str(args.skill), methods, args.piles)
@@ -188,14 +187,21 @@ def main(argv=None) -> int:
                     _progress(bar, results, methods)
             if meshcat is not None and "gpn" in methods:  # the replay, in this process
                 _evaluate_job(evaluator, args.piles, jobs[0], record_meshcat=True)
+    except KeyboardInterrupt:  # Ctrl-C or kill: report the piles finished so far
+        interrupted = True
+        if not results:
+            raise
     finally:
         bar.close()
     wall = time.perf_counter() - start
-    if meshcat is not None:
+    if meshcat is not None and not interrupted:
         write_text_atomically(args.html, meshcat.StaticHtml())
 
     summary = summarize(results, methods, args.object, wall)
-    if args.html:
+    if interrupted:
+        summary["interrupted_after"] = len(results)
+        print(f"interrupted: {len(results)} of {len(jobs)} piles evaluated", file=sys.stderr)
+    if args.html and not interrupted:
         summary["html"] = str(args.html)
     print(report(summary, methods))
     if args.json:
