@@ -43,7 +43,7 @@ station:
       label: true
   arm:
     model_instance: ur10
-    # Tcp about 0.45 m in front of the base and 0.55 m up: outside the overhead camera's view.
+    # Tcp at (0.49, 0.16, 0.42) m: outside the overhead camera's view of the bin (x 0.6-1.0).
     home: [0.0, -1.9, 1.9, -1.571, -1.571, 0.0]
   gripper:
     model_instance: rg2
