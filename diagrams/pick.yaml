@@ -53,7 +53,7 @@ station:
       lower: [-3.1416, -3.1416, -3.1416, -6.2832, -3.1416, -6.2832]
       upper: [3.1416, 0.0, 3.1416, 6.2832, 0.0, 6.2832]
 pick:
-  approach_height: 0.10          # m above the grasp, where the straight descent starts
+  approach_height: 0.10          # m above the grasp, where the descent to the grasp starts
   lift_height: 0.20              # m lifted after closing
   speed_fraction: 0.5            # of the UR10 joint speed limits
   success_lift: 0.10             # m an object must rise ...
