@@ -117,23 +117,24 @@ def oracle_grasp(poses: list, usable_grasps: np.ndarray, pairs: np.ndarray, X_WB
 _WORKER = None
 
 
-def _init_worker(scenario_path, object_name, skill, methods, pile_file):
+def _init_worker(scenario_path, object_name, skill, methods, pile_source):
     global _WORKER
-    _WORKER = (PileEvaluator(Path(scenario_path), object_name, Path(skill), methods), pile_file)
+    _WORKER = (PileEvaluator(Path(scenario_path), object_name, Path(skill), methods), pile_source)
 
 
 def _worker_evaluate(job):
-    evaluator, pile_file = _WORKER
-    return _evaluate_job(evaluator, pile_file, job)
+    evaluator, pile_source = _WORKER
+    return _evaluate_job(evaluator, pile_source, job)
 
 
-def _evaluate_job(evaluator: PileEvaluator, pile_file, job, record_meshcat=False):
-    if pile_file is None:
+def _evaluate_job(evaluator: PileEvaluator, pile_source, job, record_meshcat=False):
+    """`job`: a seed to generate, or a pile name of `pile_source` = (pile file, its bin pose 4x4)."""
+    if pile_source is None:
         pile = pile_record(evaluator.piles, job)
         X_WBin_pile = evaluator.piles.bin_pose
     else:
-        pile = load_pile(pile_file, job)
-        X_WBin_pile = RigidTransform(np.asarray(read_pile_file(pile_file)["attrs"]["bin_pose"]))
+        pile = load_pile(pile_source[0], job)
+        X_WBin_pile = RigidTransform(np.asarray(pile_source[1]))
     return evaluator.evaluate(pile, X_WBin_pile, record_meshcat)
 
 
@@ -162,8 +163,10 @@ def main(argv=None) -> int:
         if len(info["piles"]) < args.num_piles:
             raise HmlfdError(f"--piles {args.piles} has {len(info['piles'])} piles, --num-piles asks for {args.num_piles}")
         jobs = info["piles"][:args.num_piles]
+        pile_source = (args.piles, np.asarray(info["attrs"]["bin_pose"]))
     else:
         jobs = list(range(args.seed, args.seed + args.num_piles))
+        pile_source = None
 
     meshcat = None
     if args.html:
@@ -177,16 +180,16 @@ def main(argv=None) -> int:
     try:
         if args.workers == 1:
             for k, job in enumerate(jobs):
-                results.append(_evaluate_job(evaluator, args.piles, job, record_meshcat=(k == 0 and meshcat is not None)))
+                results.append(_evaluate_job(evaluator, pile_source, job, record_meshcat=(k == 0 and meshcat is not None)))
                 _progress(bar, results, methods)
         else:
-            initargs = (str(args.scenario), args.object, str(args.skill), methods, args.piles)
+            initargs = (str(args.scenario), args.object, str(args.skill), methods, pile_source)
             with worker_pool(args.workers, _init_worker, initargs) as pool:
                 for result in pool.imap(_worker_evaluate, jobs):
                     results.append(result)
                     _progress(bar, results, methods)
             if meshcat is not None and "gpn" in methods:  # the replay, in this process
-                _evaluate_job(evaluator, args.piles, jobs[0], record_meshcat=True)
+                _evaluate_job(evaluator, pile_source, jobs[0], record_meshcat=True)
     except KeyboardInterrupt:  # Ctrl-C or kill: report the piles finished so far
         interrupted = True
         if not results:

@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 from pydrake.common.eigen_geometry import Quaternion
 from pydrake.common.value import AbstractValue
-from pydrake.common.yaml import yaml_load_typed
 from pydrake.geometry import CollisionFilterDeclaration, GeometrySet
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.parsing import AddModel, ModelDirective
@@ -28,7 +27,7 @@ from hmlfd.grasping.piles import PileScenario, load_pile_scenario
 from hmlfd.kinematics.motion import Segment, move_duration
 from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
 from hmlfd.world.models import load_grasp_points
-from hmlfd.world.scenario import Scenario
+from hmlfd.world.scenario import Scenario, load_typed_yaml
 from hmlfd.world.station import build_station, set_robot_configuration, station_handles
 
 DEFAULT_PICK_SCENARIO = DIAGRAMS_DIR / "pick.yaml"
@@ -70,12 +69,7 @@ class PickScenario:
 def load_pick_scenario(path: str | Path = DEFAULT_PICK_SCENARIO) -> tuple[PickScenario, PileScenario]:
     """The pick scenario and the pile scenario it names; problems are one-line errors."""
     path = Path(path)
-    if not path.is_file():
-        raise HmlfdError(f"pick scenario file not found: {path}")
-    try:
-        scenario = yaml_load_typed(schema=PickScenario, filename=str(path))
-    except Exception as e:
-        raise HmlfdError(f"pick scenario {path}: {' '.join(str(e).split()) or type(e).__name__}") from None
+    scenario = load_typed_yaml(path, PickScenario, "pick scenario")
     if scenario.pick.success_lift >= scenario.pick.lift_height:
         raise HmlfdError(f"pick scenario {path}: pick.lift_height must exceed pick.success_lift")
     return scenario, load_pile_scenario(path.parent / scenario.pile_scenario)
@@ -338,7 +332,7 @@ def run_pick(pd: PickDiagram, object_poses: list[RigidTransform], grasp: RigidTr
         message = st.message
     elif st.status == RUNNING:
         message = f"not finished after {cfg.max_time:.0f} s"
-    elif lifted_at_hold is None or not lifted_at_hold:
+    elif not lifted_at_hold:
         message = "nothing lifted"
     elif not held:
         message = "dropped during the hold"

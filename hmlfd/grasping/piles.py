@@ -13,7 +13,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from pydrake.common.yaml import yaml_load_typed
 from pydrake.geometry import (
     Box,
     CollisionFilterDeclaration,
@@ -30,7 +29,7 @@ from pydrake.systems.framework import DiagramBuilder
 
 from hmlfd.errors import HmlfdError
 from hmlfd.world.models import GraspPoints, load_grasp_points, make_parser
-from hmlfd.world.scenario import StationCamera
+from hmlfd.world.scenario import StationCamera, load_typed_yaml
 from hmlfd.world.station import add_camera
 
 PARKING_Z = -10.0  # m: where objects that fell outside the bin are put, far from every camera
@@ -61,13 +60,7 @@ class PileScenario:
 
 
 def load_pile_scenario(path: str | Path) -> PileScenario:
-    path = Path(path)
-    if not path.is_file():
-        raise HmlfdError(f"pile scenario file not found: {path}")
-    try:
-        return yaml_load_typed(schema=PileScenario, filename=str(path))
-    except Exception as e:
-        raise HmlfdError(f"pile scenario {path}: {' '.join(str(e).split()) or type(e).__name__}") from None
+    return load_typed_yaml(path, PileScenario, "pile scenario")
 
 
 @dataclass

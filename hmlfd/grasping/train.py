@@ -192,8 +192,8 @@ def train_gpn(paths, out_dir, preset="default", epochs=40, batch=32, lr=1e-3, se
     train, valid = split["train"], split["valid"]
     if len(train["x2"]) == 0:
         raise HmlfdError("the training piles have no free grasp at all: nothing for stage 2 to learn")
-    flips = header.pop("mirror_flips") if augment else {}
-    header.pop("mirror_flips", None)
+    flips = header.pop("mirror_flips")
+    flips = flips if augment else {}
     evaluated = dict(train)
     train = augment_with_mirrors(train, flips)
     torch.manual_seed(seed)

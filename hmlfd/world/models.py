@@ -4,11 +4,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from pydrake.common.yaml import yaml_load_typed
 from pydrake.multibody.parsing import Parser
 
 from hmlfd import MODELS_DIR
 from hmlfd.errors import HmlfdError
+from hmlfd.world.scenario import load_typed_yaml
 
 PACKAGE_NAME = "hmlfd"
 
@@ -49,10 +49,7 @@ def load_grasp_points(object_name: str) -> GraspPoints:
     path = grasp_points_path(object_name)
     if not path.is_file():
         raise HmlfdError(f"object {object_name!r} has no grasp points file {path}")
-    try:
-        points = yaml_load_typed(schema=GraspPoints, filename=str(path))
-    except Exception as e:
-        raise HmlfdError(f"grasp points {path}: {' '.join(str(e).split())}") from None
+    points = load_typed_yaml(path, GraspPoints, "grasp points")
     if not points.grasps:
         raise HmlfdError(f"grasp points {path}: no grasps listed")
     return points

@@ -115,17 +115,23 @@ class Scenario:
     max_episode_time: float = 90.0  # s of simulated time before an episode is called failed
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Loads a scenario YAML file; any problem becomes a one-line HmlfdError."""
+def load_typed_yaml(path: str | Path, schema, what: str):
+    """`yaml_load_typed` of a file into `schema`; a missing file or any problem in it becomes a
+    one-line HmlfdError naming `what` it is ("scenario", "grasp points", ...)."""
     path = Path(path)
     if not path.is_file():
-        raise HmlfdError(f"scenario file not found: {path}")
+        raise HmlfdError(f"{what} file not found: {path}")
     try:
-        scenario = yaml_load_typed(schema=Scenario, filename=str(path))
+        return yaml_load_typed(schema=schema, filename=str(path))
     except Exception as e:  # Drake raises RuntimeError with a multi-line message
         detail = " ".join(str(e).split()) or type(e).__name__
-        raise HmlfdError(f"scenario {path}: {detail}") from None
-    _check(scenario, path)
+        raise HmlfdError(f"{what} {path}: {detail}") from None
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Loads a scenario YAML file; any problem becomes a one-line HmlfdError."""
+    scenario = load_typed_yaml(path, Scenario, "scenario")
+    _check(scenario, Path(path))
     return scenario
 
 
