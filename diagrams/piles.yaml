@@ -34,3 +34,12 @@ pile:
   grid_low: [-0.15, -0.10, 0.25]
   grid_high: [0.15, 0.10, 0.45]
   grid_shape: [4, 3, 3]
+# The open RG2 fingers (models/rg2) as they come straight down onto a grasp: a grasp is a
+# positive label only if the depth image shows nothing in their way (labels.fingers_clear).
+fingers:
+  thickness: 0.012          # m along the closing axis
+  width: 0.020              # m across it
+  reach: 0.010              # m the fingertips go below the tcp
+  opening_margin: 0.012     # m the fingers open beyond the widest grasp point pair
+  max_opening: 0.11         # m, the RG2's widest
+  clearance: 0.002          # m kept free around each finger and below the fingertips

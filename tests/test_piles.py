@@ -61,6 +61,41 @@ def test_fingertip_cube_labels(small_nut_piles):
     assert not free_grasps(pd, context)[0].all()
 
 
+def test_open_fingers_need_a_clear_way_down(small_nut_piles):
+    """Fingertip cubes free, yet a neighbour or the bin wall under an open finger blocks the grasp."""
+    from pydrake.math import RigidTransform
+
+    from hmlfd.grasping.labels import label_pile
+    from hmlfd.grasping.piles import free_grasps, image_pile
+
+    pd = small_nut_piles
+    context = pd.diagram.CreateDefaultContext()
+    plant_context = pd.plant.GetMyMutableContextFromRoot(context)
+
+    def place(xs):
+        for k, body in enumerate(pd.objects):
+            p = [xs[k], 0.0, 0.01] if k < len(xs) else [0.5 * (k + 1), 1.0, 0.01]  # the rest out of sight
+            pd.plant.SetFreeBodyPose(plant_context, body, RigidTransform(p))
+        free = free_grasps(pd, context)
+        images, cameras = image_pile(pd, context)
+        poses = np.array([np.concatenate([X.translation(), X.rotation().ToQuaternion().wxyz()])
+                          for X in (pd.plant.EvalBodyPoseInWorld(plant_context, b) for b in pd.objects)])
+        camera = cameras[pd.scenario.cameras[0].config.name]
+        _, ok, _ = label_pile(poses, free, images["depth"], camera["X_WC"], camera["K"], pd.grasp_points.pairs(),
+                              pd.bin_pose, pd.scenario.bin_inner_half_size, pd.scenario.fingers)
+        return free, ok
+
+    free, ok = place([0.0])
+    assert free[0].all() and ok[0].all(), "an isolated flat nut: every grasp usable"
+    # a neighbour 55 mm away along x: clear of the fingertip cubes (they end 31 mm out) but under
+    # the +x open finger (32-44 mm out); the grasps at +-60 degrees pass beside it
+    free, ok = place([0.0, 0.055])
+    assert free[0].all() and ok[0].tolist() == [False, True, True]
+    # 40 mm from the bin's +x wall: the cubes are free, the outer finger comes down on the wall
+    free, ok = place([0.16])
+    assert free[0, 0] and not ok[0, 0] and ok[0, 1:].all()
+
+
 def test_stage_labels_of_a_known_grasp():
     from pydrake.math import RigidTransform, RotationMatrix
 
@@ -140,6 +175,38 @@ def test_generate_piles_command(tmp_path):
     assert meta["object"] == "nut" and cfg.preset == "default"
     proc = run_script("train_gpn.py", "--data", tmp_path / "labels.png", "--out", tmp_path / "skills" / "x")
     assert proc.returncode == 2 and "not a readable HDF5 pile dataset" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_relabel_restores_the_labels_of_older_rules(tmp_path):
+    """A file labelled by older rules is refused for training with the fix named; relabelling
+    it (no simulation) gives exactly the labels the generator writes today."""
+    import shutil
+
+    import h5py
+
+    from conftest import last_json, run_script
+    from hmlfd.grasping.pile_dataset import LABEL_VERSION, load_pile, read_pile_file
+
+    fresh, old = tmp_path / "fresh.h5", tmp_path / "old.h5"
+    run_script("generate_piles.py", "--object", "nut", "--num-piles", 2, "--seed", 11, "--out", fresh,
+               "--scenario", _small_scenario(tmp_path), check=True)
+    shutil.copyfile(fresh, old)
+    with h5py.File(old, "a") as f:  # other rules' labels: every grasp usable, no positive cell
+        f.attrs["label_version"] = 1
+        for name in f["piles"]:
+            f[f"piles/{name}/usable"][...] = True
+            f[f"piles/{name}/grid"][...] = 0
+    proc = run_script("train_gpn.py", "--data", old, "--out", tmp_path / "skill")
+    assert proc.returncode == 2 and "relabel_piles.py --data" in proc.stderr and "Traceback" not in proc.stderr
+    summary = last_json(run_script("relabel_piles.py", "--data", old, "--json", check=True).stdout)
+    assert summary["label_version"] == LABEL_VERSION and summary["files"][0]["num_piles"] == 2
+    assert read_pile_file(old)["attrs"]["label_version"] == LABEL_VERSION
+    for name in ("pile_0", "pile_1"):
+        a, b = load_pile(fresh, name), load_pile(old, name)
+        for key in ("usable", "grid", "cells", "classes", "grasp_of_cell"):
+            assert np.array_equal(a[key], b[key]), key
+    proc = run_script("relabel_piles.py", "--data", tmp_path / "missing.h5")
+    assert proc.returncode == 2 and "not found" in proc.stderr
 
 
 def test_generate_piles_bad_input(tmp_path):

@@ -13,10 +13,11 @@ from hmlfd.grasping.labels import GRID, PileLabels, cell_centre, decode_class  #
 from hmlfd.grasping.piles import project  # noqa: E402
 
 
-def plot_pile_labels(depth, tips_W, free, labels: PileLabels, camera, X_WBin, half_size, out: Path,
+def plot_pile_labels(depth, tips_W, free, usable, labels: PileLabels, camera, X_WBin, half_size, out: Path,
                      title: str = "") -> Path:
-    """Left: free (green) and blocked (red) fingertip cubes. Right: positive stage-1 cells and
-    each cell's stage-2 grasp (centre and fingertip axis)."""
+    """Left: fingertip cubes of usable grasps (green), of free ones that are still unusable
+    (tilted, or an open finger's way down blocked: orange) and of colliding ones (red). Right:
+    positive stage-1 cells and each cell's stage-2 grasp (centre and fingertip axis)."""
     X_WC, K = camera["X_WC"], camera["K"]
     fig, axes = plt.subplots(1, 2, figsize=(10, 5))
     for ax in axes:
@@ -26,9 +27,9 @@ def plot_pile_labels(depth, tips_W, free, labels: PileLabels, camera, X_WBin, ha
     uv = project(tips_W, X_WC, K)  # (N, G, 2, 2)
     for n in range(uv.shape[0]):
         for g in range(uv.shape[1]):
-            colour = "lime" if free[n, g] else "red"
+            colour = "lime" if usable[n, g] else "orange" if free[n, g] else "red"
             axes[0].plot(uv[n, g, :, 0], uv[n, g, :, 1], "s", ms=3, color=colour)
-    axes[0].set_title("fingertip cubes: free (green), colliding (red)")
+    axes[0].set_title("grasps: usable (green), cubes free but unusable (orange), colliding (red)", fontsize=9)
 
     hx, hy = half_size
     R, p = X_WBin.rotation().matrix(), X_WBin.translation()

@@ -15,7 +15,7 @@ from hmlfd.cli import ArgumentParser, non_negative_int, positive_int, print_json
 from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable
 from hmlfd.grasping.figures import plot_pile_labels
-from hmlfd.grasping.labels import GRID, OFFSETS, YAW_BINS, PileLabels, grasp_geometry, pile_labels, usable
+from hmlfd.grasping.labels import GRID, OFFSETS, YAW_BINS, PileLabels, label_pile
 from hmlfd.grasping.pile_dataset import append_piles, read_pile_file
 from hmlfd.grasping.piles import build_pile_diagram, generate_pile, load_pile_scenario
 from hmlfd.parallel import worker_pool
@@ -46,10 +46,10 @@ def make_parser() -> ArgumentParser:
 
 def pile_record(pd, seed: int) -> dict:
     pile = generate_pile(pd, seed)
-    geometry = grasp_geometry(pile.poses, pd.grasp_points.pairs(), pd.bin_pose)
-    ok = usable(pile.free, geometry)
-    labels = pile_labels(ok, geometry, pd.scenario.bin_inner_half_size)
     camera = next(iter(pile.cameras.values()))
+    geometry, ok, labels = label_pile(pile.poses, pile.free, pile.images["depth"], camera["X_WC"], camera["K"],
+                                      pd.grasp_points.pairs(), pd.bin_pose, pd.scenario.bin_inner_half_size,
+                                      pd.scenario.fingers)
     return {
         "seed": seed, "settle_time": pile.settle_time, "settled": pile.settled,
         "depth": pile.images["depth"], "label": pile.images["label"], "poses": pile.poses,
@@ -116,7 +116,8 @@ def main(argv=None) -> int:
         for record in records:
             if args.figure and figure is None:
                 labels = PileLabels(record["grid"], record["cells"], record["classes"], record["grasp_of_cell"])
-                figure = plot_pile_labels(record["depth"], record["_tips"], record["free"], labels, record["_camera"],
+                figure = plot_pile_labels(record["depth"], record["_tips"], record["free"], record["usable"], labels,
+                                          record["_camera"],
                                           pd.bin_pose, scenario.bin_inner_half_size, args.figure,
                                           f"{args.object} pile, seed {record['seed']}")
             header = header or pile_header(pd, record)

@@ -1,7 +1,9 @@
 """GPN, the two-stage grasp proposal network of the thesis (§4.3), in torch.
 
 Stage 1: the overhead depth image (as heights above the bin floor) -> 225 logits, one per cell
-of the 15 x 15 grid over the bin; multi-label, sigmoid cross-entropy; ELU activations.
+of the 15 x 15 grid over the bin; multi-label, sigmoid cross-entropy; ELU activations. It is
+fully convolutional: a score map read at each cell's centre pixel, so every cell is judged by the
+same filters (with a dense head per cell, 216 piles were memorised: train P/R 0.90/1.00, valid 0.37/0.41).
 Stage 2: a square crop of the height map centred on one cell -> 486 logits (9 x 9 centre
 offsets x 6 yaw bins, see labels.py); single label, softmax cross-entropy; ELU.
 The thesis' figures 4.7 and 4.8 (the layer tables) are lost, so both presets are ours:
@@ -22,7 +24,7 @@ from hmlfd.errors import HmlfdError
 from hmlfd.grasping.labels import GRID, NUM_CLASSES
 
 CHECKPOINT_NAME = "gpn.pt"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: fully convolutional stage 1
 
 
 @dataclass
@@ -30,8 +32,8 @@ class GpnConfig:
     preset: str = "default"
     image_size: int = 128
     crop_size: int = 32
-    stage1_channels: list[int] = field(default_factory=lambda: [16, 32, 64, 64])
-    stage1_hidden: int = 256
+    # stage 1: two stride-2 convolutions, then dilated ones (receptive field 55 px, about 23 cm)
+    stage1_channels: list[int] = field(default_factory=lambda: [16, 32, 32, 32, 32])
     stage2_channels: list[int] = field(default_factory=lambda: [32, 64, 64])
     stage2_hidden: int = 256
     height_scale: float = 0.1  # m: heights are divided by this before the network
@@ -40,7 +42,7 @@ class GpnConfig:
 
 PRESETS = {
     "default": GpnConfig(),
-    "thesis": GpnConfig(preset="thesis", stage1_channels=[32, 64, 128, 128, 256], stage1_hidden=1024,
+    "thesis": GpnConfig(preset="thesis", stage1_channels=[32, 64, 128, 128, 128, 256],
                         stage2_channels=[64, 128, 128, 256], stage2_hidden=1024),
 }
 
@@ -54,15 +56,29 @@ def conv_tower(channels: list[int], in_channels: int = 1) -> nn.Sequential:
 
 
 class Stage1Net(nn.Module):
+    """Heights (B, 1, H, W) -> (B, 225) cell logits: a score map at 1/4 resolution, sampled at
+    the cells' centre pixels (`cell_uv`, set from the pile data before training, saved with the weights)."""
+
     def __init__(self, cfg: GpnConfig):
         super().__init__()
-        self.features = conv_tower(cfg.stage1_channels)
-        side = cfg.image_size // 2 ** len(cfg.stage1_channels)
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(cfg.stage1_channels[-1] * side * side, cfg.stage1_hidden),
-                                  nn.ELU(), nn.Linear(cfg.stage1_hidden, GRID * GRID))
+        layers, c = [], 1
+        for k, out in enumerate(cfg.stage1_channels):
+            stride, dilation = (2, 1) if k < 2 else (1, 2)
+            layers += [nn.Conv2d(c, out, 3, stride=stride, padding=dilation, dilation=dilation), nn.ELU()]
+            c = out
+        self.features = nn.Sequential(*layers, nn.Conv2d(c, 1, 1))
+        self.image_size = cfg.image_size
+        self.register_buffer("cell_uv", torch.zeros(GRID * GRID, 2))
+
+    def set_cell_pixels(self, pixels: np.ndarray) -> None:
+        """(15, 15, 2) pixel (u, v) of each cell's centre, as train.cell_pixels gives them."""
+        self.cell_uv.copy_(torch.as_tensor(np.asarray(pixels, dtype=np.float32).reshape(-1, 2)))
 
     def forward(self, heights):  # (B, 1, H, W) -> (B, 225)
-        return self.head(self.features(heights))
+        scores = self.features(heights)
+        grid = (self.cell_uv + 0.5) / self.image_size * 2 - 1  # pixel centres -> [-1, 1], x = u
+        grid = grid.expand(heights.shape[0], -1, -1)[:, None]  # (B, 1, 225, 2)
+        return nn.functional.grid_sample(scores, grid, align_corners=False)[:, 0, 0]
 
 
 class Stage2Net(nn.Module):

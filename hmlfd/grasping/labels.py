@@ -6,8 +6,13 @@ Stage 2: for a positive cell, one of 486 classes = 9 x 9 offsets of the grasp ce
 cell x 6 orientation bins of 30 degrees for the fingertip axis (a parallel grasp is the same
 grasp turned by 180 degrees, so 6 bins cover it). Class = (row * 9 + col) * 6 + yaw_bin.
 
-Our addition: a grasp is usable only if its fingertip axis is within `max_tilt_deg` of horizontal,
-because the gripper comes straight down; the thesis' 2D grasps assume the same.
+Our additions, because the gripper comes straight down with its fingers open (the thesis' 2D
+grasps assume the same approach): a grasp is usable only if its fingertip axis is within
+`max_tilt_deg` of horizontal, and only if both open fingers can come down to it. The thesis'
+fingertip cubes sit where the pads close; the open fingers are wider apart, 12 mm thick and
+reach 10 mm below the tcp, so a neighbour or a bin wall just outside the cubes stops them above
+the grasp. That check (`fingers_clear`) reads the overhead depth image: whatever it sees inside a
+finger's footprint higher than the fingertip's final height is in the way.
 """
 
 from dataclasses import dataclass
@@ -48,8 +53,52 @@ def grasp_geometry(poses7: np.ndarray, pairs: np.ndarray, X_WBin: RigidTransform
     return GraspGeometry(centres, yaws, tilts, tips)
 
 
-def usable(free: np.ndarray, geometry: GraspGeometry, max_tilt_deg: float = 30.0) -> np.ndarray:
-    return free & (geometry.tilts <= np.radians(max_tilt_deg))
+@dataclass
+class FingerConfig:
+    """The open gripper's fingers as they come straight down onto a grasp (the RG2 of models/rg2)."""
+    thickness: float = 0.012  # m along the closing axis
+    width: float = 0.020  # m across it
+    reach: float = 0.010  # m the fingertips go below the tcp
+    opening_margin: float = 0.012  # m the fingers open beyond the widest grasp point pair
+    max_opening: float = 0.11  # m, the gripper's widest
+    clearance: float = 0.002  # m kept free around each finger and below the fingertips
+
+    def opening(self, pairs: np.ndarray) -> float:
+        """How wide the fingers open for an object with these grasp point pairs (G, 2, 3)."""
+        widths = np.linalg.norm(np.asarray(pairs)[:, 1] - np.asarray(pairs)[:, 0], axis=-1)
+        return min(self.max_opening, float(widths.max()) + self.opening_margin)
+
+
+def depth_points(depth: np.ndarray, X_WC: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H*W, 3) world points of a depth image (H, W[, 1]) from a Drake camera at X_WC (4x4)."""
+    depth = np.asarray(depth, dtype=float).reshape(depth.shape[0], depth.shape[1])
+    v, u = np.mgrid[0:depth.shape[0], 0:depth.shape[1]]
+    rays = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3) @ np.linalg.inv(K).T
+    p_C = rays * depth.reshape(-1, 1)
+    return p_C @ X_WC[:3, :3].T + X_WC[:3, 3]
+
+
+def fingers_clear(geometry: GraspGeometry, points_bin: np.ndarray, opening: float, fingers: FingerConfig) -> np.ndarray:
+    """(N, G) bool: both open fingers, centred on each grasp and turned to its axis, come straight
+    down to it without meeting a surface of the depth image (points_bin: (M, 3), bin frame)."""
+    c, t = fingers.clearance, fingers.thickness
+    inner, outer, side = opening / 2 - c, opening / 2 + t + c, fingers.width / 2 + c
+    clear = np.ones(geometry.yaws.shape, dtype=bool)
+    for n, g in np.ndindex(*geometry.yaws.shape):
+        centre, yaw = geometry.centres[n, g], geometry.yaws[n, g]
+        d = points_bin[:, :2] - centre[:2]
+        along = np.abs(d @ [np.cos(yaw), np.sin(yaw)])
+        across = np.abs(d @ [-np.sin(yaw), np.cos(yaw)])
+        under = (along >= inner) & (along <= outer) & (across <= side)
+        clear[n, g] = not np.any(points_bin[under, 2] > centre[2] - fingers.reach + c)
+    return clear
+
+
+def usable(free: np.ndarray, geometry: GraspGeometry, max_tilt_deg: float = 30.0,
+           clear: np.ndarray | None = None) -> np.ndarray:
+    """Free fingertip cubes, a near-horizontal fingertip axis and, if given, clear fingers."""
+    ok = free & (geometry.tilts <= np.radians(max_tilt_deg))
+    return ok if clear is None else ok & clear
 
 
 def cell_of(xy: np.ndarray, half_size) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -112,3 +161,15 @@ def pile_labels(free_usable: np.ndarray, geometry: GraspGeometry, half_size) -> 
     chosen = np.array([best[k][1:] for k in keys], dtype=int).reshape(-1, 2)
     classes = np.array([stage2_class(frac[n, g], geometry.yaws[n, g]) for n, g in chosen], dtype=int)
     return PileLabels(grid, cells, classes, chosen)
+
+
+def label_pile(poses7: np.ndarray, free: np.ndarray, depth: np.ndarray, X_WC: np.ndarray, K: np.ndarray,
+               pairs: np.ndarray, X_WBin: RigidTransform, half_size, fingers: FingerConfig):
+    """(geometry, usable (N, G), PileLabels) of one pile from what its record holds: object
+    poses, the fingertip-cube flags and the overhead depth image."""
+    geometry = grasp_geometry(poses7, pairs, X_WBin)
+    X_BinW = X_WBin.inverse().GetAsMatrix4()
+    points = depth_points(depth, X_WC, K)
+    points_bin = points @ X_BinW[:3, :3].T + X_BinW[:3, 3]
+    ok = usable(free, geometry, clear=fingers_clear(geometry, points_bin, fingers.opening(pairs), fingers))
+    return geometry, ok, pile_labels(ok, geometry, half_size)

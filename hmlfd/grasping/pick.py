@@ -31,7 +31,6 @@ from hmlfd.world.scenario import Scenario, load_typed_yaml
 from hmlfd.world.station import build_station, set_robot_configuration, station_handles
 
 DEFAULT_PICK_SCENARIO = DIAGRAMS_DIR / "pick.yaml"
-GRIP_MARGIN = 0.012  # m of opening beyond the widest grasp point pair
 CLOSE_TIME = 0.9  # s: the command ramps to closed over the first 2/3, the rest lets it settle
 SLOW_SEGMENT_TIME = 0.8  # s, the least time for the descent and the lift
 
@@ -230,8 +229,11 @@ def build_pick_diagram(scenario: PickScenario, pile_scenario: PileScenario, obje
     plant = h.plant
     kin = Ur10Kinematics.from_plant(plant, plant.CreateDefaultContext(), h.arm, h.gripper,
                                     station_scenario.gripper.tcp_frame)
-    widths = np.linalg.norm(np.diff(load_grasp_points(object_name).pairs(), axis=1), axis=-1)
-    opening = min(station_scenario.gripper.max_opening, float(widths.max()) + GRIP_MARGIN)
+    # The fingers open as wide as the pile's labels assumed when they checked the fingers' way down.
+    opening = pile_scenario.fingers.opening(load_grasp_points(object_name).pairs())
+    if opening > station_scenario.gripper.max_opening + 1e-9:
+        raise HmlfdError(f"the pile labels assume the fingers open {opening * 1000:.0f} mm, more than the station's "
+                         f"gripper ({station_scenario.gripper.max_opening * 1000:.0f} mm): fix fingers.max_opening")
     limits = station_scenario.demonstrator.joint_limit_sets[0]
     X_WBin = plant.EvalBodyPoseInWorld(plant.CreateDefaultContext(), plant.GetBodyByName(scenario.bin_model))
     floor_z = X_WBin.translation()[2] + pile_scenario.bin_floor_height

@@ -1,11 +1,13 @@
 """Pile datasets (HDF5): depth images, labels, object poses and seeds of generated piles.
 
   attrs                      scenario (YAML), object, grid, offsets, yaw_bins, bin_pose (4x4),
-                             bin_inner_half_size, camera_X_WC (4x4), camera_K (3x3), hmlfd_version
+                             bin_inner_half_size, camera_X_WC (4x4), camera_K (3x3), hmlfd_version,
+                             label_version (the rules of labels.py the labels follow)
   piles/pile_<i>/depth       (H,W,1) float32 metres, gzip
   piles/pile_<i>/label       (H,W,1) int16 render labels (object body labels), gzip
   piles/pile_<i>/poses       (N,7) object poses xyz + wxyz;  in_bin (N,) bool
-  piles/pile_<i>/free        (N,G) bool: both fingertip cubes collision-free; usable (N,G) bool
+  piles/pile_<i>/free        (N,G) bool: both fingertip cubes collision-free; usable (N,G) bool:
+                             free, near-horizontal and the open fingers' way down clear
   piles/pile_<i>/grid        (15,15) uint8 stage-1 label
   piles/pile_<i>/cells       (K,2) int positive cells; classes (K,) int stage-2 labels;
                              grasp_of_cell (K,2) int (object, grasp)
@@ -24,6 +26,8 @@ from hmlfd import __version__
 from hmlfd.errors import HmlfdError
 from hmlfd.files import updated_hdf5
 
+# 1: fingertip cubes and tilt; 2: also the open fingers' way down (labels.fingers_clear).
+LABEL_VERSION = 2
 PILE_KEYS = ("depth", "label", "poses", "in_bin", "free", "usable", "grid", "cells", "classes", "grasp_of_cell")
 IMAGE_KEYS = ("depth", "label")
 
@@ -36,6 +40,7 @@ def append_piles(path: Path, records: list, header: dict, start_new: bool = Fals
             for key, value in header.items():
                 f.attrs[key] = value
             f.attrs["hmlfd_version"] = __version__
+            f.attrs["label_version"] = LABEL_VERSION
         piles = f.require_group("piles")
         for record in records:
             g = piles.create_group(f"pile_{len(piles)}")
@@ -51,8 +56,9 @@ def append_piles(path: Path, records: list, header: dict, start_new: bool = Fals
     return count
 
 
-def read_pile_file(path: Path) -> dict:
-    """Header attrs and pile names of a pile dataset; a file that is not one is a one-line error."""
+def read_pile_file(path: Path, any_labels: bool = False) -> dict:
+    """Header attrs and pile names of a pile dataset; a file that is not one, or (unless
+    `any_labels`) one labelled by older rules, is a one-line error."""
     path = Path(path)
     if not path.is_file():
         raise HmlfdError(f"pile dataset not found: {path}")
@@ -65,11 +71,16 @@ def read_pile_file(path: Path) -> dict:
                 missing = [k for k in PILE_KEYS if k not in f["piles"][name]]
                 if missing:
                     raise HmlfdError(f"{path}: {name} is incomplete (missing {missing})")
-            return {"attrs": dict(f.attrs), "piles": names}
+            attrs = dict(f.attrs)
     except HmlfdError:
         raise
     except (OSError, ValueError, KeyError) as e:
         raise HmlfdError(f"{path} is not a readable HDF5 pile dataset ({' '.join(str(e).split())})") from None
+    version = int(attrs.get("label_version", 1))
+    if version != LABEL_VERSION and not any_labels:
+        raise HmlfdError(f"{path} has labels of version {version}, this hmlfd makes version {LABEL_VERSION}: "
+                         f"run scripts/relabel_piles.py --data {path}")
+    return {"attrs": attrs, "piles": names}
 
 
 def load_pile(path: Path, name: str) -> dict:

@@ -28,6 +28,7 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
 from hmlfd.errors import HmlfdError
+from hmlfd.grasping.labels import FingerConfig
 from hmlfd.world.models import GraspPoints, load_grasp_points, make_parser
 from hmlfd.world.scenario import StationCamera, load_typed_yaml
 from hmlfd.world.station import add_camera
@@ -57,6 +58,7 @@ class PileScenario:
     bin_height: float = 0.15
     bin_floor_height: float = 0.01  # m, top of the bin's floor above its frame
     pile: PileConfig = field(default_factory=PileConfig)
+    fingers: FingerConfig = field(default_factory=FingerConfig)  # the gripper the labels are for
 
 
 def load_pile_scenario(path: str | Path) -> PileScenario:
@@ -163,7 +165,16 @@ def generate_pile(pd: PileDiagram, seed: int) -> Pile:
             pd.plant.SetFreeBodyPose(plant_context, body, RigidTransform([3.0 * k, 0.0, PARKING_Z]))
     pd.plant.SetVelocities(plant_context, np.zeros(pd.plant.num_velocities()))
     poses = np.array([_pose7(pd.plant.EvalBodyPoseInWorld(plant_context, b)) for b in pd.objects])
-    images = {}
+    images, cameras = image_pile(pd, context)
+    labels = np.array([int(b.index()) for b in pd.objects])
+    free = free_grasps(pd, context) & in_bin[:, None]
+    return Pile(int(seed), pd.object_name, poses, in_bin, settle_time, settled, images, labels, free, cameras)
+
+
+def image_pile(pd: PileDiagram, context) -> tuple[dict, dict]:
+    """(images, cameras): every camera port's image (port name -> array) and each camera's
+    {"X_WC": 4x4, "K": 3x3}, for the pile as it lies in `context`."""
+    images, cameras = {}, {}
     for camera in pd.scenario.cameras:
         for port in (camera.depth_port, camera.label_port, camera.rgb_port):
             if port:
@@ -171,15 +182,11 @@ def generate_pile(pd: PileDiagram, seed: int) -> Pile:
         if camera.depth_port:  # out of range -> the far plane, so every pixel is a finite depth
             depth = images[camera.depth_port]
             depth[~np.isfinite(depth)] = camera.config.z_far
-    labels = np.array([int(b.index()) for b in pd.objects])
-    free = free_grasps(pd, context) & in_bin[:, None]
-    cameras = {}
-    for camera in pd.scenario.cameras:
         X_WB = pd.diagram.GetOutputPort(f"{camera.config.name}_pose").Eval(context)
         X_WC = X_WB @ camera.config.X_BD.GetDeterministicValue()
         K = camera.config.MakeCameras()[1].core().intrinsics().intrinsic_matrix()
         cameras[camera.config.name] = {"X_WC": X_WC.GetAsMatrix4(), "K": np.array(K)}
-    return Pile(int(seed), pd.object_name, poses, in_bin, settle_time, settled, images, labels, free, cameras)
+    return images, cameras
 
 
 def project(points_W: np.ndarray, X_WC: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -99,6 +99,7 @@ def load_training_data(paths, cfg):
             raise HmlfdError(f"{path} holds no piles")
         pixels = cell_pixels(attrs)
         header.setdefault("mirror_flips", mirror_flips(pixels, cfg.image_size))
+        header.setdefault("cell_pixels", pixels)
         widths = np.linalg.norm(np.diff(np.asarray(attrs["grasp_pairs"]), axis=1), axis=-1)
         header.setdefault("surface_radius", SURFACE_RADIUS * float(widths.max()))
         radius_px = surface_radius_px(attrs, header["surface_radius"])
@@ -192,12 +193,13 @@ def train_gpn(paths, out_dir, preset="default", epochs=40, batch=32, lr=1e-3, se
     train, valid = split["train"], split["valid"]
     if len(train["x2"]) == 0:
         raise HmlfdError("the training piles have no free grasp at all: nothing for stage 2 to learn")
-    flips = header.pop("mirror_flips")
+    flips, pixels = header.pop("mirror_flips"), header.pop("cell_pixels")
     flips = flips if augment else {}
     evaluated = dict(train)
     train = augment_with_mirrors(train, flips)
     torch.manual_seed(seed)
     stage1, stage2 = Stage1Net(cfg), Stage2Net(cfg)
+    stage1.set_cell_pixels(pixels)
     # positives are rare (a few of 225 cells): weight them up so recall does not collapse
     pos = float(train["y1"].mean().clamp(min=1e-3))
     bce = nn.BCEWithLogitsLoss(pos_weight=torch.tensor((1 - pos) / pos).clamp(max=20.0))
