@@ -41,7 +41,7 @@ def test_oracle_pick_lifts_a_nut_and_an_empty_grasp_lifts_nothing(small_pick):
     rel = [(pd.X_WBin.inverse() @ X).translation() for X in poses]
     assert np.allclose(rel, [(piles.bin_pose.inverse() @ RigidTransform(p[:3])).translation() for p in pile["poses"]])
 
-    grasp = oracle_grasp(poses, pile["usable"], piles.grasp_points.pairs(), piles.bin_pose, pile["poses"])
+    grasp = oracle_grasp(poses, pile["usable"], pile["free"], piles.grasp_points.pairs(), piles.bin_pose, pile["poses"])
     result = run_pick(pd, poses, grasp)
     assert result.success, result.message
     assert 0 <= result.lifted_object < len(poses) and pile["in_bin"][result.lifted_object]

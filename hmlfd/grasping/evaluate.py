@@ -3,7 +3,7 @@ same piles, in the same run.
 
   gpn     the grasp skill (GraspProposalSystem on the overhead depth image, wired in the diagram)
   random  a random object in the bin, gripper centred on its centre of mass from above, random yaw
-  oracle  the flattest ground-truth collision-free grasp point (the labels the GPN learns from)
+  oracle  the flattest ground-truth usable grasp point (the labels the GPN learns from; see oracle_grasp)
 
 Piles are generated from seeds (pile i: seed S + i; use seeds never used in training) or read
 from a pile dataset (--piles FILE, e.g. held-out piles from generate_piles.py).
@@ -22,7 +22,7 @@ from hmlfd.cli import ArgumentParser, non_negative_int, positive_int, print_json
 from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable, write_text_atomically
 from hmlfd.grasping.generate import pile_record
-from hmlfd.grasping.labels import grasp_geometry
+from hmlfd.grasping.labels import grasp_geometry, usable
 from hmlfd.grasping.pick import DEFAULT_PICK_SCENARIO, build_pick_diagram, load_pick_scenario, pile_in_pick_world, run_pick
 from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
 from hmlfd.grasping.piles import build_pile_diagram
@@ -79,8 +79,8 @@ class PileEvaluator:
                 result = run_pick(pd, poses, record_meshcat=record_meshcat)
             else:
                 grasp = (random_grasp(pd, poses, pile["in_bin"], int(pile["seed"])) if method == "random"
-                         else oracle_grasp(poses, pile["usable"], self.piles.grasp_points.pairs(), X_WBin_pile,
-                                           pile["poses"]))
+                         else oracle_grasp(poses, pile["usable"], pile["free"], self.piles.grasp_points.pairs(),
+                                           X_WBin_pile, pile["poses"]))
                 if grasp is None:
                     out[method] = {"success": False, "message": "no collision-free grasp point in the pile",
                                    "wall_s": 0.0}
@@ -103,13 +103,17 @@ def random_grasp(pd, poses: list, in_bin: np.ndarray, seed: int) -> RigidTransfo
     return RigidTransform(R, p)
 
 
-def oracle_grasp(poses: list, usable_grasps: np.ndarray, pairs: np.ndarray, X_WBin_pile, poses7) -> RigidTransform | None:
-    """The oracle: of the usable (collision-free, near-horizontal) labelled grasp points, the one
-    whose fingertip axis is nearest horizontal (a tilted object deflects straight-down fingers)."""
-    if not usable_grasps.any():
-        return None
+def oracle_grasp(poses: list, usable_grasps: np.ndarray, free: np.ndarray, pairs: np.ndarray, X_WBin_pile,
+                 poses7) -> RigidTransform | None:
+    """The oracle: of the usable labelled grasp points (cubes free, near-horizontal, the open
+    fingers' way down clear), the one whose fingertip axis is nearest horizontal (a tilted object
+    deflects straight-down fingers). A pile with none falls back to the grasps whose cubes are free
+    and near-horizontal, where a finger may yet push a light neighbour aside."""
     geometry = grasp_geometry(poses7, pairs, X_WBin_pile)
-    n, g = min(zip(*np.nonzero(usable_grasps)), key=lambda ng: geometry.tilts[ng[0], ng[1]])
+    candidates = usable_grasps if usable_grasps.any() else usable(free, geometry)
+    if not candidates.any():
+        return None
+    n, g = min(zip(*np.nonzero(candidates)), key=lambda ng: geometry.tilts[ng[0], ng[1]])
     a, b = pairs[g]
     return top_down_grasp(poses[n], a, b)
 
