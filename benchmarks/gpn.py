@@ -33,7 +33,7 @@ def main():
     records = [pile_record(pd, 5000 + k) for k in range(args.piles)]
     piles_per_minute = 60.0 * args.piles / (time.perf_counter() - t0)
     cam = records[0]["_camera"]
-    meta = {**pile_header(pd, records[0]), "grasp_depth": 0.008}
+    meta = pile_header(pd, records[0])
     results = {}
     presets = {"skill": load_gpn(args.skill)[:3]} if args.skill else {n: (c, Stage1Net(c), Stage2Net(c)) for n, c in PRESETS.items()}
     for name, (cfg, s1, s2) in presets.items():

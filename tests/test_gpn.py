@@ -12,7 +12,8 @@ from hmlfd.grasping.gpn import PRESETS, Stage1Net, Stage2Net, crop, height_map, 
 def test_output_shapes(preset):
     cfg = PRESETS[preset]
     assert Stage1Net(cfg)(torch.zeros(2, 1, cfg.image_size, cfg.image_size)).shape == (2, 225)
-    assert Stage2Net(cfg)(torch.zeros(3, 1, cfg.crop_size, cfg.crop_size)).shape == (3, 486)
+    logits, height = Stage2Net(cfg)(torch.zeros(3, 1, cfg.crop_size, cfg.crop_size))
+    assert logits.shape == (3, 486) and height.shape == (3,)
 
 
 def test_a_training_step_lowers_the_loss_on_a_fixed_batch():
@@ -30,14 +31,17 @@ def test_a_training_step_lowers_the_loss_on_a_fixed_batch():
         loss.backward()
         opt.step()
     assert loss_fn(net(x), y).item() < before
-    net2, xs, ys = Stage2Net(cfg), torch.rand(6, 1, cfg.crop_size, cfg.crop_size), torch.randint(0, 486, (6,))
+    from hmlfd.grasping.train import stage2_loss
+
+    net2, xs = Stage2Net(cfg), torch.rand(6, 1, cfg.crop_size, cfg.crop_size)
+    ys = torch.stack([torch.randint(0, 486, (6,)).float(), torch.rand(6) * 0.3], dim=1)  # class, height
     opt = torch.optim.Adam(net2.parameters(), lr=1e-3)
-    before = torch.nn.functional.cross_entropy(net2(xs), ys).item()
+    before = stage2_loss(net2(xs), ys).item()
     for _ in range(5):
         opt.zero_grad()
-        torch.nn.functional.cross_entropy(net2(xs), ys).backward()
+        stage2_loss(net2(xs), ys).backward()
         opt.step()
-    assert torch.nn.functional.cross_entropy(net2(xs), ys).item() < before
+    assert stage2_loss(net2(xs), ys).item() < before
 
 
 def test_height_map_and_crop():
@@ -100,10 +104,12 @@ def test_mirror_augmentation_matches_the_mirrored_geometry():
     assert mirror_flips(pixels + [5.0, 0.0], 128) == {}  # off-centre camera: no augmentation
 
     part = {"x1": torch.arange(2 * 128 * 128, dtype=torch.float32).reshape(2, 1, 128, 128),
-            "y1": torch.zeros(2, 225), "x2": torch.rand(3, 1, 32, 32), "y2": torch.tensor([0, 100, 485])}
+            "y1": torch.zeros(2, 225), "x2": torch.rand(3, 1, 32, 32), "y2": torch.tensor([0, 100, 485]),
+            "h2": torch.tensor([0.1, 0.2, 0.3])}
     part["y1"][0, 0] = 1.0  # cell (0, 0)
     big = augment_with_mirrors(part, {"rows": 0, "cols": 1})
     assert big["x1"].shape == (8, 1, 128, 128) and big["y2"].shape == (12,)
+    assert torch.equal(big["h2"], part["h2"].repeat(4))  # heights do not mirror
     grids = big["y1"].reshape(-1, 15, 15)
     assert grids[2, 14, 0] == 1 and grids[4, 0, 14] == 1 and grids[6, 14, 14] == 1  # each mirror moves the cell
     assert torch.equal(big["x1"][2], torch.flip(part["x1"][0], [1]))  # image rows reversed

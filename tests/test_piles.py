@@ -256,7 +256,7 @@ def test_skill_library_finds_skills_by_name(tiny_nut_skill):
 
     library, _ = tiny_nut_skill
     cfg, _, _, meta = load_skill(library, "nut")
-    assert meta["object"] == "nut" and "grasp_depth" in meta
+    assert meta["object"] == "nut" and "floor_distance" in meta
     with pytest.raises(HmlfdError, match=r"no grasp skill for 'cup' in .* \(it has: nut\)"):
         load_skill(library, "cup")
 

@@ -5,7 +5,10 @@ of the 15 x 15 grid over the bin; multi-label, sigmoid cross-entropy; ELU activa
 fully convolutional: a score map read at each cell's centre pixel, so every cell is judged by the
 same filters (with a dense head per cell, 216 piles were memorised: train P/R 0.90/1.00, valid 0.37/0.41).
 Stage 2: a square crop of the height map centred on one cell -> 486 logits (9 x 9 centre
-offsets x 6 yaw bins, see labels.py); single label, softmax cross-entropy; ELU.
+offsets x 6 yaw bins, see labels.py); single label, softmax cross-entropy; ELU. Our addition: a
+second head regresses the grasp centre's height above the floor (L1). A rule read off the
+depth image (the highest surface near the centre, less a learned depth) was 10-20 mm too high
+for a quarter of the usable nut grasps: those where a neighbour leans over the nut or the nut is tilted.
 The thesis' figures 4.7 and 4.8 (the layer tables) are lost, so both presets are ours:
 `default` trains in minutes on a CPU, `thesis` is wider and deeper.
 
@@ -24,7 +27,7 @@ from hmlfd.errors import HmlfdError
 from hmlfd.grasping.labels import GRID, NUM_CLASSES
 
 CHECKPOINT_NAME = "gpn.pt"
-FORMAT_VERSION = 2  # 2: fully convolutional stage 1
+FORMAT_VERSION = 3  # 2: fully convolutional stage 1; 3: stage 2 regresses the grasp height
 
 
 @dataclass
@@ -86,11 +89,16 @@ class Stage2Net(nn.Module):
         super().__init__()
         self.features = conv_tower(cfg.stage2_channels)
         side = cfg.crop_size // 2 ** len(cfg.stage2_channels)
-        self.head = nn.Sequential(nn.Flatten(), nn.Linear(cfg.stage2_channels[-1] * side * side, cfg.stage2_hidden),
-                                  nn.ELU(), nn.Linear(cfg.stage2_hidden, NUM_CLASSES))
+        self.hidden = nn.Sequential(nn.Flatten(), nn.Linear(cfg.stage2_channels[-1] * side * side, cfg.stage2_hidden),
+                                    nn.ELU())
+        self.classes = nn.Linear(cfg.stage2_hidden, NUM_CLASSES)
+        self.height = nn.Linear(cfg.stage2_hidden, 1)
 
-    def forward(self, crops):  # (B, 1, c, c) -> (B, 486)
-        return self.head(self.features(crops))
+    def forward(self, crops):
+        """(B, 1, c, c) -> class logits (B, 486) and the grasp centre's height above the floor
+        (B,), in the height map's units (m / height_scale)."""
+        hidden = self.hidden(self.features(crops))
+        return self.classes(hidden), self.height(hidden)[:, 0]
 
 
 def height_map(depth: np.ndarray, floor_distance: float, scale: float) -> np.ndarray:
@@ -98,22 +106,6 @@ def height_map(depth: np.ndarray, floor_distance: float, scale: float) -> np.nda
     the bin floor, divided by `scale`. Anything below the floor (or out of range) reads 0."""
     h = np.clip(floor_distance - depth[..., 0], 0.0, None) / scale
     return h[None].astype(np.float32)
-
-
-def surface_height(heights: np.ndarray, uv, radius_px: float, scale: float) -> float:
-    """m above the floor: the highest point of the height map (1, H, W) in a square window of
-    half-width radius_px around pixel (u, v). The window spans the object around a grasp centre,
-    which may itself be a hole (a nut's) that shows the floor."""
-    r = max(int(round(radius_px)), 1)
-    u, v = int(round(uv[0])), int(round(uv[1]))
-    h, w = heights.shape[1:]
-    window = heights[0, max(v - r, 0):min(v + r + 1, h), max(u - r, 0):min(u + r + 1, w)]
-    return float(window.max() if window.size else 0.0) * scale
-
-
-def surface_radius_px(meta_or_attrs, radius_m: float) -> float:
-    """A length on the bin floor in pixels of the overhead camera (focal length / distance)."""
-    return radius_m * float(np.asarray(meta_or_attrs["camera_K"])[0, 0]) / float(meta_or_attrs["floor_distance"])
 
 
 def crop(heights: np.ndarray, uv, size: int) -> np.ndarray:

@@ -20,7 +20,7 @@ from pydrake.systems.framework import LeafSystem, ValueProducer
 from pydrake.systems.sensors import ImageDepth32F
 
 from hmlfd.errors import HmlfdError
-from hmlfd.grasping.gpn import crop, height_map, load_gpn, surface_height, surface_radius_px
+from hmlfd.grasping.gpn import crop, height_map, load_gpn
 from hmlfd.grasping.labels import GRID, cell_centre, decode_class
 from hmlfd.grasping.piles import project
 
@@ -50,8 +50,7 @@ class GraspProposal:
 
     def __init__(self, cfg, stage1, stage2, meta):
         self.cfg, self.stage1, self.stage2, self.meta = cfg, stage1, stage2, meta
-        for key in ("bin_pose", "bin_inner_half_size", "camera_X_WC", "camera_K", "floor_distance", "grasp_depth",
-                    "surface_radius"):
+        for key in ("bin_pose", "bin_inner_half_size", "camera_X_WC", "camera_K", "floor_distance"):
             if key not in meta:
                 raise HmlfdError(f"grasp skill for {meta.get('object')!r} lacks {key!r}; retrain it with train_gpn.py")
         # The camera is fixed to the bin: wherever the bin stands, it sits where it did in training.
@@ -76,14 +75,13 @@ class GraspProposal:
         X_WBin = X_WC @ self.X_CBin
         pixels = [self._pixel(cell_centre(r, c, self.half), floor_z, X_WC, X_WBin) for r, c in cells]
         crops = torch.from_numpy(np.stack([crop(heights, uv, self.cfg.crop_size) for uv in pixels]))
-        p2 = torch.softmax(self.stage2(crops), dim=1).numpy()
+        logits, heights2 = self.stage2(crops)
+        p2 = torch.softmax(logits, dim=1).numpy()
         best = int(np.argmax([p1[r, c] * p2[k].max() for k, (r, c) in enumerate(cells)]))
         r, c = cells[best]
         cls = int(p2[best].argmax())
         xy, yaw = decode_class(cls, r, c, self.half)
-        uv = self._pixel(xy, floor_z, X_WC, X_WBin)
-        surface = surface_height(heights, uv, surface_radius_px(self.meta, self.meta["surface_radius"]), self.cfg.height_scale)
-        z_bin = surface - float(self.meta["grasp_depth"])
+        z_bin = float(heights2[best]) * self.cfg.height_scale  # the grasp centre above the floor
         p_W = np.ravel(X_WBin @ np.array([xy[0], xy[1], 0.0]))
         p_W[2] = floor_z + max(z_bin, 0.005)
         yaw_W = yaw + float(X_WBin.rotation().ToRollPitchYaw().yaw_angle())
