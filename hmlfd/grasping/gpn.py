@@ -7,8 +7,8 @@ same filters (with a dense head per cell, 216 piles were memorised: train P/R 0.
 Stage 2: a square crop of the height map centred on one cell -> 486 logits (9 x 9 centre
 offsets x 6 yaw bins, see labels.py); single label, softmax cross-entropy; ELU. Our addition: a
 second head regresses the grasp centre's height above the floor (L1). A rule read off the
-depth image (the highest surface near the centre, less a learned depth) was 10-20 mm too high
-for a quarter of the usable nut grasps: those where a neighbour leans over the nut or the nut is tilted.
+depth image (the highest surface near the centre, less a learned depth) was more than 8 mm too
+high for a third of the usable nut grasps: where a neighbour leans over the nut, or it is tilted.
 The thesis' figures 4.7 and 4.8 (the layer tables) are lost, so both presets are ours:
 `default` trains in minutes on a CPU, `thesis` is wider and deeper.
 
