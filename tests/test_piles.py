@@ -169,7 +169,8 @@ def test_generate_piles_command(tmp_path):
                       check=True)
     metrics = last_json(proc.stdout)
     assert metrics["object"] == "nut" and metrics["train_piles"] == 2 and metrics["valid_piles"] == 1
-    assert {"stage1_precision", "stage1_recall"} <= set(metrics["valid"])
+    assert {"stage1_precision", "stage1_recall", "stage1_top_cell_positive"} <= set(metrics["valid"])
+    assert 0.0 <= metrics["valid"]["stage1_top_cell_positive"] <= 1.0
     assert (tmp_path / "skills" / "nut" / "metrics.json").is_file()
     cfg, stage1, stage2, meta = load_gpn(tmp_path / "skills" / "nut", "nut")
     assert meta["object"] == "nut" and cfg.preset == "default"

@@ -170,11 +170,14 @@ def stage2_loss(output, target):
 def evaluate(stage1, stage2, part, cfg, half) -> dict:
     out = {}
     if len(part["x1"]):
-        predicted = torch.sigmoid(stage1(part["x1"])) > cfg.threshold
+        scores = stage1(part["x1"])
+        predicted = torch.sigmoid(scores) > cfg.threshold
         truth = part["y1"] > 0.5
         tp = int((predicted & truth).sum())
         out["stage1_precision"] = tp / max(int(predicted.sum()), 1)
         out["stage1_recall"] = tp / max(int(truth.sum()), 1)
+        # what a pick relies on: the best-scoring cell of a pile holds a usable grasp
+        out["stage1_top_cell_positive"] = float(truth.gather(1, scores.argmax(dim=1, keepdim=True)).float().mean())
     if len(part["x2"]):
         logits, heights = stage2(part["x2"])
         classes = logits.argmax(dim=1).numpy()
