@@ -16,7 +16,7 @@ setup: $(STAMP)
 # keeps pip from pulling a multi-GB CUDA build.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --disable-pip-version-check -e '.[test,bench]'
+	$(BIN)/pip install --quiet --disable-pip-version-check -e '.[test,bench,segment]'
 	touch $(STAMP)
 
 demo: $(STAMP)

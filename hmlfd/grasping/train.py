@@ -13,7 +13,6 @@ import numpy as np
 import torch
 from pydrake.math import RigidTransform
 from torch import nn
-from tqdm import tqdm
 
 from hmlfd.cli import ArgumentParser, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
@@ -22,6 +21,7 @@ from hmlfd.grasping.gpn import PRESETS, Stage1Net, Stage2Net, crop, height_map, 
 from hmlfd.grasping.labels import GRID, OFFSETS, YAW_BINS, cell_centre, decode_class, grasp_geometry
 from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
 from hmlfd.grasping.piles import project
+from hmlfd.training import fit
 
 VALID_EVERY = 10
 # Weight of the stage-2 height loss (L1, height-map units) beside the class loss. On the 24 nut
@@ -135,28 +135,6 @@ def load_training_data(paths, cfg):
         part["h2"] = torch.tensor(part["h2"], dtype=torch.float32)
         part["truth"] = np.array(part["truth"], dtype=float).reshape(-1, 5)
     return object_name, split, half, header
-
-
-def fit(model, x, y, loss_fn, epochs, batch, lr, desc, seed):
-    torch.manual_seed(seed)
-    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
-    model.train()
-    losses = []
-    bar = tqdm(range(epochs), desc=desc, unit="epoch", dynamic_ncols=True)
-    for _ in bar:
-        order = torch.randperm(len(x))
-        total = 0.0
-        for i in range(0, len(x), batch):
-            idx = order[i:i + batch]
-            optimizer.zero_grad()
-            loss = loss_fn(model(x[idx]), y[idx])
-            loss.backward()
-            optimizer.step()
-            total += loss.item() * len(idx)
-        losses.append(total / max(len(x), 1))
-        bar.set_postfix(loss=f"{losses[-1]:.4f}")
-    model.eval()
-    return losses
 
 
 def stage2_loss(output, target):

@@ -1,0 +1,145 @@
+"""The policy bundle: everything replay needs to run the learned controller, in one folder.
+
+`<dir>/policy.pt` holds plain tensors and primitives only (loaded with weights_only=True):
+format, the full PolicyConfig, the encoder and combined-LSTM weights, the normalization
+statistics and training metadata. `<dir>/metrics.json` and `<dir>/figures/` sit beside it.
+"""
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from hmlfd.errors import HmlfdError
+from hmlfd.files import atomic_output
+from hmlfd.learning.action_types import ActionTypeConfig
+from hmlfd.learning.encoder import ENCODER_PRESETS, EncoderConfig, StereoDepthEncoder
+from hmlfd.learning.recurrent import PolicyNormalization, RecurrentConfig, RecurrentPolicy
+
+FORMAT_VERSION = 1
+BUNDLE_NAME = "policy.pt"
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    preset: str = "default"
+    encoder: EncoderConfig = ENCODER_PRESETS["default"]
+    recurrent: RecurrentConfig = RecurrentConfig()
+    action_types: ActionTypeConfig = ActionTypeConfig()
+    rate_hz: float = 10.0
+    filter_window: int = 10  # moving average over predicted joints at replay (thesis §5.3)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "PolicyConfig":
+        try:
+            return PolicyConfig(
+                preset=d["preset"], encoder=EncoderConfig(**d["encoder"]), recurrent=RecurrentConfig(**d["recurrent"]),
+                action_types=ActionTypeConfig(**d["action_types"]), rate_hz=float(d["rate_hz"]),
+                filter_window=int(d["filter_window"]))
+        except (KeyError, TypeError) as e:
+            raise HmlfdError(f"policy config does not match this version of hmlfd ({e})") from None
+
+
+@dataclass
+class PolicyBundle:
+    config: PolicyConfig
+    encoder: StereoDepthEncoder
+    controller: RecurrentPolicy
+    normalization: PolicyNormalization
+    meta: dict = field(default_factory=dict)
+    # the segmentation-only and controller-only LSTMs trained beside it, kept for comparisons
+    comparison: dict = field(default_factory=dict)
+
+
+def save_bundle(directory: Path, bundle: PolicyBundle) -> Path:
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / BUNDLE_NAME
+    with atomic_output(path) as tmp:
+        torch.save({"format": FORMAT_VERSION, "config": bundle.config.to_dict(),
+                    "encoder": bundle.encoder.state_dict(), "controller": bundle.controller.state_dict(),
+                    "normalization": bundle.normalization.to_dict(), "meta": bundle.meta,
+                    "comparison": {name: {"config": asdict(model.cfg), "state": model.state_dict()}
+                                   for name, model in bundle.comparison.items()}}, tmp)
+    return path
+
+
+def _bundle_path(directory: Path) -> Path:
+    directory = Path(directory)
+    path = directory / BUNDLE_NAME if directory.is_dir() else directory
+    if not path.is_file():
+        raise HmlfdError(f"no policy bundle at {path} (train one with scripts/train_policy.py --out {directory})")
+    return path
+
+
+def _read_blob(path: Path) -> dict:
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise HmlfdError(f"{path} is not a readable policy bundle ({' '.join(str(e).split())[:200]})") from None
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT_VERSION or "config" not in blob:
+        raise HmlfdError(f"{path} is not a policy bundle of format {FORMAT_VERSION}")
+    return blob
+
+
+def load_encoder(directory: Path, preset: str | None = None) -> tuple[EncoderConfig, StereoDepthEncoder]:
+    """The encoder of a bundle (for --encoder: continue training it); refuses another preset."""
+    path = _bundle_path(directory)
+    blob = _read_blob(path)
+    cfg = PolicyConfig.from_dict(blob["config"]).encoder
+    if preset is not None and cfg.preset != preset:
+        raise HmlfdError(f"{path} holds a {cfg.preset!r} encoder, but the {preset!r} preset was asked for")
+    encoder = StereoDepthEncoder(cfg)
+    _load_weights(encoder, blob["encoder"], path, "encoder")
+    return cfg, encoder
+
+
+def load_bundle(directory: Path, expected: PolicyConfig | None = None) -> PolicyBundle:
+    """The bundle in `directory`, in eval mode; every problem (missing, unreadable, other format,
+    config unlike `expected`, weights unlike the config) is a one-line HmlfdError."""
+    path = _bundle_path(directory)
+    blob = _read_blob(path)
+    config = PolicyConfig.from_dict(blob["config"])
+    if expected is not None and config != expected:
+        diff = [k for k, v in expected.to_dict().items() if config.to_dict()[k] != v]
+        raise HmlfdError(f"{path} was trained with another config (differs in {', '.join(diff)})")
+    encoder, controller = StereoDepthEncoder(config.encoder), RecurrentPolicy(config.recurrent)
+    _load_weights(encoder, blob["encoder"], path, "encoder")
+    _load_weights(controller, blob["controller"], path, "controller")
+    try:
+        normalization = PolicyNormalization.from_dict(blob["normalization"])
+    except (KeyError, TypeError, AttributeError) as e:
+        raise HmlfdError(f"{path}: normalization statistics are missing or broken ({e})") from None
+    if normalization.input_mean.shape != (config.recurrent.input_dim,):
+        raise HmlfdError(f"{path}: normalization has {normalization.input_mean.shape} inputs, "
+                         f"the controller {config.recurrent.input_dim}")
+    encoder.eval()
+    controller.eval()
+    return PolicyBundle(config, encoder, controller, normalization, blob.get("meta", {}))
+
+
+def load_comparison_models(directory: Path) -> dict:
+    """The LSTMs trained beside the bundle's combined one ({'segmentation': ..., 'controller': ...})."""
+    path = _bundle_path(directory)
+    blob = _read_blob(path)
+    models = {}
+    for name, entry in blob.get("comparison", {}).items():
+        try:
+            model = RecurrentPolicy(RecurrentConfig(**entry["config"]))
+        except (KeyError, TypeError) as e:
+            raise HmlfdError(f"{path}: comparison model {name!r} has a config this hmlfd cannot read ({e})") from None
+        _load_weights(model, entry["state"], path, f"{name} LSTM")
+        models[name] = model.eval()
+    if not models:
+        raise HmlfdError(f"{path} holds no comparison models (retrain it with scripts/train_policy.py)")
+    return models
+
+
+def _load_weights(module: torch.nn.Module, state: dict, path: Path, what: str) -> None:
+    try:
+        module.load_state_dict(state)
+    except (RuntimeError, KeyError, TypeError) as e:
+        raise HmlfdError(f"{path}: {what} weights do not match its config ({' '.join(str(e).split())[:200]})") from None

@@ -1,0 +1,79 @@
+"""Demonstration files -> the arrays that policy training reads, with every input checked.
+
+The split is by whole demonstrations and comes from each file's `mask/valid` (every tenth demo,
+see recording/dataset.py); a file too small to hold one gives its last demo to validation.
+"""
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from hmlfd.errors import HmlfdError
+from hmlfd.recording.dataset import IMAGE_KEYS, OBS_KEYS, load_demo, read_dataset_info
+
+
+@dataclass
+class Demonstration:
+    source: str          # "<file>:<demo name>"
+    valid: bool          # held out from training
+    obs: dict            # OBS_KEYS arrays as recorded
+    actions: np.ndarray  # (T, 7)
+    rate_hz: float
+
+    def __len__(self):
+        return len(self.actions)
+
+
+def _split_and_rate(path: Path, names: list[str]) -> tuple[set[str], float]:
+    with h5py.File(path, "r") as f:
+        valid = {n.decode() for n in f["mask/valid"][()]} if "mask/valid" in f else set()
+        rate = float(f["data"].attrs.get("rate_hz", 10.0))
+    if not valid & set(names):
+        valid = {names[-1]}
+    return valid, rate
+
+
+def check_demonstration(demo: Demonstration, image_size: int) -> None:
+    """One-line errors for what training cannot use: wrong shapes, NaN, empty or mismatched lengths."""
+    length = len(demo.actions)
+    if length < 2:
+        raise HmlfdError(f"{demo.source} has {length} samples; a demonstration needs at least 2")
+    for key, (shape, _) in OBS_KEYS.items():
+        value = demo.obs[key]
+        if key in IMAGE_KEYS:
+            shape = (image_size, image_size, shape[2])
+        if value.shape != (length, *shape):
+            raise HmlfdError(f"{demo.source}: obs/{key} has shape {value.shape}, expected {(length, *shape)}")
+        if value.dtype.kind == "f" and not np.all(np.isfinite(value)):
+            raise HmlfdError(f"{demo.source}: obs/{key} has NaN or inf")
+    if demo.actions.shape != (length, 7) or not np.all(np.isfinite(demo.actions)):
+        raise HmlfdError(f"{demo.source}: actions must be a finite ({length}, 7) array, got {demo.actions.shape}")
+
+
+def load_demonstrations(paths, image_size: int = 128) -> list[Demonstration]:
+    """Every successful demonstration of every file, checked; raises HmlfdError with the file and demo."""
+    demos = []
+    for path in paths:
+        path = Path(path)
+        if not path.is_file():
+            raise HmlfdError(f"--data {path}: no such file")
+        info = read_dataset_info(path)
+        if not info["demos"]:
+            raise HmlfdError(f"{path} holds no demonstrations")
+        valid, rate = _split_and_rate(path, info["demos"])
+        for name in info["demos"]:
+            raw = load_demo(path, name)
+            if not bool(raw["attrs"].get("success", True)):
+                continue
+            demo = Demonstration(f"{path}:{name}", name in valid, raw["obs"], raw["actions"], rate)
+            check_demonstration(demo, image_size)
+            demos.append(demo)
+    if not any(not d.valid for d in demos) or not any(d.valid for d in demos):
+        raise HmlfdError(f"need at least one training and one held-out demonstration, got {len(demos)} in all "
+                         "(record more with scripts/record_demonstrations.py)")
+    rates = {d.rate_hz for d in demos}
+    if len(rates) > 1:
+        raise HmlfdError(f"the files were recorded at different rates ({sorted(rates)} Hz)")
+    return demos

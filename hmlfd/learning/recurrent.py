@@ -1,0 +1,121 @@
+"""The recurrent models of thesis §5.1.3-5.3: one LSTM core with an action-type head, an action
+head, or both.
+
+- `segmentation`: action-type logits (softmax cross-entropy), figure 5.10;
+- `controller`: the recorded action, i.e. the next joint targets and gripper command (MSE), figure 5.12;
+- `combined`: the shared core with both heads, figure 5.14: the policy that replay runs.
+
+Inputs per step (all the robot has, never an object pose): the encoder's visual features, the
+end-effector pose, the joint positions, their change since the last step (rad/s), and the
+gripper opening, normalized with training statistics. The action head predicts the next joint
+targets as an offset from the current joints (plus the absolute gripper command), in normalized
+units; `PolicyNormalization` turns them back into radians and metres.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from hmlfd.errors import HmlfdError
+from hmlfd.learning.action_types import ACTION_TYPE_NAMES
+
+MODES = ("segmentation", "controller", "combined")
+ACTION_DIM = 7  # 6 joint targets + 1 gripper command
+STD_FLOOR = 1e-3  # rad, m or feature units
+STATE_KEYS = (("ee_pose", 7), ("joints", 6), ("joint_velocity", 6), ("gripper", 1))
+
+
+@dataclass(frozen=True)
+class RecurrentConfig:
+    mode: str = "combined"
+    input_dim: int = 256 + sum(n for _, n in STATE_KEYS)
+    hidden: int = 128
+    layers: int = 1
+    input_dropout: float = 0.1
+    action_weight: float = 1.0  # weight of the action MSE beside the action-type cross-entropy
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise HmlfdError(f"unknown recurrent mode {self.mode!r} (choose from {', '.join(MODES)})")
+
+
+class RecurrentPolicy(nn.Module):
+    def __init__(self, cfg: RecurrentConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.dropout = nn.Dropout(cfg.input_dropout)
+        self.lstm = nn.LSTM(cfg.input_dim, cfg.hidden, cfg.layers, batch_first=True)
+        self.action_type_head = nn.Linear(cfg.hidden, len(ACTION_TYPE_NAMES)) if cfg.mode != "controller" else None
+        self.action_head = nn.Linear(cfg.hidden, ACTION_DIM) if cfg.mode != "segmentation" else None
+
+    def forward(self, inputs: torch.Tensor, state=None):
+        """(B, T, input_dim) -> ({'action_type': (B, T, 3) logits, 'action': (B, T, 7)}, (h, c))."""
+        if inputs.ndim != 3 or inputs.shape[-1] != self.cfg.input_dim:
+            raise HmlfdError(f"the recurrent model expects (B, T, {self.cfg.input_dim}) inputs, got {tuple(inputs.shape)}")
+        core, state = self.lstm(self.dropout(inputs), state)
+        out = {}
+        if self.action_type_head is not None:
+            out["action_type"] = self.action_type_head(core)
+        if self.action_head is not None:
+            out["action"] = self.action_head(core)
+        return out, state
+
+
+def sequence_loss(model: RecurrentPolicy, outputs: dict, batch: dict) -> torch.Tensor:
+    """Masked softmax cross-entropy on action types and/or MSE on normalized actions."""
+    mask = batch["mask"]
+    loss = torch.zeros(())
+    if "action_type" in outputs:
+        ce = nn.functional.cross_entropy(outputs["action_type"].transpose(1, 2), batch["action_type"], reduction="none")
+        loss = loss + (ce * mask).sum() / mask.sum()
+    if "action" in outputs:
+        se = ((outputs["action"] - batch["action"]) ** 2).mean(dim=-1)
+        loss = loss + model.cfg.action_weight * (se * mask).sum() / mask.sum()
+    return loss
+
+
+def robot_state(obs: dict, rate_hz: float) -> np.ndarray:
+    """(T, 20) ee_pose, joints, joint velocity (finite difference, 0 at the first step), gripper."""
+    joints = np.asarray(obs["joints"], dtype=np.float64)
+    velocity = np.concatenate([np.zeros((1, joints.shape[1])), np.diff(joints, axis=0)]) * rate_hz
+    return np.concatenate([obs["ee_pose"], joints, velocity, obs["gripper"]], axis=1)
+
+
+def action_offsets(obs: dict, actions: np.ndarray) -> np.ndarray:
+    """(T, 7) what the action head learns: next joint targets less the current joints, and the gripper command."""
+    return np.concatenate([actions[:, :6] - obs["joints"], actions[:, 6:]], axis=1)
+
+
+@dataclass
+class PolicyNormalization:
+    input_mean: np.ndarray
+    input_std: np.ndarray
+    target_mean: np.ndarray
+    target_std: np.ndarray
+
+    @staticmethod
+    def fit(inputs: list[np.ndarray], targets: list[np.ndarray]) -> "PolicyNormalization":
+        # the floor keeps a channel that hardly moves (wrist 2 stays at -pi/2 in our demonstrations)
+        # from turning the head's small errors into large ones
+        x, y = np.concatenate(inputs), np.concatenate(targets)
+        return PolicyNormalization(x.mean(0), np.maximum(x.std(0), STD_FLOOR), y.mean(0), np.maximum(y.std(0), STD_FLOOR))
+
+    def inputs(self, x: np.ndarray) -> np.ndarray:
+        return ((x - self.input_mean) / self.input_std).astype(np.float32)
+
+    def targets(self, y: np.ndarray) -> np.ndarray:
+        return ((y - self.target_mean) / self.target_std).astype(np.float32)
+
+    def actions(self, predicted: np.ndarray, joints: np.ndarray) -> np.ndarray:
+        """Normalized action-head output (T, 7) + current joints (T, 6) -> next joint targets (rad) and gripper command (m)."""
+        y = predicted * self.target_std + self.target_mean
+        return np.concatenate([joints + y[:, :6], y[:, 6:]], axis=1)
+
+    def to_dict(self) -> dict:
+        return {k: torch.from_numpy(np.asarray(v, dtype=np.float64)) for k, v in vars(self).items()}
+
+    @staticmethod
+    def from_dict(d: dict) -> "PolicyNormalization":
+        return PolicyNormalization(**{k: d[k].numpy() for k in ("input_mean", "input_std", "target_mean", "target_std")})

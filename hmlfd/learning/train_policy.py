@@ -1,0 +1,315 @@
+"""train_policy: Algorithm 3 of the thesis in one command, from demonstrations to a policy bundle.
+
+1. update the stereo-to-depth encoder on the images of the training demonstrations (continuing
+   from `--encoder DIR` when given: pass the old files with --data too, so it sees old and new);
+2. extract the visual features of every frame;
+3. compute the action types from the gripper signal;
+4. train the recurrent models on features + the robot's own state: the segmentation LSTM, the
+   controller LSTM and the combined LSTM, with the same data, seed and schedule, so that the
+   comparison of combined against controller alone is measured;
+and write the bundle (encoder + combined LSTM + normalization + config), metrics.json and the
+figures. Validation: whole held-out demonstrations (each file's mask/valid), never trained on.
+"""
+
+import json
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hmlfd.cli import ArgumentParser, non_negative_int, print_json, run
+from hmlfd.errors import HmlfdError
+from hmlfd.files import write_text_atomically
+from hmlfd.learning import figures
+from hmlfd.learning.action_types import ACTION_TYPE_NAMES, ActionTypeConfig, action_types
+from hmlfd.learning.bundle import PolicyBundle, PolicyConfig, load_encoder, save_bundle
+from hmlfd.learning.demo_data import load_demonstrations
+from hmlfd.learning.encoder import ENCODER_PRESETS, StereoDepthEncoder, depth_targets, encode_frames, rmse_loss
+from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
+from hmlfd.learning.recurrent import (
+    RecurrentConfig, RecurrentPolicy, PolicyNormalization, action_offsets, robot_state, sequence_loss)
+from hmlfd.training import fit
+
+
+@dataclass(frozen=True)
+class Schedule:
+    encoder_epochs: int
+    encoder_batch: int
+    encoder_lr: float
+    sequence_epochs: int
+    sequence_batch: int  # demonstrations per step
+    sequence_lr: float
+
+
+SCHEDULES = {
+    "default": Schedule(encoder_epochs=8, encoder_batch=32, encoder_lr=1e-3,
+                        sequence_epochs=300, sequence_batch=4, sequence_lr=3e-3),
+    "thesis": Schedule(encoder_epochs=30, encoder_batch=32, encoder_lr=1e-4,
+                       sequence_epochs=600, sequence_batch=4, sequence_lr=1e-3),
+}
+NEAR_TRANSITION_S = 1.0
+
+
+def train_encoder(encoder: StereoDepthEncoder, demos, schedule: Schedule, seed: int) -> list[float]:
+    stereo = torch.from_numpy(np.concatenate([np.stack([d.obs["rgb_left"], d.obs["rgb_right"]], axis=1) for d in demos]))
+    targets = torch.cat([depth_targets(d.obs["depth"], encoder.cfg) for d in demos])
+    return fit(encoder, stereo, targets, rmse_loss, schedule.encoder_epochs, schedule.encoder_batch,
+               schedule.encoder_lr, "encoder", seed)
+
+
+@torch.no_grad()
+def reconstruction_rmse_m(encoder: StereoDepthEncoder, demos, batch: int = 128) -> float:
+    """RMSE (metres) of the reconstructed depth over every frame of `demos`."""
+    encoder.eval()
+    total, count = 0.0, 0
+    for d in demos:
+        targets = depth_targets(d.obs["depth"], encoder.cfg)
+        for i in range(0, len(d), batch):
+            stereo = torch.from_numpy(np.stack([d.obs["rgb_left"][i:i + batch], d.obs["rgb_right"][i:i + batch]], axis=1))
+            total += float(((encoder(stereo) - targets[i:i + batch]) ** 2).sum())
+            count += targets[i:i + batch].numel()
+    return encoder.cfg.depth_range * float(np.sqrt(total / max(count, 1)))
+
+
+def padded(sequences: list[np.ndarray], dtype=torch.float32) -> torch.Tensor:
+    longest = max(len(s) for s in sequences)
+    out = np.zeros((len(sequences), longest) + sequences[0].shape[1:], dtype=np.float64)
+    for i, s in enumerate(sequences):
+        out[i, :len(s)] = s
+    return torch.as_tensor(out, dtype=dtype)
+
+
+def sequence_batch(inputs, targets, labels) -> tuple[torch.Tensor, torch.Tensor]:
+    """(inputs (B, T, D), packed targets (B, T, 9): normalized action 7, action type, mask)."""
+    masks = [np.ones((len(x), 1)) for x in inputs]
+    packed = [np.concatenate([y, lab[:, None], m], axis=1) for y, lab, m in zip(targets, labels, masks)]
+    return padded(inputs), padded(packed)
+
+
+def unpack_targets(packed: torch.Tensor) -> dict:
+    return {"action": packed[..., :7], "action_type": packed[..., 7].long(), "mask": packed[..., 8]}
+
+
+def train_recurrent(cfg: RecurrentConfig, x, y, schedule: Schedule, seed: int) -> tuple[RecurrentPolicy, list[float]]:
+    torch.manual_seed(seed)
+    model = RecurrentPolicy(cfg)
+
+    def loss(outputs, packed):
+        return sequence_loss(model, outputs[0], unpack_targets(packed))
+
+    losses = fit(model, x, y, loss, schedule.sequence_epochs, schedule.sequence_batch, schedule.sequence_lr,
+                 f"{cfg.mode} LSTM", seed)
+    return model, losses
+
+
+@torch.no_grad()
+def predict(model: RecurrentPolicy, inputs: np.ndarray) -> dict:
+    model.eval()
+    out, _ = model(torch.from_numpy(inputs)[None])
+    return {k: v[0].numpy() for k, v in out.items()}
+
+
+def evaluate(models: dict, demos, inputs, labels, normalization: PolicyNormalization, rate_hz: float) -> tuple[dict, dict]:
+    """Metrics over the held-out demos, and the per-demo predictions (for the figures)."""
+    radius = int(round(NEAR_TRANSITION_S * rate_hz))
+    predictions = {name: [] for name in models}
+    truth_types, near, errors = [], [], {"hold": []}
+    for demo, x, lab in zip(demos, inputs, labels):
+        truth_types.append(lab)
+        near.append(near_transitions(lab, radius))
+        errors["hold"].append(demo.actions[:, :6] - demo.obs["joints"])
+        for name, model in models.items():
+            out = predict(model, x)
+            entry = {}
+            if "action_type" in out:
+                entry["action_type"] = out["action_type"].argmax(axis=1)
+            if "action" in out:
+                entry["action"] = normalization.actions(out["action"], demo.obs["joints"])
+                errors.setdefault(name, []).append(entry["action"][:, :6] - demo.actions[:, :6])
+                errors.setdefault(f"{name}_gripper", []).append(entry["action"][:, 6] - demo.actions[:, 6])
+            predictions[name].append(entry)
+    near_all = np.concatenate(near)
+    joint_models = [n for n in ("combined", "controller", "hold") if n in errors]
+    metrics = {
+        "joint_rmse": {n: rmse(np.concatenate(errors[n])) for n in joint_models},
+        "joint_rmse_near_transitions": {n: rmse(np.concatenate(errors[n])[near_all]) for n in joint_models},
+        "gripper_rmse_mm": {n: 1000 * rmse(np.concatenate(errors[f"{n}_gripper"])) for n in ("combined", "controller")
+                            if f"{n}_gripper" in errors},
+        "near_transition_frames": int(near_all.sum()),
+    }
+    truth_all = np.concatenate(truth_types)
+    for name in [n for n in ("combined", "segmentation") if n in models]:
+        predicted_all = np.concatenate([p["action_type"] for p in predictions[name]])
+        timing, true_count, predicted_count = [], 0, 0
+        for p, lab in zip(predictions[name], truth_types):
+            e, t, c = transition_timing(lab, p["action_type"])
+            timing += e
+            true_count += t
+            predicted_count += c
+        metrics.setdefault("action_type_accuracy", {})[name] = float(np.mean(predicted_all == truth_all))
+        metrics.setdefault("action_type_macro_f1_by_model", {})[name] = macro_f1(truth_all, predicted_all)
+        metrics.setdefault("transition_timing_error_steps", {})[name] = float(np.mean(timing)) if timing else None
+        metrics.setdefault("transitions", {})[name] = {"true": true_count, "predicted": predicted_count,
+                                                       "matched": len(timing)}
+    metrics["action_type_macro_f1"] = metrics["action_type_macro_f1_by_model"]["combined"]
+    return metrics, predictions
+
+
+def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed: int = 0,
+                 action_config: ActionTypeConfig = ActionTypeConfig(), schedule: Schedule | None = None,
+                 make_figures: bool = True) -> dict:
+    if preset not in ENCODER_PRESETS:
+        raise HmlfdError(f"unknown preset {preset!r} (choose from {', '.join(ENCODER_PRESETS)})")
+    schedule = schedule or SCHEDULES[preset]
+    start = time.perf_counter()
+    timings = {}
+    demos = load_demonstrations(paths, ENCODER_PRESETS[preset].image_size)
+    rate_hz = demos[0].rate_hz
+    train, valid = [d for d in demos if not d.valid], [d for d in demos if d.valid]
+    print(f"{len(demos)} demonstrations ({sum(len(d) for d in demos)} frames): {len(train)} to train, "
+          f"{len(valid)} held out")
+    # 1. the encoder
+    torch.manual_seed(seed)
+    if encoder_dir is not None:
+        encoder_cfg, encoder = load_encoder(encoder_dir, preset)
+    else:
+        encoder_cfg = ENCODER_PRESETS[preset]
+        encoder = StereoDepthEncoder(encoder_cfg)
+    t = time.perf_counter()
+    encoder_losses = train_encoder(encoder, train, schedule, seed) if schedule.encoder_epochs else []
+    timings["encoder"] = time.perf_counter() - t
+    # 2. features, 3. action types, robot state
+    t = time.perf_counter()
+    raw_inputs, targets, labels = [], [], []
+    for d in demos:
+        features = encode_frames(encoder, d.obs["rgb_left"], d.obs["rgb_right"])
+        raw_inputs.append(np.concatenate([features, robot_state(d.obs, rate_hz)], axis=1))
+        targets.append(action_offsets(d.obs, d.actions))
+        labels.append(action_types(d.obs["gripper"], action_config))
+    timings["features"] = time.perf_counter() - t
+    is_train = [not d.valid for d in demos]
+    normalization = PolicyNormalization.fit([x for x, k in zip(raw_inputs, is_train) if k],
+                                            [y for y, k in zip(targets, is_train) if k])
+    inputs = [normalization.inputs(x) for x in raw_inputs]
+    norm_targets = [normalization.targets(y) for y in targets]
+    pick = lambda items, train_part: [v for v, k in zip(items, is_train) if k == train_part]  # noqa: E731
+    x, y = sequence_batch(pick(inputs, True), pick(norm_targets, True), pick(labels, True))
+    # 4. the three recurrent models
+    t = time.perf_counter()
+    base = RecurrentConfig(input_dim=inputs[0].shape[1])
+    models, final_losses = {}, {}
+    for mode in ("segmentation", "controller", "combined"):
+        models[mode], losses = train_recurrent(replace(base, mode=mode), x, y, schedule, seed)
+        final_losses[mode] = losses[-1]
+    timings["recurrent"] = time.perf_counter() - t
+    metrics, predictions = evaluate(models, valid, pick(inputs, False), pick(labels, False), normalization, rate_hz)
+    train_s = time.perf_counter() - start
+    metrics.update({
+        "preset": preset, "seed": seed, "data": [str(p) for p in paths],
+        "demos": {"train": len(train), "valid": len(valid)},
+        "frames": {"train": sum(len(d) for d in train), "valid": sum(len(d) for d in valid)},
+        "valid_demos": [d.source for d in valid],
+        "encoder": {"epochs": schedule.encoder_epochs, "from": str(encoder_dir) if encoder_dir else None,
+                    "final_loss": encoder_losses[-1] if encoder_losses else None,
+                    "train_rmse_m": reconstruction_rmse_m(encoder, train[:4]),
+                    "valid_rmse_m": reconstruction_rmse_m(encoder, valid)},
+        "final_loss": final_losses, "action_types": vars(action_config),
+        "stage_s": {k: round(v, 1) for k, v in timings.items()}, "train_s": round(train_s, 1),
+    })
+    config = PolicyConfig(preset=preset, encoder=encoder_cfg, recurrent=models["combined"].cfg,
+                          action_types=action_config, rate_hz=rate_hz)
+    out_dir = Path(out_dir)
+    save_bundle(out_dir, PolicyBundle(config, encoder, models["combined"], normalization,
+                                      {"metrics": json.loads(json.dumps(metrics)), "hmlfd_data": [str(p) for p in paths]},
+                                      {m: models[m] for m in ("segmentation", "controller")}))
+    if make_figures:
+        metrics["figures"] = [str(p) for p in write_figures(out_dir / "figures", encoder, valid, labels, predictions,
+                                                            demos, action_config, rate_hz, is_train)]
+    write_text_atomically(out_dir / "metrics.json", json.dumps(metrics, indent=2, sort_keys=True))
+    return metrics
+
+
+def write_figures(folder: Path, encoder, valid, labels, predictions, demos, action_config, rate_hz, is_train) -> list[Path]:
+    first = valid[0]
+    valid_labels = [lab for lab, k in zip(labels, is_train) if not k]
+    frames = np.linspace(0, len(first) - 1, 4).astype(int)
+    with torch.no_grad():
+        encoder.eval()
+        stereo = torch.from_numpy(np.stack([first.obs["rgb_left"][frames], first.obs["rgb_right"][frames]], axis=1))
+        reconstruction = encoder(stereo).numpy()
+    truth = depth_targets(first.obs["depth"][frames], encoder.cfg).numpy()
+    title = first.source.rsplit(":", 1)[-1]
+    return [
+        figures.plot_action_types(demos[0].obs["gripper"], rate_hz, action_config, folder / "action_types.png",
+                                  demos[0].source.rsplit(":", 1)[-1]),
+        figures.plot_depth_reconstructions(first.obs["rgb_left"][frames], truth, reconstruction,
+                                           folder / "depth_reconstruction.png", encoder.cfg.depth_range),
+        figures.plot_action_type_prediction(valid_labels[0], {n: predictions[n][0]["action_type"]
+                                                              for n in ("combined", "segmentation")},
+                                            rate_hz, folder / "action_type_prediction.png", title),
+        figures.plot_joint_prediction(first.actions[:, :6], {n: predictions[n][0]["action"][:, :6]
+                                                             for n in ("combined", "controller")},
+                                      valid_labels[0], rate_hz, folder / "joint_prediction.png", title),
+    ]
+
+
+def summary_lines(m: dict) -> list[str]:
+    jr, jn = m["joint_rmse"], m["joint_rmse_near_transitions"]
+    return [
+        f"encoder depth RMSE on held-out frames: {100 * m['encoder']['valid_rmse_m']:.1f} cm",
+        "action types (" + ", ".join(ACTION_TYPE_NAMES) + "): macro-F1 "
+        + ", ".join(f"{n} {v:.3f}" for n, v in m["action_type_macro_f1_by_model"].items())
+        + "; timing error " + ", ".join(f"{n} {v:.1f}" if v is not None else f"{n} -"
+                                        for n, v in m["transition_timing_error_steps"].items()) + " steps",
+        "joint-action RMSE (rad): " + ", ".join(f"{n} {v:.4f}" for n, v in jr.items()),
+        f"  within +-{NEAR_TRANSITION_S:g} s of transitions: " + ", ".join(f"{n} {v:.4f}" for n, v in jn.items()),
+    ]
+
+
+def main(argv=None) -> int:
+    p = ArgumentParser(prog="train_policy.py",
+                       description="Algorithm 3 of the thesis: train the stereo-to-depth encoder, compute action types, "
+                       "train the segmentation, controller and combined LSTMs on demonstrations, and write a policy "
+                       "bundle (policy.pt, metrics.json, figures/) that replay loads.",
+                       epilog="Example: train_policy.py --data runs/demo/demos.h5 --out runs/demo/policy")
+    p.add_argument("--data", type=Path, action="append", required=True, help="demonstration file (repeatable)")
+    p.add_argument("--out", type=Path, required=True, help="bundle folder to write")
+    p.add_argument("--preset", default="default", choices=sorted(SCHEDULES),
+                   help="default: CPU-sized encoder, minutes; thesis: Table 5.1 exactly (42.8 M parameters, wants a GPU)")
+    p.add_argument("--encoder", type=Path, help="continue training the encoder of this bundle instead of a new one")
+    p.add_argument("--encoder-epochs", type=non_negative_int, help="override the preset's encoder epochs (0: keep --encoder as is)")
+    p.add_argument("--sequence-epochs", type=non_negative_int, help="override the preset's LSTM epochs")
+    p.add_argument("--window", type=int, default=ActionTypeConfig.window, help="action types: moving-average window (samples)")
+    p.add_argument("--grasp-offset", type=int, default=ActionTypeConfig.grasp_offset,
+                   help="action types: samples a grasp starts before the gripper closes")
+    p.add_argument("--release-offset", type=int, default=ActionTypeConfig.release_offset,
+                   help="action types: samples a release starts before the gripper opens")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
+    args = p.parse_args(argv)
+    if args.out.exists() and not args.out.is_dir():
+        raise HmlfdError(f"--out {args.out} exists and is not a folder")
+    schedule = SCHEDULES[args.preset]
+    if args.encoder_epochs is not None:
+        if args.encoder_epochs == 0 and args.encoder is None:
+            raise HmlfdError("--encoder-epochs 0 keeps an encoder as it is: name one with --encoder DIR")
+        schedule = replace(schedule, encoder_epochs=args.encoder_epochs)
+    if args.sequence_epochs is not None:
+        schedule = replace(schedule, sequence_epochs=max(args.sequence_epochs, 1))
+    action_config = ActionTypeConfig(args.window, ActionTypeConfig.threshold, args.grasp_offset, args.release_offset)
+    metrics = train_policy(args.data, args.out, args.preset, args.encoder, args.seed, action_config, schedule,
+                           make_figures=not args.no_figures)
+    print(f"policy ({args.preset}) trained on {metrics['demos']['train']} demonstrations in {metrics['train_s']:.0f} s "
+          f"-> {args.out}")
+    for line in summary_lines(metrics):
+        print(line)
+    if args.json:
+        print_json(metrics)
+    return 0
+
+
+def cli() -> None:
+    run(main)
