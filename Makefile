@@ -32,6 +32,8 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/ik.py
 	$(BIN)/python benchmarks/record.py
+	$(BIN)/python benchmarks/gpn.py
+	$(BIN)/python benchmarks/train.py
 
 clean-runs:
 	rm -rf runs

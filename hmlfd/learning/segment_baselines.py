@@ -3,8 +3,8 @@ the action-type boundaries, beside the learned segmentation.
 
 The thesis ran BP-AR-HMM (figures 5.1-5.2). Here, from maintained libraries:
 - `ar_hmm`: a sticky autoregressive HMM (dynamax's LinearAutoregressiveHMM, lag 1, 10 states,
-  stickiness 10): a weak-limit stand-in for the beta-process AR-HMM. Fitted by EM on all the
-  chosen demonstrations at once (joined end to end), segmented by Viterbi.
+  stickiness 10): a weak-limit stand-in for the beta-process AR-HMM. Fitted by EM (50 iterations,
+  k-means start) on all the chosen demonstrations at once (joined end to end), segmented by Viterbi.
 - `pelt`: change points of the signal's first difference (ruptures' PELT, l2 cost, BIC-style
   penalty 2 d log T): where the velocity changes.
 Each runs on two signals: joints + gripper (7, like figure 5.1) and the end-effector pose alone
@@ -28,6 +28,7 @@ from hmlfd.learning.metrics import boundary_scores
 
 SIGNALS = {"joints+gripper": ("joints", "gripper"), "pose": ("ee_pose",)}
 AR_HMM_STATES, AR_HMM_STICKINESS, AR_HMM_ITERS = 10, 10.0, 50
+AR_HMM_DITHERS = (0.05, 0.1, 0.2)
 
 
 def _import(name):
@@ -38,10 +39,13 @@ def _import(name):
 
 
 def standardized(demos, keys) -> list[np.ndarray]:
+    """Zero mean, unit variance per channel over all demos; channels that never move (wrist 2
+    stays at -pi/2 in our demonstrations) are left out, as they would make covariances singular."""
     signals = [np.concatenate([d.obs[k] for k in keys], axis=1) for d in demos]
     joined = np.concatenate(signals)
-    mean, std = joined.mean(0), np.maximum(joined.std(0), 1e-6)
-    return [(s - mean) / std for s in signals]
+    moving = joined.std(0) > 1e-4
+    mean, std = joined.mean(0)[moving], joined.std(0)[moving]
+    return [(s[:, moving] - mean) / std for s in signals]
 
 
 def ar_hmm_boundaries(signals: list[np.ndarray], seed: int = 0) -> list[list[int]]:
@@ -53,10 +57,19 @@ def ar_hmm_boundaries(signals: list[np.ndarray], seed: int = 0) -> list[list[int
     joined = np.concatenate(signals)
     hmm = LinearAutoregressiveHMM(AR_HMM_STATES, joined.shape[1], num_lags=1,
                                   transition_matrix_stickiness=AR_HMM_STICKINESS)
-    inputs = hmm.compute_inputs(joined)
-    params, props = hmm.initialize(key=jax.random.PRNGKey(seed), method="kmeans", emissions=joined)
-    params, _ = hmm.fit_em(params, props, joined, inputs=inputs, num_iters=AR_HMM_ITERS, verbose=False)
-    states = np.asarray(hmm.most_likely_states(params, joined, inputs=inputs))
+    # dynamax puts no prior on the emissions: where a channel holds still within a state (the
+    # gripper while it holds a cup) the noise covariance turns singular and EM's likelihood NaN.
+    # A little dither (standardized units) prevents it; more is tried only if that fails.
+    for dither in AR_HMM_DITHERS:
+        x = joined + dither * np.random.default_rng(seed).standard_normal(joined.shape)
+        inputs = hmm.compute_inputs(x)
+        params, props = hmm.initialize(key=jax.random.PRNGKey(seed), method="kmeans", emissions=x)
+        params, log_probs = hmm.fit_em(params, props, x, inputs=inputs, num_iters=AR_HMM_ITERS, verbose=False)
+        if np.isfinite(float(log_probs[-1])):
+            break
+    else:
+        raise HmlfdError(f"the AR-HMM's EM diverged (log-likelihood NaN) even with dither {AR_HMM_DITHERS[-1]}")
+    states = np.asarray(hmm.most_likely_states(params, x, inputs=inputs))
     out, start = [], 0
     for s in signals:
         own = states[start:start + len(s)]
