@@ -5,6 +5,8 @@ from tqdm import tqdm
 
 
 def fit(model, x, y, loss_fn, epochs, batch, lr, desc, seed):
+    """Adam on shuffled minibatches of (x, y), loss_fn(model(x[idx]), y[idx]), with a progress bar;
+    returns the mean loss of each epoch and leaves the model in eval mode."""
     torch.manual_seed(seed)
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     model.train()

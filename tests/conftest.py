@@ -70,5 +70,35 @@ def tiny_nut_skill(tmp_path_factory, small_nut_piles):
     return root / "library", records
 
 
+@pytest.fixture(scope="session")
+def two_demos(recorded, tmp_path_factory):
+    """The recorded demonstration twice (one to train, one held out): a real file, quick to train on."""
+    import shutil
+
+    import h5py
+    import numpy as np
+
+    path = tmp_path_factory.mktemp("learning") / "two.h5"
+    shutil.copyfile(recorded["h5"], path)
+    with h5py.File(path, "a") as f:
+        f.copy(f["data/demo_0"], f["data"], "demo_1")
+        del f["mask"]
+        f.create_dataset("mask/train", data=np.array([b"demo_0"]))
+        f.create_dataset("mask/valid", data=np.array([b"demo_1"]))
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_policy(two_demos, tmp_path_factory):
+    """A real (if barely trained) policy bundle: one encoder epoch, three LSTM epochs."""
+    from hmlfd.learning.train_policy import Schedule, train_policy
+
+    tiny = Schedule(encoder_epochs=1, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=3, sequence_batch=2,
+                    sequence_lr=3e-3)
+    out = tmp_path_factory.mktemp("policy") / "bundle"
+    metrics = train_policy([two_demos], out, schedule=tiny)
+    return out, metrics
+
+
 def in_ci() -> bool:
     return os.environ.get("CI", "").lower() in ("1", "true", "yes")

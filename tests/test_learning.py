@@ -17,10 +17,6 @@ from hmlfd.learning.demo_data import load_demonstrations
 from hmlfd.learning.encoder import ENCODER_PRESETS, FEATURES, StereoDepthEncoder, depth_targets, rmse_loss
 from hmlfd.learning.metrics import boundary_scores, macro_f1
 from hmlfd.learning.recurrent import RecurrentConfig, RecurrentPolicy, sequence_loss
-from hmlfd.learning.train_policy import Schedule, train_policy
-
-TINY = Schedule(encoder_epochs=1, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=3, sequence_batch=2, sequence_lr=3e-3)
-
 
 def synthetic_gripper():
     """Open 0.10 m; closes to 0.05 over samples 51-55; opens again over 121-125; 200 samples."""
@@ -120,26 +116,6 @@ def test_training_steps_lower_the_loss_on_a_fixed_batch():
     x = torch.randn(2, 12, model.cfg.input_dim)
     losses = _steps_lower_loss(model, lambda: sequence_loss(model, model(x)[0], batch), steps=30)
     assert losses[-1] < 0.8 * losses[0]
-
-
-@pytest.fixture(scope="module")
-def two_demos(recorded, tmp_path_factory):
-    """The recorded demonstration twice (one to train, one held out): a real file, quick to train on."""
-    path = tmp_path_factory.mktemp("learning") / "two.h5"
-    shutil.copyfile(recorded["h5"], path)
-    with h5py.File(path, "a") as f:
-        f.copy(f["data/demo_0"], f["data"], "demo_1")
-        del f["mask"]
-        f.create_dataset("mask/train", data=np.array([b"demo_0"]))
-        f.create_dataset("mask/valid", data=np.array([b"demo_1"]))
-    return path
-
-
-@pytest.fixture(scope="module")
-def tiny_policy(two_demos, tmp_path_factory):
-    out = tmp_path_factory.mktemp("policy") / "bundle"
-    metrics = train_policy([two_demos], out, schedule=TINY)
-    return out, metrics
 
 
 def test_train_policy_writes_bundle_metrics_and_figures(tiny_policy):

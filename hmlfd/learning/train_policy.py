@@ -157,6 +157,11 @@ def evaluate(models: dict, demos, inputs, labels, normalization: PolicyNormaliza
     return metrics, predictions
 
 
+def _part(items: list, is_train: list[bool], train_part: bool) -> list:
+    """The items of the training (or the held-out) demonstrations, in order."""
+    return [v for v, k in zip(items, is_train) if k == train_part]
+
+
 def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed: int = 0,
                  action_config: ActionTypeConfig = ActionTypeConfig(), schedule: Schedule | None = None,
                  make_figures: bool = True) -> dict:
@@ -194,8 +199,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
                                             [y for y, k in zip(targets, is_train) if k])
     inputs = [normalization.inputs(x) for x in raw_inputs]
     norm_targets = [normalization.targets(y) for y in targets]
-    pick = lambda items, train_part: [v for v, k in zip(items, is_train) if k == train_part]  # noqa: E731
-    x, y = sequence_batch(pick(inputs, True), pick(norm_targets, True), pick(labels, True))
+    x, y = sequence_batch(_part(inputs, is_train, True), _part(norm_targets, is_train, True), _part(labels, is_train, True))
     # 4. the three recurrent models
     t = time.perf_counter()
     base = RecurrentConfig(input_dim=inputs[0].shape[1])
@@ -204,7 +208,8 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
         models[mode], losses = train_recurrent(replace(base, mode=mode), x, y, schedule, seed)
         final_losses[mode] = losses[-1]
     timings["recurrent"] = time.perf_counter() - t
-    metrics, predictions = evaluate(models, valid, pick(inputs, False), pick(labels, False), normalization, rate_hz)
+    metrics, predictions = evaluate(models, valid, _part(inputs, is_train, False), _part(labels, is_train, False),
+                                    normalization, rate_hz)
     train_s = time.perf_counter() - start
     metrics.update({
         "preset": preset, "seed": seed, "data": [str(p) for p in paths],
@@ -233,7 +238,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
 
 def write_figures(folder: Path, encoder, valid, labels, predictions, demos, action_config, rate_hz, is_train) -> list[Path]:
     first = valid[0]
-    valid_labels = [lab for lab, k in zip(labels, is_train) if not k]
+    valid_labels = _part(labels, is_train, False)
     frames = np.linspace(0, len(first) - 1, 4).astype(int)
     with torch.no_grad():
         encoder.eval()
