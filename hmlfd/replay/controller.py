@@ -1,0 +1,134 @@
+"""The learned controller as Drake systems that any diagram can hold (thesis §5.4).
+
+- `StereoDepthEncoderSystem`: rgb_left, rgb_right (RGBA images) -> features (256).
+- `CombinedLstmControllerSystem`: features, ee_pose, joints, gripper -> joint_command,
+  gripper_command, action_type. A 10 Hz periodic discrete update steps the LSTM once; its
+  hidden and cell state, the last joints (for the velocity input) and the last `filter_window`
+  predicted joint targets live in the context's discrete state. joint_command is the moving
+  average of those predictions (window 10, §5.3), so the filter adds no extra sample of delay.
+- `add_learned_controller(builder, bundle)`: adds both, wired to each other, and returns the
+  ports a caller connects.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
+from pydrake.systems.sensors import ImageRgba8U
+
+from hmlfd.learning.bundle import PolicyBundle
+from hmlfd.learning.encoder import FEATURES, StereoDepthEncoder
+
+ARM_DOF = 6
+
+
+class StereoDepthEncoderSystem(LeafSystem):
+    def __init__(self, encoder: StereoDepthEncoder):
+        super().__init__()
+        self._encoder = encoder.eval()
+        self.DeclareAbstractInputPort("rgb_left", AbstractValue.Make(ImageRgba8U()))
+        self.DeclareAbstractInputPort("rgb_right", AbstractValue.Make(ImageRgba8U()))
+        self.DeclareVectorOutputPort("features", FEATURES, self._calc)
+
+    def _calc(self, context, output):
+        images = [torch.from_numpy(np.ascontiguousarray(self.GetInputPort(name).Eval(context).data[None, :, :, :3]))
+                  for name in ("rgb_left", "rgb_right")]
+        with torch.no_grad():
+            output.SetFromVector(self._encoder.features(*images)[0].numpy().astype(float))
+
+
+class CombinedLstmControllerSystem(LeafSystem):
+    def __init__(self, bundle: PolicyBundle):
+        super().__init__()
+        cfg = bundle.config
+        self._model = bundle.controller.eval()
+        self._norm = bundle.normalization
+        self._rate = cfg.rate_hz
+        self._window = max(int(cfg.filter_window), 1)
+        rc = cfg.recurrent
+        self._lstm_shape = (rc.layers, 1, rc.hidden)
+        self.DeclareVectorInputPort("features", FEATURES)
+        self.DeclareVectorInputPort("ee_pose", 7)
+        self.DeclareVectorInputPort("joints", ARM_DOF)
+        self.DeclareVectorInputPort("gripper", 1)
+        lstm_size = 2 * rc.layers * rc.hidden
+        self._lstm = self.DeclareDiscreteState(lstm_size)
+        self._last_joints = self.DeclareDiscreteState(ARM_DOF)
+        self._targets = self.DeclareDiscreteState(self._window * ARM_DOF)  # the filter's window
+        # gripper command (1), action type (1), samples taken (1)
+        self._command = self.DeclareDiscreteState(3)
+        self.DeclareInitializationDiscreteUpdateEvent(self._start)
+        self.DeclarePeriodicDiscreteUpdateEvent(1.0 / self._rate, 0.0, self._step)
+        self.DeclareVectorOutputPort("joint_command", ARM_DOF, self._joint_command,
+                                     prerequisites_of_calc={self.discrete_state_ticket(self._targets)})
+        self.DeclareVectorOutputPort("gripper_command", 1, lambda c, o: o.SetAtIndex(0, self._state(c, self._command)[0]),
+                                     prerequisites_of_calc={self.discrete_state_ticket(self._command)})
+        self.DeclareVectorOutputPort("action_type", 1, lambda c, o: o.SetAtIndex(0, self._state(c, self._command)[1]),
+                                     prerequisites_of_calc={self.discrete_state_ticket(self._command)})
+
+    def _state(self, context, index) -> np.ndarray:
+        return context.get_discrete_state(index).get_value()
+
+    def _joint_command(self, context, output: BasicVector):
+        targets = self._state(context, self._targets).reshape(self._window, ARM_DOF)
+        output.SetFromVector(targets.mean(axis=0))
+
+    def _start(self, context, state):
+        """Hold still where the robot is: zero LSTM state, the filter filled with the current joints."""
+        joints = self.get_input_port(2).Eval(context)
+        state.get_mutable_vector(self._lstm).SetZero()
+        state.get_mutable_vector(self._last_joints).SetFromVector(joints)
+        state.get_mutable_vector(self._targets).SetFromVector(np.tile(joints, self._window))
+        state.get_mutable_vector(self._command).SetFromVector([self.get_input_port(3).Eval(context)[0], 0.0, 0.0])
+
+    def _step(self, context, state):
+        features = self.get_input_port(0).Eval(context)
+        ee_pose = self.get_input_port(1).Eval(context)
+        joints = self.get_input_port(2).Eval(context)
+        gripper = self.get_input_port(3).Eval(context)
+        gripper_command, _, taken = self._state(context, self._command)
+        velocity = (joints - self._state(context, self._last_joints)) * self._rate if taken > 0 else np.zeros(ARM_DOF)
+        x = self._norm.inputs(np.concatenate([features, ee_pose, joints, velocity, gripper])[None])
+        hc = torch.from_numpy(self._state(context, self._lstm).astype(np.float32)).reshape(2, *self._lstm_shape)
+        with torch.no_grad():
+            out, (h, c) = self._model(torch.from_numpy(x)[None], (hc[0].contiguous(), hc[1].contiguous()))
+        action = self._norm.actions(out["action"][0].numpy(), joints[None])[0]
+        action_type = float(out["action_type"][0, -1].argmax())
+        targets = self._state(context, self._targets).reshape(self._window, ARM_DOF)
+        targets = np.concatenate([targets[1:], action[None, :ARM_DOF]])
+        state.get_mutable_vector(self._lstm).SetFromVector(torch.cat([h, c]).reshape(-1).numpy().astype(float))
+        state.get_mutable_vector(self._last_joints).SetFromVector(joints)
+        state.get_mutable_vector(self._targets).SetFromVector(targets.reshape(-1))
+        state.get_mutable_vector(self._command).SetFromVector([action[ARM_DOF], action_type, taken + 1])
+
+
+@dataclass
+class LearnedControllerPorts:
+    """Where to connect the learned controller inside a caller's diagram."""
+
+    rgb_left: object
+    rgb_right: object
+    ee_pose: object
+    joints: object
+    gripper: object
+    joint_command: object
+    gripper_command: object
+    action_type: object
+    encoder: StereoDepthEncoderSystem
+    controller: CombinedLstmControllerSystem
+
+
+def add_learned_controller(builder: DiagramBuilder, bundle: PolicyBundle, name: str = "learned") -> LearnedControllerPorts:
+    """Adds the encoder and the combined-LSTM controller to `builder`, wires features between
+    them, and returns the input and output ports left for the caller to connect."""
+    encoder = builder.AddNamedSystem(f"{name}_encoder", StereoDepthEncoderSystem(bundle.encoder))
+    controller = builder.AddNamedSystem(f"{name}_controller", CombinedLstmControllerSystem(bundle))
+    builder.Connect(encoder.GetOutputPort("features"), controller.GetInputPort("features"))
+    return LearnedControllerPorts(
+        rgb_left=encoder.GetInputPort("rgb_left"), rgb_right=encoder.GetInputPort("rgb_right"),
+        ee_pose=controller.GetInputPort("ee_pose"), joints=controller.GetInputPort("joints"),
+        gripper=controller.GetInputPort("gripper"), joint_command=controller.GetOutputPort("joint_command"),
+        gripper_command=controller.GetOutputPort("gripper_command"), action_type=controller.GetOutputPort("action_type"),
+        encoder=encoder, controller=controller)
