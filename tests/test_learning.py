@@ -139,7 +139,7 @@ def test_bundle_refuses_mismatch_and_damage(tiny_policy, tmp_path):
     out, _ = tiny_policy
     bundle = load_bundle(out)
     other = PolicyConfig(preset="default", encoder=bundle.config.encoder,
-                         recurrent=RecurrentConfig(mode="combined", input_dim=bundle.config.recurrent.input_dim, hidden=64),
+                         recurrent=RecurrentConfig(mode="combined", hidden=64),
                          action_types=bundle.config.action_types, rate_hz=bundle.config.rate_hz)
     with pytest.raises(HmlfdError, match="another config .*recurrent"):
         load_bundle(out, expected=other)
@@ -193,15 +193,20 @@ def test_bad_demonstration_files_give_clear_errors(two_demos, tmp_path):
 def test_train_policy_command_line(two_demos, tiny_policy, tmp_path):
     out, _ = tiny_policy
     proc = run_script("train_policy.py", "--data", two_demos, "--out", tmp_path / "p", "--encoder", out,
-                      "--encoder-epochs", 0, "--sequence-epochs", 2, "--no-figures", "--json", check=True)
+                      "--encoder-epochs", 0, "--sequence-epochs", 2, "--no-figures", "--joint-target", "absolute",
+                      "--state-inputs", "ee_pose", "joints", "gripper", "--json", check=True)
     summary = last_json(proc.stdout)
     assert summary["encoder"]["from"] == str(out) and summary["demos"] == {"train": 1, "valid": 1}
+    assert (summary["joint_target"], summary["state_inputs"]) == ("absolute", ["ee_pose", "joints", "gripper"])
+    assert load_bundle(tmp_path / "p").config.recurrent.input_dim == 256 + 7 + 6 + 1
     assert "joint-action RMSE (rad)" in proc.stdout
     # the encoder came over unchanged: same features as the bundle it was taken from
     a, b = load_bundle(out).encoder, load_bundle(tmp_path / "p").encoder
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
     bad = run_script("train_policy.py", "--data", tmp_path / "missing.h5", "--out", tmp_path / "q")
     assert bad.returncode == 2 and "no such file" in bad.stderr and "Traceback" not in bad.stderr
+    bad = run_script("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--state-inputs", "ee_pose", "cup_pose")
+    assert bad.returncode == 2 and "state inputs must be distinct names" in bad.stderr
     bad = run_script("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--encoder", out, "--preset", "thesis")
     assert bad.returncode == 2 and "'default' encoder" in bad.stderr
 

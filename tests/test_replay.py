@@ -1,6 +1,7 @@
 """The learned controller as Drake systems, driving the real station."""
 
 import numpy as np
+import pytest
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
@@ -36,3 +37,13 @@ def test_controller_system_steps_inside_a_diagram(scenario, tiny_policy):
         assert np.all(np.isfinite(port.Eval(controller_context)))
     assert ports.action_type.Eval(controller_context)[0] in (0, 1, 2)
     assert np.all(np.isfinite(station.GetOutputPort("joints").Eval(station.GetMyContextFromRoot(context))))
+
+
+def test_short_replay_episode_scores_steps_without_a_step_index(scenario, tiny_policy):
+    from hmlfd.replay.episode import build_replay_diagram, run_replay_episode
+
+    rd = build_replay_diagram(scenario, load_bundle(tiny_policy[0]))
+    result = run_replay_episode(rd, seed=5, until=0.35)
+    # half a second cannot pick up the cup: no step reached, none failed, the episode not a success
+    assert result.sim_time == pytest.approx(0.35)
+    assert list(result.step_success) == [-1] * 6 and not result.success

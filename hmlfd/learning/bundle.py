@@ -16,7 +16,7 @@ from hmlfd.learning.action_types import ActionTypeConfig
 from hmlfd.learning.encoder import ENCODER_PRESETS, EncoderConfig, StereoDepthEncoder
 from hmlfd.learning.recurrent import PolicyNormalization, RecurrentConfig, RecurrentPolicy
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the LSTM config names its state inputs and joint target
 BUNDLE_NAME = "policy.pt"
 
 

@@ -5,11 +5,12 @@ head, or both.
 - `controller`: the recorded action, i.e. the next joint targets and gripper command (MSE), figure 5.12;
 - `combined`: the shared core with both heads, figure 5.14: the policy that replay runs.
 
-Inputs per step (all the robot has, never an object pose): the encoder's visual features, the
-end-effector pose, the joint positions, their change since the last step (rad/s), and the
-gripper opening, normalized with training statistics. The action head predicts the next joint
-targets as an offset from the current joints (plus the absolute gripper command), in normalized
-units; `PolicyNormalization` turns them back into radians and metres.
+Inputs per step (all the robot has, never an object pose): the encoder's visual features and
+the robot state named by `state_inputs`, by default the end-effector pose, the joint positions,
+their change since the last step (rad/s) and the gripper opening, normalized with training
+statistics. The action head predicts the next joint targets as an offset from the current
+joints (`joint_target: offset`) or as joint values (`absolute`), plus the gripper command, in
+normalized units; `PolicyNormalization` turns them back into radians and metres.
 """
 
 from dataclasses import dataclass
@@ -20,25 +21,38 @@ from torch import nn
 
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.action_types import ACTION_TYPE_NAMES
+from hmlfd.learning.encoder import FEATURES
 
 MODES = ("segmentation", "controller", "combined")
 ACTION_DIM = 7  # 6 joint targets + 1 gripper command
 STD_FLOOR = 1e-3  # rad, m or feature units
-STATE_KEYS = (("ee_pose", 7), ("joints", 6), ("joint_velocity", 6), ("gripper", 1))
+STATE_SIZES = {"ee_pose": 7, "joints": 6, "joint_velocity": 6, "gripper": 1}
+JOINT_TARGETS = ("offset", "absolute")
 
 
 @dataclass(frozen=True)
 class RecurrentConfig:
     mode: str = "combined"
-    input_dim: int = 256 + sum(n for _, n in STATE_KEYS)
+    state_inputs: tuple = ("ee_pose", "joints", "joint_velocity", "gripper")
+    joint_target: str = "offset"
     hidden: int = 128
     layers: int = 1
     input_dropout: float = 0.1
     action_weight: float = 1.0  # weight of the action MSE beside the action-type cross-entropy
 
     def __post_init__(self):
+        object.__setattr__(self, "state_inputs", tuple(self.state_inputs))  # a saved config holds a list
         if self.mode not in MODES:
             raise HmlfdError(f"unknown recurrent mode {self.mode!r} (choose from {', '.join(MODES)})")
+        unknown = [k for k in self.state_inputs if k not in STATE_SIZES]
+        if unknown or len(set(self.state_inputs)) != len(self.state_inputs):
+            raise HmlfdError(f"state inputs must be distinct names from {', '.join(STATE_SIZES)}, got {list(self.state_inputs)}")
+        if self.joint_target not in JOINT_TARGETS:
+            raise HmlfdError(f"joint target must be one of {', '.join(JOINT_TARGETS)}, got {self.joint_target!r}")
+
+    @property
+    def input_dim(self) -> int:
+        return FEATURES + sum(STATE_SIZES[k] for k in self.state_inputs)
 
 
 class RecurrentPolicy(nn.Module):
@@ -76,16 +90,24 @@ def sequence_loss(model: RecurrentPolicy, outputs: dict, batch: dict) -> torch.T
     return loss
 
 
-def robot_state(obs: dict, rate_hz: float) -> np.ndarray:
-    """(T, 20) ee_pose, joints, joint velocity (finite difference, 0 at the first step), gripper."""
+def state_vector(ee_pose, joints, joint_velocity, gripper, keys) -> np.ndarray:
+    """(T, n) the robot-state inputs named by `keys`, in that order, from (T, k) arrays."""
+    parts = {"ee_pose": ee_pose, "joints": joints, "joint_velocity": joint_velocity, "gripper": gripper}
+    return np.concatenate([np.asarray(parts[k], dtype=np.float64) for k in keys], axis=1)
+
+
+def robot_state(obs: dict, rate_hz: float, keys) -> np.ndarray:
+    """A demonstration's state inputs; the joint velocity is the finite difference (0 at the first step)."""
     joints = np.asarray(obs["joints"], dtype=np.float64)
     velocity = np.concatenate([np.zeros((1, joints.shape[1])), np.diff(joints, axis=0)]) * rate_hz
-    return np.concatenate([obs["ee_pose"], joints, velocity, obs["gripper"]], axis=1)
+    return state_vector(obs["ee_pose"], joints, velocity, obs["gripper"], keys)
 
 
-def action_offsets(obs: dict, actions: np.ndarray) -> np.ndarray:
-    """(T, 7) what the action head learns: next joint targets less the current joints, and the gripper command."""
-    return np.concatenate([actions[:, :6] - obs["joints"], actions[:, 6:]], axis=1)
+def action_targets(obs: dict, actions: np.ndarray, joint_target: str) -> np.ndarray:
+    """(T, 7) what the action head learns: the next joint targets (less the current joints for
+    `offset`) and the gripper command."""
+    joints = actions[:, :6] - obs["joints"] if joint_target == "offset" else actions[:, :6]
+    return np.concatenate([joints, actions[:, 6:]], axis=1)
 
 
 @dataclass
@@ -108,10 +130,10 @@ class PolicyNormalization:
     def targets(self, y: np.ndarray) -> np.ndarray:
         return ((y - self.target_mean) / self.target_std).astype(np.float32)
 
-    def actions(self, predicted: np.ndarray, joints: np.ndarray) -> np.ndarray:
+    def actions(self, predicted: np.ndarray, joints: np.ndarray, joint_target: str) -> np.ndarray:
         """Normalized action-head output (T, 7) + current joints (T, 6) -> next joint targets (rad) and gripper command (m)."""
         y = predicted * self.target_std + self.target_mean
-        return np.concatenate([joints + y[:, :6], y[:, 6:]], axis=1)
+        return np.concatenate([joints + y[:, :6] if joint_target == "offset" else y[:, :6], y[:, 6:]], axis=1)
 
     def to_dict(self) -> dict:
         return {k: torch.from_numpy(np.asarray(v, dtype=np.float64)) for k, v in vars(self).items()}

@@ -29,7 +29,7 @@ from hmlfd.learning.demo_data import load_demonstrations
 from hmlfd.learning.encoder import ENCODER_PRESETS, StereoDepthEncoder, depth_targets, encode_frames, rmse_loss
 from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
 from hmlfd.learning.recurrent import (
-    RecurrentConfig, RecurrentPolicy, PolicyNormalization, action_offsets, robot_state, sequence_loss)
+    JOINT_TARGETS, STATE_SIZES, RecurrentConfig, RecurrentPolicy, PolicyNormalization, action_targets, robot_state, sequence_loss)
 from hmlfd.training import fit
 
 
@@ -126,7 +126,7 @@ def evaluate(models: dict, demos, inputs, labels, normalization: PolicyNormaliza
             if "action_type" in out:
                 entry["action_type"] = out["action_type"].argmax(axis=1)
             if "action" in out:
-                entry["action"] = normalization.actions(out["action"], demo.obs["joints"])
+                entry["action"] = normalization.actions(out["action"], demo.obs["joints"], model.cfg.joint_target)
                 errors.setdefault(name, []).append(entry["action"][:, :6] - demo.actions[:, :6])
                 errors.setdefault(f"{name}_gripper", []).append(entry["action"][:, 6] - demo.actions[:, 6])
             predictions[name].append(entry)
@@ -164,7 +164,7 @@ def _part(items: list, is_train: list[bool], train_part: bool) -> list:
 
 def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed: int = 0,
                  action_config: ActionTypeConfig = ActionTypeConfig(), schedule: Schedule | None = None,
-                 make_figures: bool = True) -> dict:
+                 make_figures: bool = True, recurrent: RecurrentConfig = RecurrentConfig()) -> dict:
     if preset not in ENCODER_PRESETS:
         raise HmlfdError(f"unknown preset {preset!r} (choose from {', '.join(ENCODER_PRESETS)})")
     schedule = schedule or SCHEDULES[preset]
@@ -190,8 +190,8 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     raw_inputs, targets, labels = [], [], []
     for d in demos:
         features = encode_frames(encoder, d.obs["rgb_left"], d.obs["rgb_right"])
-        raw_inputs.append(np.concatenate([features, robot_state(d.obs, rate_hz)], axis=1))
-        targets.append(action_offsets(d.obs, d.actions))
+        raw_inputs.append(np.concatenate([features, robot_state(d.obs, rate_hz, recurrent.state_inputs)], axis=1))
+        targets.append(action_targets(d.obs, d.actions, recurrent.joint_target))
         labels.append(action_types(d.obs["gripper"], action_config))
     timings["features"] = time.perf_counter() - t
     is_train = [not d.valid for d in demos]
@@ -202,10 +202,9 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     x, y = sequence_batch(_part(inputs, is_train, True), _part(norm_targets, is_train, True), _part(labels, is_train, True))
     # 4. the three recurrent models
     t = time.perf_counter()
-    base = RecurrentConfig(input_dim=inputs[0].shape[1])
     models, final_losses = {}, {}
     for mode in ("segmentation", "controller", "combined"):
-        models[mode], losses = train_recurrent(replace(base, mode=mode), x, y, schedule, seed)
+        models[mode], losses = train_recurrent(replace(recurrent, mode=mode), x, y, schedule, seed)
         final_losses[mode] = losses[-1]
     timings["recurrent"] = time.perf_counter() - t
     metrics, predictions = evaluate(models, valid, _part(inputs, is_train, False), _part(labels, is_train, False),
@@ -221,6 +220,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
                     "train_rmse_m": reconstruction_rmse_m(encoder, train[:4]),
                     "valid_rmse_m": reconstruction_rmse_m(encoder, valid)},
         "final_loss": final_losses, "action_types": vars(action_config),
+        "state_inputs": list(recurrent.state_inputs), "joint_target": recurrent.joint_target,
         "stage_s": {k: round(v, 1) for k, v in timings.items()}, "train_s": round(train_s, 1),
     })
     config = PolicyConfig(preset=preset, encoder=encoder_cfg, recurrent=models["combined"].cfg,
@@ -291,6 +291,10 @@ def main(argv=None) -> int:
                    help="action types: samples a grasp starts before the gripper closes")
     p.add_argument("--release-offset", type=int, default=ActionTypeConfig.release_offset,
                    help="action types: samples a release starts before the gripper opens")
+    p.add_argument("--state-inputs", nargs="+", default=list(RecurrentConfig.state_inputs), metavar="KEY",
+                   help=f"robot state the LSTMs read beside the visual features (from {', '.join(STATE_SIZES)})")
+    p.add_argument("--joint-target", default=RecurrentConfig.joint_target, choices=JOINT_TARGETS,
+                   help="predict the next joint targets as an offset from the current joints, or as joint values")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
@@ -305,8 +309,9 @@ def main(argv=None) -> int:
     if args.sequence_epochs is not None:
         schedule = replace(schedule, sequence_epochs=max(args.sequence_epochs, 1))
     action_config = ActionTypeConfig(args.window, ActionTypeConfig.threshold, args.grasp_offset, args.release_offset)
+    recurrent = RecurrentConfig(state_inputs=tuple(args.state_inputs), joint_target=args.joint_target)
     metrics = train_policy(args.data, args.out, args.preset, args.encoder, args.seed, action_config, schedule,
-                           make_figures=not args.no_figures)
+                           make_figures=not args.no_figures, recurrent=recurrent)
     print(f"policy ({args.preset}) trained on {metrics['demos']['train']} demonstrations in {metrics['train_s']:.0f} s "
           f"-> {args.out}")
     for line in summary_lines(metrics):

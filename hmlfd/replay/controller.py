@@ -20,6 +20,7 @@ from pydrake.systems.sensors import ImageRgba8U
 
 from hmlfd.learning.bundle import PolicyBundle
 from hmlfd.learning.encoder import FEATURES, StereoDepthEncoder
+from hmlfd.learning.recurrent import state_vector
 
 ARM_DOF = 6
 
@@ -49,6 +50,7 @@ class CombinedLstmControllerSystem(LeafSystem):
         self._window = max(int(cfg.filter_window), 1)
         rc = cfg.recurrent
         self._lstm_shape = (rc.layers, 1, rc.hidden)
+        self._state_inputs, self._joint_target = rc.state_inputs, rc.joint_target
         self.DeclareVectorInputPort("features", FEATURES)
         self.DeclareVectorInputPort("ee_pose", 7)
         self.DeclareVectorInputPort("joints", ARM_DOF)
@@ -90,11 +92,12 @@ class CombinedLstmControllerSystem(LeafSystem):
         gripper = self.get_input_port(3).Eval(context)
         gripper_command, _, taken = self._state(context, self._command)
         velocity = (joints - self._state(context, self._last_joints)) * self._rate if taken > 0 else np.zeros(ARM_DOF)
-        x = self._norm.inputs(np.concatenate([features, ee_pose, joints, velocity, gripper])[None])
+        state_inputs = state_vector(ee_pose[None], joints[None], velocity[None], gripper[None], self._state_inputs)
+        x = self._norm.inputs(np.concatenate([features[None], state_inputs], axis=1))
         hc = torch.from_numpy(self._state(context, self._lstm).astype(np.float32)).reshape(2, *self._lstm_shape)
         with torch.no_grad():
             out, (h, c) = self._model(torch.from_numpy(x)[None], (hc[0].contiguous(), hc[1].contiguous()))
-        action = self._norm.actions(out["action"][0].numpy(), joints[None])[0]
+        action = self._norm.actions(out["action"][0].numpy(), joints[None], self._joint_target)[0]
         action_type = float(out["action_type"][0, -1].argmax())
         targets = self._state(context, self._targets).reshape(self._window, ARM_DOF)
         targets = np.concatenate([targets[1:], action[None, :ARM_DOF]])

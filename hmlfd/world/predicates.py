@@ -85,6 +85,8 @@ class TaskMonitor(LeafSystem):
 
     Inputs: body_poses (abstract), step_index (1). Output: step_success (6): -1 not yet
     scored, 0 failed, 1 passed. The scores live in the context's discrete state.
+    With step_index left unconnected (a learned policy, which announces no steps), the next
+    step passes the moment its predicate holds; a step never reached stays -1.
     """
 
     def __init__(self, plant, task: TaskConfig, tcp_body_index, X_BTcp: RigidTransform, period: float = 0.1):
@@ -109,10 +111,17 @@ class TaskMonitor(LeafSystem):
         i = self._index
         return TaskPoses(X[i["cup"]], X[i["nut"]], X[i["box"]], X[i["tcp_body"]] @ self._X_BTcp)
 
+    def _reached(self, context, next_step: int) -> int:
+        if self.get_input_port(1).HasValue(context):
+            return int(round(self.get_input_port(1).Eval(context)[0]))
+        if next_step < NUM_STEPS and step_passed(next_step, self.poses(context), self._task):
+            return next_step + 1
+        return next_step
+
     def _update(self, context, discrete_state):
         x = context.get_discrete_state(self._state).get_value().copy()
-        reached = int(round(self.get_input_port(1).Eval(context)[0]))
         next_step = int(x[0])
+        reached = self._reached(context, next_step)
         if reached > next_step:
             poses = self.poses(context)
             for step in range(next_step, min(reached, NUM_STEPS)):
@@ -125,7 +134,7 @@ class TaskMonitor(LeafSystem):
         yet scored now (the simulation may stop between two updates)."""
         x = context.get_discrete_state(self._state).get_value()
         scores = x[1:].astype(int)
-        reached = int(round(self.get_input_port(1).Eval(context)[0]))
+        reached = self._reached(context, int(x[0]))
         if reached > int(x[0]):
             poses = self.poses(context)
             for step in range(int(x[0]), min(reached, NUM_STEPS)):
