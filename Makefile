@@ -34,6 +34,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/record.py
 	$(BIN)/python benchmarks/gpn.py
 	$(BIN)/python benchmarks/train.py
+	$(BIN)/python benchmarks/replay.py
 
 clean-runs:
 	rm -rf runs

@@ -1,0 +1,103 @@
+#!/usr/bin/env python3
+"""Closed-loop replay speed on this machine: the learned controller (encoder + combined LSTM)
+drives the station at 10 Hz with its wrist stereo cameras rendering, from the initial state of
+one episode seed. Prints the real-time factor (simulated / wall seconds) and the milliseconds of
+one 10 Hz step split into rendering (both stereo images), encoder, LSTM step and physics (the
+station alone, same command rate, no cameras), each measured on its own in the same run.
+
+Without --policy the weights are random with identity normalization: speed depends only on the
+preset, not on the weights. Measure on otherwise idle cores."""
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from hmlfd import DEFAULT_SCENARIO
+from hmlfd.learning.bundle import PolicyBundle, PolicyConfig, load_bundle
+from hmlfd.learning.encoder import ENCODER_PRESETS, StereoDepthEncoder
+from hmlfd.learning.recurrent import PolicyNormalization, RecurrentConfig, RecurrentPolicy
+from hmlfd.replay.episode import build_replay_diagram, run_replay_episode
+from hmlfd.world.scenario import load_scenario
+from hmlfd.recording.demonstrator import sample_episode
+from hmlfd.world.station import set_robot_configuration
+from record import physics_only_rtf  # benchmarks/record.py, beside this file
+
+
+def random_bundle(preset: str) -> PolicyBundle:
+    cfg = PolicyConfig(preset=preset, encoder=ENCODER_PRESETS[preset])
+    n = cfg.recurrent.input_dim
+    norm = PolicyNormalization(np.zeros(n), np.ones(n), np.zeros(7), np.full(7, 1e-3))
+    return PolicyBundle(cfg, StereoDepthEncoder(cfg.encoder).eval(), RecurrentPolicy(RecurrentConfig()).eval(), norm)
+
+
+def render_ms_per_step(rd, seed: int, repeats: int) -> float:
+    """Both stereo images rendered anew (the arm moved between renders)."""
+    context = rd.diagram.CreateDefaultContext()
+    station_context = rd.station.GetMyMutableContextFromRoot(context)
+    rng = np.random.default_rng(seed)
+    ports = [rd.station.GetOutputPort(n) for n in ("rgb_left", "rgb_right")]
+    home = np.asarray(rd.scenario.arm.home, float)
+    total = 0.0
+    for k in range(repeats + 1):
+        set_robot_configuration(rd.station, station_context, rd.scenario, home + rng.uniform(-0.05, 0.05, 6),
+                                rd.scenario.gripper.max_opening)
+        start = time.perf_counter()
+        for port in ports:
+            port.Eval(station_context)
+        if k:  # the first render builds the renderer's pipelines
+            total += time.perf_counter() - start
+    return 1e3 * total / repeats
+
+
+def inference_ms(bundle: PolicyBundle, repeats: int) -> tuple[float, float]:
+    rgb = torch.randint(0, 256, (1, 128, 128, 3), dtype=torch.uint8)
+    x = torch.randn(1, 1, bundle.config.recurrent.input_dim)
+    with torch.no_grad():
+        bundle.encoder.features(rgb, rgb)
+        start = time.perf_counter()
+        for _ in range(repeats):
+            bundle.encoder.features(rgb, rgb)
+        encoder = (time.perf_counter() - start) / repeats
+        state = None
+        start = time.perf_counter()
+        for _ in range(repeats):
+            _, state = bundle.controller(x, state)
+        lstm = (time.perf_counter() - start) / repeats
+    return 1e3 * encoder, 1e3 * lstm
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy", help="policy bundle folder (default: random weights of --preset)")
+    p.add_argument("--preset", default="default", choices=sorted(ENCODER_PRESETS))
+    p.add_argument("--seconds", type=float, default=10.0, help="simulated seconds of closed-loop replay")
+    p.add_argument("--seed", type=int, default=100000)
+    p.add_argument("--repeats", type=int, default=50)
+    p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    args = p.parse_args()
+    torch.set_num_threads(2)
+    scenario = load_scenario(DEFAULT_SCENARIO)
+    bundle = load_bundle(args.policy) if args.policy else random_bundle(args.preset)
+    rd = build_replay_diagram(scenario, bundle)
+    run_replay_episode(rd, args.seed, until=0.2)  # warm-up: renderer pipelines, torch kernels
+    result = run_replay_episode(rd, args.seed, until=args.seconds)
+    rtf = result.sim_time / result.wall_time
+    step_ms = {"render": render_ms_per_step(rd, args.seed, args.repeats)}
+    step_ms["encoder"], step_ms["lstm"] = inference_ms(bundle, args.repeats)
+    # the station alone, holding still with the objects in place, no camera read
+    step_ms["physics"] = 100.0 / physics_only_rtf(scenario, sample_episode(scenario, args.seed), args.seconds)
+    total = 1e3 * result.wall_time / (result.sim_time * 10)
+    print(f"closed-loop replay ({bundle.config.preset}{', ' + args.policy if args.policy else ', random weights'}): "
+          f"{result.sim_time:.1f} s simulated in {result.wall_time:.1f} s, real-time factor {rtf:.2f}")
+    print(f"one 10 Hz step: {total:.1f} ms in the loop; measured apart: " +
+          ", ".join(f"{k} {v:.2f} ms" for k, v in step_ms.items()) + f" (sum {sum(step_ms.values()):.1f} ms)")
+    if args.json:
+        print(json.dumps({"real_time_factor": rtf, "step_ms": step_ms, "loop_ms_per_step": total,
+                          "preset": bundle.config.preset, "simulated_s": result.sim_time}, sort_keys=True))
+
+
+if __name__ == "__main__":
+    main()
