@@ -83,6 +83,23 @@ def initial_object_poses(spec: EpisodeSpec) -> dict:
     return {"cup": on_table(*spec.cup_pose), "nut": on_table(*spec.nut_pose)}
 
 
+def advance_episode(simulator, meshcat, end_time: float) -> float:
+    """Initializes `simulator` and advances it to end_time (or until its monitor stops it),
+    recording the MeshCat playback when `meshcat` is given; returns the wall seconds taken."""
+    if meshcat is not None:
+        meshcat.Delete()
+        meshcat.DeleteRecording()
+        meshcat.StartRecording(frames_per_second=32, set_visualizations_while_recording=False)
+    start = time.perf_counter()
+    simulator.Initialize()
+    simulator.AdvanceTo(end_time)
+    wall = time.perf_counter() - start
+    if meshcat is not None:
+        meshcat.StopRecording()
+        meshcat.PublishRecording()
+    return wall
+
+
 def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = False, until: float | None = None) -> EpisodeResult:
     """Simulates one demonstration from a fresh context. Ends when the demonstrator is done
     or fails, or at the scenario's max_episode_time (or `until` seconds, for a partial run)."""
@@ -107,17 +124,8 @@ def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = Fal
         return EventStatus.Succeeded()
 
     simulator.set_monitor(monitor)
-    if record_meshcat and rd.meshcat is not None:
-        rd.meshcat.Delete()
-        rd.meshcat.DeleteRecording()
-        rd.meshcat.StartRecording(frames_per_second=32, set_visualizations_while_recording=False)
-    start = time.perf_counter()
-    simulator.Initialize()
-    simulator.AdvanceTo(until if until is not None else scenario.max_episode_time)
-    wall = time.perf_counter() - start
-    if record_meshcat and rd.meshcat is not None:
-        rd.meshcat.StopRecording()
-        rd.meshcat.PublishRecording()
+    wall = advance_episode(simulator, rd.meshcat if record_meshcat else None,
+                           until if until is not None else scenario.max_episode_time)
 
     plan = rd.demonstrator.plan(demo_context)
     step_success = rd.monitor.final_scores(rd.monitor.GetMyContextFromRoot(context))

@@ -5,7 +5,6 @@ The episode's object positions come from the same sampler as the demonstrations
 TaskMonitor, with no step index to read, passes each step the moment its predicate holds.
 """
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,7 +13,7 @@ from pydrake.systems.framework import DiagramBuilder, EventStatus
 
 from hmlfd.learning.bundle import PolicyBundle
 from hmlfd.recording.demonstrator import sample_episode
-from hmlfd.recording.episode import initial_object_poses
+from hmlfd.recording.episode import advance_episode, initial_object_poses
 from hmlfd.replay.controller import LearnedControllerPorts, add_learned_controller
 from hmlfd.world.predicates import NUM_STEPS, TaskMonitor
 from hmlfd.world.scenario import Scenario
@@ -82,17 +81,8 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
         return EventStatus.Succeeded()
 
     simulator.set_monitor(all_passed)
-    if record_meshcat and rd.meshcat is not None:
-        rd.meshcat.Delete()
-        rd.meshcat.DeleteRecording()
-        rd.meshcat.StartRecording(frames_per_second=32, set_visualizations_while_recording=False)
-    start = time.perf_counter()
-    simulator.Initialize()
-    simulator.AdvanceTo(until if until is not None else scenario.max_episode_time)
-    wall = time.perf_counter() - start
-    if record_meshcat and rd.meshcat is not None:
-        rd.meshcat.StopRecording()
-        rd.meshcat.PublishRecording()
+    wall = advance_episode(simulator, rd.meshcat if record_meshcat else None,
+                           until if until is not None else scenario.max_episode_time)
     step_success = rd.monitor.final_scores(monitor_context)
     return ReplayResult(seed, bool(np.all(step_success == 1) and len(step_success) == NUM_STEPS), step_success,
                         context.get_time(), wall)
