@@ -81,7 +81,7 @@ def main():
     torch.set_num_threads(2)
     scenario = load_scenario(DEFAULT_SCENARIO)
     bundle = load_bundle(args.policy) if args.policy else random_bundle(args.preset)
-    rd = build_replay_diagram(scenario, bundle)
+    rd = build_replay_diagram(scenario, "lstm", bundle)
     run_replay_episode(rd, args.seed, until=0.2)  # warm-up: renderer pipelines, torch kernels
     result = run_replay_episode(rd, args.seed, until=args.seconds)
     rtf = result.sim_time / result.wall_time

@@ -78,3 +78,14 @@ demonstrator:
     upper: [3.1416, 0.0, 3.1416, 6.2832, 3.1416, 6.2832]
 recorder:
   rate_hz: 10.0
+hierarchy:
+  # Replay (hmlfd/replay/hierarchy.py): when the LSTM enters its k-th grasp segment, the grasp
+  # skill of grasp_objects[k] looks through the wrist depth camera from view_height above the
+  # support, proposes a grasp, and the arm executes it through IK; control returns to the LSTM
+  # at lift_height.
+  grasp_objects: [cup, nut, cup]
+  view_height: 0.25
+  approach_height: 0.10
+  lift_height: 0.20
+  speed_fraction: 0.4
+  stall_time: 25.0

@@ -35,6 +35,16 @@ def non_negative_int(text: str) -> int:
     return value
 
 
+def non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value >= 0 or value == float("inf"):  # also refuses nan
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
 def run(main, argv=None) -> None:
     """Runs main(argv); an HmlfdError becomes one line on stderr and exit status 2."""
     prog = sys.argv[0].rsplit("/", 1)[-1]

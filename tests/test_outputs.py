@@ -64,3 +64,18 @@ def test_diagram_pictures_are_regenerated(tmp_path):
     for name in ("scripted_demonstrator", "demonstration_recorder", "task_monitor", "station"):
         assert name in svg
     assert "joint_command" in (tmp_path / "station_diagram.svg").read_text()
+
+
+def test_replay_html_shows_the_scene(tiny_policy, tmp_path):
+    if CHROMIUM is None:
+        if in_ci():
+            pytest.fail("CI=true but Chromium is not installed (.ci/run installs the Debian package)")
+        pytest.skip("Chromium not installed (apt-get install chromium); CI always runs this test")
+    html = tmp_path / "replay.html"
+    proc = run_script("replay.py", "--policy", tiny_policy[0], "--seed", 100000, "--seconds", 0.5, "--html", html,
+                      "--json", check=True)
+    assert "MeshCat replay" in proc.stdout and html.stat().st_size > 100_000
+    rgb = screenshot(html, tmp_path / "replay.png", tmp_path)
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    table = (r - b > 0.15) & (r > g) & (g > b)
+    assert table.mean() > 0.01, f"only {table.mean():.3%} table-coloured pixels"

@@ -42,8 +42,95 @@ def test_controller_system_steps_inside_a_diagram(scenario, tiny_policy):
 def test_short_replay_episode_scores_steps_without_a_step_index(scenario, tiny_policy):
     from hmlfd.replay.episode import build_replay_diagram, run_replay_episode
 
-    rd = build_replay_diagram(scenario, load_bundle(tiny_policy[0]))
+    rd = build_replay_diagram(scenario, "lstm", load_bundle(tiny_policy[0]))
     result = run_replay_episode(rd, seed=5, until=0.35)
     # half a second cannot pick up the cup: no step reached, none failed, the episode not a success
     assert result.sim_time == pytest.approx(0.35)
     assert list(result.step_success) == [-1] * 6 and not result.success
+
+
+def test_hierarchy_hands_a_grasp_segment_to_the_skill_and_back(scenario, tiny_nut_skill):
+    """The switch in a diagram of its own: the 'LSTM' says grasp (a constant source) while the
+    arm hovers over a nut; the nut skill takes over, looks, proposes (or finds nothing), and
+    hands control back."""
+    import dataclasses
+
+    from pydrake.math import RigidTransform, RotationMatrix
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    from hmlfd.kinematics.ur10_ik import Ur10Kinematics
+    from hmlfd.learning.action_types import GRASP
+    from hmlfd.replay.controller import LearnedControllerPorts
+    from hmlfd.replay.episode import add_hierarchy
+    from hmlfd.replay.hierarchy import LSTM, SKILL
+    from hmlfd.world.station import station_handles
+
+    library, _ = tiny_nut_skill
+    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
+    builder = DiagramBuilder()
+    station = builder.AddSystem(build_station(s))
+    h = station_handles(station, s)
+    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper, s.gripper.tcp_frame)
+    nut_xy = [0.55, 0.40]
+    X_hover = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [*nut_xy, 0.30])
+    q_hover = kin.solve(X_hover, s.arm.home).q
+    sources = {name: builder.AddSystem(ConstantVectorSource(value)) for name, value in
+               (("action_type", [GRASP]), ("joints", q_hover), ("gripper", [s.gripper.max_opening]))}
+    ports = LearnedControllerPorts(None, None, None, None, None, sources["joints"].get_output_port(),
+                                   sources["gripper"].get_output_port(), sources["action_type"].get_output_port(),
+                                   None, None)
+    switch = add_hierarchy(builder, station, s, ports, library)
+    builder.Connect(switch.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
+    builder.Connect(switch.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    set_robot_configuration(station, station.GetMyMutableContextFromRoot(context), s, q_hover, s.gripper.max_opening)
+    plant_context = h.plant.GetMyMutableContextFromRoot(context)
+    h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName("nut"), RigidTransform([*nut_xy, 0.0]))
+    h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName("cup"), RigidTransform([0.65, -0.1, 0.0]))
+    simulator = Simulator(diagram, context)
+    simulator.Initialize()
+    switch_context = switch.GetMyContextFromRoot(context)
+    simulator.AdvanceTo(0.1)
+    assert switch.state(switch_context).mode == SKILL and switch.state(switch_context).grasps_started == 1
+    for _ in range(80):  # view, then approach/descend/close/lift or a failure, at most 8 s
+        simulator.AdvanceTo(context.get_time() + 0.1)
+        assert np.all(np.isfinite(switch.GetOutputPort("joint_command").Eval(switch_context)))
+        if switch.state(switch_context).mode == LSTM:
+            break
+    st = switch.state(switch_context)
+    assert st.mode == LSTM and not st.armed  # back to the LSTM, which must leave its grasp segment first
+    messages = [m for _, m in st.events]
+    assert messages[0] == "grasp 1 (nut): skill takes over"
+    assert len(messages) == 2 and ("score" in messages[1] or "failed" in messages[1])
+    simulator.AdvanceTo(context.get_time() + 0.2)  # the action type still says grasp: no second skill
+    assert switch.state(switch_context).grasps_started == 1
+
+
+def test_short_hierarchical_episode(scenario, tiny_policy, tiny_nut_skill):
+    import dataclasses
+
+    from hmlfd.replay.episode import build_replay_diagram, run_replay_episode
+
+    library, _ = tiny_nut_skill
+    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
+    rd = build_replay_diagram(s, "hierarchical", load_bundle(tiny_policy[0]), library)
+    result = run_replay_episode(rd, seed=5, until=1.0)
+    assert result.mode == "hierarchical" and result.sim_time == pytest.approx(1.0)
+    assert len(result.step_success) == 6 and not result.success
+    mode = rd.switch.GetOutputPort("mode")
+    assert mode.size() == 1
+
+
+def test_replay_modes_need_their_inputs(scenario, tiny_policy, tmp_path):
+    from hmlfd.errors import HmlfdError
+    from hmlfd.replay.episode import build_replay_diagram
+
+    with pytest.raises(HmlfdError, match="unknown replay mode"):
+        build_replay_diagram(scenario, "dreaming")
+    with pytest.raises(HmlfdError, match="needs a policy bundle"):
+        build_replay_diagram(scenario, "lstm")
+    with pytest.raises(HmlfdError, match="needs a skill library"):
+        build_replay_diagram(scenario, "hierarchical", load_bundle(tiny_policy[0]))
+    with pytest.raises(HmlfdError, match="no grasp skill for 'cup'"):
+        build_replay_diagram(scenario, "hierarchical", load_bundle(tiny_policy[0]), tmp_path)

@@ -171,26 +171,33 @@ class PickController(LeafSystem):
             return PickState(0, start, FAILED, "no grasp proposed", None, X_grasp, score)
         p = X_grasp.translation()
         X_grasp = RigidTransform(X_grasp.rotation(), [p[0], p[1], max(p[2], self._min_z)])
-        # A parallel gripper grasps the same way turned by 180 degrees: take the nearer IK.
-        best = None
-        for turn in (0.0, np.pi):
-            X = RigidTransform(X_grasp.rotation() @ RotationMatrix.MakeZRotation(turn), X_grasp.translation())
-            q_pre = self._ik(_raised(X, self._cfg.approach_height), q0)
-            q_grasp = self._ik(X, q_pre) if q_pre is not None else None
-            if q_grasp is not None:
-                cost = float(np.abs(q_pre - q0).sum())
-                if best is None or cost < best[0]:
-                    best = (cost, q_pre, q_grasp)
+        best = plan_top_down_grasp(self._ik, X_grasp, q0, self._cfg.approach_height)
         if best is None:
             p = np.round(X_grasp.translation(), 3).tolist()
             return PickState(0, start, FAILED, f"grasp at {p} unreachable", None, X_grasp, score)
-        _, q_pre, q_grasp = best
+        q_pre, q_grasp = best
         T = move_duration(q0, q_pre, self._cfg.speed_fraction, SLOW_SEGMENT_TIME)
         return PickState(0, Segment(t, T, q0, q_pre, self._opening, self._opening), RUNNING, "", q_grasp,
                          X_grasp, score)
 
     def _ik(self, X, q_ref):
         return self._kin.solve(X, q_ref, self._lower, self._upper, self._drake_ik).q
+
+
+def plan_top_down_grasp(ik, X_grasp: RigidTransform, q0, approach_height: float):
+    """(q_pre, q_grasp) for a grasp from straight above, `approach_height` over it, or None if
+    unreachable. A parallel gripper grasps the same way turned by 180 degrees: of the two, the
+    one whose pre-grasp is nearer q0 wins. `ik(X, q_ref)` returns joints or None."""
+    best = None
+    for turn in (0.0, np.pi):
+        X = RigidTransform(X_grasp.rotation() @ RotationMatrix.MakeZRotation(turn), X_grasp.translation())
+        q_pre = ik(_raised(X, approach_height), q0)
+        q_grasp = ik(X, q_pre) if q_pre is not None else None
+        if q_grasp is not None:
+            cost = float(np.abs(q_pre - q0).sum())
+            if best is None or cost < best[0]:
+                best = (cost, q_pre, q_grasp)
+    return None if best is None else best[1:]
 
 
 def _raised(X: RigidTransform, dz: float) -> RigidTransform:

@@ -88,6 +88,29 @@ class GraspProposal:
         R = RotationMatrix.MakeZRotation(yaw_W) @ RotationMatrix.MakeXRotation(np.pi)  # z down, x along the grasp
         return RigidTransform(R, p_W), float(p1[r, c] * p2[best, cls])
 
+    def virtual_view(self, points_W: np.ndarray, centre_xy, floor_z: float):
+        """(depth (H, W, 1), X_WC): the depth image the skill's overhead camera would take if its
+        bin's floor were at height `floor_z`, centred on `centre_xy` and turned like the world,
+        rendered from world points (M, 3) seen by another camera (a z-buffer; pixels that no
+        point reaches read as floor). This is how a skill trained on bin piles looks at an
+        object that lies anywhere: through the wrist camera."""
+        floor_distance = float(self.meta["floor_distance"])
+        X_BinC = self.X_CBin.inverse()
+        p_floor_bin = X_BinC.translation() + X_BinC.rotation().matrix()[:, 2] * floor_distance  # under the camera (its z looks down)
+        X_WBin = RigidTransform([centre_xy[0] - p_floor_bin[0], centre_xy[1] - p_floor_bin[1], floor_z - p_floor_bin[2]])
+        X_WC = X_WBin @ X_BinC
+        size = self.cfg.image_size
+        depth = np.full(size * size, floor_distance, dtype=np.float32)
+        X_CW = X_WC.inverse().GetAsMatrix4()
+        p_C = points_W @ X_CW[:3, :3].T + X_CW[:3, 3]
+        ahead = p_C[:, 2] > 1e-3
+        uvw = p_C[ahead] @ self.K.T
+        u, v = (uvw[:, :2] / uvw[:, 2:3]).T
+        inside = (u >= -0.5) & (u < size - 0.5) & (v >= -0.5) & (v < size - 0.5)
+        pixel = np.round(v[inside]).astype(int) * size + np.round(u[inside]).astype(int)
+        np.minimum.at(depth, pixel, p_C[ahead][inside, 2].astype(np.float32))
+        return depth.reshape(size, size, 1), X_WC
+
     def _pixel(self, xy_bin, floor_z, X_WC, X_WBin):
         p = np.ravel(X_WBin @ np.array([xy_bin[0], xy_bin[1], 0.0]))
         p[2] = floor_z

@@ -27,6 +27,7 @@ CLOSE_TIME = 1.2  # s of closing (the first 2/3 ramps the command, the rest lets
 OPEN_TIME = 0.8  # s
 SETTLE_TIME = 0.6  # s held still at the very end, before the last step is scored
 GRIP_MARGIN = 0.006  # m of opening beyond the grasp points' spacing
+NOISE_FREQUENCIES = (0.15, 0.6)  # Hz, range of the perturbation's sinusoids (3 per joint)
 
 RUNNING, DONE, FAILED = 0, 1, -1
 
@@ -100,10 +101,12 @@ assert len(STEPS) == NUM_STEPS
 
 
 class ScriptedDemonstrator(LeafSystem):
-    """Inputs: joints (6), body_poses (abstract). Outputs: joint_command (6, rad),
-    gripper_command (1, m), step_index (1: 0..5, 6 when done), status (1: 0 running,
-    1 done, -1 failed). The plan lives in the context's abstract state; set the episode's
-    randomness with `set_episode` before simulating."""
+    """Inputs: joints (6), body_poses (abstract). Outputs: joint_command (6, rad: the plan),
+    driven_joint_command (6, rad: the plan plus the DART-style perturbation, what drives the
+    arm; equal to joint_command when demonstrator.command_noise is 0), gripper_command (1, m),
+    step_index (1: 0..5, 6 when done), status (1: 0 running, 1 done, -1 failed). The plan lives
+    in the context's abstract state; set the episode's randomness with `set_episode` before
+    simulating."""
 
     def __init__(self, plant, scenario: Scenario, kinematics: Ur10Kinematics, drake_ik=None):
         super().__init__()
@@ -133,6 +136,8 @@ class ScriptedDemonstrator(LeafSystem):
         self.DeclareInitializationUnrestrictedUpdateEvent(self._update)
         plan_ticket = {self.abstract_state_ticket(self._plan)}
         self.DeclareVectorOutputPort("joint_command", 6, self._calc_joints, plan_ticket | {self.time_ticket()})
+        self.DeclareVectorOutputPort("driven_joint_command", 6, self._calc_driven_joints,
+                                     plan_ticket | {self.time_ticket(), self.all_parameters_ticket()})
         self.DeclareVectorOutputPort("gripper_command", 1, self._calc_gripper, plan_ticket | {self.time_ticket()})
         self.DeclareVectorOutputPort("step_index", 1, self._calc_step, plan_ticket)
         self.DeclareVectorOutputPort("status", 1, self._calc_status, plan_ticket)
@@ -153,6 +158,18 @@ class ScriptedDemonstrator(LeafSystem):
 
     def _calc_joints(self, context, output):
         output.SetFromVector(self._command(context)[0])
+
+    def _calc_driven_joints(self, context, output):
+        q = self._command(context)[0]
+        sigma = self._scenario.demonstrator.command_noise
+        st = self.plan(context)
+        free = st.segment is not None and st.step < NUM_STEPS and st.phase in (0, 3) and st.segment.T > 0
+        if sigma > 0 and free:
+            t = context.get_time()
+            envelope = np.sin(np.pi * np.clip((t - st.segment.t0) / st.segment.T, 0.0, 1.0))
+            spec = context.get_abstract_parameter(self._spec).get_value()
+            q = q + sigma * envelope * perturbation(spec.demo_seed, t)
+        output.SetFromVector(q)
 
     def _calc_gripper(self, context, output):
         output.SetFromVector([self._command(context)[1]])
@@ -310,6 +327,15 @@ class _PhasePlanner:
 
     def place_retreat(self, where):
         return self.move(self.memory["q_above"], min_time=SLOW_SEGMENT_TIME), self.memory
+
+
+def perturbation(seed: int, t: float) -> np.ndarray:
+    """(6,) a smooth random signal of unit std per joint: three sinusoids each, with
+    frequencies and phases drawn from `seed`. A function of time, so it needs no state."""
+    rng = np.random.default_rng([seed, 2])
+    f = rng.uniform(*NOISE_FREQUENCIES, (6, 3))
+    phase = rng.uniform(0, 2 * np.pi, (6, 3))
+    return np.sqrt(2 / 3) * np.sin(2 * np.pi * f * t + phase).sum(axis=1)
 
 
 def top_down_grasp(X_WO: RigidTransform, fingertip_a, fingertip_b) -> RigidTransform:

@@ -50,7 +50,7 @@ def build_record_diagram(scenario: Scenario, meshcat=None) -> RecordDiagram:
 
     builder.Connect(station.GetOutputPort("joints"), demonstrator.GetInputPort("joints"))
     builder.Connect(station.GetOutputPort("body_poses"), demonstrator.GetInputPort("body_poses"))
-    builder.Connect(demonstrator.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
+    builder.Connect(demonstrator.GetOutputPort("driven_joint_command"), station.GetInputPort("joint_command"))
     builder.Connect(demonstrator.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
     builder.Connect(station.GetOutputPort("body_poses"), monitor.GetInputPort("body_poses"))
     builder.Connect(demonstrator.GetOutputPort("step_index"), monitor.GetInputPort("step_index"))

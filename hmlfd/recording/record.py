@@ -10,13 +10,14 @@ attempts and the summary are the same for any K.
 """
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from hmlfd import DEFAULT_SCENARIO
-from hmlfd.cli import ArgumentParser, non_negative_int, positive_int, print_json, run
+from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable, write_text_atomically
 from hmlfd.parallel import worker_pool
@@ -52,8 +53,36 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--workers", type=positive_int, default=1,
                    help="simulate this many episodes at once in worker processes (default 1); the "
                    "dataset is the same for any number of workers")
+    p.add_argument("--command-noise", type=non_negative_float, metavar="RAD",
+                   help="DART-style perturbation of the executed joint commands in free-space moves (std, "
+                   "rad); the dataset stores the clean plan (default: the scenario's, 0)")
+    p.add_argument("--joint-limit-set", metavar="NAME",
+                   help="teach with this one of the scenario's joint-limit sets only (one wrist branch), "
+                   "not a random one per episode")
+    p.add_argument("--grasp-choices", type=positive_int, metavar="N",
+                   help="pick at random among the N cheapest grasp candidates (default: the scenario's, 3); "
+                   "1 makes the grasp a function of the object's pose")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
     return p
+
+
+def teacher_scenario(scenario, args):
+    """The scenario with the teacher narrowed by --command-noise, --joint-limit-set, --grasp-choices.
+    A policy learns from demonstrations by regression, so a teacher whose choice between two
+    motions is not visible in the images (which wrist branch, which of three grasps) teaches it
+    their average; these flags take such choices away."""
+    demo = scenario.demonstrator
+    if args.command_noise is not None:
+        demo = replace(demo, command_noise=args.command_noise)
+    if args.grasp_choices is not None:
+        demo = replace(demo, grasp_choices=args.grasp_choices)
+    if args.joint_limit_set is not None:
+        sets = [s for s in demo.joint_limit_sets if s.name == args.joint_limit_set]
+        if not sets:
+            names = ", ".join(s.name for s in demo.joint_limit_sets)
+            raise HmlfdError(f"--joint-limit-set {args.joint_limit_set!r}: the scenario has {names}")
+        demo = replace(demo, joint_limit_sets=sets)
+    return replace(scenario, demonstrator=demo)
 
 
 def start_meshcat(port=None):
@@ -71,6 +100,7 @@ def start_meshcat(port=None):
 def main(argv=None) -> int:
     args = make_parser().parse_args(argv)
     scenario = load_scenario(args.scenario)
+    scenario = teacher_scenario(scenario, args)
     scenario_yaml = scenario_to_yaml(scenario)
     check_writable(args.out)
     if args.html:

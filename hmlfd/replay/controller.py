@@ -70,6 +70,10 @@ class CombinedLstmControllerSystem(LeafSystem):
         self.DeclareVectorOutputPort("action_type", 1, lambda c, o: o.SetAtIndex(0, self._state(c, self._command)[1]),
                                      prerequisites_of_calc={self.discrete_state_ticket(self._command)})
 
+    def samples_taken(self, context) -> int:
+        """How many 10 Hz steps the LSTM has taken in this context."""
+        return int(self._state(context, self._command)[2])
+
     def _state(self, context, index) -> np.ndarray:
         return context.get_discrete_state(index).get_value()
 

@@ -1,69 +1,144 @@
-"""The replay diagram (station + learned controller + TaskMonitor) and one closed-loop episode.
+"""The replay diagram (station + learned controller [+ hierarchy] + TaskMonitor) and one
+closed-loop episode, in one of the evaluation's modes:
+
+- `lstm`: the combined LSTM alone drives the arm and the gripper;
+- `hierarchical`: the LSTM, with each grasp segment handed to a grasp skill (hierarchy.py);
+- `scripted`: the demonstrator that recorded the training data (the upper bound), run on the
+  record diagram.
 
 The episode's object positions come from the same sampler as the demonstrations
 (`recording.demonstrator.sample_episode`), so held-out seeds are held-out initial states. The
-TaskMonitor, with no step index to read, passes each step the moment its predicate holds.
+TaskMonitor, with no step index to read, passes each step the moment its predicate holds, and
+the same predicates judge all three modes. A learned episode ends when all six steps have
+passed, when no new step has passed for `hierarchy.stall_time`, or at max_episode_time.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, EventStatus
 
+from hmlfd import DIAGRAMS_DIR
+from hmlfd.errors import HmlfdError
 from hmlfd.learning.bundle import PolicyBundle
 from hmlfd.recording.demonstrator import sample_episode
-from hmlfd.recording.episode import advance_episode, initial_object_poses
+from hmlfd.recording.episode import advance_episode, build_record_diagram, initial_object_poses, run_episode
 from hmlfd.replay.controller import LearnedControllerPorts, add_learned_controller
 from hmlfd.world.predicates import NUM_STEPS, TaskMonitor
 from hmlfd.world.scenario import Scenario
 from hmlfd.world.station import build_station, set_robot_configuration, station_handles
 
+MODES = ("scripted", "lstm", "hierarchical")
+WRIST_DEPTH_PORT = "depth"
+
 
 @dataclass
 class ReplayDiagram:
     scenario: Scenario
+    mode: str
     diagram: object
-    station: object
-    controller: LearnedControllerPorts
-    monitor: TaskMonitor
+    station: object = None
+    controller: LearnedControllerPorts | None = None
+    monitor: TaskMonitor | None = None
+    switch: object = None  # HierarchicalSwitch in hierarchical mode
+    record: object = None  # RecordDiagram in scripted mode
     meshcat: object = None
 
 
 @dataclass
 class ReplayResult:
     seed: int
+    mode: str
     success: bool
-    step_success: np.ndarray  # (6,) 1 passed, -1 never reached
+    step_success: np.ndarray  # (6,) 1 passed, -1 never reached (0 failed, scripted only)
     sim_time: float
     wall_time: float
+    message: str = ""
+    events: list = field(default_factory=list)  # (time, message) of the hierarchy's skills
 
 
-def build_replay_diagram(scenario: Scenario, bundle: PolicyBundle, meshcat=None) -> ReplayDiagram:
-    """One function wires the closed-loop diagram: the learned controller drives the station."""
+def add_hierarchy(builder: DiagramBuilder, station, scenario: Scenario, ports: LearnedControllerPorts, skills: Path):
+    """Adds the HierarchicalSwitch between the learned controller and the station's commands,
+    with the grasp skills of `scenario.hierarchy.grasp_objects` from the skill library `skills`."""
+    from hmlfd.grasping.piles import load_pile_scenario
+    from hmlfd.grasping.proposal import GraspProposal, load_skill
+    from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
+    from hmlfd.replay.hierarchy import HierarchicalSwitch
+    from hmlfd.world.models import load_grasp_points
+
+    cfg = scenario.hierarchy
+    objects = sorted(set(cfg.grasp_objects))
+    proposals = {o: GraspProposal(*load_skill(skills, o)) for o in objects}
+    fingers = load_pile_scenario(DIAGRAMS_DIR / "piles.yaml").fingers  # the opening the skills' labels assumed
+    openings = {o: min(fingers.opening(load_grasp_points(o).pairs()), scenario.gripper.max_opening) for o in objects}
+    cameras = [c for c in scenario.cameras if c.depth_port == WRIST_DEPTH_PORT]
+    if not cameras:
+        raise HmlfdError(f"the hierarchy needs the wrist depth camera (port {WRIST_DEPTH_PORT!r}) in the scenario")
+    camera = cameras[0].config
+    K = np.array(camera.MakeCameras()[1].core().intrinsics().intrinsic_matrix())
+    h = station_handles(station, scenario)
+    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper, scenario.gripper.tcp_frame)
+    sets = scenario.demonstrator.joint_limit_sets
+    lower = np.min([s.lower for s in sets], axis=0)
+    upper = np.max([s.upper for s in sets], axis=0)
+    switch = builder.AddNamedSystem("hierarchical_switch", HierarchicalSwitch(
+        proposals, cfg, kin, K, openings, lower, upper, DrakeIk(h.plant, h.arm, h.gripper, scenario.gripper.tcp_frame)))
+    builder.Connect(ports.action_type, switch.GetInputPort("action_type"))
+    builder.Connect(ports.joint_command, switch.GetInputPort("lstm_joint_command"))
+    builder.Connect(ports.gripper_command, switch.GetInputPort("lstm_gripper_command"))
+    builder.Connect(station.GetOutputPort("joints"), switch.GetInputPort("joints"))
+    builder.Connect(station.GetOutputPort(WRIST_DEPTH_PORT), switch.GetInputPort("depth"))
+    builder.Connect(station.GetOutputPort(f"{camera.name}_pose"), switch.GetInputPort("depth_camera_pose"))
+    return switch
+
+
+def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | None = None,
+                         skills: Path | None = None, meshcat=None) -> ReplayDiagram:
+    """One function wires the closed-loop diagram of each mode (see the module's docstring)."""
+    if mode not in MODES:
+        raise HmlfdError(f"unknown replay mode {mode!r} (choose from {', '.join(MODES)})")
+    if mode == "scripted":
+        rd = build_record_diagram(scenario, meshcat)
+        return ReplayDiagram(scenario, mode, rd.diagram, rd.station, monitor=rd.monitor, record=rd, meshcat=meshcat)
+    if bundle is None:
+        raise HmlfdError(f"mode {mode!r} needs a policy bundle")
+    if mode == "hierarchical" and skills is None:
+        raise HmlfdError("mode 'hierarchical' needs a skill library (--skills)")
     builder = DiagramBuilder()
     station = builder.AddSystem(build_station(scenario, meshcat))
     ports = add_learned_controller(builder, bundle)
     for name in ("rgb_left", "rgb_right", "ee_pose", "joints", "gripper"):
         builder.Connect(station.GetOutputPort(name), getattr(ports, name))
-    builder.Connect(ports.joint_command, station.GetInputPort("joint_command"))
-    builder.Connect(ports.gripper_command, station.GetInputPort("gripper_command"))
+    switch = None
+    if mode == "hierarchical":
+        switch = add_hierarchy(builder, station, scenario, ports, skills)
+        builder.Connect(switch.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
+        builder.Connect(switch.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
+    else:
+        builder.Connect(ports.joint_command, station.GetInputPort("joint_command"))
+        builder.Connect(ports.gripper_command, station.GetInputPort("gripper_command"))
     h = station_handles(station, scenario)
     tcp = h.plant.GetFrameByName(scenario.gripper.tcp_frame, h.gripper)
     monitor = builder.AddNamedSystem(
         "task_monitor", TaskMonitor(h.plant, scenario.task, tcp.body().index(), tcp.GetFixedPoseInBodyFrame()))
     builder.Connect(station.GetOutputPort("body_poses"), monitor.GetInputPort("body_poses"))
     diagram = builder.Build()
-    diagram.set_name("replay_policy")
-    return ReplayDiagram(scenario, diagram, station, ports, monitor, meshcat)
+    diagram.set_name(f"replay_{mode}")
+    return ReplayDiagram(scenario, mode, diagram, station, ports, monitor, switch, meshcat=meshcat)
 
 
 def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
                        record_meshcat: bool = False) -> ReplayResult:
-    """Simulates one episode from the initial state of `seed`; ends when all six steps have
-    passed or at the scenario's max_episode_time (or `until`)."""
+    """Simulates one episode from the initial state of `seed` in the diagram's mode."""
     scenario = rd.scenario
     spec = sample_episode(scenario, seed)
+    end_time = until if until is not None else scenario.max_episode_time
+    if rd.mode == "scripted":
+        r = run_episode(rd.record, spec, record_meshcat=record_meshcat, until=end_time)
+        return ReplayResult(seed, rd.mode, r.success, r.step_success, r.sim_time, r.wall_time,
+                            "" if r.success else r.message)
     context = rd.diagram.CreateDefaultContext()
     set_robot_configuration(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario,
                             scenario.arm.home, scenario.gripper.max_opening)
@@ -74,15 +149,31 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
     simulator = Simulator(rd.diagram, context)
     monitor_context = rd.monitor.GetMyContextFromRoot(context)
     scores = rd.monitor.GetOutputPort("step_success")
+    progress = {"passed": 0, "since": 0.0}  # the runner's own bookkeeping, not system state
+    stall = scenario.hierarchy.stall_time
 
-    def all_passed(root_context):
-        if np.all(scores.Eval(monitor_context) == 1):
+    def watch(root_context):
+        s = scores.Eval(monitor_context)
+        passed = int(np.sum(s == 1))
+        if passed == NUM_STEPS:
             return EventStatus.ReachedTermination(rd.monitor, "all steps passed")
+        t = root_context.get_time()
+        if passed > progress["passed"]:
+            progress.update(passed=passed, since=t)
+        elif t - progress["since"] > stall:
+            return EventStatus.ReachedTermination(rd.monitor, "stalled")
         return EventStatus.Succeeded()
 
-    simulator.set_monitor(all_passed)
-    wall = advance_episode(simulator, rd.meshcat if record_meshcat else None,
-                           until if until is not None else scenario.max_episode_time)
+    simulator.set_monitor(watch)
+    wall = advance_episode(simulator, rd.meshcat if record_meshcat else None, end_time)
     step_success = rd.monitor.final_scores(monitor_context)
-    return ReplayResult(seed, bool(np.all(step_success == 1) and len(step_success) == NUM_STEPS), step_success,
-                        context.get_time(), wall)
+    success = bool(np.all(step_success == 1) and len(step_success) == NUM_STEPS)
+    t = context.get_time()
+    if success:
+        message = ""
+    elif t - progress["since"] > stall:
+        message = f"no step passed for {stall:.0f} s after step {progress['passed']}"
+    else:
+        message = f"stopped at {t:.0f} s after step {progress['passed']}"
+    events = list(rd.switch.state(rd.switch.GetMyContextFromRoot(context)).events) if rd.switch is not None else []
+    return ReplayResult(seed, rd.mode, success, step_success, t, wall, message, events)

@@ -94,6 +94,24 @@ class DemonstratorConfig:
     place_clearance: float = 0.01  # m above the support when an object is released
     grasp_choices: int = 3  # pick at random among this many cheapest grasp candidates
     update_period: float = 0.02  # s, how often the demonstrator checks its plan
+    # DART-style perturbation (rad, std per joint): the arm is driven by the plan plus a smooth
+    # random offset during free-space moves (zero at their ends, so every contact phase starts on
+    # plan), while the recorder stores the clean plan. A policy trained on it sees how the
+    # teacher steers back. 0 records the plan as is.
+    command_noise: float = 0.0
+
+
+@dataclass
+class HierarchyConfig:
+    """The hierarchy of replay: which grasp skill takes each grasp segment, and how it moves."""
+
+    grasp_objects: list[str] = field(default_factory=lambda: ["cup", "nut", "cup"])  # skill per grasp segment, in order
+    view_height: float = 0.25  # m of the tcp above the support when the wrist camera takes the skill's image
+    approach_height: float = 0.10  # m above the grasp, where the descent starts
+    lift_height: float = 0.20  # m above the grasp, where control returns to the LSTM
+    speed_fraction: float = 0.4  # of the UR10 joint speed limits
+    min_tcp_height: float = 0.012  # m above the support: the fingertips reach 10 mm below the tcp
+    stall_time: float = 25.0  # s: an episode with no new step passed for this long has failed
 
 
 @dataclass
@@ -112,6 +130,7 @@ class Scenario:
     task: TaskConfig = field(default_factory=TaskConfig)
     demonstrator: DemonstratorConfig = field(default_factory=DemonstratorConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    hierarchy: HierarchyConfig = field(default_factory=HierarchyConfig)
     max_episode_time: float = 90.0  # s of simulated time before an episode is called failed
 
 
@@ -162,6 +181,8 @@ def _check(s: Scenario, path: Path) -> None:
         lo_hi = getattr(s.demonstrator, key)
         if len(lo_hi) != 2 or lo_hi[0] > lo_hi[1] or lo_hi[0] <= 0:
             bad(f"demonstrator.{key} needs [low, high] with 0 < low <= high")
+    if s.demonstrator.command_noise < 0:
+        bad("demonstrator.command_noise must be >= 0")
     if s.recorder.rate_hz <= 0:
         bad("recorder.rate_hz must be positive")
     ports = [p for c in s.cameras for p in (c.rgb_port, c.depth_port, c.label_port) if p]

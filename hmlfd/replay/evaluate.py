@@ -1,0 +1,225 @@
+"""evaluate_policy: closed-loop episodes of task 2 from held-out initial states, for the three
+modes measured in the same run on the same seeds:
+
+  scripted      the demonstrator that taught the policy (the upper bound)
+  lstm          the combined LSTM alone, on camera images and the robot's own state
+  hierarchical  the LSTM, with each grasp segment handed to the grasp skill of its object
+
+Episode i uses seed S + i (object placement as in recording, so seeds the demonstrations never
+used are initial states the policy never saw). The same task predicates judge every mode.
+"""
+
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from hmlfd import DEFAULT_SCENARIO
+from hmlfd.cli import ArgumentParser, non_negative_int, positive_int, print_json, run
+from hmlfd.errors import HmlfdError
+from hmlfd.files import check_writable, write_text_atomically
+from hmlfd.parallel import worker_pool
+from hmlfd.replay.episode import MODES, ReplayResult, build_replay_diagram, run_replay_episode
+from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES
+from hmlfd.world.scenario import load_scenario, scenario_from_yaml, scenario_to_yaml
+
+DEFAULT_SEED = 100_000  # far from the demonstrations' seeds (0 and up)
+
+
+def make_parser() -> ArgumentParser:
+    p = ArgumentParser(
+        prog="evaluate_policy.py",
+        description="Run task 2 in closed loop from held-out initial states for the scripted teacher, the LSTM "
+        "alone and the hierarchy (LSTM + grasp skills), and report full-task and per-step success rates.",
+        epilog="Episode i uses seed S + i for every mode. An interrupted run (Ctrl-C, kill) reports the episodes "
+        "it finished. Example: evaluate_policy.py --policy runs/demo/policy --skills runs/demo/skills "
+        "--episodes 50 --seed 100000 --workers 2 --json",
+    )
+    p.add_argument("--policy", type=Path, help="policy bundle folder (train_policy.py --out); needed by lstm, hierarchical")
+    p.add_argument("--skills", type=Path, help="grasp skill library (<library>/<object>/gpn.pt); needed by hierarchical")
+    p.add_argument("--episodes", type=positive_int, default=50, help="episodes per mode (default 50)")
+    p.add_argument("--seed", type=non_negative_int, default=DEFAULT_SEED,
+                   help=f"seed of the first episode (default {DEFAULT_SEED}); use seeds no demonstration used")
+    p.add_argument("--modes", default=",".join(MODES), help=f"comma-separated subset of {','.join(MODES)} (default all)")
+    p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO, help="scenario YAML (default diagrams/task2.yaml)")
+    p.add_argument("--seconds", type=float, help="simulate each episode at most this long (default: the scenario's "
+                   "max_episode_time; a learned episode also ends after hierarchy.stall_time without progress)")
+    p.add_argument("--workers", type=positive_int, default=1, help="worker processes (default 1)")
+    p.add_argument("--out", type=Path, help="also write the JSON summary to this file")
+    p.add_argument("--figure", type=Path, help="save a bar chart of per-step success by mode (PNG)")
+    p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
+    return p
+
+
+def parse_modes(text: str) -> list[str]:
+    modes = [m.strip() for m in text.split(",") if m.strip()]
+    unknown = [m for m in modes if m not in MODES]
+    if unknown or not modes:
+        raise HmlfdError(f"--modes: unknown {', '.join(unknown) or '(none given)'} (choose from {', '.join(MODES)})")
+    return list(dict.fromkeys(modes))
+
+
+class EpisodeRunner:
+    """The diagrams of one process, built once per mode on first use."""
+
+    def __init__(self, scenario, policy: Path | None, skills: Path | None, seconds: float | None = None):
+        self.scenario, self.policy, self.skills, self.seconds = scenario, policy, skills, seconds
+        self._bundle = None
+        self._diagrams = {}
+
+    def diagram(self, mode: str):
+        if mode not in self._diagrams:
+            if mode != "scripted" and self._bundle is None:
+                from hmlfd.learning.bundle import load_bundle
+
+                self._bundle = load_bundle(self.policy)
+            self._diagrams[mode] = build_replay_diagram(self.scenario, mode, self._bundle, self.skills)
+        return self._diagrams[mode]
+
+    def __call__(self, mode: str, seed: int) -> ReplayResult:
+        return run_replay_episode(self.diagram(mode), seed, until=self.seconds)
+
+
+_WORKER_RUNNER = None
+
+
+def _init_worker(scenario_yaml: str, policy, skills, seconds) -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one simulation per core; torch's own threads would thrash
+    global _WORKER_RUNNER
+    _WORKER_RUNNER = EpisodeRunner(scenario_from_yaml(scenario_yaml), policy, skills, seconds)
+
+
+def _worker_episode(job):
+    return _WORKER_RUNNER(*job)
+
+
+def summarize(results: list[ReplayResult], modes: list[str]) -> dict:
+    summary = {}
+    for mode in modes:
+        mine = [r for r in results if r.mode == mode]
+        n = len(mine)
+        steps = np.array([r.step_success for r in mine]).reshape(n, NUM_STEPS) if n else np.zeros((0, NUM_STEPS))
+        summary[mode] = {
+            "n": n,
+            "success_rate": float(np.mean([r.success for r in mine])) if n else None,
+            "step_success": [float(v) for v in (steps == 1).mean(axis=0)] if n else [None] * NUM_STEPS,
+            "mean_sim_time": float(np.mean([r.sim_time for r in mine])) if n else None,
+        }
+    return summary
+
+
+def print_table(summary: dict) -> None:
+    head = f"{'mode':<13} {'task':>7} " + " ".join(f"{i + 1}:{name[:10]:>10}" for i, name in enumerate(STEP_NAMES))
+    print(head)
+    for mode, s in summary.items():
+        if not s["n"]:
+            continue
+        steps = " ".join(f"{v * 100:>12.0f}%" for v in s["step_success"])
+        print(f"{mode:<13} {s['success_rate'] * 100:>6.0f}% {steps}   (n={s['n']})")
+
+
+def save_figure(summary: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    modes = [m for m, s in summary.items() if s["n"]]
+    width = 0.8 / max(len(modes), 1)
+    x = np.arange(NUM_STEPS + 1)
+    for k, mode in enumerate(modes):
+        s = summary[mode]
+        ax.bar(x + k * width, [*s["step_success"], s["success_rate"]], width, label=f"{mode} (n={s['n']})")
+    ax.set_xticks(x + width * (len(modes) - 1) / 2, [f"{i + 1} {n}" for i, n in enumerate(STEP_NAMES)] + ["full task"],
+                  rotation=20, ha="right")
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate")
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    args = make_parser().parse_args(argv)
+    modes = parse_modes(args.modes)
+    learned = [m for m in modes if m != "scripted"]
+    if learned and args.policy is None:
+        raise HmlfdError(f"--policy is needed for mode {learned[0]}")
+    if "hierarchical" in modes and args.skills is None:
+        raise HmlfdError("--skills is needed for mode hierarchical")
+    if args.seconds is not None and not args.seconds > 0:
+        raise HmlfdError(f"--seconds must be positive, got {args.seconds}")
+    scenario = load_scenario(args.scenario)
+    for path in (args.out, args.figure):
+        if path is not None:
+            check_writable(path, "--out" if path is args.out else "--figure")
+    runner = EpisodeRunner(scenario, args.policy, args.skills, args.seconds)
+    for mode in modes:  # a bad bundle or skill library fails here, in one line, before any episode
+        runner.diagram(mode)
+    jobs = [(mode, args.seed + i) for i in range(args.episodes) for mode in modes]
+    results: list[ReplayResult] = []
+    start = time.perf_counter()
+    bar = tqdm(total=len(jobs), desc="episodes", unit="ep", dynamic_ncols=True)
+    interrupted = False
+    try:
+        if args.workers > 1:
+            with worker_pool(args.workers, _init_worker, (scenario_to_yaml(scenario), args.policy, args.skills,
+                                                                  args.seconds)) as pool:
+                for r in pool.imap(_worker_episode, jobs):
+                    results.append(r)
+                    _progress(bar, r)
+        else:
+            for job in jobs:
+                r = runner(*job)
+                results.append(r)
+                _progress(bar, r)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+    wall = time.perf_counter() - start
+    summary = summarize(results, modes)
+    print(f"{len(results)} of {len(jobs)} episodes in {wall:.0f} s (seeds {args.seed}..{args.seed + args.episodes - 1})"
+          + (" - interrupted" if interrupted else ""))
+    print_table(summary)
+    out = {
+        "num_episodes": args.episodes,
+        "seed": args.seed,
+        "policy": str(args.policy) if args.policy else None,
+        "skills": str(args.skills) if args.skills else None,
+        "modes": summary,
+        "step_names": list(STEP_NAMES),
+        "episodes": [{"mode": r.mode, "seed": r.seed, "success": r.success, "step_success": r.step_success.tolist(),
+                      "sim_time": round(r.sim_time, 2), "wall_time": round(r.wall_time, 2), "message": r.message,
+                      "events": [[round(t, 2), m] for t, m in r.events]} for r in results],
+        "wall_time": round(wall, 1),
+        "interrupted": interrupted,
+    }
+    if args.figure and results:
+        save_figure(summary, args.figure)
+        print(f"figure: {args.figure}")
+    if args.out:
+        import json
+
+        write_text_atomically(args.out, json.dumps(out, indent=1) + "\n")
+    if args.json:
+        print_json(out)
+    return 130 if interrupted else 0
+
+
+def _progress(bar, r: ReplayResult) -> None:
+    passed = int(np.sum(r.step_success == 1))
+    bar.update(1)
+    bar.set_postfix(mode=r.mode, seed=r.seed, steps=f"{passed}/{NUM_STEPS}", sim_s=round(r.sim_time, 1))
+    if not r.success:
+        tqdm.write(f"{r.mode} seed {r.seed}: {passed}/{NUM_STEPS} steps; {r.message}")
+
+
+def cli() -> None:
+    run(main)

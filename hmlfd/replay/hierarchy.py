@@ -1,0 +1,203 @@
+"""The hierarchy of replay (thesis §5.4): the LSTM drives the arm, and each grasp segment it
+enters is handed to the grasp skill of that segment's object.
+
+    LSTM action_type == grasp  ->  view: the tcp goes straight up (or down) to view_height
+                                   above the support, gripper opened for the object
+                               ->  the skill's GPN proposes a grasp on the wrist depth image,
+                                   re-rendered as its overhead camera would see it
+                               ->  approach, descend, close, lift (IK, minimum-jerk)
+                               ->  control returns to the LSTM; the gripper stays closed
+                                   until the LSTM's next release segment
+
+`HierarchicalSwitch` is that logic as a LeafSystem; its plan lives in abstract state.
+"""
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.systems.framework import EventStatus, LeafSystem
+from pydrake.systems.sensors import ImageDepth32F
+
+from hmlfd.grasping.labels import depth_points
+from hmlfd.grasping.pick import CLOSE_TIME, SLOW_SEGMENT_TIME, plan_top_down_grasp
+from hmlfd.grasping.proposal import GraspProposal
+from hmlfd.kinematics.motion import Segment, move_duration
+from hmlfd.kinematics.ur10_ik import Ur10Kinematics
+from hmlfd.learning.action_types import GRASP, RELEASE
+from hmlfd.world.scenario import HierarchyConfig
+
+LSTM, SKILL = 0, 1
+SKILL_PHASES = ("view", "approach", "descend", "close", "lift")
+FLOOR_PERCENTILE = 2  # the support's height: this percentile of the seen points' heights
+SELF_MARGIN = 0.015  # m beyond the tcp along the camera axis: nearer points are the gripper itself
+
+
+@dataclass(frozen=True)
+class HierarchyState:
+    mode: int = LSTM
+    grasps_started: int = 0  # grasp segments handed to a skill so far
+    armed: bool = True  # the LSTM has left its last grasp segment
+    holding: bool = False  # a skill grasped; keep the gripper closed until the LSTM releases
+    phase: int = -1  # index into SKILL_PHASES while mode == SKILL
+    segment: Segment | None = None
+    floor_z: float = 0.0
+    q_grasp: np.ndarray | None = None
+    X_grasp: RigidTransform | None = None
+    events: tuple = ()  # (time, message) of each skill's start, grasp and failure
+
+
+class HierarchicalSwitch(LeafSystem):
+    """Inputs: action_type (1, from the LSTM), lstm_joint_command (6), lstm_gripper_command (1),
+    joints (6), depth (ImageDepth32F, wrist), depth_camera_pose (RigidTransform X_WC).
+    Outputs: joint_command (6, rad), gripper_command (1, m), mode (1: 0 LSTM, 1 skill),
+    skill_phase (1: index into SKILL_PHASES, -1 under the LSTM)."""
+
+    def __init__(self, skills: dict[str, GraspProposal], config: HierarchyConfig, kinematics: Ur10Kinematics,
+                 depth_K: np.ndarray, openings: dict[str, float], lower, upper, drake_ik=None,
+                 update_period: float = 0.02):
+        super().__init__()
+        missing = [o for o in config.grasp_objects if o not in skills]
+        if missing:
+            raise ValueError(f"no grasp skill given for {', '.join(missing)}")
+        self._skills, self._cfg, self._kin = skills, config, kinematics
+        self._K, self._openings = np.asarray(depth_K), openings
+        self._lower, self._upper, self._drake_ik = np.asarray(lower), np.asarray(upper), drake_ik
+        self.DeclareVectorInputPort("action_type", 1)
+        self.DeclareVectorInputPort("lstm_joint_command", 6)
+        self.DeclareVectorInputPort("lstm_gripper_command", 1)
+        self.DeclareVectorInputPort("joints", 6)
+        self.DeclareAbstractInputPort("depth", AbstractValue.Make(ImageDepth32F()))
+        self.DeclareAbstractInputPort("depth_camera_pose", AbstractValue.Make(RigidTransform()))
+        self._plan = self.DeclareAbstractState(AbstractValue.Make(HierarchyState()))
+        self.DeclarePeriodicUnrestrictedUpdateEvent(update_period, 0.0, self._update)
+        plan = {self.abstract_state_ticket(self._plan)}
+        self.DeclareVectorOutputPort("joint_command", 6, self._calc_joints,
+                                     plan | {self.time_ticket(), self.input_port_ticket(self.get_input_port(1).get_index())})
+        self.DeclareVectorOutputPort("gripper_command", 1, self._calc_gripper,
+                                     plan | {self.time_ticket(), self.input_port_ticket(self.get_input_port(2).get_index())})
+        self.DeclareVectorOutputPort("mode", 1, lambda c, o: o.SetFromVector([self.state(c).mode]), plan)
+        self.DeclareVectorOutputPort("skill_phase", 1, lambda c, o: o.SetFromVector(
+            [self.state(c).phase if self.state(c).mode == SKILL else -1]), plan)
+
+    def state(self, context) -> HierarchyState:
+        return context.get_abstract_state(self._plan).get_value()
+
+    # ---- outputs --------------------------------------------------------------------------
+    def _calc_joints(self, context, output):
+        st = self.state(context)
+        if st.mode == SKILL:
+            output.SetFromVector(st.segment.at(context.get_time())[0])
+        else:
+            output.SetFromVector(self.get_input_port(1).Eval(context))
+
+    def _calc_gripper(self, context, output):
+        st = self.state(context)
+        if st.mode == SKILL:
+            output.SetFromVector([st.segment.at(context.get_time())[1]])
+        elif st.holding:
+            output.SetFromVector([0.0])
+        else:
+            output.SetFromVector(self.get_input_port(2).Eval(context))
+
+    # ---- the plan -------------------------------------------------------------------------
+    def _update(self, context, state):
+        st, t = self.state(context), context.get_time()
+        if st.mode == SKILL:
+            if t < st.segment.t_end:
+                return EventStatus.DidNothing()
+            new = self._next_phase(context, st, t)
+        else:
+            action_type = int(round(self.get_input_port(0).Eval(context)[0]))
+            new = st
+            if action_type != GRASP and not st.armed:
+                new = replace(new, armed=True)
+            if action_type == RELEASE and st.holding:
+                new = replace(new, holding=False)
+            if action_type == GRASP and st.armed and st.grasps_started < len(self._cfg.grasp_objects):
+                new = self._start_skill(context, st, t)
+            if new is st:
+                return EventStatus.DidNothing()
+        state.get_mutable_abstract_state(self._plan).set_value(new)
+        return EventStatus.Succeeded()
+
+    def _object(self, st: HierarchyState) -> str:
+        return self._cfg.grasp_objects[st.grasps_started - 1]
+
+    def _fail(self, st: HierarchyState, t: float, why: str) -> HierarchyState:
+        """Back to the LSTM without a grasp (its grasp segment must end before the next skill)."""
+        return replace(st, mode=LSTM, phase=-1, segment=None, armed=False, holding=False,
+                       events=st.events + ((t, f"grasp {st.grasps_started} ({self._object(st)}) failed: {why}"),))
+
+    def _ik(self, X, q_ref):
+        return self._kin.solve(X, q_ref, self._lower, self._upper, self._drake_ik).q
+
+    def _seen_points(self, context) -> np.ndarray:
+        depth = np.asarray(self.get_input_port(4).Eval(context).data, dtype=float)[..., 0]
+        X_WC = self.get_input_port(5).Eval(context)
+        q = self.get_input_port(3).Eval(context)
+        tcp_depth = (X_WC.inverse() @ self._kin.tcp_pose(q).translation())[2]
+        keep = np.isfinite(depth.ravel()) & (depth.ravel() > tcp_depth + SELF_MARGIN) & (depth.ravel() < 1.5)
+        return depth_points(np.where(np.isfinite(depth), depth, 0.0), X_WC.GetAsMatrix4(), self._K)[keep]
+
+    def _start_skill(self, context, st: HierarchyState, t: float) -> HierarchyState:
+        st = replace(st, mode=SKILL, grasps_started=st.grasps_started + 1, armed=False, holding=False, phase=0)
+        obj = self._object(st)
+        q0 = np.asarray(self.get_input_port(3).Eval(context), float)
+        points = self._seen_points(context)
+        if len(points) == 0:
+            return self._fail(st, t, "the wrist camera sees nothing")
+        floor_z = float(np.percentile(points[:, 2], FLOOR_PERCENTILE))
+        X_tcp = self._kin.tcp_pose(q0)
+        yaw = float(RollPitchYaw(X_tcp.rotation()).yaw_angle())
+        p = X_tcp.translation()
+        X_view = RigidTransform(RotationMatrix.MakeZRotation(yaw) @ RotationMatrix.MakeXRotation(np.pi),
+                                [p[0], p[1], floor_z + self._cfg.view_height])
+        q_view = self._ik(X_view, q0)
+        if q_view is None:
+            return self._fail(st, t, f"view pose {np.round(X_view.translation(), 3).tolist()} unreachable")
+        g0 = float(self.get_input_port(2).Eval(context)[0])
+        T = move_duration(q0, q_view, self._cfg.speed_fraction, SLOW_SEGMENT_TIME)
+        return replace(st, segment=Segment(t, T, q0, q_view, g0, self._openings[obj]), floor_z=floor_z,
+                       events=st.events + ((t, f"grasp {st.grasps_started} ({obj}): skill takes over"),))
+
+    def _next_phase(self, context, st: HierarchyState, t: float) -> HierarchyState:
+        seg, phase = st.segment, st.phase + 1
+        cfg = self._cfg
+        if phase >= len(SKILL_PHASES):  # lifted: the LSTM carries on, the gripper stays closed
+            return replace(st, mode=LSTM, phase=-1, segment=None, holding=True)
+        name = SKILL_PHASES[phase]
+        if name == "approach":
+            obj = self._object(st)
+            skill = self._skills[obj]
+            points = self._seen_points(context)
+            floor_z = float(np.percentile(points[:, 2], FLOOR_PERCENTILE)) if len(points) else st.floor_z
+            X_tcp = self._kin.tcp_pose(seg.q1)
+            image, X_WV = skill.virtual_view(points, X_tcp.translation()[:2], floor_z)
+            X_grasp, score = skill.propose(image, X_WV)
+            if X_grasp is None:
+                return self._fail(st, t, "the skill proposed no grasp")
+            p = X_grasp.translation()
+            X_grasp = RigidTransform(X_grasp.rotation(), [p[0], p[1], max(p[2], floor_z + cfg.min_tcp_height)])
+            best = plan_top_down_grasp(self._ik, X_grasp, seg.q1, cfg.approach_height)
+            if best is None:
+                return self._fail(st, t, f"grasp at {np.round(X_grasp.translation(), 3).tolist()} unreachable")
+            q_pre, q_grasp = best
+            T = move_duration(seg.q1, q_pre, cfg.speed_fraction, SLOW_SEGMENT_TIME)
+            return replace(st, phase=phase, segment=Segment(t, T, seg.q1, q_pre, seg.g1, seg.g1), floor_z=floor_z,
+                           q_grasp=q_grasp, X_grasp=X_grasp,
+                           events=st.events + ((t, f"grasp {st.grasps_started} ({obj}): score {score:.2f} at "
+                                                   f"{np.round(X_grasp.translation(), 3).tolist()}"),))
+        if name == "descend":
+            T = move_duration(seg.q1, st.q_grasp, cfg.speed_fraction, SLOW_SEGMENT_TIME)
+            return replace(st, phase=phase, segment=Segment(t, T, seg.q1, st.q_grasp, seg.g1, seg.g1))
+        if name == "close":
+            return replace(st, phase=phase, segment=Segment(t, CLOSE_TIME, seg.q1, seg.q1, seg.g1, 0.0, 2 / 3))
+        # lift
+        X = st.X_grasp
+        q_lift = self._ik(RigidTransform(X.rotation(), X.translation() + [0.0, 0.0, cfg.lift_height]), seg.q1)
+        if q_lift is None:
+            return self._fail(st, t, "lift pose unreachable")
+        T = move_duration(seg.q1, q_lift, cfg.speed_fraction, SLOW_SEGMENT_TIME)
+        return replace(st, phase=phase, segment=Segment(t, T, seg.q1, q_lift, 0.0, 0.0))

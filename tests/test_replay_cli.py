@@ -1,0 +1,62 @@
+"""The replay commands as a user runs them: evaluate_policy.py, replay.py, embed_controller.py."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from conftest import last_json, run_script
+from hmlfd.world.scenario import scenario_to_yaml
+
+
+@pytest.fixture(scope="module")
+def nut_only_scenario(scenario, tmp_path_factory):
+    """task2.yaml with one grasp segment handed to a skill: the nut (the tests' tiny skill)."""
+    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
+    path = tmp_path_factory.mktemp("scenario") / "task2_nut.yaml"
+    path.write_text(scenario_to_yaml(s))
+    return path
+
+
+def test_evaluate_policy_reports_three_modes_on_the_same_seeds(tiny_policy, tiny_nut_skill, nut_only_scenario, tmp_path):
+    library, _ = tiny_nut_skill
+    out = tmp_path / "eval.json"
+    proc = run_script("evaluate_policy.py", "--policy", tiny_policy[0], "--skills", library, "--episodes", 2,
+                      "--seed", 100000, "--seconds", 0.6, "--scenario", nut_only_scenario, "--out", out,
+                      "--figure", tmp_path / "eval.png", "--json", check=True)
+    summary = last_json(proc.stdout)
+    assert summary == __import__("json").loads(out.read_text())
+    assert set(summary["modes"]) == {"scripted", "lstm", "hierarchical"}
+    for mode, s in summary["modes"].items():
+        assert s["n"] == 2 and s["success_rate"] == 0.0  # 0.6 s cannot finish the task
+        assert len(s["step_success"]) == 6 and all(0.0 <= v <= 1.0 for v in s["step_success"])
+    assert sorted((e["mode"], e["seed"]) for e in summary["episodes"]) == sorted(
+        (m, seed) for m in ("scripted", "lstm", "hierarchical") for seed in (100000, 100001))
+    assert all(e["sim_time"] == pytest.approx(0.6) for e in summary["episodes"])
+    assert (tmp_path / "eval.png").stat().st_size > 10_000
+    assert "hierarchical" in proc.stdout and "task" in proc.stdout  # the table
+
+
+def test_evaluate_policy_bad_inputs(tiny_policy, tmp_path):
+    proc = run_script("evaluate_policy.py", "--policy", tmp_path / "nothing", "--modes", "lstm")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "nothing" in proc.stderr
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "policy.pt").write_bytes(b"not a checkpoint")
+    proc = run_script("evaluate_policy.py", "--policy", junk, "--modes", "lstm")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "policy.pt" in proc.stderr
+    proc = run_script("evaluate_policy.py", "--policy", tiny_policy[0], "--modes", "hierarchical")
+    assert proc.returncode == 2 and "--skills" in proc.stderr
+    proc = run_script("evaluate_policy.py", "--policy", tiny_policy[0], "--skills", tmp_path, "--modes", "hierarchical")
+    assert proc.returncode == 2 and "no grasp skill for 'cup'" in proc.stderr
+    proc = run_script("evaluate_policy.py", "--modes", "lstm,flying")
+    assert proc.returncode == 2 and "flying" in proc.stderr
+
+
+def test_embedding_example_drives_its_own_plant(tiny_policy):
+    proc = run_script("embed_controller.py", "--policy", tiny_policy[0], "--seconds", 0.55, "--json", check=True)
+    result = last_json(proc.stdout)
+    assert result["controller_steps"] == 6  # 10 Hz: samples at 0, 0.1, ..., 0.5
+    assert result["finite"] and len(result["joint_command"]) == 6
+    assert result["action_type"] in (0, 1, 2)
+    assert np.isfinite(result["gripper_command"])
