@@ -1,12 +1,13 @@
 # hmlfd: the two commands of the README.
 #   make demo   set up .venv (first time) and run the main job on the embedded default scene
+#               (make demo QUICK=1: a small size for a first look in minutes)
 #   make test   set up .venv (first time) and run the test suite
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 RUN    ?= runs/demo
-DEMOS  ?= 20
+QUICK  ?=
 
 .PHONY: demo test bench setup clean-runs
 
@@ -20,11 +21,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	mkdir -p $(RUN)
-	$(BIN)/python scripts/record_demonstrations.py --num-demos $(DEMOS) --seed 0 --out $(RUN)/demos.h5 \
-		--html $(RUN)/demo.html --workers 2 --overwrite --json | tee $(RUN)/record_summary.txt
-	$(BIN)/python scripts/plot_demonstrations.py --data $(RUN)/demos.h5 --out $(RUN)/plots
-	@echo "main job done: $(RUN)/demos.h5, $(RUN)/demo.html (open in a browser), $(RUN)/plots/"
+	$(BIN)/python scripts/main_job.py --out $(RUN) $(if $(QUICK),--quick)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

@@ -5,6 +5,9 @@ one episode seed. Prints the real-time factor (simulated / wall seconds) and the
 one 10 Hz step split into rendering (both stereo images), encoder, LSTM step and physics (the
 station alone, same command rate, no cameras), each measured on its own in the same run.
 
+With --skills the hierarchical mode (grasp skills on the wrist depth image) is timed too, on
+the same seed and length.
+
 Without --policy the weights are random with identity normalization: speed depends only on the
 preset, not on the weights. Measure on otherwise idle cores."""
 
@@ -72,6 +75,7 @@ def inference_ms(bundle: PolicyBundle, repeats: int) -> tuple[float, float]:
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", help="policy bundle folder (default: random weights of --preset)")
+    p.add_argument("--skills", help="grasp skill library: also time the hierarchical mode")
     p.add_argument("--preset", default="default", choices=sorted(ENCODER_PRESETS))
     p.add_argument("--seconds", type=float, default=10.0, help="simulated seconds of closed-loop replay")
     p.add_argument("--seed", type=int, default=100000)
@@ -94,9 +98,19 @@ def main():
           f"{result.sim_time:.1f} s simulated in {result.wall_time:.1f} s, real-time factor {rtf:.2f}")
     print(f"one 10 Hz step: {total:.1f} ms in the loop; measured apart: " +
           ", ".join(f"{k} {v:.2f} ms" for k, v in step_ms.items()) + f" (sum {sum(step_ms.values()):.1f} ms)")
+    figures = {"real_time_factor": rtf, "step_ms": step_ms, "loop_ms_per_step": total,
+               "preset": bundle.config.preset, "simulated_s": result.sim_time}
+    if args.skills:
+        rd_h = build_replay_diagram(scenario, "hierarchical", bundle, args.skills)
+        run_replay_episode(rd_h, args.seed, until=0.2)
+        result_h = run_replay_episode(rd_h, args.seed, until=args.seconds)
+        figures["hierarchical_real_time_factor"] = result_h.sim_time / result_h.wall_time
+        figures["hierarchical_skill_events"] = len(result_h.events)
+        print(f"hierarchical: {result_h.sim_time:.1f} s simulated in {result_h.wall_time:.1f} s, real-time factor "
+              f"{figures['hierarchical_real_time_factor']:.2f} ({len(result_h.events)} skill events), "
+              f"{figures['hierarchical_real_time_factor'] / rtf:.2f}x the LSTM alone")
     if args.json:
-        print(json.dumps({"real_time_factor": rtf, "step_ms": step_ms, "loop_ms_per_step": total,
-                          "preset": bundle.config.preset, "simulated_s": result.sim_time}, sort_keys=True))
+        print(json.dumps(figures, sort_keys=True))
 
 
 if __name__ == "__main__":

@@ -80,12 +80,15 @@ recorder:
   rate_hz: 10.0
 hierarchy:
   # Replay (hmlfd/replay/hierarchy.py): when the LSTM enters its k-th grasp segment, the grasp
-  # skill of grasp_objects[k] looks through the wrist depth camera from view_height above the
-  # support, proposes a grasp, and the arm executes it through IK; control returns to the LSTM
-  # at lift_height.
+  # skill of grasp_objects[k] takes over. It looks through the wrist depth camera from
+  # search_height above the support, searching +-search_reach around the tcp; looks again from
+  # view_height above the best grasp it found; and the arm executes the grasp it proposes then
+  # through IK. Control returns to the LSTM at lift_height.
   grasp_objects: [cup, nut, cup]
+  search_height: 0.45
+  search_reach: 0.30
   view_height: 0.25
   approach_height: 0.10
   lift_height: 0.20
   speed_fraction: 0.4
-  stall_time: 25.0
+  stall_time: 20.0

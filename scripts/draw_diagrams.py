@@ -1,9 +1,11 @@
 #!/usr/bin/env python3
 """Draw the record diagram (station, demonstrator, recorder, task monitor) and the station
-inside it from diagram.GetGraphvizString() into diagrams/{record,station}_diagram.{dot,svg}.
+inside it from diagram.GetGraphvizString() into diagrams/{record,station}_diagram.{dot,svg};
+with --policy (and --skills) also the closed-loop replay diagram, replay_diagram.{dot,svg}.
 SVG needs Graphviz's `dot` (Debian package graphviz)."""
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 from hmlfd import DEFAULT_SCENARIO, DIAGRAMS_DIR
@@ -19,10 +21,22 @@ def main(argv=None):
     p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO)
     p.add_argument("--out-dir", type=Path, default=DIAGRAMS_DIR)
     p.add_argument("--depth", type=int, default=1, help="how many levels of subdiagrams to open (default 1)")
+    p.add_argument("--policy", type=Path, help="policy bundle: also draw the replay diagram")
+    p.add_argument("--skills", type=Path, help="grasp skill library: draw the hierarchical replay diagram")
+    p.add_argument("--dot-optional", action="store_true",
+                   help="without Graphviz, write the .dot files, warn, and succeed (the main job does this)")
     args = p.parse_args(argv)
-    rd = build_record_diagram(load_scenario(args.scenario))
+    scenario = load_scenario(args.scenario)
+    rd = build_record_diagram(scenario)
     pictures = {"record_diagram": rd.diagram.GetGraphvizString(max_depth=args.depth),
                 "station_diagram": rd.station.GetGraphvizString(max_depth=1)}
+    if args.policy:
+        from hmlfd.learning.bundle import load_bundle
+        from hmlfd.replay.episode import build_replay_diagram
+
+        replay = build_replay_diagram(scenario, "hierarchical" if args.skills else "lstm", load_bundle(args.policy),
+                                      args.skills)
+        pictures["replay_diagram"] = replay.diagram.GetGraphvizString(max_depth=args.depth)
     have_dot = shutil.which("dot") is not None
     for name, dot_text in pictures.items():
         dot_path = args.out_dir / f"{name}.dot"
@@ -33,7 +47,10 @@ def main(argv=None):
                 subprocess.run(["dot", "-Tsvg", str(dot_path), "-o", str(tmp)], check=True)
             print(args.out_dir / f"{name}.svg")
     if not have_dot:
-        raise HmlfdError("Graphviz 'dot' not found (apt-get install graphviz); wrote only the .dot files")
+        message = "Graphviz 'dot' not found (apt-get install graphviz); wrote only the .dot files"
+        if not args.dot_optional:
+            raise HmlfdError(message)
+        print(f"draw_diagrams.py: warning: {message}", file=sys.stderr)
 
 if __name__ == "__main__":
     run(main)

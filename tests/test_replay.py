@@ -30,9 +30,8 @@ def test_controller_system_steps_inside_a_diagram(scenario, tiny_policy):
     assert np.allclose(ports.joint_command.Eval(controller_context), scenario.arm.home)
     lstm_before = controller_context.get_discrete_state(0).get_value().copy()
     simulator.AdvanceTo(0.55)  # samples at 0, 0.1, ..., 0.5
-    state = [controller_context.get_discrete_state(i).get_value() for i in range(4)]
-    assert state[3][2] == 6  # samples taken
-    assert not np.allclose(state[0], lstm_before)  # the LSTM state advanced
+    assert ports.controller.samples_taken(controller_context) == 6
+    assert not np.allclose(controller_context.get_discrete_state(0).get_value(), lstm_before)  # the LSTM state advanced
     for port in (ports.joint_command, ports.gripper_command, ports.action_type):
         assert np.all(np.isfinite(port.Eval(controller_context)))
     assert ports.action_type.Eval(controller_context)[0] in (0, 1, 2)
@@ -93,7 +92,7 @@ def test_hierarchy_hands_a_grasp_segment_to_the_skill_and_back(scenario, tiny_nu
     switch_context = switch.GetMyContextFromRoot(context)
     simulator.AdvanceTo(0.1)
     assert switch.state(switch_context).mode == SKILL and switch.state(switch_context).grasps_started == 1
-    for _ in range(80):  # view, then approach/descend/close/lift or a failure, at most 8 s
+    for _ in range(120):  # search, view, approach, descend, close, lift, or a failure: at most 12 s
         simulator.AdvanceTo(context.get_time() + 0.1)
         assert np.all(np.isfinite(switch.GetOutputPort("joint_command").Eval(switch_context)))
         if switch.state(switch_context).mode == LSTM:
@@ -102,7 +101,7 @@ def test_hierarchy_hands_a_grasp_segment_to_the_skill_and_back(scenario, tiny_nu
     assert st.mode == LSTM and not st.armed  # back to the LSTM, which must leave its grasp segment first
     messages = [m for _, m in st.events]
     assert messages[0] == "grasp 1 (nut): skill takes over"
-    assert len(messages) == 2 and ("score" in messages[1] or "failed" in messages[1])
+    assert "failed" in messages[-1] or ("found" in messages[1] and "score" in messages[2]), messages
     simulator.AdvanceTo(context.get_time() + 0.2)  # the action type still says grasp: no second skill
     assert switch.state(switch_context).grasps_started == 1
 

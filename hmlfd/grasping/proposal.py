@@ -100,7 +100,7 @@ class GraspProposal:
         X_WBin = RigidTransform([centre_xy[0] - p_floor_bin[0], centre_xy[1] - p_floor_bin[1], floor_z - p_floor_bin[2]])
         X_WC = X_WBin @ X_BinC
         size = self.cfg.image_size
-        depth = np.full(size * size, floor_distance, dtype=np.float32)
+        depth = np.full(size * size, np.inf, dtype=np.float32)
         X_CW = X_WC.inverse().GetAsMatrix4()
         p_C = points_W @ X_CW[:3, :3].T + X_CW[:3, 3]
         ahead = p_C[:, 2] > 1e-3
@@ -109,7 +109,27 @@ class GraspProposal:
         inside = (u >= -0.5) & (u < size - 0.5) & (v >= -0.5) & (v < size - 0.5)
         pixel = np.round(v[inside]).astype(int) * size + np.round(u[inside]).astype(int)
         np.minimum.at(depth, pixel, p_C[ahead][inside, 2].astype(np.float32))
-        return depth.reshape(size, size, 1), X_WC
+        depth = depth.reshape(size, size)
+        # A coarser source leaves single-pixel gaps: fill each from its nearest (3 x 3) neighbours.
+        padded = np.pad(depth, 1, constant_values=np.inf)
+        neighbours = np.min([padded[1 + dv:1 + dv + size, 1 + du:1 + du + size]
+                             for dv in (-1, 0, 1) for du in (-1, 0, 1)], axis=0)
+        depth = np.where(np.isfinite(depth), depth, neighbours)
+        depth = np.where(np.isfinite(depth), depth, floor_distance).astype(np.float32)
+        return depth[..., None], X_WC
+
+    def search(self, points_W: np.ndarray, centre_xy, floor_z: float, reach: float):
+        """(X_WTcp, score) of the best grasp over virtual views centred on a grid around
+        `centre_xy` that covers +-`reach` m (view spacing: the bin's inner half size), or (None, 0)."""
+        best = (None, 0.0)
+        offsets = [np.arange(-reach, reach + 1e-9, h) if reach >= h else np.zeros(1) for h in self.half[:2]]
+        for dx in offsets[0]:
+            for dy in offsets[1]:
+                image, X_WC = self.virtual_view(points_W, np.asarray(centre_xy) + [dx, dy], floor_z)
+                X, score = self.propose(image, X_WC)
+                if X is not None and score > best[1]:
+                    best = (X, score)
+        return best
 
     def _pixel(self, xy_bin, floor_z, X_WC, X_WBin):
         p = np.ravel(X_WBin @ np.array([xy_bin[0], xy_bin[1], 0.0]))

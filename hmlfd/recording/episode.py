@@ -2,7 +2,7 @@
 and one demonstration run on it."""
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
@@ -12,7 +12,7 @@ from pydrake.systems.framework import DiagramBuilder, EventStatus
 from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
 from hmlfd.recording.demonstrator import DONE, FAILED, EpisodeSpec, ScriptedDemonstrator
 from hmlfd.recording.recorder import DEPTH_INPUTS, RGB_INPUTS, VECTOR_INPUTS, DemonstrationRecorder
-from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES, TaskMonitor
+from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES, TaskMonitor, object_positions
 from hmlfd.world.scenario import Scenario
 from hmlfd.world.station import build_station, set_robot_configuration, station_handles
 
@@ -74,6 +74,7 @@ class EpisodeResult:
     wall_time: float
     data: dict  # key -> array (samples first); see recorder.py
     recorded_meshcat: bool = False  # whether this run is the one in the MeshCat recording
+    final_positions: dict = field(default_factory=dict)  # object -> xyz at the end (m)
 
 
 def initial_object_poses(spec: EpisodeSpec) -> dict:
@@ -141,4 +142,5 @@ def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = Fal
     success = bool(plan.status == DONE and np.all(step_success == 1))
     data = rd.recorder.log(rd.recorder.GetMyContextFromRoot(context)).arrays()
     return EpisodeResult(spec, success, step_success, message, context.get_time(), wall, data,
-                         recorded_meshcat=bool(record_meshcat and rd.meshcat is not None))
+                         recorded_meshcat=bool(record_meshcat and rd.meshcat is not None),
+                         final_positions=object_positions(plant, plant_context, scenario.task))

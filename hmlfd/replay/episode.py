@@ -26,7 +26,7 @@ from hmlfd.learning.bundle import PolicyBundle
 from hmlfd.recording.demonstrator import sample_episode
 from hmlfd.recording.episode import advance_episode, build_record_diagram, initial_object_poses, run_episode
 from hmlfd.replay.controller import LearnedControllerPorts, add_learned_controller
-from hmlfd.world.predicates import NUM_STEPS, TaskMonitor
+from hmlfd.world.predicates import NUM_STEPS, TaskMonitor, object_positions
 from hmlfd.world.scenario import Scenario
 from hmlfd.world.station import build_station, set_robot_configuration, station_handles
 
@@ -57,6 +57,7 @@ class ReplayResult:
     wall_time: float
     message: str = ""
     events: list = field(default_factory=list)  # (time, message) of the hierarchy's skills
+    final_positions: dict = field(default_factory=dict)  # object -> xyz at the end (m), to see where it went
 
 
 def add_hierarchy(builder: DiagramBuilder, station, scenario: Scenario, ports: LearnedControllerPorts, skills: Path):
@@ -95,8 +96,9 @@ def add_hierarchy(builder: DiagramBuilder, station, scenario: Scenario, ports: L
 
 
 def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | None = None,
-                         skills: Path | None = None, meshcat=None) -> ReplayDiagram:
-    """One function wires the closed-loop diagram of each mode (see the module's docstring)."""
+                         skills: Path | None = None, meshcat=None, filter_window: int | None = None) -> ReplayDiagram:
+    """One function wires the closed-loop diagram of each mode (see the module's docstring).
+    `filter_window` overrides the bundle's moving-average window (1: no filter)."""
     if mode not in MODES:
         raise HmlfdError(f"unknown replay mode {mode!r} (choose from {', '.join(MODES)})")
     if mode == "scripted":
@@ -108,7 +110,7 @@ def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | N
         raise HmlfdError("mode 'hierarchical' needs a skill library (--skills)")
     builder = DiagramBuilder()
     station = builder.AddSystem(build_station(scenario, meshcat))
-    ports = add_learned_controller(builder, bundle)
+    ports = add_learned_controller(builder, bundle, filter_window=filter_window)
     for name in ("rgb_left", "rgb_right", "ee_pose", "joints", "gripper"):
         builder.Connect(station.GetOutputPort(name), getattr(ports, name))
     switch = None
@@ -138,7 +140,7 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
     if rd.mode == "scripted":
         r = run_episode(rd.record, spec, record_meshcat=record_meshcat, until=end_time)
         return ReplayResult(seed, rd.mode, r.success, r.step_success, r.sim_time, r.wall_time,
-                            "" if r.success else r.message)
+                            "" if r.success else r.message, final_positions=r.final_positions)
     context = rd.diagram.CreateDefaultContext()
     set_robot_configuration(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario,
                             scenario.arm.home, scenario.gripper.max_opening)
@@ -176,4 +178,6 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
     else:
         message = f"stopped at {t:.0f} s after step {progress['passed']}"
     events = list(rd.switch.state(rd.switch.GetMyContextFromRoot(context)).events) if rd.switch is not None else []
-    return ReplayResult(seed, rd.mode, success, step_success, t, wall, message, events)
+    return ReplayResult(seed, rd.mode, success, step_success, t, wall, message, events,
+                        object_positions(plant, plant_context, scenario.task))
+

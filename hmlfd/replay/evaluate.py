@@ -156,9 +156,10 @@ def main(argv=None) -> int:
     if args.seconds is not None and not args.seconds > 0:
         raise HmlfdError(f"--seconds must be positive, got {args.seconds}")
     scenario = load_scenario(args.scenario)
-    for path in (args.out, args.figure):
-        if path is not None:
-            check_writable(path, "--out" if path is args.out else "--figure")
+    if args.out:
+        check_writable(args.out, "--out")
+    if args.figure:
+        check_writable(args.figure, "--figure")
     runner = EpisodeRunner(scenario, args.policy, args.skills, args.seconds)
     for mode in modes:  # a bad bundle or skill library fails here, in one line, before any episode
         runner.diagram(mode)
@@ -197,7 +198,8 @@ def main(argv=None) -> int:
         "step_names": list(STEP_NAMES),
         "episodes": [{"mode": r.mode, "seed": r.seed, "success": r.success, "step_success": r.step_success.tolist(),
                       "sim_time": round(r.sim_time, 2), "wall_time": round(r.wall_time, 2), "message": r.message,
-                      "events": [[round(t, 2), m] for t, m in r.events]} for r in results],
+                      "events": [[round(t, 2), m] for t, m in r.events], "final_positions": r.final_positions}
+                     for r in results],
         "wall_time": round(wall, 1),
         "interrupted": interrupted,
     }
@@ -216,7 +218,7 @@ def main(argv=None) -> int:
 def _progress(bar, r: ReplayResult) -> None:
     passed = int(np.sum(r.step_success == 1))
     bar.update(1)
-    bar.set_postfix(mode=r.mode, seed=r.seed, steps=f"{passed}/{NUM_STEPS}", sim_s=round(r.sim_time, 1))
+    bar.set_postfix(mode=r.mode, seed=str(r.seed), steps=f"{passed}/{NUM_STEPS}", sim_s=round(r.sim_time, 1))
     if not r.success:
         tqdm.write(f"{r.mode} seed {r.seed}: {passed}/{NUM_STEPS} steps; {r.message}")
 

@@ -1,13 +1,20 @@
 """The hierarchy of replay (thesis §5.4): the LSTM drives the arm, and each grasp segment it
 enters is handed to the grasp skill of that segment's object.
 
-    LSTM action_type == grasp  ->  view: the tcp goes straight up (or down) to view_height
-                                   above the support, gripper opened for the object
-                               ->  the skill's GPN proposes a grasp on the wrist depth image,
-                                   re-rendered as its overhead camera would see it
+    LSTM action_type == grasp  ->  search: the tcp goes straight up to search_height above the
+                                   support, gripper opened for the object; the skill's GPN
+                                   searches the wrist depth image, re-rendered as its overhead
+                                   camera would see it, over views +-search_reach around the tcp
+                               ->  view: the tcp goes to view_height above the best grasp found;
+                                   the GPN proposes again on this closer image
                                ->  approach, descend, close, lift (IK, minimum-jerk)
-                               ->  control returns to the LSTM; the gripper stays closed
-                                   until the LSTM's next release segment
+                               ->  control returns to the LSTM; the gripper stays closed, and
+                                   no new grasp starts, until the LSTM's next release segment
+
+Under the LSTM, the switch passes its joint command on through a rate limit (speed_fraction of
+the UR10 limits), which also makes each hand-back smooth: the LSTM's command, predicted while
+the skill moved the arm, can lie far from where the skill left it, and a jump there flings a
+held cup out of the fingers (measured).
 
 `HierarchicalSwitch` is that logic as a LeafSystem; its plan lives in abstract state.
 """
@@ -24,12 +31,12 @@ from hmlfd.grasping.labels import depth_points
 from hmlfd.grasping.pick import CLOSE_TIME, SLOW_SEGMENT_TIME, plan_top_down_grasp
 from hmlfd.grasping.proposal import GraspProposal
 from hmlfd.kinematics.motion import Segment, move_duration
-from hmlfd.kinematics.ur10_ik import Ur10Kinematics
+from hmlfd.kinematics.ur10_ik import VELOCITY_LIMITS, Ur10Kinematics
 from hmlfd.learning.action_types import GRASP, RELEASE
 from hmlfd.world.scenario import HierarchyConfig
 
 LSTM, SKILL = 0, 1
-SKILL_PHASES = ("view", "approach", "descend", "close", "lift")
+SKILL_PHASES = ("search", "view", "approach", "descend", "close", "lift")
 FLOOR_PERCENTILE = 2  # the support's height: this percentile of the seen points' heights
 SELF_MARGIN = 0.015  # m beyond the tcp along the camera axis: nearer points are the gripper itself
 
@@ -46,6 +53,7 @@ class HierarchyState:
     q_grasp: np.ndarray | None = None
     X_grasp: RigidTransform | None = None
     events: tuple = ()  # (time, message) of each skill's start, grasp and failure
+    command: np.ndarray | None = None  # the rate-limited joint command under the LSTM
 
 
 class HierarchicalSwitch(LeafSystem):
@@ -64,6 +72,7 @@ class HierarchicalSwitch(LeafSystem):
         self._skills, self._cfg, self._kin = skills, config, kinematics
         self._K, self._openings = np.asarray(depth_K), openings
         self._lower, self._upper, self._drake_ik = np.asarray(lower), np.asarray(upper), drake_ik
+        self._max_step = config.speed_fraction * VELOCITY_LIMITS * update_period  # rad per update
         self.DeclareVectorInputPort("action_type", 1)
         self.DeclareVectorInputPort("lstm_joint_command", 6)
         self.DeclareVectorInputPort("lstm_gripper_command", 1)
@@ -72,9 +81,9 @@ class HierarchicalSwitch(LeafSystem):
         self.DeclareAbstractInputPort("depth_camera_pose", AbstractValue.Make(RigidTransform()))
         self._plan = self.DeclareAbstractState(AbstractValue.Make(HierarchyState()))
         self.DeclarePeriodicUnrestrictedUpdateEvent(update_period, 0.0, self._update)
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._start)
         plan = {self.abstract_state_ticket(self._plan)}
-        self.DeclareVectorOutputPort("joint_command", 6, self._calc_joints,
-                                     plan | {self.time_ticket(), self.input_port_ticket(self.get_input_port(1).get_index())})
+        self.DeclareVectorOutputPort("joint_command", 6, self._calc_joints, plan | {self.time_ticket()})
         self.DeclareVectorOutputPort("gripper_command", 1, self._calc_gripper,
                                      plan | {self.time_ticket(), self.input_port_ticket(self.get_input_port(2).get_index())})
         self.DeclareVectorOutputPort("mode", 1, lambda c, o: o.SetFromVector([self.state(c).mode]), plan)
@@ -90,7 +99,7 @@ class HierarchicalSwitch(LeafSystem):
         if st.mode == SKILL:
             output.SetFromVector(st.segment.at(context.get_time())[0])
         else:
-            output.SetFromVector(self.get_input_port(1).Eval(context))
+            output.SetFromVector(st.command)
 
     def _calc_gripper(self, context, output):
         st = self.state(context)
@@ -102,12 +111,19 @@ class HierarchicalSwitch(LeafSystem):
             output.SetFromVector(self.get_input_port(2).Eval(context))
 
     # ---- the plan -------------------------------------------------------------------------
+    def _start(self, context, state):
+        q = np.asarray(self.get_input_port(3).Eval(context), float)
+        state.get_mutable_abstract_state(self._plan).set_value(HierarchyState(command=q))
+        return EventStatus.Succeeded()
+
     def _update(self, context, state):
         st, t = self.state(context), context.get_time()
         if st.mode == SKILL:
             if t < st.segment.t_end:
                 return EventStatus.DidNothing()
             new = self._next_phase(context, st, t)
+            if new.mode == LSTM:  # the LSTM's command is rate-limited from where the skill left the arm
+                new = replace(new, command=np.asarray(st.segment.at(t)[0], float))
         else:
             action_type = int(round(self.get_input_port(0).Eval(context)[0]))
             new = st
@@ -115,10 +131,12 @@ class HierarchicalSwitch(LeafSystem):
                 new = replace(new, armed=True)
             if action_type == RELEASE and st.holding:
                 new = replace(new, holding=False)
-            if action_type == GRASP and st.armed and st.grasps_started < len(self._cfg.grasp_objects):
+            # a new grasp only after a release: a grasp segment the LSTM predicts while it carries is spurious
+            if action_type == GRASP and new.armed and not new.holding and st.grasps_started < len(self._cfg.grasp_objects):
                 new = self._start_skill(context, st, t)
-            if new is st:
-                return EventStatus.DidNothing()
+            else:
+                target = np.asarray(self.get_input_port(1).Eval(context), float)
+                new = replace(new, command=st.command + np.clip(target - st.command, -self._max_step, self._max_step))
         state.get_mutable_abstract_state(self._plan).set_value(new)
         return EventStatus.Succeeded()
 
@@ -141,6 +159,14 @@ class HierarchicalSwitch(LeafSystem):
         keep = np.isfinite(depth.ravel()) & (depth.ravel() > tcp_depth + SELF_MARGIN) & (depth.ravel() < 1.5)
         return depth_points(np.where(np.isfinite(depth), depth, 0.0), X_WC.GetAsMatrix4(), self._K)[keep]
 
+    def _look_from(self, q0, xy, height, yaw=None):
+        """Joints that put the tcp straight down `height` above the support at `xy`, or None."""
+        X_tcp = self._kin.tcp_pose(q0)
+        if yaw is None:
+            yaw = float(RollPitchYaw(X_tcp.rotation()).yaw_angle())
+        X = RigidTransform(RotationMatrix.MakeZRotation(yaw) @ RotationMatrix.MakeXRotation(np.pi), [xy[0], xy[1], height])
+        return self._ik(X, q0), X
+
     def _start_skill(self, context, st: HierarchyState, t: float) -> HierarchyState:
         st = replace(st, mode=SKILL, grasps_started=st.grasps_started + 1, armed=False, holding=False, phase=0)
         obj = self._object(st)
@@ -149,18 +175,20 @@ class HierarchicalSwitch(LeafSystem):
         if len(points) == 0:
             return self._fail(st, t, "the wrist camera sees nothing")
         floor_z = float(np.percentile(points[:, 2], FLOOR_PERCENTILE))
-        X_tcp = self._kin.tcp_pose(q0)
-        yaw = float(RollPitchYaw(X_tcp.rotation()).yaw_angle())
-        p = X_tcp.translation()
-        X_view = RigidTransform(RotationMatrix.MakeZRotation(yaw) @ RotationMatrix.MakeXRotation(np.pi),
-                                [p[0], p[1], floor_z + self._cfg.view_height])
-        q_view = self._ik(X_view, q0)
-        if q_view is None:
-            return self._fail(st, t, f"view pose {np.round(X_view.translation(), 3).tolist()} unreachable")
+        p = self._kin.tcp_pose(q0).translation()
+        q_search, X = self._look_from(q0, p[:2], floor_z + self._cfg.search_height)
+        if q_search is None:
+            return self._fail(st, t, f"search pose {np.round(X.translation(), 3).tolist()} unreachable")
         g0 = float(self.get_input_port(2).Eval(context)[0])
-        T = move_duration(q0, q_view, self._cfg.speed_fraction, SLOW_SEGMENT_TIME)
-        return replace(st, segment=Segment(t, T, q0, q_view, g0, self._openings[obj]), floor_z=floor_z,
+        T = move_duration(q0, q_search, self._cfg.speed_fraction, SLOW_SEGMENT_TIME)
+        return replace(st, segment=Segment(t, T, q0, q_search, g0, self._openings[obj]), floor_z=floor_z,
                        events=st.events + ((t, f"grasp {st.grasps_started} ({obj}): skill takes over"),))
+
+    def _look(self, context, st: HierarchyState):
+        """(points, floor_z) the wrist depth camera sees now."""
+        points = self._seen_points(context)
+        floor_z = float(np.percentile(points[:, 2], FLOOR_PERCENTILE)) if len(points) else st.floor_z
+        return points, floor_z
 
     def _next_phase(self, context, st: HierarchyState, t: float) -> HierarchyState:
         seg, phase = st.segment, st.phase + 1
@@ -168,16 +196,27 @@ class HierarchicalSwitch(LeafSystem):
         if phase >= len(SKILL_PHASES):  # lifted: the LSTM carries on, the gripper stays closed
             return replace(st, mode=LSTM, phase=-1, segment=None, holding=True)
         name = SKILL_PHASES[phase]
+        obj = self._object(st)
+        skill = self._skills[obj]
+        if name == "view":
+            points, floor_z = self._look(context, st)
+            X_found, score = skill.search(points, self._kin.tcp_pose(seg.q1).translation()[:2], floor_z, cfg.search_reach)
+            if X_found is None:
+                return self._fail(st, t, "the skill found no grasp")
+            xy = X_found.translation()[:2]
+            q_view, X = self._look_from(seg.q1, xy, floor_z + cfg.view_height)
+            if q_view is None:
+                return self._fail(st, t, f"view pose {np.round(X.translation(), 3).tolist()} unreachable")
+            T = move_duration(seg.q1, q_view, cfg.speed_fraction, SLOW_SEGMENT_TIME)
+            return replace(st, phase=phase, segment=Segment(t, T, seg.q1, q_view, seg.g1, seg.g1), floor_z=floor_z,
+                           X_grasp=X_found, events=st.events + ((t, f"grasp {st.grasps_started} ({obj}): found, score "
+                                                                  f"{score:.2f} at {np.round(xy, 3).tolist()}"),))
         if name == "approach":
-            obj = self._object(st)
-            skill = self._skills[obj]
-            points = self._seen_points(context)
-            floor_z = float(np.percentile(points[:, 2], FLOOR_PERCENTILE)) if len(points) else st.floor_z
-            X_tcp = self._kin.tcp_pose(seg.q1)
-            image, X_WV = skill.virtual_view(points, X_tcp.translation()[:2], floor_z)
+            points, floor_z = self._look(context, st)
+            image, X_WV = skill.virtual_view(points, self._kin.tcp_pose(seg.q1).translation()[:2], floor_z)
             X_grasp, score = skill.propose(image, X_WV)
-            if X_grasp is None:
-                return self._fail(st, t, "the skill proposed no grasp")
+            if X_grasp is None:  # the close look found nothing: go for what the search found
+                X_grasp, score = st.X_grasp, 0.0
             p = X_grasp.translation()
             X_grasp = RigidTransform(X_grasp.rotation(), [p[0], p[1], max(p[2], floor_z + cfg.min_tcp_height)])
             best = plan_top_down_grasp(self._ik, X_grasp, seg.q1, cfg.approach_height)

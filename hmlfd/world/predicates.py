@@ -32,6 +32,13 @@ class TaskPoses:
     tcp: RigidTransform
 
 
+def object_positions(plant, plant_context, task: TaskConfig) -> dict:
+    """Where the task's objects are now: name -> xyz (m, rounded to mm)."""
+    names = {"cup": task.cup_model, "nut": task.nut_model}
+    return {k: [round(float(v), 3) for v in plant.EvalBodyPoseInWorld(plant_context, plant.GetBodyByName(n)).translation()]
+            for k, n in names.items()}
+
+
 def is_upright(X_WO: RigidTransform, tolerance_deg: float) -> bool:
     z = X_WO.rotation().matrix()[:, 2]
     return float(z[2]) >= np.cos(np.radians(tolerance_deg))

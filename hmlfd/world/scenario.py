@@ -106,12 +106,14 @@ class HierarchyConfig:
     """The hierarchy of replay: which grasp skill takes each grasp segment, and how it moves."""
 
     grasp_objects: list[str] = field(default_factory=lambda: ["cup", "nut", "cup"])  # skill per grasp segment, in order
-    view_height: float = 0.25  # m of the tcp above the support when the wrist camera takes the skill's image
+    search_height: float = 0.45  # m of the tcp above the support for the wide first look
+    search_reach: float = 0.30  # m around the tcp (x and y) that the first look searches
+    view_height: float = 0.25  # m of the tcp above the support for the close look the grasp comes from
     approach_height: float = 0.10  # m above the grasp, where the descent starts
     lift_height: float = 0.20  # m above the grasp, where control returns to the LSTM
     speed_fraction: float = 0.4  # of the UR10 joint speed limits
     min_tcp_height: float = 0.012  # m above the support: the fingertips reach 10 mm below the tcp
-    stall_time: float = 25.0  # s: an episode with no new step passed for this long has failed
+    stall_time: float = 20.0  # s: an episode with no new step passed for this long has failed
 
 
 @dataclass

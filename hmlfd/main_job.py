@@ -1,0 +1,201 @@
+"""The main job (`make demo`): the whole pipeline on the embedded default scene, into one report
+folder (default runs/demo/).
+
+  demos      record the demonstrations of task 2 (+ MeshCat HTML of the first)
+  plots      plot them
+  nut_piles  generate nut piles (Algorithm 2) and their grasp labels
+  cup_piles  the same for cups
+  skills     train the two grasp skills (GPN) into the skill library
+  policy     train the encoder and the combined LSTM (Algorithm 3)
+  evaluate   closed-loop episodes from held-out seeds: scripted, lstm, hierarchical
+  replay     MeshCat HTML of one hierarchical episode
+  diagrams   pictures of the record, station and replay diagrams
+  summary    summary.json: every stage's figures and wall time
+
+Each stage runs one of our scripts, its output in logs/<stage>.log, and marks itself done in
+stages/<stage>.json only when it succeeded. Run it again after a crash or Ctrl-C and it goes on
+from the first unfinished stage (--fresh starts over).
+"""
+
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from hmlfd import REPO_ROOT
+from hmlfd.cli import ArgumentParser, positive_int, print_json, run
+from hmlfd.errors import HmlfdError
+from hmlfd.files import write_text_atomically
+
+SCRIPTS = REPO_ROOT / "scripts"
+
+
+@dataclass(frozen=True)
+class Size:
+    demos: int
+    nut_piles: int
+    cup_piles: int
+    gpn_epochs: int
+    encoder_epochs: int | None  # None: the preset's
+    sequence_epochs: int | None
+    episodes: int
+
+
+SIZES = {
+    "default": Size(demos=20, nut_piles=40, cup_piles=20, gpn_epochs=40, encoder_epochs=None, sequence_epochs=None,
+                    episodes=10),
+    "quick": Size(demos=3, nut_piles=6, cup_piles=4, gpn_epochs=8, encoder_epochs=3, sequence_epochs=30, episodes=2),
+}
+# The teacher the policy learns from: one wrist branch and the cheapest grasp, so that no choice
+# it makes is invisible in the images, and DART-style perturbations in free space, so that the
+# data shows how it steers back (see record_demonstrations.py --help).
+TEACHER = ["--joint-limit-set", "wrist_down", "--grasp-choices", "1", "--command-noise", "0.03"]
+EVAL_SEED = 100_000
+
+
+def make_parser() -> ArgumentParser:
+    p = ArgumentParser(prog="main_job.py", description=__doc__.split("\n\n")[0],
+                       epilog="Stages: " + ", ".join(STAGE_NAMES) + ". Example: main_job.py --out runs/demo --quick")
+    p.add_argument("--out", type=Path, default=Path("runs/demo"), help="report folder (default runs/demo)")
+    p.add_argument("--quick", action="store_true", help="a small size for a first look in minutes "
+                   "(3 demonstrations, a few piles, short training, 2 episodes per mode)")
+    p.add_argument("--fresh", action="store_true", help="start over: redo every stage")
+    p.add_argument("--workers", type=positive_int, default=2, help="simulation worker processes (default 2)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON line at the end")
+    return p
+
+
+def stage_commands(out: Path, size: Size, workers: int) -> list[tuple[str, list[list[str]]]]:
+    w = ["--workers", str(workers)]
+    demos, skills, policy = out / "demos.h5", out / "skills", out / "policy"
+    policy_size = (["--encoder-epochs", str(size.encoder_epochs)] if size.encoder_epochs else []) + (
+        ["--sequence-epochs", str(size.sequence_epochs)] if size.sequence_epochs else [])
+    return [
+        ("demos", [["record_demonstrations.py", "--num-demos", str(size.demos), "--seed", "0", "--out", str(demos),
+                    "--html", str(out / "demo.html"), "--overwrite", *TEACHER, *w, "--json"]]),
+        ("plots", [["plot_demonstrations.py", "--data", str(demos), "--out", str(out / "plots")]]),
+        ("nut_piles", [["generate_piles.py", "--object", "nut", "--num-piles", str(size.nut_piles), "--seed", "10000",
+                        "--out", str(out / "piles" / "nut.h5"), "--overwrite", "--figure",
+                        str(out / "plots" / "nut_pile_labels.png"), *w, "--json"]]),
+        ("cup_piles", [["generate_piles.py", "--object", "cup", "--num-piles", str(size.cup_piles), "--seed", "20000",
+                        "--out", str(out / "piles" / "cup.h5"), "--overwrite", "--figure",
+                        str(out / "plots" / "cup_pile_labels.png"), *w, "--json"]]),
+        ("skills", [["train_gpn.py", "--data", str(out / "piles" / f"{o}.h5"), "--out", str(skills / o),
+                     "--epochs", str(size.gpn_epochs), "--json"] for o in ("nut", "cup")]),
+        ("policy", [["train_policy.py", "--data", str(demos), "--out", str(policy), *policy_size, "--json"]]),
+        ("evaluate", [["evaluate_policy.py", "--policy", str(policy), "--skills", str(skills), "--episodes",
+                       str(size.episodes), "--seed", str(EVAL_SEED), "--out", str(out / "evaluation.json"),
+                       "--figure", str(out / "plots" / "evaluation.png"), *w, "--json"]]),
+        ("replay", [["replay.py", "--policy", str(policy), "--skills", str(skills), "--seed", str(EVAL_SEED),
+                     "--html", str(out / "replay.html"), "--json"]]),
+        ("diagrams", [["draw_diagrams.py", "--out-dir", str(out / "diagrams"), "--policy", str(policy),
+                       "--skills", str(skills), "--dot-optional"]]),
+    ]
+
+
+STAGE_NAMES = [name for name, _ in stage_commands(Path("."), SIZES["quick"], 1)] + ["summary"]
+
+
+def run_stage(name: str, commands: list[list[str]], out: Path) -> dict:
+    """Runs a stage's commands, streaming their output to the console and logs/<name>.log;
+    returns what it measured (each command's last JSON line, when it prints one)."""
+    log_path = out / "logs" / f"{name}.log"
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    results = []
+    start = time.perf_counter()
+    with open(log_path, "w") as log:
+        for command in commands:
+            log.write(f"$ {' '.join(command)}\n")
+            log.flush()
+            proc = subprocess.Popen([sys.executable, str(SCRIPTS / command[0]), *command[1:]], cwd=REPO_ROOT,
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                    env={**os.environ, "PYTHONUNBUFFERED": "1"})
+            last = ""
+            for line in proc.stdout:
+                sys.stdout.write(line)
+                sys.stdout.flush()
+                log.write(line)
+                if line.strip():
+                    last = line.strip()
+            code = proc.wait()
+            if code != 0:
+                raise HmlfdError(f"stage {name} failed ({command[0]} exited {code}); see {log_path}")
+            try:
+                results.append(json.loads(last))
+            except json.JSONDecodeError:
+                results.append(None)
+    return {"wall_s": round(time.perf_counter() - start, 1), "results": results}
+
+
+def summarize(out: Path, size_name: str, stages: dict) -> dict:
+    def result(name, k=0):
+        r = stages.get(name, {}).get("results", [])
+        return r[k] if len(r) > k and r[k] else {}
+
+    evaluation = result("evaluate")
+    policy = result("policy")
+    return {
+        "size": size_name,
+        "out": str(out),
+        "wall_s": {name: s["wall_s"] for name, s in stages.items()},
+        "total_wall_s": round(sum(s["wall_s"] for s in stages.values()), 1),
+        "demonstrations": {k: result("demos").get(k) for k in ("succeeded", "attempted", "wall_s")},
+        "piles": {o: {k: result(f"{o}_piles").get(k) for k in ("num_piles", "settled_fraction", "mean_positive_cells")}
+                  for o in ("nut", "cup")},
+        "skills": {o: {k: result("skills", i).get(k) for k in ("train_piles", "train_s", "valid")}
+                   for i, o in enumerate(("nut", "cup"))},
+        "policy": {k: policy.get(k) for k in ("action_type_macro_f1", "joint_rmse", "gripper_rmse_mm", "train_s")},
+        "evaluation": {"modes": evaluation.get("modes"), "num_episodes": evaluation.get("num_episodes"),
+                       "seed": evaluation.get("seed")},
+        "files": {
+            "demonstrations": "demos.h5", "demonstration_html": "demo.html", "replay_html": "replay.html",
+            "evaluation": "evaluation.json", "plots": "plots/", "diagrams": "diagrams/", "policy": "policy/",
+            "skills": "skills/", "logs": "logs/",
+        },
+    }
+
+
+def main(argv=None) -> int:
+    args = make_parser().parse_args(argv)
+    size_name = "quick" if args.quick else "default"
+    size = SIZES[size_name]
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    marks = out / "stages"
+    marks.mkdir(exist_ok=True)
+    size_mark = marks / "size.json"
+    if size_mark.exists() and json.loads(size_mark.read_text()).get("size") != size_name and not args.fresh:
+        raise HmlfdError(f"{out} holds a {json.loads(size_mark.read_text())['size']} run; pass --fresh or another --out")
+    if args.fresh:
+        for mark in marks.glob("*.json"):
+            mark.unlink()
+    write_text_atomically(size_mark, json.dumps({"size": size_name}) + "\n")
+    stages = {}
+    plan = stage_commands(out, size, args.workers)
+    start = time.perf_counter()
+    for k, (name, commands) in enumerate(plan):
+        mark = marks / f"{name}.json"
+        if mark.exists():
+            stages[name] = json.loads(mark.read_text())
+            print(f"[{k + 1}/{len(plan)}] {name}: done before, skipped", flush=True)
+            continue
+        print(f"\n[{k + 1}/{len(plan)}] {name} ({(time.perf_counter() - start) / 60:.1f} min so far)", flush=True)
+        stages[name] = run_stage(name, commands, out)
+        write_text_atomically(mark, json.dumps(stages[name]) + "\n")
+    summary = summarize(out, size_name, stages)
+    write_text_atomically(out / "summary.json", json.dumps(summary, indent=1) + "\n")
+    print(f"\nmain job done in {summary['total_wall_s'] / 60:.1f} min of stage time: {out}/summary.json")
+    modes = summary["evaluation"]["modes"] or {}
+    for mode, s in modes.items():
+        print(f"  {mode:<13} full task {s['success_rate'] * 100:.0f}% over {s['n']} episodes")
+    print(f"  open {out}/replay.html and {out}/demo.html in a browser; plots in {out}/plots/")
+    if args.json:
+        print_json(summary)
+    return 0
+
+
+def cli() -> None:
+    run(main)
