@@ -94,3 +94,35 @@ def test_predicates_reject_wrong_worlds(scenario):
     on_table_in_box_area = TaskPoses(cup=RigidTransform([0.6, -0.5, 0.0]), nut=nut_in, box=box, tcp=tcp)
     assert not step_passed(5, on_table_in_box_area, task)
     assert not step_passed(0, ok, task)  # the cup is not in the gripper
+
+
+def test_command_noise_drives_the_arm_off_plan_and_records_the_plan(record_diagram, scenario):
+    """DART-style perturbation: the arm follows plan + noise in free space, the data keeps the plan."""
+    from hmlfd.recording.demonstrator import perturbation
+
+    noisy_scenario = dataclasses.replace(
+        scenario, demonstrator=dataclasses.replace(scenario.demonstrator, command_noise=0.05))
+    noisy = build_record_diagram(noisy_scenario)
+    spec = sample_episode(scenario, 7)
+    clean, perturbed = (run_episode(rd, spec, until=2.0) for rd in (record_diagram, noisy))
+    # the same plan is recorded ...
+    assert np.allclose(clean.data["joint_command"], perturbed.data["joint_command"], atol=1e-9)
+    # ... while the arm went elsewhere
+    off = np.abs(clean.data["joints"] - perturbed.data["joints"]).max()
+    assert 0.01 < off < 0.3, off
+    # the perturbation is smooth, zero-mean, unit std per joint, and the same for the same seed
+    t = np.linspace(0, 60, 6001)
+    signal = np.array([perturbation(3, ti) for ti in t])
+    assert np.allclose(signal, np.array([perturbation(3, ti) for ti in t]))
+    assert np.all(np.abs(signal.mean(axis=0)) < 0.35) and np.all(np.abs(signal.std(axis=0) - 1) < 0.35)
+    assert np.abs(np.diff(signal, axis=0)).max() < 0.1  # 10 ms steps: no jumps
+
+
+def test_record_teacher_flags(tmp_path):
+    from conftest import run_script
+
+    proc = run_script("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path / "d.h5",
+                      "--joint-limit-set", "sideways")
+    assert proc.returncode == 2 and "sideways" in proc.stderr and "wrist_down" in proc.stderr
+    proc = run_script("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path / "d.h5", "--command-noise", "nan")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
