@@ -165,7 +165,8 @@ def main(argv=None) -> int:
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     marks = out / "stages"
-    marks.mkdir(exist_ok=True)
+    for folder in (marks, out / "piles", out / "plots", out / "skills", out / "diagrams"):
+        folder.mkdir(exist_ok=True)  # the scripts write into existing folders only
     size_mark = marks / "size.json"
     if size_mark.exists() and json.loads(size_mark.read_text()).get("size") != size_name and not args.fresh:
         raise HmlfdError(f"{out} holds a {json.loads(size_mark.read_text())['size']} run; pass --fresh or another --out")
