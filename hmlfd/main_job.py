@@ -168,8 +168,9 @@ def main(argv=None) -> int:
     for folder in (marks, out / "piles", out / "plots", out / "skills", out / "diagrams"):
         folder.mkdir(exist_ok=True)  # the scripts write into existing folders only
     size_mark = marks / "size.json"
-    if size_mark.exists() and json.loads(size_mark.read_text()).get("size") != size_name and not args.fresh:
-        raise HmlfdError(f"{out} holds a {json.loads(size_mark.read_text())['size']} run; pass --fresh or another --out")
+    earlier = json.loads(size_mark.read_text()).get("size") if size_mark.exists() else size_name
+    if earlier != size_name and not args.fresh:
+        raise HmlfdError(f"{out} holds a {earlier} run; pass --fresh or another --out")
     if args.fresh:
         for mark in marks.glob("*.json"):
             mark.unlink()

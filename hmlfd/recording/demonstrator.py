@@ -8,6 +8,7 @@ a joint-limit set (which fixes the wrist branch of every IK solution), the speed
 and lift heights, and which of the cheapest grasp candidates is taken.
 """
 
+import functools
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -88,6 +89,7 @@ class DemoState:
 
 PICK_PHASES = ("above", "descend", "close", "lift")
 PLACE_PHASES = ("transit", "lower", "open", "retreat")
+FREE_SPACE_PHASES = (0, 3)  # above/transit and lift/retreat: no contact is made or broken
 # (kind, object) per step: the object picked, or the object held and where it goes.
 STEPS = (
     ("pick", "cup"),
@@ -163,7 +165,7 @@ class ScriptedDemonstrator(LeafSystem):
         q = self._command(context)[0]
         sigma = self._scenario.demonstrator.command_noise
         st = self.plan(context)
-        free = st.segment is not None and st.step < NUM_STEPS and st.phase in (0, 3) and st.segment.T > 0
+        free = st.segment is not None and st.step < NUM_STEPS and st.phase in FREE_SPACE_PHASES and st.segment.T > 0
         if sigma > 0 and free:
             t = context.get_time()
             envelope = np.sin(np.pi * np.clip((t - st.segment.t0) / st.segment.T, 0.0, 1.0))
@@ -332,10 +334,16 @@ class _PhasePlanner:
 def perturbation(seed: int, t: float) -> np.ndarray:
     """(6,) a smooth random signal of unit std per joint: three sinusoids each, with
     frequencies and phases drawn from `seed`. A function of time, so it needs no state."""
-    rng = np.random.default_rng([seed, 2])
-    f = rng.uniform(*NOISE_FREQUENCIES, (6, 3))
-    phase = rng.uniform(0, 2 * np.pi, (6, 3))
+    f, phase = _perturbation_waves(seed)
     return np.sqrt(2 / 3) * np.sin(2 * np.pi * f * t + phase).sum(axis=1)
+
+
+@functools.lru_cache(maxsize=64)
+def _perturbation_waves(seed: int):
+    """(frequencies, phases), each (6, 3), of `seed`'s perturbation: drawn once, not at every
+    evaluation of the arm's command (every physics step)."""
+    rng = np.random.default_rng([seed, 2])
+    return rng.uniform(*NOISE_FREQUENCIES, (6, 3)), rng.uniform(0, 2 * np.pi, (6, 3))
 
 
 def top_down_grasp(X_WO: RigidTransform, fingertip_a, fingertip_b) -> RigidTransform:
