@@ -133,3 +133,34 @@ def test_replay_modes_need_their_inputs(scenario, tiny_policy, tmp_path):
         build_replay_diagram(scenario, "hierarchical", load_bundle(tiny_policy[0]))
     with pytest.raises(HmlfdError, match="no grasp skill for 'cup'"):
         build_replay_diagram(scenario, "hierarchical", load_bundle(tiny_policy[0]), tmp_path)
+
+
+def test_support_height_is_the_table_top_even_near_its_edge(scenario):
+    """The wrist depth camera, 45 cm over the table's edge, sees the table top; points far below
+    (the legs and sides an oblique view catches) must not pull the support estimate down."""
+    from pydrake.math import RigidTransform, RotationMatrix
+
+    from hmlfd.grasping.labels import depth_points
+    from hmlfd.kinematics.ur10_ik import Ur10Kinematics
+    from hmlfd.replay.episode import WRIST_DEPTH_PORT
+    from hmlfd.replay.hierarchy import support_height
+    from hmlfd.world.station import station_handles
+
+    station = build_station(scenario)
+    h = station_handles(station, scenario)
+    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper, scenario.gripper.tcp_frame)
+    q = kin.solve(RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.5, -0.62, 0.45]), scenario.arm.home).q
+    context = station.CreateDefaultContext()
+    set_robot_configuration(station, context, scenario, q, scenario.gripper.max_opening)
+    camera = next(c.config for c in scenario.cameras if c.depth_port == WRIST_DEPTH_PORT)
+    K = np.array(camera.MakeCameras()[1].core().intrinsics().intrinsic_matrix())
+    depth = np.asarray(station.GetOutputPort(WRIST_DEPTH_PORT).Eval(context).data, float)[..., 0]
+    X_WC = station.GetOutputPort(f"{camera.name}_pose").Eval(context)
+    seen = np.isfinite(depth.ravel())
+    assert 0.2 < seen.mean() < 0.95  # part table, part the void beyond its edge
+    points = depth_points(np.where(np.isfinite(depth), depth, 0.0), X_WC.GetAsMatrix4(), K)[seen]
+    assert abs(support_height(points)) < 0.005
+    clutter = np.column_stack([points[:len(points) // 10, :2], np.linspace(-0.75, -0.3, len(points) // 10)])
+    with_clutter = np.vstack([points, clutter])
+    assert abs(support_height(with_clutter)) < 0.005
+    assert np.percentile(with_clutter[:, 2], 2) < -0.3  # what the old estimate (2nd percentile) read

@@ -37,8 +37,18 @@ from hmlfd.world.scenario import HierarchyConfig
 
 LSTM, SKILL = 0, 1
 SKILL_PHASES = ("search", "view", "approach", "descend", "close", "lift")
-FLOOR_PERCENTILE = 2  # the support's height: this percentile of the seen points' heights
+SUPPORT_BIN = 0.01  # m: the support is the most populated height bin of the seen points
 SELF_MARGIN = 0.015  # m beyond the tcp along the camera axis: nearer points are the gripper itself
+
+
+def support_height(points_W: np.ndarray) -> float:
+    """Height of the surface the objects stand on: the mode of the seen points' heights (1 cm
+    bins). A low percentile is fooled near the table's edge, where the camera sees its sides."""
+    z = points_W[:, 2]
+    edges = np.arange(z.min(), z.max() + 2 * SUPPORT_BIN, SUPPORT_BIN)
+    counts, edges = np.histogram(z, edges)
+    k = int(np.argmax(counts))
+    return float(np.median(z[(z >= edges[k]) & (z <= edges[k + 1])]))
 
 
 @dataclass(frozen=True)
@@ -172,10 +182,12 @@ class HierarchicalSwitch(LeafSystem):
         obj = self._object(st)
         q0 = np.asarray(self.get_input_port(3).Eval(context), float)
         points = self._seen_points(context)
-        if len(points) == 0:
-            return self._fail(st, t, "the wrist camera sees nothing")
-        floor_z = float(np.percentile(points[:, 2], FLOOR_PERCENTILE))
         p = self._kin.tcp_pose(q0).translation()
+        # With no support below the tcp in sight (the camera looks up or sideways), search above
+        # the surface the robot itself stands on.
+        floor_z = support_height(points) if len(points) else p[2]
+        if floor_z >= p[2]:
+            floor_z = float(self._kin.X_WBase.translation()[2])
         q_search, X = self._look_from(q0, p[:2], floor_z + self._cfg.search_height)
         if q_search is None:
             return self._fail(st, t, f"search pose {np.round(X.translation(), 3).tolist()} unreachable")
@@ -187,7 +199,7 @@ class HierarchicalSwitch(LeafSystem):
     def _look(self, context, st: HierarchyState):
         """(points, floor_z) the wrist depth camera sees now."""
         points = self._seen_points(context)
-        floor_z = float(np.percentile(points[:, 2], FLOOR_PERCENTILE)) if len(points) else st.floor_z
+        floor_z = support_height(points) if len(points) else st.floor_z
         return points, floor_z
 
     def _next_phase(self, context, st: HierarchyState, t: float) -> HierarchyState:
