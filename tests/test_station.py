@@ -50,6 +50,39 @@ def test_wrist_cameras_render_the_scene(station, scenario):
     assert rgb[..., :3].std() > 5
 
 
+def test_render_scene_shows_what_the_plant_scene_graph_would(scenario):
+    """The cameras render from a copy of the plant's perception geometry (see add_render_scene).
+    The same camera on a renderer of the plant's own SceneGraph, after the arm and the cup have
+    moved, must see the same image, pixel for pixel."""
+    from pydrake.geometry import ColorRenderCamera, MakeRenderEngineVtk, RenderCameraCore, RenderEngineVtkParams
+
+    station = build_station(scenario)
+    h = station_handles(station, scenario)
+    h.scene_graph.AddRenderer("direct", MakeRenderEngineVtk(RenderEngineVtkParams()))
+    config = next(c.config for c in scenario.cameras if c.rgb_port == "rgb_left")
+    frame = h.plant.GetFrameByName("rg2_base", h.gripper)
+    context = station.CreateDefaultContext()
+    q = np.array(scenario.arm.home) + [0.3, 0.2, -0.2, 0.1, 0.2, 0.5]
+    set_robot_configuration(station, context, scenario, q, 0.05)
+    plant_context = h.plant.GetMyMutableContextFromRoot(context)
+    h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName("cup"), RigidTransform([0.55, 0.05, 0.0]))
+    station.GetInputPort("joint_command").FixValue(context, q + 0.2)
+    station.GetInputPort("gripper_command").FixValue(context, [0.09])
+    Simulator(station, context).AdvanceTo(0.3)  # the arm and the fingers move under their commands
+    mirrored = station.GetOutputPort("rgb_left").Eval(context).data
+    assert mirrored[..., :3].std() > 5
+    query = h.scene_graph.get_query_output_port().Eval(h.scene_graph.GetMyContextFromRoot(context))
+    X_WB = h.plant.EvalBodyPoseInWorld(plant_context, frame.body())
+    X_WC = X_WB @ frame.GetFixedPoseInBodyFrame() @ config.X_PB.GetDeterministicValue()
+    assert np.allclose(station.GetOutputPort("wrist_left_pose").Eval(context).GetAsMatrix4(),
+                       X_WC.GetAsMatrix4())
+    core = config.MakeCameras()[0].core()
+    camera = ColorRenderCamera(RenderCameraCore("direct", core.intrinsics(), core.clipping(),
+                                                core.sensor_pose_in_camera_body()), False)
+    direct = query.RenderColorImage(camera, h.scene_graph.world_frame_id(), X_WC @ core.sensor_pose_in_camera_body())
+    assert np.array_equal(mirrored, direct.data)
+
+
 def test_grasp_points_are_declared_for_each_graspable_object():
     for name in ("cup", "nut"):
         points = load_grasp_points(name)

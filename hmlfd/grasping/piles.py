@@ -17,8 +17,6 @@ from pydrake.geometry import (
     Box,
     CollisionFilterDeclaration,
     GeometrySet,
-    MakeRenderEngineVtk,
-    RenderEngineVtkParams,
     Role,
 )
 from pydrake.math import RigidTransform, RollPitchYaw
@@ -31,7 +29,7 @@ from hmlfd.errors import HmlfdError
 from hmlfd.grasping.labels import FingerConfig
 from hmlfd.world.models import GraspPoints, load_grasp_points, make_parser
 from hmlfd.world.scenario import StationCamera, load_typed_yaml
-from hmlfd.world.station import add_camera
+from hmlfd.world.station import add_camera, add_render_scene
 
 PARKING_Z = -10.0  # m: where objects that fell outside the bin are put, far from every camera
 
@@ -105,9 +103,9 @@ def build_pile_diagram(scenario: PileScenario, object_name: str) -> PileDiagram:
     probe_set = GeometrySet([i for per_object in probes for pair in per_object for i in pair])
     everything = GeometrySet(scene_graph.model_inspector().GetAllGeometryIds(Role.kProximity))
     scene_graph.collision_filter_manager().Apply(CollisionFilterDeclaration().ExcludeBetween(probe_set, everything))
-    scene_graph.AddRenderer("default", MakeRenderEngineVtk(RenderEngineVtkParams()))
+    render_scene = add_render_scene(builder, plant, scene_graph)
     for camera in scenario.cameras:
-        add_camera(builder, plant, scene_graph, camera)
+        add_camera(builder, plant, render_scene, camera)
     diagram = builder.Build()
     bin_body = plant.GetBodyByName(scenario.bin_model)
     bin_pose = plant.EvalBodyPoseInWorld(plant.CreateDefaultContext(), bin_body)
