@@ -151,10 +151,14 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
     simulator = Simulator(rd.diagram, context)
     monitor_context = rd.monitor.GetMyContextFromRoot(context)
     scores = rd.monitor.GetOutputPort("step_success")
-    progress = {"passed": 0, "since": 0.0}  # the runner's own bookkeeping, not system state
+    # the runner's own bookkeeping, not system state
+    progress = {"passed": 0, "since": 0.0, "next_look": 0.0}
     stall = scenario.hierarchy.stall_time
 
     def watch(root_context):
+        if root_context.get_time() < progress["next_look"]:  # called every physics step: stay cheap
+            return EventStatus.Succeeded()
+        progress["next_look"] = root_context.get_time() + rd.monitor.period / 2
         s = scores.Eval(monitor_context)
         passed = int(np.sum(s == 1))
         if passed == NUM_STEPS:

@@ -106,6 +106,7 @@ class TaskMonitor(LeafSystem):
             "tcp_body": int(tcp_body_index),
         }
         self._X_BTcp = X_BTcp
+        self.period = period  # s: scores change only at these updates
         self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
         self.DeclareVectorInputPort("step_index", 1)
         # state: [next step to score, score of step 0..5]
