@@ -250,12 +250,12 @@ def add_render_scene(builder, plant, scene_graph) -> RenderScene:
             frames[i] = render.RegisterFrame(source, GeometryFrame(f"{body.scoped_name()}"))
         for geometry in inspector.GetGeometries(plant.GetBodyFrameIdOrThrow(body.index()), Role.kPerception):
             original = inspector.CloneGeometryInstance(geometry)
-            copy = GeometryInstance(original.pose(), original.shape(), original.name())
-            copy.set_perception_properties(original.perception_properties())
+            mirrored = GeometryInstance(original.pose(), original.shape(), original.name())
+            mirrored.set_perception_properties(original.perception_properties())
             if i == int(world):
-                render.RegisterAnchoredGeometry(source, copy)
+                render.RegisterAnchoredGeometry(source, mirrored)
             else:
-                render.RegisterGeometry(source, frames[i], copy)
+                render.RegisterGeometry(source, frames[i], mirrored)
     poses = builder.AddNamedSystem("render_poses", RenderPoses(frames))
     builder.Connect(plant.get_body_poses_output_port(), poses.get_input_port())
     builder.Connect(poses.get_output_port(), render.get_source_pose_port(source))
