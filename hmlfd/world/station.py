@@ -229,7 +229,7 @@ class RenderPoses(LeafSystem):
 @dataclass
 class RenderScene:
     scene_graph: SceneGraph
-    frame_of_body: dict  # plant body index -> FrameId in scene_graph
+    frame_of_body: dict  # plant body index -> FrameId in scene_graph (the world body's: its world frame)
 
 
 def add_render_scene(builder, plant, scene_graph) -> RenderScene:
@@ -242,24 +242,24 @@ def add_render_scene(builder, plant, scene_graph) -> RenderScene:
     render = builder.AddNamedSystem("render_scene_graph", SceneGraph())
     render.AddRenderer("default", MakeRenderEngineVtk(RenderEngineVtkParams()))
     source = render.RegisterSource("plant_bodies")
-    world = plant.world_body().index()
-    frames = {}
+    world = int(plant.world_body().index())
+    moving = {}  # body index -> its frame in the render scene; the world's geometry is anchored
     for i in range(plant.num_bodies()):
         body = plant.get_body(BodyIndex(i))
-        if i != int(world):
-            frames[i] = render.RegisterFrame(source, GeometryFrame(f"{body.scoped_name()}"))
+        if i != world:
+            moving[i] = render.RegisterFrame(source, GeometryFrame(str(body.scoped_name())))
         for geometry in inspector.GetGeometries(plant.GetBodyFrameIdOrThrow(body.index()), Role.kPerception):
             original = inspector.CloneGeometryInstance(geometry)
             mirrored = GeometryInstance(original.pose(), original.shape(), original.name())
             mirrored.set_perception_properties(original.perception_properties())
-            if i == int(world):
+            if i == world:
                 render.RegisterAnchoredGeometry(source, mirrored)
             else:
-                render.RegisterGeometry(source, frames[i], mirrored)
-    poses = builder.AddNamedSystem("render_poses", RenderPoses(frames))
+                render.RegisterGeometry(source, moving[i], mirrored)
+    poses = builder.AddNamedSystem("render_poses", RenderPoses(moving))
     builder.Connect(plant.get_body_poses_output_port(), poses.get_input_port())
     builder.Connect(poses.get_output_port(), render.get_source_pose_port(source))
-    return RenderScene(render, frames)
+    return RenderScene(render, {**moving, world: render.world_frame_id()})
 
 
 def add_camera(builder, plant, render_scene: RenderScene, camera) -> None:
@@ -272,9 +272,7 @@ def add_camera(builder, plant, render_scene: RenderScene, camera) -> None:
         raise HmlfdError(f"camera {config.name!r}: no frame named {frame_name!r}") from None
     X_PB = config.X_PB.GetDeterministicValue()
     color, depth = config.MakeCameras()
-    body = int(frame.body().index())
-    parent = (render_scene.scene_graph.world_frame_id() if body == int(plant.world_body().index())
-              else render_scene.frame_of_body[body])
+    parent = render_scene.frame_of_body[int(frame.body().index())]
     sensor = builder.AddNamedSystem(
         f"camera_{config.name}",
         RgbdSensor(parent_id=parent, X_PB=frame.GetFixedPoseInBodyFrame() @ X_PB, color_camera=color, depth_camera=depth),
