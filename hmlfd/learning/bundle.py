@@ -16,7 +16,8 @@ from hmlfd.learning.action_types import ActionTypeConfig
 from hmlfd.learning.encoder import ENCODER_PRESETS, EncoderConfig, StereoDepthEncoder
 from hmlfd.learning.recurrent import PolicyNormalization, RecurrentConfig, RecurrentPolicy
 
-FORMAT_VERSION = 2  # 2: the LSTM config names its state inputs and joint target
+FORMAT_VERSION = 3  # 3: observation (vision or privileged) and action chunks; 2 (no such fields) still loads
+READABLE_FORMATS = (2, FORMAT_VERSION)
 BUNDLE_NAME = "policy.pt"
 
 
@@ -28,6 +29,7 @@ class PolicyConfig:
     action_types: ActionTypeConfig = ActionTypeConfig()
     rate_hz: float = 10.0
     filter_window: int = 10  # moving average over predicted joints at replay (thesis §5.3)
+    ensemble_decay: float = 0.1  # temporal ensembling of action chunks: weight exp(-m i), i = 0 the oldest
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -38,7 +40,7 @@ class PolicyConfig:
             return PolicyConfig(
                 preset=d["preset"], encoder=EncoderConfig(**d["encoder"]), recurrent=RecurrentConfig(**d["recurrent"]),
                 action_types=ActionTypeConfig(**d["action_types"]), rate_hz=float(d["rate_hz"]),
-                filter_window=int(d["filter_window"]))
+                filter_window=int(d["filter_window"]), ensemble_decay=float(d.get("ensemble_decay", 0.1)))
         except (KeyError, TypeError) as e:
             raise HmlfdError(f"policy config does not match this version of hmlfd ({e})") from None
 
@@ -46,7 +48,7 @@ class PolicyConfig:
 @dataclass
 class PolicyBundle:
     config: PolicyConfig
-    encoder: StereoDepthEncoder
+    encoder: StereoDepthEncoder | None  # None for the privileged diagnostic
     controller: RecurrentPolicy
     normalization: PolicyNormalization
     meta: dict = field(default_factory=dict)
@@ -60,7 +62,7 @@ def save_bundle(directory: Path, bundle: PolicyBundle) -> Path:
     path = directory / BUNDLE_NAME
     with atomic_output(path) as tmp:
         torch.save({"format": FORMAT_VERSION, "config": bundle.config.to_dict(),
-                    "encoder": bundle.encoder.state_dict(), "controller": bundle.controller.state_dict(),
+                    "encoder": bundle.encoder.state_dict() if bundle.encoder is not None else {}, "controller": bundle.controller.state_dict(),
                     "normalization": bundle.normalization.to_dict(), "meta": bundle.meta,
                     "comparison": {name: {"config": asdict(model.cfg), "state": model.state_dict()}
                                    for name, model in bundle.comparison.items()}}, tmp)
@@ -80,8 +82,8 @@ def _read_blob(path: Path) -> dict:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
         raise HmlfdError(f"{path} is not a readable policy bundle ({' '.join(str(e).split())[:200]})") from None
-    if not isinstance(blob, dict) or blob.get("format") != FORMAT_VERSION or "config" not in blob:
-        raise HmlfdError(f"{path} is not a policy bundle of format {FORMAT_VERSION}")
+    if not isinstance(blob, dict) or blob.get("format") not in READABLE_FORMATS or "config" not in blob:
+        raise HmlfdError(f"{path} is not a policy bundle of format {' or '.join(map(str, READABLE_FORMATS))}")
     return blob
 
 
@@ -89,7 +91,10 @@ def load_encoder(directory: Path, preset: str | None = None) -> tuple[EncoderCon
     """The encoder of a bundle (for --encoder: continue training it); refuses another preset."""
     path = _bundle_path(directory)
     blob = _read_blob(path)
-    cfg = PolicyConfig.from_dict(blob["config"]).encoder
+    config = PolicyConfig.from_dict(blob["config"])
+    if config.recurrent.observation != "vision":
+        raise HmlfdError(f"{path} is a {config.recurrent.observation} policy: it holds no encoder")
+    cfg = config.encoder
     if preset is not None and cfg.preset != preset:
         raise HmlfdError(f"{path} holds a {cfg.preset!r} encoder, but the {preset!r} preset was asked for")
     encoder = StereoDepthEncoder(cfg)
@@ -106,8 +111,12 @@ def load_bundle(directory: Path, expected: PolicyConfig | None = None) -> Policy
     if expected is not None and config != expected:
         diff = [k for k, v in expected.to_dict().items() if config.to_dict()[k] != v]
         raise HmlfdError(f"{path} was trained with another config (differs in {', '.join(diff)})")
-    encoder, controller = StereoDepthEncoder(config.encoder), RecurrentPolicy(config.recurrent)
-    _load_weights(encoder, blob["encoder"], path, "encoder")
+    controller = RecurrentPolicy(config.recurrent)
+    encoder = None  # the privileged diagnostic reads object poses, not images
+    if config.recurrent.observation == "vision":
+        encoder = StereoDepthEncoder(config.encoder)
+        _load_weights(encoder, blob["encoder"], path, "encoder")
+        encoder.eval()
     _load_weights(controller, blob["controller"], path, "controller")
     try:
         normalization = PolicyNormalization.from_dict(blob["normalization"])
@@ -116,7 +125,6 @@ def load_bundle(directory: Path, expected: PolicyConfig | None = None) -> Policy
     if normalization.input_mean.shape != (config.recurrent.input_dim,):
         raise HmlfdError(f"{path}: normalization has {normalization.input_mean.shape} inputs, "
                          f"the controller {config.recurrent.input_dim}")
-    encoder.eval()
     controller.eval()
     return PolicyBundle(config, encoder, controller, normalization, blob.get("meta", {}))
 

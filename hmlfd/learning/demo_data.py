@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 
 from hmlfd.errors import HmlfdError
-from hmlfd.recording.dataset import IMAGE_KEYS, OBS_KEYS, load_demo, read_dataset_info
+from hmlfd.recording.dataset import IMAGE_KEYS, OBS_KEYS, OPTIONAL_OBS_KEYS, load_demo, read_dataset_info
 
 
 @dataclass
@@ -41,6 +41,8 @@ def check_demonstration(demo: Demonstration, image_size: int) -> None:
     if length < 2:
         raise HmlfdError(f"{demo.source} has {length} samples; a demonstration needs at least 2")
     for key, (shape, _) in OBS_KEYS.items():
+        if key in OPTIONAL_OBS_KEYS and key not in demo.obs:
+            continue
         value = demo.obs[key]
         if key in IMAGE_KEYS:
             shape = (image_size, image_size, shape[2])
@@ -52,8 +54,9 @@ def check_demonstration(demo: Demonstration, image_size: int) -> None:
         raise HmlfdError(f"{demo.source}: actions must be a finite ({length}, 7) array, got {demo.actions.shape}")
 
 
-def load_demonstrations(paths, image_size: int = 128) -> list[Demonstration]:
-    """Every successful demonstration of every file, checked; raises HmlfdError with the file and demo."""
+def load_demonstrations(paths, image_size: int = 128, max_demos: int | None = None) -> list[Demonstration]:
+    """Every successful demonstration of every file (or the first `max_demos` of each), checked;
+    raises HmlfdError with the file and demo."""
     demos = []
     for path in paths:
         path = Path(path)
@@ -62,8 +65,9 @@ def load_demonstrations(paths, image_size: int = 128) -> list[Demonstration]:
         info = read_dataset_info(path)
         if not info["demos"]:
             raise HmlfdError(f"{path} holds no demonstrations")
-        valid, rate = _split_and_rate(path, info["demos"])
-        for name in info["demos"]:
+        names = info["demos"][:max_demos]
+        valid, rate = _split_and_rate(path, names)
+        for name in names:
             raw = load_demo(path, name)
             if not bool(raw["attrs"].get("success", True)):
                 continue

@@ -5,12 +5,17 @@ head, or both.
 - `controller`: the recorded action, i.e. the next joint targets and gripper command (MSE), figure 5.12;
 - `combined`: the shared core with both heads, figure 5.14: the policy that replay runs.
 
-Inputs per step (all the robot has, never an object pose): the encoder's visual features and
-the robot state named by `state_inputs`, by default the end-effector pose, the joint positions,
-their change since the last step (rad/s) and the gripper opening, normalized with training
-statistics. The action head predicts the next joint targets as an offset from the current
+Inputs per step: the observation's features and the robot state named by `state_inputs`, by
+default the end-effector pose, the joint positions, their change since the last step (rad/s)
+and the gripper opening, normalized with training statistics. The observation is the encoder's
+visual features (`observation: vision`, all the robot has, never an object pose) or, for the
+privileged diagnostic only, the objects' true poses (`privileged`, see privileged.py).
+
+The action head predicts an action chunk (ACT, Zhao et al. 2023): the next `chunk` actions
+(chunk = 1 is the next action alone), each the joint targets as an offset from the current
 joints (`joint_target: offset`) or as joint values (`absolute`), plus the gripper command, in
-normalized units; `PolicyNormalization` turns them back into radians and metres.
+normalized units; `PolicyNormalization` turns them back into radians and metres. Replay
+executes chunks with temporal ensembling (replay/controller.py).
 """
 
 from dataclasses import dataclass
@@ -22,12 +27,14 @@ from torch import nn
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.action_types import ACTION_TYPE_NAMES
 from hmlfd.learning.encoder import FEATURES
+from hmlfd.learning.privileged import PRIVILEGED_FEATURES
 
 MODES = ("segmentation", "controller", "combined")
 ACTION_DIM = 7  # 6 joint targets + 1 gripper command
 STD_FLOOR = 1e-3  # rad, m or feature units
 STATE_SIZES = {"ee_pose": 7, "joints": 6, "joint_velocity": 6, "gripper": 1}
 JOINT_TARGETS = ("offset", "absolute")
+OBSERVATIONS = {"vision": FEATURES, "privileged": PRIVILEGED_FEATURES}
 
 
 @dataclass(frozen=True)
@@ -39,6 +46,8 @@ class RecurrentConfig:
     layers: int = 1
     input_dropout: float = 0.1
     action_weight: float = 1.0  # weight of the action MSE beside the action-type cross-entropy
+    observation: str = "vision"  # or "privileged": true object poses, a diagnostic
+    chunk: int = 1  # actions predicted per step (ACT's k)
 
     def __post_init__(self):
         object.__setattr__(self, "state_inputs", tuple(self.state_inputs))  # a saved config holds a list
@@ -49,10 +58,22 @@ class RecurrentConfig:
             raise HmlfdError(f"state inputs must be distinct names from {', '.join(STATE_SIZES)}, got {list(self.state_inputs)}")
         if self.joint_target not in JOINT_TARGETS:
             raise HmlfdError(f"joint target must be one of {', '.join(JOINT_TARGETS)}, got {self.joint_target!r}")
+        if self.observation not in OBSERVATIONS:
+            raise HmlfdError(f"observation must be one of {', '.join(OBSERVATIONS)}, got {self.observation!r}")
+        if not (isinstance(self.chunk, int) and self.chunk >= 1):
+            raise HmlfdError(f"chunk must be a whole number >= 1, got {self.chunk!r}")
+
+    @property
+    def feature_dim(self) -> int:
+        return OBSERVATIONS[self.observation]
 
     @property
     def input_dim(self) -> int:
-        return FEATURES + sum(STATE_SIZES[k] for k in self.state_inputs)
+        return self.feature_dim + sum(STATE_SIZES[k] for k in self.state_inputs)
+
+    @property
+    def output_dim(self) -> int:
+        return ACTION_DIM * self.chunk
 
 
 class RecurrentPolicy(nn.Module):
@@ -62,10 +83,10 @@ class RecurrentPolicy(nn.Module):
         self.dropout = nn.Dropout(cfg.input_dropout)
         self.lstm = nn.LSTM(cfg.input_dim, cfg.hidden, cfg.layers, batch_first=True)
         self.action_type_head = nn.Linear(cfg.hidden, len(ACTION_TYPE_NAMES)) if cfg.mode != "controller" else None
-        self.action_head = nn.Linear(cfg.hidden, ACTION_DIM) if cfg.mode != "segmentation" else None
+        self.action_head = nn.Linear(cfg.hidden, cfg.output_dim) if cfg.mode != "segmentation" else None
 
     def forward(self, inputs: torch.Tensor, state=None):
-        """(B, T, input_dim) -> ({'action_type': (B, T, 3) logits, 'action': (B, T, 7)}, (h, c))."""
+        """(B, T, input_dim) -> ({'action_type': (B, T, 3) logits, 'action': (B, T, 7 * chunk)}, (h, c))."""
         if inputs.ndim != 3 or inputs.shape[-1] != self.cfg.input_dim:
             raise HmlfdError(f"the recurrent model expects (B, T, {self.cfg.input_dim}) inputs, got {tuple(inputs.shape)}")
         core, state = self.lstm(self.dropout(inputs), state)
@@ -103,11 +124,15 @@ def robot_state(obs: dict, rate_hz: float, keys) -> np.ndarray:
     return state_vector(obs["ee_pose"], joints, velocity, obs["gripper"], keys)
 
 
-def action_targets(obs: dict, actions: np.ndarray, joint_target: str) -> np.ndarray:
-    """(T, 7) what the action head learns: the next joint targets (less the current joints for
-    `offset`) and the gripper command."""
-    joints = actions[:, :6] - obs["joints"] if joint_target == "offset" else actions[:, :6]
-    return np.concatenate([joints, actions[:, 6:]], axis=1)
+def action_targets(obs: dict, actions: np.ndarray, joint_target: str, chunk: int = 1) -> np.ndarray:
+    """(T, 7 * chunk) what the action head learns: for i < chunk, action t + i (the last action
+    repeated past the end: the arm holds still), its joint targets less the current joints for
+    `offset`, and its gripper command."""
+    actions = np.asarray(actions, dtype=np.float64)
+    T = len(actions)
+    ahead = actions[np.minimum(np.arange(T)[:, None] + np.arange(chunk)[None], T - 1)]  # (T, chunk, 7)
+    joints = ahead[..., :6] - np.asarray(obs["joints"])[:, None] if joint_target == "offset" else ahead[..., :6]
+    return np.concatenate([joints, ahead[..., 6:]], axis=2).reshape(T, -1)
 
 
 @dataclass
@@ -131,9 +156,11 @@ class PolicyNormalization:
         return ((y - self.target_mean) / self.target_std).astype(np.float32)
 
     def actions(self, predicted: np.ndarray, joints: np.ndarray, joint_target: str) -> np.ndarray:
-        """Normalized action-head output (T, 7) + current joints (T, 6) -> next joint targets (rad) and gripper command (m)."""
-        y = predicted * self.target_std + self.target_mean
-        return np.concatenate([joints + y[:, :6] if joint_target == "offset" else y[:, :6], y[:, 6:]], axis=1)
+        """Normalized action-head output (T, 7 * chunk) + current joints (T, 6) -> (T, chunk, 7):
+        the chunk's joint targets (rad) and gripper commands (m)."""
+        y = (predicted * self.target_std + self.target_mean).reshape(len(predicted), -1, ACTION_DIM)
+        arm = np.asarray(joints)[:, None] + y[..., :6] if joint_target == "offset" else y[..., :6]
+        return np.concatenate([arm, y[..., 6:]], axis=2)
 
     def to_dict(self) -> dict:
         return {k: torch.from_numpy(np.asarray(v, dtype=np.float64)) for k, v in vars(self).items()}

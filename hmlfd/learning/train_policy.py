@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hmlfd.cli import ArgumentParser, non_negative_int, print_json, run
+from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import write_text_atomically
 from hmlfd.learning import figures
@@ -27,9 +27,10 @@ from hmlfd.learning.action_types import ACTION_TYPE_NAMES, ActionTypeConfig, act
 from hmlfd.learning.bundle import PolicyBundle, PolicyConfig, load_encoder, save_bundle
 from hmlfd.learning.demo_data import load_demonstrations
 from hmlfd.learning.encoder import ENCODER_PRESETS, StereoDepthEncoder, depth_targets, encode_frames, rmse_loss
+from hmlfd.learning.privileged import privileged_features, symmetry_orders
 from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
 from hmlfd.learning.recurrent import (
-    JOINT_TARGETS, STATE_SIZES, RecurrentConfig, RecurrentPolicy, PolicyNormalization, action_targets, robot_state, sequence_loss)
+    JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, RecurrentConfig, RecurrentPolicy, PolicyNormalization, action_targets, robot_state, sequence_loss)
 from hmlfd.training import fit
 
 
@@ -82,14 +83,14 @@ def padded(sequences: list[np.ndarray], dtype=torch.float32) -> torch.Tensor:
 
 
 def sequence_batch(inputs, targets, labels) -> tuple[torch.Tensor, torch.Tensor]:
-    """(inputs (B, T, D), packed targets (B, T, 9): normalized action 7, action type, mask)."""
+    """(inputs (B, T, D), packed targets (B, T, 7 * chunk + 2): normalized actions, action type, mask)."""
     masks = [np.ones((len(x), 1)) for x in inputs]
     packed = [np.concatenate([y, lab[:, None], m], axis=1) for y, lab, m in zip(targets, labels, masks)]
     return padded(inputs), padded(packed)
 
 
 def unpack_targets(packed: torch.Tensor) -> dict:
-    return {"action": packed[..., :7], "action_type": packed[..., 7].long(), "mask": packed[..., 8]}
+    return {"action": packed[..., :-2], "action_type": packed[..., -2].long(), "mask": packed[..., -1]}
 
 
 def train_recurrent(cfg: RecurrentConfig, x, y, schedule: Schedule, seed: int) -> tuple[RecurrentPolicy, list[float]]:
@@ -126,7 +127,8 @@ def evaluate(models: dict, demos, inputs, labels, normalization: PolicyNormaliza
             if "action_type" in out:
                 entry["action_type"] = out["action_type"].argmax(axis=1)
             if "action" in out:
-                entry["action"] = normalization.actions(out["action"], demo.obs["joints"], model.cfg.joint_target)
+                # the chunk's first action is the next one: the figure a chunk of 1 is scored by
+                entry["action"] = normalization.actions(out["action"], demo.obs["joints"], model.cfg.joint_target)[:, 0]
                 errors.setdefault(name, []).append(entry["action"][:, :6] - demo.actions[:, :6])
                 errors.setdefault(f"{name}_gripper", []).append(entry["action"][:, 6] - demo.actions[:, 6])
             predictions[name].append(entry)
@@ -164,34 +166,45 @@ def _part(items: list, is_train: list[bool], train_part: bool) -> list:
 
 def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed: int = 0,
                  action_config: ActionTypeConfig = ActionTypeConfig(), schedule: Schedule | None = None,
-                 make_figures: bool = True, recurrent: RecurrentConfig = RecurrentConfig()) -> dict:
+                 make_figures: bool = True, recurrent: RecurrentConfig = RecurrentConfig(),
+                 comparison: bool = True, ensemble_decay: float = PolicyConfig.ensemble_decay,
+                 max_demos: int | None = None) -> dict:
     if preset not in ENCODER_PRESETS:
         raise HmlfdError(f"unknown preset {preset!r} (choose from {', '.join(ENCODER_PRESETS)})")
     schedule = schedule or SCHEDULES[preset]
     start = time.perf_counter()
     timings = {}
-    demos = load_demonstrations(paths, ENCODER_PRESETS[preset].image_size)
+    demos = load_demonstrations(paths, ENCODER_PRESETS[preset].image_size, max_demos)
     rate_hz = demos[0].rate_hz
     train, valid = [d for d in demos if not d.valid], [d for d in demos if d.valid]
     print(f"{len(demos)} demonstrations ({sum(len(d) for d in demos)} frames): {len(train)} to train, "
           f"{len(valid)} held out")
-    # 1. the encoder
+    # 1. the encoder (the privileged diagnostic reads true object poses instead: no encoder)
     torch.manual_seed(seed)
-    if encoder_dir is not None:
+    privileged = recurrent.observation == "privileged"
+    encoder_cfg, encoder, encoder_losses = ENCODER_PRESETS[preset], None, []
+    if privileged:
+        missing = [d.source for d in demos if "object_poses" not in d.obs]
+        if missing:
+            raise HmlfdError(f"the privileged diagnostic needs obs/object_poses, which {missing[0]} lacks "
+                             "(record the demonstrations again with this version)")
+        orders = symmetry_orders()
+    elif encoder_dir is not None:
         encoder_cfg, encoder = load_encoder(encoder_dir, preset)
     else:
-        encoder_cfg = ENCODER_PRESETS[preset]
         encoder = StereoDepthEncoder(encoder_cfg)
     t = time.perf_counter()
-    encoder_losses = train_encoder(encoder, train, schedule, seed) if schedule.encoder_epochs else []
+    if encoder is not None and schedule.encoder_epochs:
+        encoder_losses = train_encoder(encoder, train, schedule, seed)
     timings["encoder"] = time.perf_counter() - t
     # 2. features, 3. action types, robot state
     t = time.perf_counter()
     raw_inputs, targets, labels = [], [], []
     for d in demos:
-        features = encode_frames(encoder, d.obs["rgb_left"], d.obs["rgb_right"])
+        features = (privileged_features(d.obs["object_poses"], orders) if privileged
+                    else encode_frames(encoder, d.obs["rgb_left"], d.obs["rgb_right"]))
         raw_inputs.append(np.concatenate([features, robot_state(d.obs, rate_hz, recurrent.state_inputs)], axis=1))
-        targets.append(action_targets(d.obs, d.actions, recurrent.joint_target))
+        targets.append(action_targets(d.obs, d.actions, recurrent.joint_target, recurrent.chunk))
         labels.append(action_types(d.obs["gripper"], action_config))
     timings["features"] = time.perf_counter() - t
     is_train = [not d.valid for d in demos]
@@ -203,7 +216,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     # 4. the three recurrent models
     t = time.perf_counter()
     models, final_losses = {}, {}
-    for mode in ("segmentation", "controller", "combined"):
+    for mode in ("segmentation", "controller", "combined") if comparison else ("combined",):
         models[mode], losses = train_recurrent(replace(recurrent, mode=mode), x, y, schedule, seed)
         final_losses[mode] = losses[-1]
     timings["recurrent"] = time.perf_counter() - t
@@ -217,18 +230,22 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
         "valid_demos": [d.source for d in valid],
         "encoder": {"epochs": schedule.encoder_epochs, "from": str(encoder_dir) if encoder_dir else None,
                     "final_loss": encoder_losses[-1] if encoder_losses else None,
-                    "train_rmse_m": reconstruction_rmse_m(encoder, train[:4]),
-                    "valid_rmse_m": reconstruction_rmse_m(encoder, valid)},
+                    "train_rmse_m": reconstruction_rmse_m(encoder, train[:4]) if encoder else None,
+                    "valid_rmse_m": reconstruction_rmse_m(encoder, valid) if encoder else None},
         "final_loss": final_losses, "action_types": vars(action_config),
         "state_inputs": list(recurrent.state_inputs), "joint_target": recurrent.joint_target,
+        "observation": recurrent.observation, "chunk": recurrent.chunk,
         "stage_s": {k: round(v, 1) for k, v in timings.items()}, "train_s": round(train_s, 1),
     })
+    # a chunked policy is smoothed by temporal ensembling, not by the moving average
     config = PolicyConfig(preset=preset, encoder=encoder_cfg, recurrent=models["combined"].cfg,
-                          action_types=action_config, rate_hz=rate_hz)
+                          action_types=action_config, rate_hz=rate_hz,
+                          filter_window=PolicyConfig.filter_window if recurrent.chunk == 1 else 1,
+                          ensemble_decay=ensemble_decay)
     out_dir = Path(out_dir)
     save_bundle(out_dir, PolicyBundle(config, encoder, models["combined"], normalization,
                                       {"metrics": json.loads(json.dumps(metrics)), "hmlfd_data": [str(p) for p in paths]},
-                                      {m: models[m] for m in ("segmentation", "controller")}))
+                                      {m: models[m] for m in ("segmentation", "controller") if m in models}))
     if make_figures:
         metrics["figures"] = [str(p) for p in write_figures(out_dir / "figures", encoder, valid, labels, predictions,
                                                             demos, action_config, rate_hz, is_train)]
@@ -239,23 +256,24 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
 def write_figures(folder: Path, encoder, valid, labels, predictions, demos, action_config, rate_hz, is_train) -> list[Path]:
     first = valid[0]
     valid_labels = _part(labels, is_train, False)
-    frames = np.linspace(0, len(first) - 1, 4).astype(int)
-    with torch.no_grad():
-        encoder.eval()
-        stereo = torch.from_numpy(np.stack([first.obs["rgb_left"][frames], first.obs["rgb_right"][frames]], axis=1))
-        reconstruction = encoder(stereo).numpy()
-    truth = depth_targets(first.obs["depth"][frames], encoder.cfg).numpy()
     title = first.source.rsplit(":", 1)[-1]
-    return [
-        figures.plot_action_types(demos[0].obs["gripper"], rate_hz, action_config, folder / "action_types.png",
-                                  demos[0].source.rsplit(":", 1)[-1]),
-        figures.plot_depth_reconstructions(first.obs["rgb_left"][frames], truth, reconstruction,
-                                           folder / "depth_reconstruction.png", encoder.cfg.depth_range),
+    paths = [figures.plot_action_types(demos[0].obs["gripper"], rate_hz, action_config, folder / "action_types.png",
+                                       demos[0].source.rsplit(":", 1)[-1])]
+    if encoder is not None:
+        frames = np.linspace(0, len(first) - 1, 4).astype(int)
+        with torch.no_grad():
+            encoder.eval()
+            stereo = torch.from_numpy(np.stack([first.obs["rgb_left"][frames], first.obs["rgb_right"][frames]], axis=1))
+            reconstruction = encoder(stereo).numpy()
+        truth = depth_targets(first.obs["depth"][frames], encoder.cfg).numpy()
+        paths.append(figures.plot_depth_reconstructions(first.obs["rgb_left"][frames], truth, reconstruction,
+                                                        folder / "depth_reconstruction.png", encoder.cfg.depth_range))
+    return paths + [
         figures.plot_action_type_prediction(valid_labels[0], {n: predictions[n][0]["action_type"]
-                                                              for n in ("combined", "segmentation")},
+                                                              for n in ("combined", "segmentation") if n in predictions},
                                             rate_hz, folder / "action_type_prediction.png", title),
         figures.plot_joint_prediction(first.actions[:, :6], {n: predictions[n][0]["action"][:, :6]
-                                                             for n in ("combined", "controller")},
+                                                             for n in ("combined", "controller") if n in predictions},
                                       valid_labels[0], rate_hz, folder / "joint_prediction.png", title),
     ]
 
@@ -263,7 +281,8 @@ def write_figures(folder: Path, encoder, valid, labels, predictions, demos, acti
 def summary_lines(m: dict) -> list[str]:
     jr, jn = m["joint_rmse"], m["joint_rmse_near_transitions"]
     return [
-        f"encoder depth RMSE on held-out frames: {100 * m['encoder']['valid_rmse_m']:.1f} cm",
+        (f"encoder depth RMSE on held-out frames: {100 * m['encoder']['valid_rmse_m']:.1f} cm"
+     if m["encoder"]["valid_rmse_m"] is not None else "no encoder: the privileged diagnostic reads true object poses"),
         "action types (" + ", ".join(ACTION_TYPE_NAMES) + "): macro-F1 "
         + ", ".join(f"{n} {v:.3f}" for n, v in m["action_type_macro_f1_by_model"].items())
         + "; timing error " + ", ".join(f"{n} {v:.1f}" if v is not None else f"{n} -"
@@ -295,6 +314,18 @@ def main(argv=None) -> int:
                    help=f"robot state the LSTMs read beside the visual features (from {', '.join(STATE_SIZES)})")
     p.add_argument("--joint-target", default=RecurrentConfig.joint_target, choices=JOINT_TARGETS,
                    help="predict the next joint targets as an offset from the current joints, or as joint values")
+    p.add_argument("--observation", default=RecurrentConfig.observation, choices=sorted(OBSERVATIONS),
+                   help="vision: camera features (the policy); privileged: the objects' true poses, a diagnostic "
+                   "that measures the learner's upper bound (replay mode 'privileged' only)")
+    p.add_argument("--chunk", type=positive_int, default=RecurrentConfig.chunk,
+                   help="actions predicted per step (ACT's action chunk, executed with temporal ensembling; 1: the next "
+                   "action alone)")
+    p.add_argument("--ensemble-decay", type=non_negative_float, default=PolicyConfig.ensemble_decay,
+                   help="temporal ensembling weight exp(-m i), i = 0 for the oldest chunk's prediction (default %(default)s)")
+    p.add_argument("--max-demos", type=positive_int, help="use only the first N demonstrations of each file "
+                   "(every tenth held out, as recorded; a learning curve over the same file)")
+    p.add_argument("--no-comparison", action="store_true",
+                   help="train the combined LSTM only (not the segmentation- and controller-only LSTMs beside it)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
@@ -309,9 +340,13 @@ def main(argv=None) -> int:
     if args.sequence_epochs is not None:
         schedule = replace(schedule, sequence_epochs=max(args.sequence_epochs, 1))
     action_config = ActionTypeConfig(args.window, ActionTypeConfig.threshold, args.grasp_offset, args.release_offset)
-    recurrent = RecurrentConfig(state_inputs=tuple(args.state_inputs), joint_target=args.joint_target)
+    recurrent = RecurrentConfig(state_inputs=tuple(args.state_inputs), joint_target=args.joint_target,
+                                observation=args.observation, chunk=args.chunk)
+    if args.observation == "privileged" and args.encoder is not None:
+        raise HmlfdError("--encoder: the privileged diagnostic has no encoder")
     metrics = train_policy(args.data, args.out, args.preset, args.encoder, args.seed, action_config, schedule,
-                           make_figures=not args.no_figures, recurrent=recurrent)
+                           make_figures=not args.no_figures, recurrent=recurrent, comparison=not args.no_comparison,
+                           ensemble_decay=args.ensemble_decay, max_demos=args.max_demos)
     print(f"policy ({args.preset}) trained on {metrics['demos']['train']} demonstrations in {metrics['train_s']:.0f} s "
           f"-> {args.out}")
     for line in summary_lines(metrics):

@@ -5,7 +5,9 @@
   data/demo_<i>/              attrs: seed, success, step_success (6), num_samples, message
   data/demo_<i>/obs/<key>     ee_pose (T,7) joints (T,6) gripper (T,1) time (T,1)
                               step_index (T,1) float64; rgb_left, rgb_right (T,128,128,3) uint8;
-                              depth (T,128,128,1) float32 metres
+                              depth (T,128,128,1) float32 metres; object_poses (T,14)
+                              float64, the cup's and nut's true xyz + wxyz (training and the
+                              privileged diagnostic only; files from before it lack it)
   data/demo_<i>/actions       (T,7): next joint targets (6) + next gripper command (1)
   data/demo_<i>/dones         (T,) uint8, 1 on the last sample
   mask/train, mask/valid      demo names (every tenth demo is validation)
@@ -33,7 +35,10 @@ OBS_KEYS = {
     "rgb_left": ((128, 128, 3), np.uint8),
     "rgb_right": ((128, 128, 3), np.uint8),
     "depth": ((128, 128, 1), np.float32),
+    "object_poses": ((14,), np.float64),
 }
+# keys that older files lack; whatever needs one says so when it is missing
+OPTIONAL_OBS_KEYS = ("object_poses",)
 IMAGE_KEYS = ("rgb_left", "rgb_right", "depth")
 ACTION_DIM = 7
 ENV_NAME = "hmlfd-task2"
@@ -47,7 +52,7 @@ def demo_name(i: int) -> str:
 def episode_arrays(data: dict) -> tuple[dict, np.ndarray, np.ndarray]:
     """Recorder log -> (obs, actions, dones). actions[t] = the commands of sample t+1 (the
     next joint targets and gripper command); the last sample repeats its own."""
-    obs = {key: np.asarray(data[key], dtype=dtype) for key, (_, dtype) in OBS_KEYS.items()}
+    obs = {key: np.asarray(data[key], dtype=dtype) for key, (_, dtype) in OBS_KEYS.items() if key in data}
     commands = np.concatenate([data["joint_command"], data["gripper_command"]], axis=1)
     actions = np.concatenate([commands[1:], commands[-1:]], axis=0)
     dones = np.zeros(len(actions), dtype=np.uint8)
@@ -65,7 +70,7 @@ def read_dataset_info(path: Path) -> dict:
             data = f["data"]
             names = sorted(data.keys(), key=lambda n: int(n.split("_")[-1]))
             for name in names:
-                missing = [k for k in OBS_KEYS if k not in data[name].get("obs", {})]
+                missing = [k for k in OBS_KEYS if k not in OPTIONAL_OBS_KEYS and k not in data[name].get("obs", {})]
                 if missing or "actions" not in data[name]:
                     raise HmlfdError(f"{path}: {name} is incomplete (missing {missing or ['actions']})")
             return {"scenario": data.attrs.get("scenario", ""), "demos": names}

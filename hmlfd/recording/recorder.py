@@ -3,7 +3,9 @@ fixed rate (10 Hz by default) into an episode log kept in the context.
 
 Observation keys (robomimic-style, Table 3.1 of the thesis plus bookkeeping):
   ee_pose (7: xyz + wxyz), joints (6), gripper (1, opening m), rgb_left, rgb_right
-  (HxWx3 uint8), depth (HxWx1 float32 m), time (1, s), step_index (1).
+  (HxWx3 uint8), depth (HxWx1 float32 m), time (1, s), step_index (1), and object_poses
+  (14: the cup's and the nut's true xyz + wxyz), which only training and the privileged
+  diagnostic read: a deployed policy never sees it.
 Commands: joint_command (6), gripper_command (1); the dataset's `actions` are the commands of
 the next sample (next joint targets + gripper command).
 """
@@ -13,7 +15,8 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 
-VECTOR_INPUTS = {"ee_pose": 7, "joints": 6, "gripper": 1, "step_index": 1, "joint_command": 6, "gripper_command": 1}
+VECTOR_INPUTS = {"ee_pose": 7, "joints": 6, "gripper": 1, "step_index": 1, "joint_command": 6, "gripper_command": 1,
+                 "object_poses": 14}
 RGB_INPUTS = ("rgb_left", "rgb_right")
 DEPTH_INPUTS = ("depth",)
 

@@ -3,14 +3,20 @@
 - `StereoDepthEncoderSystem`: rgb_left, rgb_right (RGBA images) -> features (256).
 - `CombinedLstmControllerSystem`: features, ee_pose, joints, gripper -> joint_command,
   gripper_command, action_type. A 10 Hz periodic discrete update steps the LSTM once; its
-  hidden and cell state, the last joints (for the velocity input), the last `filter_window`
-  predictions and the command live in the context's discrete state. The §5.3 filter is a
-  moving average (window 10) of the predictions: of the joint targets for a policy that
-  predicts joint values, and of the offsets, added to the current joints, for one that predicts
-  offsets. (Averaging targets that were each offsets from a different past position would put
-  the command half a window behind the arm: measured, the arm then creeps.)
-- `add_learned_controller(builder, bundle)`: adds both, wired to each other, and returns the
-  ports a caller connects.
+  hidden and cell state, the last joints (for the velocity input), the smoothing's memory and
+  the command live in the context's discrete state. Smoothing:
+  - a policy that predicts one action per step (chunk 1) runs the §5.3 filter, a moving average
+    (window 10) of the predictions: of the joint targets for a policy that predicts joint values,
+    and of the offsets, added to the current joints, for one that predicts offsets. (Averaging
+    targets that were each offsets from a different past position would put the command half a
+    window behind the arm: measured, the arm then creeps.)
+  - a policy that predicts action chunks runs ACT's temporal ensembling: the command for this
+    tick is the mean of every stored chunk's prediction for this tick, weighted exp(-m i) with
+    i = 0 for the oldest chunk (`temporal_ensemble`). Each chunk's joint targets are stored as
+    joint values (its offsets added to the joints it was predicted from), so no prediction lags.
+- `add_learned_controller(builder, bundle)`: adds both (or, for the privileged diagnostic,
+  `PrivilegedFeatureSystem` in place of the encoder), wired to each other, and returns the ports
+  a caller connects.
 """
 
 from dataclasses import dataclass
@@ -23,7 +29,8 @@ from pydrake.systems.sensors import ImageRgba8U
 
 from hmlfd.learning.bundle import PolicyBundle
 from hmlfd.learning.encoder import FEATURES, StereoDepthEncoder
-from hmlfd.learning.recurrent import state_vector
+from hmlfd.learning.privileged import PrivilegedFeatureSystem
+from hmlfd.learning.recurrent import ACTION_DIM, state_vector
 
 ARM_DOF = 6
 
@@ -55,7 +62,10 @@ class CombinedLstmControllerSystem(LeafSystem):
         rc = cfg.recurrent
         self._lstm_shape = (rc.layers, 1, rc.hidden)
         self._state_inputs, self._joint_target = rc.state_inputs, rc.joint_target
-        self.DeclareVectorInputPort("features", FEATURES)
+        self._chunk, self._decay = rc.chunk, cfg.ensemble_decay
+        if self._chunk > 1:
+            self._window = 1  # temporal ensembling smooths a chunked policy
+        self.DeclareVectorInputPort("features", rc.feature_dim)
         self.DeclareVectorInputPort("ee_pose", 7)
         self.DeclareVectorInputPort("joints", ARM_DOF)
         self.DeclareVectorInputPort("gripper", 1)
@@ -64,6 +74,8 @@ class CombinedLstmControllerSystem(LeafSystem):
         self._last_joints = self.DeclareDiscreteState(ARM_DOF)
         self._window_state = self.DeclareDiscreteState(self._window * ARM_DOF)  # the filter's window
         self._joint_command_state = self.DeclareDiscreteState(ARM_DOF)
+        # the last `chunk` chunks, newest first, as joint values + gripper (chunk x chunk x 7)
+        self._chunks = self.DeclareDiscreteState(self._chunk * self._chunk * ACTION_DIM)
         # gripper command (1), action type (1), samples taken (1)
         self._command = self.DeclareDiscreteState(3)
         self.DeclareInitializationDiscreteUpdateEvent(self._start)
@@ -91,6 +103,7 @@ class CombinedLstmControllerSystem(LeafSystem):
         stay = np.zeros(ARM_DOF) if self._joint_target == "offset" else joints
         state.get_mutable_vector(self._window_state).SetFromVector(np.tile(stay, self._window))
         state.get_mutable_vector(self._joint_command_state).SetFromVector(joints)
+        state.get_mutable_vector(self._chunks).SetZero()
         state.get_mutable_vector(self._command).SetFromVector([self.get_input_port(3).Eval(context)[0], 0.0, 0.0])
 
     def _step(self, context, state):
@@ -105,8 +118,12 @@ class CombinedLstmControllerSystem(LeafSystem):
         hc = torch.from_numpy(self._state(context, self._lstm).astype(np.float32)).reshape(2, *self._lstm_shape)
         with torch.no_grad():
             out, (h, c) = self._model(torch.from_numpy(x)[None], (hc[0].contiguous(), hc[1].contiguous()))
-        action = self._norm.actions(out["action"][0].numpy(), joints[None], self._joint_target)[0]
+        chunk = self._norm.actions(out["action"][0].numpy(), joints[None], self._joint_target)[0]  # (chunk, 7)
         action_type = float(out["action_type"][0, -1].argmax())
+        chunks = self._state(context, self._chunks).reshape(self._chunk, self._chunk, ACTION_DIM)
+        chunks = np.concatenate([chunk[None], chunks[:-1]])
+        action = temporal_ensemble(chunks, min(int(taken) + 1, self._chunk), self._decay)
+        state.get_mutable_vector(self._chunks).SetFromVector(chunks.reshape(-1))
         prediction = action[:ARM_DOF] - joints if self._joint_target == "offset" else action[:ARM_DOF]
         window = self._state(context, self._window_state).reshape(self._window, ARM_DOF)
         window = np.concatenate([window[1:], prediction[None]])
@@ -118,31 +135,54 @@ class CombinedLstmControllerSystem(LeafSystem):
         state.get_mutable_vector(self._command).SetFromVector([action[ARM_DOF], action_type, taken + 1])
 
 
+def temporal_ensemble(chunks: np.ndarray, available: int, decay: float) -> np.ndarray:
+    """ACT's temporal ensembling. `chunks` (k, k, d): row j is the chunk predicted j ticks ago
+    (row 0 the newest), its element i the prediction for i ticks after it was made, so
+    chunks[j, j] is row j's prediction for now. Only the newest `available` rows count (an
+    episode's first ticks have fewer). Weights exp(-decay * i) with i = 0 for the oldest
+    prediction; returns the weighted mean (d,)."""
+    n = int(available)
+    if not 1 <= n <= len(chunks):
+        raise ValueError(f"available must be 1..{len(chunks)}, got {available}")
+    predictions = chunks[np.arange(n), np.arange(n)]  # newest first
+    weights = np.exp(-decay * np.arange(n)[::-1])  # the oldest (last row) gets exp(0)
+    return weights @ predictions / weights.sum()
+
+
 @dataclass
 class LearnedControllerPorts:
-    """Where to connect the learned controller inside a caller's diagram."""
+    """Where to connect the learned controller inside a caller's diagram. A vision policy has
+    rgb_left and rgb_right (object_poses None); the privileged diagnostic has object_poses."""
 
     rgb_left: object
     rgb_right: object
+    object_poses: object
     ee_pose: object
     joints: object
     gripper: object
     joint_command: object
     gripper_command: object
     action_type: object
-    encoder: StereoDepthEncoderSystem
+    encoder: LeafSystem  # StereoDepthEncoderSystem, or PrivilegedFeatureSystem for the diagnostic
     controller: CombinedLstmControllerSystem
 
 
 def add_learned_controller(builder: DiagramBuilder, bundle: PolicyBundle, name: str = "learned",
                            filter_window: int | None = None) -> LearnedControllerPorts:
-    """Adds the encoder and the combined-LSTM controller to `builder`, wires features between
-    them, and returns the input and output ports left for the caller to connect."""
-    encoder = builder.AddNamedSystem(f"{name}_encoder", StereoDepthEncoderSystem(bundle.encoder))
+    """Adds the encoder (or, for a privileged bundle, the true-pose features) and the
+    combined-LSTM controller to `builder`, wires features between them, and returns the input
+    and output ports left for the caller to connect."""
+    privileged = bundle.config.recurrent.observation == "privileged"
+    if privileged:
+        encoder = builder.AddNamedSystem(f"{name}_privileged_features", PrivilegedFeatureSystem())
+    else:
+        encoder = builder.AddNamedSystem(f"{name}_encoder", StereoDepthEncoderSystem(bundle.encoder))
     controller = builder.AddNamedSystem(f"{name}_controller", CombinedLstmControllerSystem(bundle, filter_window))
     builder.Connect(encoder.GetOutputPort("features"), controller.GetInputPort("features"))
+    image = (lambda port: None) if privileged else encoder.GetInputPort
     return LearnedControllerPorts(
-        rgb_left=encoder.GetInputPort("rgb_left"), rgb_right=encoder.GetInputPort("rgb_right"),
+        rgb_left=image("rgb_left"), rgb_right=image("rgb_right"),
+        object_poses=encoder.GetInputPort("object_poses") if privileged else None,
         ee_pose=controller.GetInputPort("ee_pose"), joints=controller.GetInputPort("joints"),
         gripper=controller.GetInputPort("gripper"), joint_command=controller.GetOutputPort("joint_command"),
         gripper_command=controller.GetOutputPort("gripper_command"), action_type=controller.GetOutputPort("action_type"),

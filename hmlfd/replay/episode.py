@@ -4,7 +4,10 @@ closed-loop episode, in one of the evaluation's modes:
 - `lstm`: the combined LSTM alone drives the arm and the gripper;
 - `hierarchical`: the LSTM, with each grasp segment handed to a grasp skill (hierarchy.py);
 - `scripted`: the demonstrator that recorded the training data (the upper bound), run on the
-  record diagram.
+  record diagram;
+- `privileged`: a diagnostic, not a vision result: the same LSTM and action head fed the
+  objects' true poses (the station's object_poses) instead of camera features, by a bundle
+  trained with `--observation privileged`. No other mode wires object_poses to the policy.
 
 The episode's object positions come from the same sampler as the demonstrations
 (`recording.demonstrator.sample_episode`), so held-out seeds are held-out initial states. The
@@ -30,7 +33,8 @@ from hmlfd.world.predicates import NUM_STEPS, TaskMonitor, object_positions
 from hmlfd.world.scenario import Scenario
 from hmlfd.world.station import build_station, set_robot_configuration, station_handles
 
-MODES = ("scripted", "lstm", "hierarchical")
+MODES = ("scripted", "lstm", "hierarchical", "privileged")
+LEARNED_MODES = ("lstm", "hierarchical", "privileged")
 WRIST_DEPTH_PORT = "depth"
 
 
@@ -108,11 +112,16 @@ def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | N
         raise HmlfdError(f"mode {mode!r} needs a policy bundle")
     if mode == "hierarchical" and skills is None:
         raise HmlfdError("mode 'hierarchical' needs a skill library (--skills)")
+    observation = bundle.config.recurrent.observation
+    if (mode == "privileged") != (observation == "privileged"):
+        wanted = "a privileged bundle (train_policy.py --observation privileged)" if mode == "privileged" else "a vision bundle"
+        raise HmlfdError(f"mode {mode!r} needs {wanted}; this bundle's observation is {observation!r}")
     builder = DiagramBuilder()
     station = builder.AddSystem(build_station(scenario, meshcat))
     ports = add_learned_controller(builder, bundle, filter_window=filter_window)
-    for name in ("rgb_left", "rgb_right", "ee_pose", "joints", "gripper"):
-        builder.Connect(station.GetOutputPort(name), getattr(ports, name))
+    for name in ("rgb_left", "rgb_right", "object_poses", "ee_pose", "joints", "gripper"):
+        if getattr(ports, name) is not None:
+            builder.Connect(station.GetOutputPort(name), getattr(ports, name))
     switch = None
     if mode == "hierarchical":
         switch = add_hierarchy(builder, station, scenario, ports, skills)

@@ -4,6 +4,8 @@ modes measured in the same run on the same seeds:
   scripted      the demonstrator that taught the policy (the upper bound)
   lstm          the combined LSTM alone, on camera images and the robot's own state
   hierarchical  the LSTM, with each grasp segment handed to the grasp skill of its object
+  privileged    a diagnostic: the same learner fed the objects' true poses (--privileged-policy),
+                the learner's upper bound; never a vision result
 
 Episode i uses seed S + i (object placement as in recording, so seeds the demonstrations never
 used are initial states the policy never saw). The same task predicates judge every mode.
@@ -25,6 +27,8 @@ from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES
 from hmlfd.world.scenario import load_scenario, scenario_from_yaml, scenario_to_yaml
 
 DEFAULT_SEED = 100_000  # far from the demonstrations' seeds (0 and up)
+DEFAULT_MODES = ("scripted", "lstm", "hierarchical")
+DIAGNOSTIC_MODES = ("privileged",)
 
 
 def make_parser() -> ArgumentParser:
@@ -37,11 +41,14 @@ def make_parser() -> ArgumentParser:
         "--episodes 50 --seed 100000 --workers 2 --json",
     )
     p.add_argument("--policy", type=Path, help="policy bundle folder (train_policy.py --out); needed by lstm, hierarchical")
+    p.add_argument("--privileged-policy", type=Path, help="bundle trained with --observation privileged; needed by "
+                   "privileged (the diagnostic)")
     p.add_argument("--skills", type=Path, help="grasp skill library (<library>/<object>/gpn.pt); needed by hierarchical")
     p.add_argument("--episodes", type=positive_int, default=50, help="episodes per mode (default 50)")
     p.add_argument("--seed", type=non_negative_int, default=DEFAULT_SEED,
                    help=f"seed of the first episode (default {DEFAULT_SEED}); use seeds no demonstration used")
-    p.add_argument("--modes", default=",".join(MODES), help=f"comma-separated subset of {','.join(MODES)} (default all)")
+    p.add_argument("--modes", default=",".join(DEFAULT_MODES),
+                   help=f"comma-separated subset of {','.join(MODES)} (default {','.join(DEFAULT_MODES)})")
     p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO, help="scenario YAML (default diagrams/task2.yaml)")
     p.add_argument("--seconds", type=float, help="simulate each episode at most this long (default: the scenario's "
                    "max_episode_time; a learned episode also ends after hierarchy.stall_time without progress)")
@@ -63,18 +70,26 @@ def parse_modes(text: str) -> list[str]:
 class EpisodeRunner:
     """The diagrams of one process, built once per mode on first use."""
 
-    def __init__(self, scenario, policy: Path | None, skills: Path | None, seconds: float | None = None):
+    def __init__(self, scenario, policy: Path | None, skills: Path | None, seconds: float | None = None,
+                 privileged_policy: Path | None = None):
         self.scenario, self.policy, self.skills, self.seconds = scenario, policy, skills, seconds
-        self._bundle = None
+        self.privileged_policy = privileged_policy
+        self._bundles = {}
         self._diagrams = {}
+
+    def bundle(self, mode: str):
+        path = self.privileged_policy if mode == "privileged" else self.policy
+        if mode == "scripted":
+            return None
+        if path not in self._bundles:
+            from hmlfd.learning.bundle import load_bundle
+
+            self._bundles[path] = load_bundle(path)
+        return self._bundles[path]
 
     def diagram(self, mode: str):
         if mode not in self._diagrams:
-            if mode != "scripted" and self._bundle is None:
-                from hmlfd.learning.bundle import load_bundle
-
-                self._bundle = load_bundle(self.policy)
-            self._diagrams[mode] = build_replay_diagram(self.scenario, mode, self._bundle, self.skills)
+            self._diagrams[mode] = build_replay_diagram(self.scenario, mode, self.bundle(mode), self.skills)
         return self._diagrams[mode]
 
     def __call__(self, mode: str, seed: int) -> ReplayResult:
@@ -84,12 +99,12 @@ class EpisodeRunner:
 _WORKER_RUNNER = None
 
 
-def _init_worker(scenario_yaml: str, policy, skills, seconds) -> None:
+def _init_worker(scenario_yaml: str, policy, skills, seconds, privileged_policy) -> None:
     import torch
 
     torch.set_num_threads(1)  # one simulation per core; torch's own threads would thrash
     global _WORKER_RUNNER
-    _WORKER_RUNNER = EpisodeRunner(scenario_from_yaml(scenario_yaml), policy, skills, seconds)
+    _WORKER_RUNNER = EpisodeRunner(scenario_from_yaml(scenario_yaml), policy, skills, seconds, privileged_policy)
 
 
 def _worker_episode(job):
@@ -108,6 +123,8 @@ def summarize(results: list[ReplayResult], modes: list[str]) -> dict:
             "step_success": [float(v) for v in (steps == 1).mean(axis=0)] if n else [None] * NUM_STEPS,
             "mean_sim_time": float(np.mean([r.sim_time for r in mine])) if n else None,
         }
+        if mode in DIAGNOSTIC_MODES:
+            summary[mode]["diagnostic"] = "true object poses in place of camera features; not a vision result"
     return summary
 
 
@@ -118,7 +135,9 @@ def print_table(summary: dict) -> None:
         if not s["n"]:
             continue
         steps = " ".join(f"{v * 100:>12.0f}%" for v in s["step_success"])
-        print(f"{mode:<13} {s['success_rate'] * 100:>6.0f}% {steps}   (n={s['n']})")
+        print(f"{mode + ('*' if mode in DIAGNOSTIC_MODES else ''):<13} {s['success_rate'] * 100:>6.0f}% {steps}   (n={s['n']})")
+    if any(m in DIAGNOSTIC_MODES and s["n"] for m, s in summary.items()):
+        print("* a diagnostic, not a vision result: the learner fed the objects' true poses")
 
 
 def save_figure(summary: dict, path: Path) -> None:
@@ -133,7 +152,7 @@ def save_figure(summary: dict, path: Path) -> None:
     x = np.arange(NUM_STEPS + 1)
     for k, mode in enumerate(modes):
         s = summary[mode]
-        ax.bar(x + k * width, [*s["step_success"], s["success_rate"]], width, label=f"{mode} (n={s['n']})")
+        ax.bar(x + k * width, [*s["step_success"], s["success_rate"]], width, label=f"{mode}{' (diagnostic)' if mode in DIAGNOSTIC_MODES else ''} (n={s['n']})")
     ax.set_xticks(x + width * (len(modes) - 1) / 2, [f"{i + 1} {n}" for i, n in enumerate(STEP_NAMES)] + ["full task"],
                   rotation=20, ha="right")
     ax.set_ylim(0, 1.05)
@@ -148,9 +167,11 @@ def save_figure(summary: dict, path: Path) -> None:
 def main(argv=None) -> int:
     args = make_parser().parse_args(argv)
     modes = parse_modes(args.modes)
-    learned = [m for m in modes if m != "scripted"]
+    learned = [m for m in modes if m in ("lstm", "hierarchical")]
     if learned and args.policy is None:
         raise HmlfdError(f"--policy is needed for mode {learned[0]}")
+    if "privileged" in modes and args.privileged_policy is None:
+        raise HmlfdError("--privileged-policy is needed for mode privileged (train_policy.py --observation privileged)")
     if "hierarchical" in modes and args.skills is None:
         raise HmlfdError("--skills is needed for mode hierarchical")
     if args.seconds is not None and not args.seconds > 0:
@@ -160,7 +181,7 @@ def main(argv=None) -> int:
         check_writable(args.out, "--out")
     if args.figure:
         check_writable(args.figure, "--figure")
-    runner = EpisodeRunner(scenario, args.policy, args.skills, args.seconds)
+    runner = EpisodeRunner(scenario, args.policy, args.skills, args.seconds, args.privileged_policy)
     for mode in modes:  # a bad bundle or skill library fails here, in one line, before any episode
         runner.diagram(mode)
     jobs = [(mode, args.seed + i) for i in range(args.episodes) for mode in modes]
@@ -171,7 +192,7 @@ def main(argv=None) -> int:
     try:
         if args.workers > 1:
             with worker_pool(args.workers, _init_worker, (scenario_to_yaml(scenario), args.policy, args.skills,
-                                                                  args.seconds)) as pool:
+                                                          args.seconds, args.privileged_policy)) as pool:
                 for r in pool.imap(_worker_episode, jobs):
                     results.append(r)
                     _progress(bar, r)
@@ -193,6 +214,7 @@ def main(argv=None) -> int:
         "num_episodes": args.episodes,
         "seed": args.seed,
         "policy": str(args.policy) if args.policy else None,
+        "privileged_policy": str(args.privileged_policy) if args.privileged_policy else None,
         "skills": str(args.skills) if args.skills else None,
         "modes": summary,
         "step_names": list(STEP_NAMES),

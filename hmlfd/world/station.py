@@ -10,6 +10,9 @@ Output ports
   gripper           1   m        measured opening (sum of the two finger strokes)
   ee_pose           7   m, wxyz  pose of the gripper's tcp frame in the world
   body_poses        abstract     every body's RigidTransform (the teacher's view of the world)
+  object_poses      14  m, wxyz  the cup's and the nut's true poses (xyz + wxyz each), when the
+                                 scene holds both: recorded for training and diagnostics only,
+                                 never an input of a deployed policy
   plant_state       nq+nv        full plant state
   query_object      abstract     SceneGraph queries (collision checks)
   <camera ports>    abstract     as named in the scenario (rgb_left, rgb_right, depth, ...)
@@ -39,6 +42,7 @@ from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import (
     Demultiplexer,
     MatrixGain,
+    Multiplexer,
     StateInterpolatorWithDiscreteDerivative,
 )
 from pydrake.systems.sensors import RgbdSensor
@@ -147,6 +151,14 @@ def build_station(scenario: Scenario, meshcat=None, visualizer_period: float = 1
     builder.Connect(plant.get_body_poses_output_port(), ee.get_input_port())
     builder.ExportOutput(ee.get_output_port(), "ee_pose")
     builder.ExportOutput(plant.get_body_poses_output_port(), "body_poses")
+    task_objects = [scenario.task.cup_model, scenario.task.nut_model]
+    if all(plant.HasBodyNamed(name) for name in task_objects):
+        objects = builder.AddNamedSystem("object_poses", Multiplexer([7] * len(task_objects)))
+        for i, name in enumerate(task_objects):
+            pose = builder.AddNamedSystem(f"{name}_pose", FramePoseSystem(plant.GetBodyByName(name).index(), RigidTransform()))
+            builder.Connect(plant.get_body_poses_output_port(), pose.get_input_port())
+            builder.Connect(pose.get_output_port(), objects.get_input_port(i))
+        builder.ExportOutput(objects.get_output_port(), "object_poses")
     builder.ExportOutput(plant.get_state_output_port(), "plant_state")
     builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
 
