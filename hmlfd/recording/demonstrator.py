@@ -6,6 +6,14 @@ joint-space segments whose peak speeds stay within a fraction of the UR10 limits
 randomness, all drawn from the episode's seed: object start poses, the box and table targets,
 a joint-limit set (which fixes the wrist branch of every IK solution), the speed, approach
 and lift heights, and which of the cheapest grasp candidates is taken.
+
+With `expert=True` the same teacher answers from any state (the expert that DAgger asks for
+labels while a learner drives the arm): it replans the current phase from the measured joints
+when the arm is far off its plan, waits at the end of a move until the arm has arrived, starts
+a pick over when the object moved away from the planned grasp or the grasp came up empty, goes
+back to the pick when the held object was dropped, and goes back to an earlier step when what
+it built was undone (the cup not in the box before the nut is picked, the nut not in the cup
+before the cup is picked with it). Recording uses expert=False: the plan as scheduled.
 """
 
 import functools
@@ -19,7 +27,7 @@ from pydrake.systems.framework import EventStatus, LeafSystem
 from hmlfd.kinematics.motion import Segment, move_duration
 from hmlfd.kinematics.ur10_ik import JOINT_WEIGHTS, Ur10Kinematics
 from hmlfd.world.models import load_grasp_points
-from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES
+from hmlfd.world.predicates import HELD_DISTANCE, LIFTED_HEIGHT, NUM_STEPS, STEP_NAMES, is_upright
 from hmlfd.world.scenario import Scenario
 
 MIN_SEGMENT_TIME = 0.5  # s
@@ -31,6 +39,15 @@ GRIP_MARGIN = 0.006  # m of opening beyond the grasp points' spacing
 NOISE_FREQUENCIES = (0.15, 0.6)  # Hz, range of the perturbation's sinusoids (3 per joint)
 
 RUNNING, DONE, FAILED = 0, 1, -1
+
+# The expert's tolerances (expert=True only)
+REPLAN_DEVIATION = 0.15  # rad (largest joint): farther than this from the plan, replan from where the arm is
+ARRIVAL_TOLERANCE = 0.02  # rad: a move is over when the arm is this close to its end
+CONTACT_ARRIVAL_TOLERANCE = 0.008  # rad: ... and this close before the gripper closes or opens
+ARRIVAL_TIMEOUT = 2.0  # s past a move's end after which the expert goes on regardless
+OBJECT_MOVED = 0.015  # m the object may move from where its grasp was planned before the pick starts over
+EMPTY_GRASP_OPENING = 0.01  # m: a gripper closed this far holds nothing
+FALLEN_TILT_DEG = 30.0  # an object to pick tilted more than this has fallen over: no top-down grasp reaches it
 
 
 @dataclass(frozen=True)
@@ -110,8 +127,9 @@ class ScriptedDemonstrator(LeafSystem):
     in the context's abstract state; set the episode's randomness with `set_episode` before
     simulating."""
 
-    def __init__(self, plant, scenario: Scenario, kinematics: Ur10Kinematics, drake_ik=None):
+    def __init__(self, plant, scenario: Scenario, kinematics: Ur10Kinematics, drake_ik=None, expert: bool = False):
         super().__init__()
+        self._expert = bool(expert)
         self._scenario = scenario
         self._kin = kinematics
         self._drake_ik = drake_ik
@@ -131,6 +149,7 @@ class ScriptedDemonstrator(LeafSystem):
 
         self.DeclareVectorInputPort("joints", 6)
         self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
+        self.DeclareVectorInputPort("gripper", 1)  # the measured opening: read by the expert only
         self._plan = self.DeclareAbstractState(AbstractValue.Make(DemoState()))
         self._spec = self.DeclareAbstractParameter(AbstractValue.Make(sample_episode(scenario, 0)))
         period = scenario.demonstrator.update_period
@@ -186,15 +205,117 @@ class ScriptedDemonstrator(LeafSystem):
     def _update(self, context, state):
         st = self.plan(context)
         t = context.get_time()
-        if st.status != RUNNING or (st.segment is not None and t < st.segment.t_end):
+        if st.status != RUNNING:
             return EventStatus.DidNothing()
         spec = context.get_abstract_parameter(self._spec).get_value()
         try:
+            if st.segment is not None and t < st.segment.t_end and not (self._expert and self._off_plan(context, st, t)):
+                return EventStatus.DidNothing()
+            if self._expert and st.segment is not None:
+                st = self._expert_check(context, st, t)
+                if st is None:  # waiting for the arm to arrive
+                    return EventStatus.DidNothing()
             new = self._next(context, st, spec, t)
         except _PlanningFailure as e:
             new = replace(st, step=e.step, status=FAILED, message=f"step {e.step + 1} ({STEP_NAMES[e.step]}): {e}")
         state.get_mutable_abstract_state(self._plan).set_value(new)
         return EventStatus.Succeeded()
+
+    # ---- the expert: answers from any state --------------------------------------------
+    def _measured(self, context):
+        q = np.asarray(self.get_input_port(0).Eval(context), float)
+        g = float(self.get_input_port(2).Eval(context)[0])
+        return q, g
+
+    def _off_plan(self, context, st: DemoState, t: float) -> bool:
+        q, _ = self._measured(context)
+        return float(np.max(np.abs(q - st.segment.at(t)[0]))) > REPLAN_DEVIATION or self._world_says(context, st) is not None
+
+    def _world_says(self, context, st: DemoState):
+        """When the world is not what the current phase assumes: (step, phase, memory, reason),
+        to go on as if that phase of that step had just ended (phase -1: start the step over);
+        else None."""
+        if st.step >= NUM_STEPS or st.phase < 0:
+            return None
+        poses = self.get_input_port(1).Eval(context)
+        kind, target = STEPS[st.step]
+        tcp = poses[self._tcp_body] @ self._X_BTcp
+        _, g = self._measured(context)
+        if kind == "pick":
+            name = PICK_PHASES[st.phase]
+            # a learner may be ahead of the plan: what the next steps build is already there
+            if st.step == 0 and name == "above" and _cup_in_box(self, poses):
+                return 1, len(PLACE_PHASES) - 1, {}, "the cup is in the box already"
+            if st.step == 2 and name == "above" and _nut_in_cup(self, poses):
+                return 3, len(PLACE_PHASES) - 1, {}, "the nut is in the cup already"
+            # ... or behind it: what earlier steps built must still hold
+            if st.step == 2 and name == "above" and not _cup_in_box(self, poses):
+                return 0, -1, {}, "the cup is not in the box"
+            if st.step == 4 and name == "above" and not _nut_in_cup(self, poses):
+                return 2, -1, {}, "the nut is not in the cup"
+            if not is_upright(poses[self._body[target]], FALLEN_TILT_DEG):
+                raise _PlanningFailure(f"the {target} fell over", st.step)
+            closed_on_it = EMPTY_GRASP_OPENING < g < self._opening(target) - GRIP_MARGIN
+            if name in ("above", "descend") and self._holds(poses, tcp, target) and closed_on_it \
+                    and poses[self._body[target]].translation()[2] > self._support(st.step, poses) + LIFTED_HEIGHT / 2:
+                return st.step, PICK_PHASES.index("close"), {"X_grasp": tcp, "opening": self._opening(target)}, \
+                    f"the {target} is in the gripper already"
+            X_planned = st.memory.get("X_WO")
+            if name in ("descend", "close") and X_planned is not None:
+                moved = np.linalg.norm(poses[self._body[target]].translation() - X_planned.translation())
+                if moved > OBJECT_MOVED:
+                    return st.step, -1, {}, f"the {target} moved {100 * moved:.0f} cm"
+            if name == "lift" and (g < EMPTY_GRASP_OPENING or not self._holds(poses, tcp, target)):
+                return st.step, -1, {}, f"the grasp of the {target} came up empty"
+            return None
+        held = "nut" if target == "cup_rim" else "cup"
+        name = PLACE_PHASES[st.phase]
+        if name in ("transit", "lower") and not self._holds(poses, tcp, held):
+            if self._placed(st.step, poses):  # put down where it belongs, by someone else
+                return st.step, len(PLACE_PHASES) - 1, {}, f"the {held} is in place already"
+            return st.step - 1, -1, {}, f"the {held} was dropped"
+        return None
+
+    def _support(self, step: int, poses) -> float:
+        """Height of the surface the object of pick step `step` rests on: the box's floor for the
+        cup with the nut, the table otherwise."""
+        if step == 4:
+            return float(poses[self._body["box"]].translation()[2]) + self._scenario.task.box_floor_height
+        return 0.0
+
+    def _placed(self, step: int, poses) -> bool:
+        from hmlfd.world.predicates import TaskPoses, step_passed
+
+        box = poses[self._body["box"]]
+        return step_passed(step, TaskPoses(poses[self._body["cup"]], poses[self._body["nut"]], box, box),
+                           self._scenario.task)
+
+    def _opening(self, name) -> float:
+        width = min(float(np.linalg.norm(b - a)) for a, b in self._grasps[name])
+        return min(self._scenario.gripper.max_opening, width + GRIP_MARGIN)
+
+    def _holds(self, poses, tcp, name) -> bool:
+        return float(np.linalg.norm(poses[self._body[name]].translation() - tcp.translation())) < HELD_DISTANCE
+
+    def _expert_check(self, context, st: DemoState, t: float):
+        """The plan to go on from (a phase to redo, a step to go back to), or None to wait."""
+        q, g = self._measured(context)
+        here = Segment(t, 0.0, q, q, st.segment.g1, st.segment.g1)
+        says = self._world_says(context, st)
+        if says is not None:  # go on from there, from where the arm is
+            step, phase, memory, reason = says
+            return replace(st, step=step, phase=phase, segment=here, message=reason,
+                           memory={**st.memory, **memory} if phase >= 0 else memory)
+        if float(np.max(np.abs(q - st.segment.at(t)[0]))) > REPLAN_DEVIATION:
+            # redo this step's last move (a close or an open redoes the move into contact)
+            phase = st.phase - 1 if (st.phase % 4) == 2 else st.phase
+            return replace(st, phase=phase - 1, segment=here)
+        if t >= st.segment.t_end:
+            contact = st.step < NUM_STEPS and (st.phase % 4) == 1  # the descent / the lowering
+            tolerance = CONTACT_ARRIVAL_TOLERANCE if contact else ARRIVAL_TOLERANCE
+            if float(np.max(np.abs(q - st.segment.q1))) > tolerance and t < st.segment.t_end + ARRIVAL_TIMEOUT:
+                return None
+        return st
 
     def _next(self, context, st: DemoState, spec: EpisodeSpec, t: float) -> DemoState:
         if st.segment is None:  # first call: start from home, gripper open
@@ -284,7 +405,7 @@ class _PhasePlanner:
         X_pre = self.raised(X_grasp, self.spec.approach_height)
         q_pre = self.ik(X_pre, q_grasp, "pre-grasp")
         opening = min(self.d._scenario.gripper.max_opening, width + GRIP_MARGIN)
-        self.memory.update(X_grasp=X_grasp, q_grasp=q_grasp, opening=opening)
+        self.memory.update(X_grasp=X_grasp, q_grasp=q_grasp, opening=opening, X_WO=X_WO)
         return self.move(q_pre, opening), self.memory
 
     def pick_descend(self, obj):
@@ -329,6 +450,20 @@ class _PhasePlanner:
 
     def place_retreat(self, where):
         return self.move(self.memory["q_above"], min_time=SLOW_SEGMENT_TIME), self.memory
+
+
+def _cup_in_box(demo: ScriptedDemonstrator, poses) -> bool:
+    from hmlfd.world.predicates import TaskPoses, cup_in_box
+
+    box = poses[demo._body["box"]]
+    return cup_in_box(TaskPoses(poses[demo._body["cup"]], poses[demo._body["nut"]], box, box), demo._scenario.task)
+
+
+def _nut_in_cup(demo: ScriptedDemonstrator, poses) -> bool:
+    from hmlfd.world.predicates import TaskPoses, nut_in_cup
+
+    box = poses[demo._body["box"]]
+    return nut_in_cup(TaskPoses(poses[demo._body["cup"]], poses[demo._body["nut"]], box, box), demo._scenario.task)
 
 
 def perturbation(seed: int, t: float) -> np.ndarray:

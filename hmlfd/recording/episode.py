@@ -28,8 +28,9 @@ class RecordDiagram:
     meshcat: object = None
 
 
-def build_record_diagram(scenario: Scenario, meshcat=None) -> RecordDiagram:
-    """One function wires the whole record diagram; MeshCat is optional."""
+def build_record_diagram(scenario: Scenario, meshcat=None, expert: bool = False) -> RecordDiagram:
+    """One function wires the whole record diagram; MeshCat is optional. `expert` makes the
+    demonstrator answer from any state (see ScriptedDemonstrator)."""
     builder = DiagramBuilder()
     station = builder.AddSystem(build_station(scenario, meshcat))
     h = station_handles(station, scenario)
@@ -38,7 +39,8 @@ def build_record_diagram(scenario: Scenario, meshcat=None) -> RecordDiagram:
     kinematics = Ur10Kinematics.from_plant(plant, plant_context, h.arm, h.gripper, scenario.gripper.tcp_frame)
     demonstrator = builder.AddNamedSystem(
         "scripted_demonstrator",
-        ScriptedDemonstrator(plant, scenario, kinematics, DrakeIk(plant, h.arm, h.gripper, scenario.gripper.tcp_frame)),
+        ScriptedDemonstrator(plant, scenario, kinematics, DrakeIk(plant, h.arm, h.gripper, scenario.gripper.tcp_frame),
+                             expert=expert),
     )
     recorder = builder.AddNamedSystem(
         "demonstration_recorder", DemonstrationRecorder(scenario.recorder.rate_hz, scenario.recorder.max_depth)
@@ -50,6 +52,7 @@ def build_record_diagram(scenario: Scenario, meshcat=None) -> RecordDiagram:
 
     builder.Connect(station.GetOutputPort("joints"), demonstrator.GetInputPort("joints"))
     builder.Connect(station.GetOutputPort("body_poses"), demonstrator.GetInputPort("body_poses"))
+    builder.Connect(station.GetOutputPort("gripper"), demonstrator.GetInputPort("gripper"))
     builder.Connect(demonstrator.GetOutputPort("driven_joint_command"), station.GetInputPort("joint_command"))
     builder.Connect(demonstrator.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
     builder.Connect(station.GetOutputPort("body_poses"), monitor.GetInputPort("body_poses"))
