@@ -21,6 +21,8 @@ class Demonstration:
     obs: dict            # OBS_KEYS arrays as recorded
     actions: np.ndarray  # (T, 7)
     rate_hz: float
+    kind: str = "demonstration"  # or "dagger": the learner's own states, labelled by the teacher
+    round: int = -1  # the DAgger round that rolled it out (-1: a demonstration)
 
     def __len__(self):
         return len(self.actions)
@@ -69,9 +71,13 @@ def load_demonstrations(paths, image_size: int = 128, max_demos: int | None = No
         valid, rate = _split_and_rate(path, names)
         for name in names:
             raw = load_demo(path, name)
-            if not bool(raw["attrs"].get("success", True)):
+            kind = str(raw["attrs"].get("source", "demonstration"))
+            # a failed demonstration teaches nothing; a DAgger rollout's labels are the teacher's
+            # answers whatever the learner made of the episode
+            if kind != "dagger" and not bool(raw["attrs"].get("success", True)):
                 continue
-            demo = Demonstration(f"{path}:{name}", name in valid, raw["obs"], raw["actions"], rate)
+            demo = Demonstration(f"{path}:{name}", name in valid, raw["obs"], raw["actions"], rate, kind,
+                                 int(raw["attrs"].get("round", -1)))
             check_demonstration(demo, image_size)
             demos.append(demo)
     if not any(not d.valid for d in demos) or not any(d.valid for d in demos):

@@ -2,7 +2,9 @@
 
   data/                       attrs: scenario (YAML), total (samples), env ("hmlfd-task2"),
                                      hmlfd_version, rate_hz
-  data/demo_<i>/              attrs: seed, success, step_success (6), num_samples, message
+  data/demo_<i>/              attrs: seed, success, step_success (6), num_samples, message,
+                                     source ("demonstration", or "dagger" with round, mode, beta:
+                                     the learner's own states, labelled by the teacher)
   data/demo_<i>/obs/<key>     ee_pose (T,7) joints (T,6) gripper (T,1) time (T,1)
                               step_index (T,1) float64; rgb_left, rgb_right (T,128,128,3) uint8;
                               depth (T,128,128,1) float32 metres; object_poses (T,14)
@@ -80,9 +82,11 @@ def read_dataset_info(path: Path) -> dict:
         raise HmlfdError(f"{path} is not a readable HDF5 dataset ({' '.join(str(e).split())})") from None
 
 
-def append_episode(path: Path, scenario_yaml: str, rate_hz: float, result, start_new: bool = False) -> str:
+def append_episode(path: Path, scenario_yaml: str, rate_hz: float, result, start_new: bool = False,
+                   attrs: dict | None = None) -> str:
     """Adds one finished episode to `path` atomically (or, with start_new, replaces `path` by a
-    dataset holding just this episode); returns its demo name."""
+    dataset holding just this episode); returns its demo name. `attrs` are stored on the episode
+    beside the standard ones (a DAgger rollout's source, round, mode and beta)."""
     with updated_hdf5(path, start_new) as (f, _):
         data = f.require_group("data")
         if "scenario" not in data.attrs:
@@ -92,15 +96,18 @@ def append_episode(path: Path, scenario_yaml: str, rate_hz: float, result, start
             data.attrs["rate_hz"] = rate_hz
             data.attrs["total"] = 0
         name = demo_name(len(data.keys()))
-        _write_demo(data.create_group(name), result)
+        _write_demo(data.create_group(name), result, attrs or {})
         data.attrs["total"] = int(data.attrs["total"]) + int(result.data["time"].shape[0])
         _write_masks(f, sorted(data.keys(), key=lambda n: int(n.split("_")[-1])))
     return name
 
 
-def _write_demo(group, result) -> None:
+def _write_demo(group, result, attrs: dict) -> None:
     obs, actions, dones = episode_arrays(result.data)
-    group.attrs["seed"] = result.spec.seed
+    group.attrs["seed"] = result.seed
+    group.attrs["source"] = attrs.get("source", "demonstration")
+    for key, value in attrs.items():
+        group.attrs[key] = value
     group.attrs["success"] = bool(result.success)
     group.attrs["step_success"] = np.asarray(result.step_success, dtype=np.int8)
     group.attrs["num_samples"] = int(actions.shape[0])

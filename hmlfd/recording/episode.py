@@ -79,6 +79,10 @@ class EpisodeResult:
     recorded_meshcat: bool = False  # whether this run is the one in the MeshCat recording
     final_positions: dict = field(default_factory=dict)  # object -> xyz at the end (m)
 
+    @property
+    def seed(self) -> int:
+        return self.spec.seed
+
 
 def initial_object_poses(spec: EpisodeSpec) -> dict:
     def on_table(x, y, yaw):

@@ -49,6 +49,11 @@ class ReplayDiagram:
     switch: object = None  # HierarchicalSwitch in hierarchical mode
     record: object = None  # RecordDiagram in scripted mode
     meshcat: object = None
+    # DAgger rollouts (replay/dagger.py): the teacher labelling every state, the mixer that lets
+    # it drive with probability beta, and the recorder of observations + the teacher's labels
+    expert: object = None
+    mixer: object = None
+    recorder: object = None
 
 
 @dataclass
@@ -62,6 +67,8 @@ class ReplayResult:
     message: str = ""
     events: list = field(default_factory=list)  # (time, message) of the hierarchy's skills
     final_positions: dict = field(default_factory=dict)  # object -> xyz at the end (m), to see where it went
+    data: dict | None = None  # a DAgger rollout's recorder log (observations + the teacher's labels)
+    expert_message: str = ""  # a DAgger rollout: the teacher's last word (why it went back, or gave up)
 
 
 def add_hierarchy(builder: DiagramBuilder, station, scenario: Scenario, ports: LearnedControllerPorts, skills: Path):
@@ -99,6 +106,38 @@ def add_hierarchy(builder: DiagramBuilder, station, scenario: Scenario, ports: L
     return switch
 
 
+@dataclass
+class PolicyPorts:
+    """The learned side of a replay diagram: the commands it gives, and its parts."""
+
+    joint_command: object
+    gripper_command: object
+    controller: LearnedControllerPorts
+    switch: object = None  # HierarchicalSwitch in hierarchical mode
+
+
+def add_policy(builder: DiagramBuilder, station, scenario: Scenario, mode: str, bundle: PolicyBundle,
+               skills: Path | None = None, filter_window: int | None = None) -> PolicyPorts:
+    """Adds the learned controller of `mode` (lstm, hierarchical or privileged), its observation
+    inputs wired from `station`, and returns its command outputs for the caller to connect."""
+    if bundle is None:
+        raise HmlfdError(f"mode {mode!r} needs a policy bundle")
+    if mode == "hierarchical" and skills is None:
+        raise HmlfdError("mode 'hierarchical' needs a skill library (--skills)")
+    observation = bundle.config.recurrent.observation
+    if (mode == "privileged") != (observation == "privileged"):
+        wanted = "a privileged bundle (train_policy.py --observation privileged)" if mode == "privileged" else "a vision bundle"
+        raise HmlfdError(f"mode {mode!r} needs {wanted}; this bundle's observation is {observation!r}")
+    ports = add_learned_controller(builder, bundle, filter_window=filter_window)
+    for name in ("rgb_left", "rgb_right", "object_poses", "ee_pose", "joints", "gripper"):
+        if getattr(ports, name) is not None:
+            builder.Connect(station.GetOutputPort(name), getattr(ports, name))
+    if mode == "hierarchical":
+        switch = add_hierarchy(builder, station, scenario, ports, skills)
+        return PolicyPorts(switch.GetOutputPort("joint_command"), switch.GetOutputPort("gripper_command"), ports, switch)
+    return PolicyPorts(ports.joint_command, ports.gripper_command, ports)
+
+
 def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | None = None,
                          skills: Path | None = None, meshcat=None, filter_window: int | None = None) -> ReplayDiagram:
     """One function wires the closed-loop diagram of each mode (see the module's docstring).
@@ -108,28 +147,12 @@ def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | N
     if mode == "scripted":
         rd = build_record_diagram(scenario, meshcat)
         return ReplayDiagram(scenario, mode, rd.diagram, rd.station, monitor=rd.monitor, record=rd, meshcat=meshcat)
-    if bundle is None:
-        raise HmlfdError(f"mode {mode!r} needs a policy bundle")
-    if mode == "hierarchical" and skills is None:
-        raise HmlfdError("mode 'hierarchical' needs a skill library (--skills)")
-    observation = bundle.config.recurrent.observation
-    if (mode == "privileged") != (observation == "privileged"):
-        wanted = "a privileged bundle (train_policy.py --observation privileged)" if mode == "privileged" else "a vision bundle"
-        raise HmlfdError(f"mode {mode!r} needs {wanted}; this bundle's observation is {observation!r}")
     builder = DiagramBuilder()
     station = builder.AddSystem(build_station(scenario, meshcat))
-    ports = add_learned_controller(builder, bundle, filter_window=filter_window)
-    for name in ("rgb_left", "rgb_right", "object_poses", "ee_pose", "joints", "gripper"):
-        if getattr(ports, name) is not None:
-            builder.Connect(station.GetOutputPort(name), getattr(ports, name))
-    switch = None
-    if mode == "hierarchical":
-        switch = add_hierarchy(builder, station, scenario, ports, skills)
-        builder.Connect(switch.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
-        builder.Connect(switch.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
-    else:
-        builder.Connect(ports.joint_command, station.GetInputPort("joint_command"))
-        builder.Connect(ports.gripper_command, station.GetInputPort("gripper_command"))
+    policy = add_policy(builder, station, scenario, mode, bundle, skills, filter_window)
+    builder.Connect(policy.joint_command, station.GetInputPort("joint_command"))
+    builder.Connect(policy.gripper_command, station.GetInputPort("gripper_command"))
+    ports, switch = policy.controller, policy.switch
     h = station_handles(station, scenario)
     tcp = h.plant.GetFrameByName(scenario.gripper.tcp_frame, h.gripper)
     monitor = builder.AddNamedSystem(
@@ -141,8 +164,9 @@ def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | N
 
 
 def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
-                       record_meshcat: bool = False) -> ReplayResult:
-    """Simulates one episode from the initial state of `seed` in the diagram's mode."""
+                       record_meshcat: bool = False, beta: float = 0.0) -> ReplayResult:
+    """Simulates one episode from the initial state of `seed` in the diagram's mode (in a DAgger
+    rollout diagram, the teacher drives with probability `beta`)."""
     scenario = rd.scenario
     spec = sample_episode(scenario, seed)
     end_time = until if until is not None else scenario.max_episode_time
@@ -157,12 +181,16 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
     plant_context = plant.GetMyMutableContextFromRoot(context)
     for name, X in initial_object_poses(spec).items():
         plant.SetFreeBodyPose(plant_context, plant.GetBodyByName(name), X)
+    if rd.expert is not None:
+        rd.expert.set_episode(rd.expert.GetMyMutableContextFromRoot(context), spec)
+        rd.mixer.set_episode(rd.mixer.GetMyMutableContextFromRoot(context), seed, beta)
     simulator = Simulator(rd.diagram, context)
     monitor_context = rd.monitor.GetMyContextFromRoot(context)
     scores = rd.monitor.GetOutputPort("step_success")
     # the runner's own bookkeeping, not system state
     progress = {"passed": 0, "since": 0.0, "next_look": 0.0}
     stall = scenario.hierarchy.stall_time
+    expert_context = rd.expert.GetMyContextFromRoot(context) if rd.expert is not None else None
 
     def watch(root_context):
         if root_context.get_time() < progress["next_look"]:  # called every physics step: stay cheap
@@ -172,6 +200,8 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
         passed = int(np.sum(s == 1))
         if passed == NUM_STEPS:
             return EventStatus.ReachedTermination(rd.monitor, "all steps passed")
+        if rd.expert is not None and rd.expert.GetOutputPort("status").Eval(expert_context)[0] != 0:
+            return EventStatus.ReachedTermination(rd.expert, "the teacher finished or gave up")
         t = root_context.get_time()
         if passed > progress["passed"]:
             progress.update(passed=passed, since=t)
@@ -191,6 +221,10 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
     else:
         message = f"stopped at {t:.0f} s after step {progress['passed']}"
     events = list(rd.switch.state(rd.switch.GetMyContextFromRoot(context)).events) if rd.switch is not None else []
+    data = expert_message = None
+    if rd.recorder is not None:
+        data = rd.recorder.log(rd.recorder.GetMyContextFromRoot(context)).arrays()
+        expert_message = rd.expert.plan(expert_context).message
     return ReplayResult(seed, rd.mode, success, step_success, t, wall, message, events,
-                        object_positions(plant, plant_context, scenario.task))
+                        object_positions(plant, plant_context, scenario.task), data, expert_message or "")
 

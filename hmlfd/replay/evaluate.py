@@ -181,33 +181,10 @@ def main(argv=None) -> int:
         check_writable(args.out, "--out")
     if args.figure:
         check_writable(args.figure, "--figure")
-    runner = EpisodeRunner(scenario, args.policy, args.skills, args.seconds, args.privileged_policy)
-    for mode in modes:  # a bad bundle or skill library fails here, in one line, before any episode
-        runner.diagram(mode)
-    jobs = [(mode, args.seed + i) for i in range(args.episodes) for mode in modes]
-    results: list[ReplayResult] = []
-    start = time.perf_counter()
-    bar = tqdm(total=len(jobs), desc="episodes", unit="ep", dynamic_ncols=True)
-    interrupted = False
-    try:
-        if args.workers > 1:
-            with worker_pool(args.workers, _init_worker, (scenario_to_yaml(scenario), args.policy, args.skills,
-                                                          args.seconds, args.privileged_policy)) as pool:
-                for r in pool.imap(_worker_episode, jobs):
-                    results.append(r)
-                    _progress(bar, r)
-        else:
-            for job in jobs:
-                r = runner(*job)
-                results.append(r)
-                _progress(bar, r)
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        bar.close()
-    wall = time.perf_counter() - start
+    results, interrupted, wall = evaluate_episodes(scenario, modes, args.seed, args.episodes, args.workers, args.policy,
+                                                   args.skills, args.privileged_policy, args.seconds, with_wall=True)
     summary = summarize(results, modes)
-    print(f"{len(results)} of {len(jobs)} episodes in {wall:.0f} s (seeds {args.seed}..{args.seed + args.episodes - 1})"
+    print(f"{len(results)} of {len(modes) * args.episodes} episodes in {wall:.0f} s (seeds {args.seed}..{args.seed + args.episodes - 1})"
           + (" - interrupted" if interrupted else ""))
     print_table(summary)
     out = {
@@ -235,6 +212,40 @@ def main(argv=None) -> int:
     if args.json:
         print_json(out)
     return 130 if interrupted else 0
+
+
+def evaluate_episodes(scenario, modes, seed: int, episodes: int, workers: int = 1, policy: Path | None = None,
+                      skills: Path | None = None, privileged_policy: Path | None = None, seconds: float | None = None,
+                      with_wall: bool = False):
+    """Episodes seed .. seed + episodes - 1 of every mode, with a progress bar: (results,
+    interrupted[, wall seconds]). A bad bundle or skill library fails in one line before any
+    episode; Ctrl-C stops early and keeps the results so far."""
+    runner = EpisodeRunner(scenario, policy, skills, seconds, privileged_policy)
+    for mode in modes:
+        runner.diagram(mode)
+    jobs = [(mode, seed + i) for i in range(episodes) for mode in modes]
+    results: list[ReplayResult] = []
+    start = time.perf_counter()
+    bar = tqdm(total=len(jobs), desc="episodes", unit="ep", dynamic_ncols=True)
+    interrupted = False
+    try:
+        if workers > 1:
+            with worker_pool(workers, _init_worker, (scenario_to_yaml(scenario), policy, skills, seconds,
+                                                     privileged_policy)) as pool:
+                for r in pool.imap(_worker_episode, jobs):
+                    results.append(r)
+                    _progress(bar, r)
+        else:
+            for job in jobs:
+                r = runner(*job)
+                results.append(r)
+                _progress(bar, r)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+    wall = time.perf_counter() - start
+    return (results, interrupted, wall) if with_wall else (results, interrupted)
 
 
 def _progress(bar, r: ReplayResult) -> None:

@@ -1,0 +1,352 @@
+"""DAgger (Ross, Gordon, Bagnell 2011) with the teacher that answers from any state.
+
+Each round rolls out the current policy from fresh seeds. The teacher (`ScriptedDemonstrator`
+with expert=True) runs beside the learner in the same diagram and labels every state the arm
+reaches; `CommandMixer` lets the teacher drive instead, in one-second windows drawn with
+probability beta, which decays to 0 over the rounds. The recorder stores the learner's own
+observations (images and true object poses included) with the teacher's commands as the
+actions, in the demonstrations' layout, each episode marked with its round, mode and beta
+(`source: dagger`). The policy is then retrained on the demonstrations and every round's
+rollouts, and evaluated on held-out seeds.
+
+Files in --out: dagger.h5 (every rollout), round_<r>/policy (each round's bundle), dagger.json
+(the rounds so far) and success_by_round.png. Each is written atomically, so a run killed
+mid-round keeps every finished rollout and the last finished policy.
+"""
+
+import json
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+
+from hmlfd.errors import HmlfdError
+from hmlfd.files import write_text_atomically
+from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
+from hmlfd.recording.demonstrator import ScriptedDemonstrator
+from hmlfd.recording.recorder import DEPTH_INPUTS, RGB_INPUTS, VECTOR_INPUTS, DemonstrationRecorder
+from hmlfd.replay.episode import ReplayDiagram, add_policy
+from hmlfd.world.predicates import TaskMonitor
+from hmlfd.world.scenario import Scenario
+from hmlfd.world.station import build_station, station_handles
+
+ROLLOUT_MODES = ("lstm", "hierarchical", "privileged")
+SWITCH_PERIOD = 1.0  # s: who drives (teacher or learner) is drawn anew this often
+ARM_DOF = 6
+
+
+class CommandMixer(LeafSystem):
+    """learner_joint_command, learner_gripper_command, expert_joint_command,
+    expert_gripper_command -> joint_command, gripper_command, expert_driving (1 or 0).
+    Every `period` seconds the teacher takes the arm with probability beta, drawn from the
+    episode's seed and the window's index; the choice lives in the context's discrete state,
+    beta and the seed in its numeric parameters (`set_episode`)."""
+
+    def __init__(self, period: float = SWITCH_PERIOD):
+        super().__init__()
+        self._period = float(period)
+        for who in ("learner", "expert"):
+            self.DeclareVectorInputPort(f"{who}_joint_command", ARM_DOF)
+            self.DeclareVectorInputPort(f"{who}_gripper_command", 1)
+        self._episode = self.DeclareNumericParameter(_vector([0.0, 0.0]))  # seed, beta
+        self._driving = self.DeclareDiscreteState(1)
+        self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, self._draw)
+        self.DeclareInitializationDiscreteUpdateEvent(self._draw)
+        tickets = {self.discrete_state_ticket(self._driving), self.all_input_ports_ticket()}
+        self.DeclareVectorOutputPort("joint_command", ARM_DOF, lambda c, o: o.SetFromVector(self._pick(c, "joint")),
+                                     prerequisites_of_calc=tickets)
+        self.DeclareVectorOutputPort("gripper_command", 1, lambda c, o: o.SetFromVector(self._pick(c, "gripper")),
+                                     prerequisites_of_calc=tickets)
+        self.DeclareVectorOutputPort("expert_driving", 1, lambda c, o: o.SetFromVector(c.get_discrete_state(self._driving).get_value()),
+                                     prerequisites_of_calc={self.discrete_state_ticket(self._driving)})
+
+    def set_episode(self, context, seed: int, beta: float) -> None:
+        if not 0.0 <= beta <= 1.0:
+            raise HmlfdError(f"beta must be in [0, 1], got {beta}")
+        context.get_mutable_numeric_parameter(self._episode).SetFromVector([float(seed), float(beta)])
+
+    def _draw(self, context, discrete_state):
+        seed, beta = context.get_numeric_parameter(self._episode).get_value()
+        window = int(round(context.get_time() / self._period))
+        teacher = np.random.default_rng([int(seed), 3, window]).random() < beta
+        discrete_state.get_mutable_vector(self._driving).SetFromVector([1.0 if teacher else 0.0])
+
+    def _pick(self, context, what: str) -> np.ndarray:
+        who = "expert" if context.get_discrete_state(self._driving).get_value()[0] > 0.5 else "learner"
+        return self.GetInputPort(f"{who}_{what}_command").Eval(context)
+
+
+def _vector(values):
+    from pydrake.systems.framework import BasicVector
+
+    return BasicVector(np.asarray(values, dtype=float))
+
+
+def build_dagger_diagram(scenario: Scenario, mode: str, bundle, skills: Path | None = None) -> ReplayDiagram:
+    """One function wires a DAgger rollout: station, the learned controller of `mode`, the
+    teacher in expert mode beside it, the mixer between them and the station, the recorder of
+    observations + the teacher's labels, and the task monitor."""
+    if mode not in ROLLOUT_MODES:
+        raise HmlfdError(f"DAgger rolls out {', '.join(ROLLOUT_MODES)}, not {mode!r}")
+    builder = DiagramBuilder()
+    station = builder.AddSystem(build_station(scenario))
+    policy = add_policy(builder, station, scenario, mode, bundle, skills)
+    h = station_handles(station, scenario)
+    plant = h.plant
+    kinematics = Ur10Kinematics.from_plant(plant, plant.CreateDefaultContext(), h.arm, h.gripper, scenario.gripper.tcp_frame)
+    expert = builder.AddNamedSystem("expert", ScriptedDemonstrator(
+        plant, scenario, kinematics, DrakeIk(plant, h.arm, h.gripper, scenario.gripper.tcp_frame), expert=True))
+    for name in ("joints", "body_poses", "gripper"):
+        builder.Connect(station.GetOutputPort(name), expert.GetInputPort(name))
+    mixer = builder.AddNamedSystem("command_mixer", CommandMixer())
+    builder.Connect(policy.joint_command, mixer.GetInputPort("learner_joint_command"))
+    builder.Connect(policy.gripper_command, mixer.GetInputPort("learner_gripper_command"))
+    builder.Connect(expert.GetOutputPort("joint_command"), mixer.GetInputPort("expert_joint_command"))
+    builder.Connect(expert.GetOutputPort("gripper_command"), mixer.GetInputPort("expert_gripper_command"))
+    builder.Connect(mixer.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
+    builder.Connect(mixer.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
+    recorder = builder.AddNamedSystem("rollout_recorder",
+                                      DemonstrationRecorder(scenario.recorder.rate_hz, scenario.recorder.max_depth))
+    for name in VECTOR_INPUTS:  # the labels are the teacher's commands, whoever drove
+        source = expert if name in ("step_index", "joint_command", "gripper_command") else station
+        builder.Connect(source.GetOutputPort(name), recorder.GetInputPort(name))
+    for name in RGB_INPUTS + DEPTH_INPUTS:
+        builder.Connect(station.GetOutputPort(name), recorder.GetInputPort(name))
+    tcp = plant.GetFrameByName(scenario.gripper.tcp_frame, h.gripper)
+    monitor = builder.AddNamedSystem(
+        "task_monitor", TaskMonitor(plant, scenario.task, tcp.body().index(), tcp.GetFixedPoseInBodyFrame()))
+    builder.Connect(station.GetOutputPort("body_poses"), monitor.GetInputPort("body_poses"))
+    diagram = builder.Build()
+    diagram.set_name(f"dagger_{mode}")
+    return ReplayDiagram(scenario, mode, diagram, station, policy.controller, monitor, policy.switch,
+                         expert=expert, mixer=mixer, recorder=recorder)
+
+
+def beta_schedule(rounds: int, beta0: float) -> list[float]:
+    """beta per round: beta0 in the first, decaying linearly to 0 in the last."""
+    if rounds == 1:
+        return [0.0]
+    return [beta0 * (rounds - 1 - r) / (rounds - 1) for r in range(rounds)]
+
+
+@dataclass(frozen=True)
+class DaggerSettings:
+    data: tuple  # demonstration files
+    policy: Path  # the starting bundle (round 0 rolls it out)
+    skills: Path | None
+    rounds: int
+    episodes: int  # rollouts per round and mode
+    seed: int  # rollout seeds: seed + round * episodes + i
+    out: Path
+    modes: tuple = ("lstm", "hierarchical")
+    beta0: float = 0.5
+    eval_episodes: int = 10
+    eval_seed: int = 100_000
+    workers: int = 1
+    sequence_epochs: int | None = None
+    encoder_epochs: int | None = None
+
+
+_WORKER = {}
+
+
+def _init_rollout_worker(scenario_yaml: str, skills) -> None:
+    import torch
+
+    from hmlfd.world.scenario import scenario_from_yaml
+
+    torch.set_num_threads(1)
+    _WORKER.clear()
+    _WORKER.update(scenario=scenario_from_yaml(scenario_yaml), skills=skills, diagrams={})
+
+
+def _rollout(job):
+    from hmlfd.learning.bundle import load_bundle
+    from hmlfd.replay.episode import run_replay_episode
+
+    mode, policy, seed, beta = job
+    key = (mode, str(policy))
+    if key not in _WORKER["diagrams"]:
+        _WORKER["diagrams"] = {key: build_dagger_diagram(_WORKER["scenario"], mode, load_bundle(policy), _WORKER["skills"])}
+    return run_replay_episode(_WORKER["diagrams"][key], seed, beta=beta)
+
+
+def roll_out(scenario: Scenario, jobs: list, skills, workers: int, on_result) -> None:
+    """Runs (mode, policy, seed, beta) rollouts, in order, calling on_result(job, result) as each ends."""
+    from hmlfd.parallel import worker_pool
+    from hmlfd.world.scenario import scenario_to_yaml
+
+    if workers > 1:
+        with worker_pool(workers, _init_rollout_worker, (scenario_to_yaml(scenario), skills)) as pool:
+            for job, result in zip(jobs, pool.imap(_rollout, jobs)):
+                on_result(job, result)
+    else:
+        _init_rollout_worker(scenario_to_yaml(scenario), skills)
+        for job in jobs:
+            on_result(job, _rollout(job))
+
+
+def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> dict:
+    """The rounds (see the module's docstring); returns the summary also written to dagger.json."""
+    from hmlfd.learning.bundle import load_bundle
+    from hmlfd.learning.train_policy import SCHEDULES, train_policy
+    from hmlfd.recording.dataset import append_episode
+    from hmlfd.replay.evaluate import evaluate_episodes, summarize
+    from hmlfd.world.scenario import scenario_to_yaml
+
+    out = Path(settings.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rollouts = out / "dagger.h5"
+    start_bundle = load_bundle(settings.policy)  # fails in one line before any rollout
+    privileged = start_bundle.config.recurrent.observation == "privileged"
+    modes = tuple(settings.modes)
+    if privileged != (modes == ("privileged",)):
+        raise HmlfdError("a privileged bundle rolls out --modes privileged alone, a vision bundle lstm and/or hierarchical")
+    schedule = SCHEDULES[start_bundle.config.preset]
+    if settings.sequence_epochs is not None:
+        schedule = replace(schedule, sequence_epochs=settings.sequence_epochs)
+    if settings.encoder_epochs is not None:
+        schedule = replace(schedule, encoder_epochs=settings.encoder_epochs)
+    rc = start_bundle.config.recurrent
+    summary = {"data": [str(p) for p in settings.data], "start_policy": str(settings.policy), "modes": list(modes),
+               "betas": beta_schedule(settings.rounds, settings.beta0), "rounds": [],
+               "demonstrations": None, "eval_seed": settings.eval_seed, "eval_episodes": settings.eval_episodes}
+    policy = Path(settings.policy)
+    yaml = scenario_to_yaml(scenario)
+    for r, beta in enumerate(summary["betas"]):
+        t0 = time.perf_counter()
+        jobs = [(mode, policy, settings.seed + r * settings.episodes + i, beta)
+                for i in range(settings.episodes) for mode in modes]
+        labelled = {"episodes": 0, "steps": 0, "teacher_steps": 0}
+
+        def store(job, result):
+            mode, _, seed, b = job
+            n = len(result.data["time"])
+            append_episode(rollouts, yaml, scenario.recorder.rate_hz, result,
+                           attrs={"source": "dagger", "round": r, "mode": mode, "beta": b,
+                                  "teacher_message": result.expert_message})
+            labelled["episodes"] += 1
+            labelled["steps"] += n
+            progress(f"round {r} {mode} seed {seed}: {int(np.sum(result.step_success == 1))}/6 steps, {n} labelled "
+                     f"steps{'; teacher: ' + result.expert_message if result.expert_message else ''}")
+
+        roll_out(scenario, jobs, settings.skills, settings.workers, store)
+        rollout_s = time.perf_counter() - t0
+        policy = out / f"round_{r}" / "policy"
+        t1 = time.perf_counter()
+        # a vision policy's encoder goes on from the last round's (the images of its rollouts added)
+        encoder = None if privileged else (settings.policy if r == 0 else out / f"round_{r - 1}" / "policy")
+        metrics = train_policy([*settings.data, rollouts], policy, start_bundle.config.preset, encoder, 0,
+                               start_bundle.config.action_types, schedule, make_figures=False, recurrent=rc,
+                               comparison=False, ensemble_decay=start_bundle.config.ensemble_decay)
+        train_s = time.perf_counter() - t1
+        results, _ = evaluate_episodes(scenario, modes, settings.eval_seed, settings.eval_episodes, settings.workers,
+                                       policy=None if privileged else policy, skills=settings.skills,
+                                       privileged_policy=policy if privileged else None)
+        evaluation = summarize(results, list(modes))
+        summary["demonstrations"] = metrics["demos"]
+        summary["rounds"].append({
+            "round": r, "beta": beta, "policy": str(policy), "episodes": labelled["episodes"],
+            "labelled_steps": labelled["steps"],
+            "success_rate": {m: evaluation[m]["success_rate"] for m in modes},
+            "step_success": {m: evaluation[m]["step_success"] for m in modes},
+            "train_frames": metrics["frames"], "rollout_s": round(rollout_s, 1), "train_s": round(train_s, 1),
+            "evaluate_s": round(time.perf_counter() - t1 - train_s, 1),
+        })
+        write_text_atomically(out / "dagger.json", json.dumps(summary, indent=1) + "\n")
+        save_round_figure(summary, out / "success_by_round.png")
+        progress(f"round {r} (beta {beta:.2f}): " + ", ".join(
+            f"{m} {100 * evaluation[m]['success_rate']:.0f} %" for m in modes) + f" over {settings.eval_episodes} held-out seeds")
+    return summary
+
+
+def save_round_figure(summary: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    rounds = [r["round"] for r in summary["rounds"]]
+    for mode in summary["modes"]:
+        ax.plot(rounds, [100 * r["success_rate"][mode] for r in summary["rounds"]], "o-", label=f"{mode}: full task")
+        ax.plot(rounds, [100 * r["step_success"][mode][0] for r in summary["rounds"]], "--", alpha=0.5,
+                label=f"{mode}: step 1")
+    ax.set_xlabel("DAgger round")
+    ax.set_ylabel(f"success over {summary['eval_episodes']} held-out seeds (%)")
+    ax.set_ylim(-5, 105)
+    ax.set_xticks(rounds)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def main(argv=None) -> int:
+    from hmlfd import DEFAULT_SCENARIO
+    from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int, print_json
+    from hmlfd.world.scenario import load_scenario
+
+    p = ArgumentParser(
+        prog="dagger.py",
+        description="DAgger: roll out the policy from fresh seeds (the teacher drives one-second windows with "
+        "probability beta, decaying to 0 over the rounds), label every state the arm reached with the teacher's "
+        "answer from that state, retrain on the demonstrations plus every rollout so far, and evaluate on held-out "
+        "seeds after each round.",
+        epilog="Round r rolls out seeds S + r*N .. S + r*N + N - 1 in each mode; the evaluation uses --eval-seed "
+        "and up, which no rollout uses. Files in --out: dagger.h5, round_<r>/policy, dagger.json, "
+        "success_by_round.png, each written atomically (a killed run keeps what it finished). Example: dagger.py "
+        "--data runs/demo/demos.h5 --policy runs/demo/policy --skills runs/demo/skills --rounds 3 --episodes 10 "
+        "--seed 200000 --out runs/dagger --workers 2 --json")
+    p.add_argument("--data", type=Path, action="append", required=True, help="demonstration file (repeatable)")
+    p.add_argument("--policy", type=Path, required=True, help="the bundle to start from (train_policy.py --out); a "
+                   "privileged bundle (the diagnostic) goes with --modes privileged")
+    p.add_argument("--skills", type=Path, help="grasp skill library; needed for the hierarchical mode")
+    p.add_argument("--rounds", type=positive_int, default=3, help="DAgger rounds (default 3)")
+    p.add_argument("--episodes", type=positive_int, default=10, help="rollouts per round and mode (default 10)")
+    p.add_argument("--seed", type=non_negative_int, default=200_000, help="seed of the first rollout (default 200000)")
+    p.add_argument("--out", type=Path, required=True, help="folder for the rollouts, policies and summary")
+    p.add_argument("--modes", default="lstm,hierarchical", help="learned modes to roll out: lstm and/or hierarchical, or privileged alone (default lstm,hierarchical)")
+    p.add_argument("--beta", type=non_negative_float, default=0.5, help="probability that the teacher drives in round 0 "
+                   "(default 0.5; 0 in the last round)")
+    p.add_argument("--eval-episodes", type=positive_int, default=10, help="held-out episodes per mode after each round")
+    p.add_argument("--eval-seed", type=non_negative_int, default=100_000, help="first held-out seed (default 100000)")
+    p.add_argument("--sequence-epochs", type=positive_int, help="override the preset's LSTM epochs when retraining")
+    p.add_argument("--encoder-epochs", type=non_negative_int, help="override the preset's encoder epochs when retraining")
+    p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO)
+    p.add_argument("--workers", type=positive_int, default=1, help="simulation worker processes (default 1)")
+    p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
+    args = p.parse_args(argv)
+    modes = tuple(m.strip() for m in args.modes.split(",") if m.strip())
+    unknown = [m for m in modes if m not in ROLLOUT_MODES]
+    if unknown or not modes:
+        raise HmlfdError(f"--modes: unknown {', '.join(unknown) or '(none)'} (choose from {', '.join(ROLLOUT_MODES)})")
+    if "hierarchical" in modes and args.skills is None:
+        raise HmlfdError("--skills is needed for the hierarchical mode (or pass --modes lstm)")
+    if not args.beta <= 1:
+        raise HmlfdError(f"--beta must be in [0, 1], got {args.beta}")
+    if args.out.exists() and not args.out.is_dir():
+        raise HmlfdError(f"--out {args.out} exists and is not a folder")
+    if (args.out / "dagger.h5").exists():
+        raise HmlfdError(f"{args.out} holds an earlier DAgger run (dagger.h5); pass another --out")
+    for path in args.data:
+        if not path.is_file():
+            raise HmlfdError(f"--data {path}: no such file")
+    settings = DaggerSettings(tuple(args.data), args.policy, args.skills, args.rounds, args.episodes, args.seed,
+                              args.out, modes, args.beta, args.eval_episodes, args.eval_seed, args.workers,
+                              args.sequence_epochs, args.encoder_epochs)
+    summary = run_dagger(settings, load_scenario(args.scenario))
+    if args.json:
+        print_json(summary)
+    return 0
+
+
+def cli() -> None:
+    from hmlfd.cli import run
+
+    run(main)
