@@ -1,0 +1,231 @@
+"""Closed-loop learning: the teacher that answers from any state, action chunks with temporal
+ensembling, the privileged diagnostic kept out of every other replay diagram, and DAgger rounds
+on the real simulator."""
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.math import SpatialVelocity
+from pydrake.systems.analysis import Simulator
+
+from hmlfd import REPO_ROOT
+from hmlfd.learning.bundle import load_bundle
+from hmlfd.learning.privileged import privileged_features, symmetry_orders
+from hmlfd.learning.recurrent import action_targets
+from hmlfd.recording.demonstrator import DONE, sample_episode
+from hmlfd.recording.episode import build_record_diagram, initial_object_poses
+from hmlfd.replay.controller import temporal_ensemble
+from hmlfd.world.station import set_robot_configuration, station_handles
+
+from conftest import SCRIPTS
+
+
+def _expert_episode(scenario, seed):
+    rd = build_record_diagram(scenario, expert=True)
+    context = rd.diagram.CreateDefaultContext()
+    set_robot_configuration(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario, scenario.arm.home,
+                            scenario.gripper.max_opening)
+    h = station_handles(rd.station, scenario)
+    plant_context = h.plant.GetMyMutableContextFromRoot(context)
+    spec = sample_episode(scenario, seed)
+    for name, X in initial_object_poses(spec).items():
+        h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName(name), X)
+    rd.demonstrator.set_episode(rd.demonstrator.GetMyMutableContextFromRoot(context), spec)
+    simulator = Simulator(rd.diagram, context)
+    simulator.Initialize()
+    return rd, context, simulator, h, plant_context
+
+
+def _advance_while(rd, context, simulator, keep_going, reasons, until=80.0):
+    """Advances in 0.1 s ticks while keep_going(plan) holds, noting each new word of the teacher."""
+    demo_context = rd.demonstrator.GetMyContextFromRoot(context)
+    while context.get_time() < until and rd.demonstrator.plan(demo_context).status == 0 \
+            and keep_going(rd.demonstrator.plan(demo_context)):
+        simulator.AdvanceTo(context.get_time() + 0.1)
+        message = rd.demonstrator.plan(demo_context).message
+        if message and message not in reasons:
+            reasons.append(message)
+
+
+def _finish(rd, context, simulator, reasons):
+    _advance_while(rd, context, simulator, lambda plan: True, reasons)
+    demo_context = rd.demonstrator.GetMyContextFromRoot(context)
+    return rd.demonstrator.plan(demo_context), rd.monitor.final_scores(rd.monitor.GetMyContextFromRoot(context))
+
+
+def test_expert_finishes_the_task_after_the_cup_was_moved_and_the_arm_pushed_off_its_path(scenario):
+    """Mid-descent the cup is moved 3 cm, and later, in the transit to the box, the arm is
+    pushed 0.2 rad off its path: the teacher starts the pick over from where the arm is, replans
+    the transit, and still finishes every step."""
+    rd, context, simulator, h, plant_context = _expert_episode(scenario, seed=3)
+    demo_context = rd.demonstrator.GetMyContextFromRoot(context)
+    simulator.AdvanceTo(5.0)
+    assert (rd.demonstrator.plan(demo_context).step, rd.demonstrator.plan(demo_context).phase) == (0, 1)  # descending
+    cup = h.plant.GetBodyByName("cup")
+    X = h.plant.GetFreeBodyPose(plant_context, cup)
+    h.plant.SetFreeBodyPose(plant_context, cup, RigidTransform(X.rotation(), X.translation() + [0.03, -0.03, 0.0]))
+    reasons = []
+    _advance_while(rd, context, simulator, lambda plan: plan.step < 1, reasons)
+    simulator.AdvanceTo(context.get_time() + 0.6)  # carrying the cup towards the box
+    q = h.plant.GetPositions(plant_context, h.arm)
+    h.plant.SetPositions(plant_context, h.arm, q + np.array([0.2, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    plan, scores = _finish(rd, context, simulator, reasons)
+    assert plan.status == DONE and list(scores) == [1] * 6, (plan.message, scores, reasons)
+    assert any("cup moved" in r for r in reasons), reasons
+
+
+def test_expert_picks_again_when_the_grasp_came_up_empty(scenario):
+    """While the cup is lifted, it is put back on the table out of the gripper: the teacher sees
+    the grasp came up empty, goes back to the pick, and finishes."""
+    rd, context, simulator, h, plant_context = _expert_episode(scenario, seed=3)
+    reasons = []
+    _advance_while(rd, context, simulator, lambda plan: plan.phase != 3, reasons)  # until the lift
+    simulator.AdvanceTo(context.get_time() + 0.3)
+    cup = h.plant.GetBodyByName("cup")
+    h.plant.SetFreeBodyPose(plant_context, cup, RigidTransform(RotationMatrix.MakeZRotation(0.3), [0.62, 0.05, 0.0]))
+    h.plant.SetFreeBodySpatialVelocity(plant_context, cup, SpatialVelocity(np.zeros(3), np.zeros(3)))
+    plan, scores = _finish(rd, context, simulator, reasons)
+    assert any("came up empty" in r for r in reasons), reasons
+    assert plan.status == DONE and list(scores) == [1] * 6, (plan.message, scores, reasons)
+
+
+def test_temporal_ensembling_on_a_hand_made_sequence():
+    # row j was predicted j ticks ago; its element j is its prediction for now
+    chunks = np.zeros((3, 3, 2))
+    chunks[0, 0] = [1.0, 10.0]
+    chunks[1, 1] = [2.0, 20.0]
+    chunks[2, 2] = [4.0, 40.0]
+    chunks[0, 1] = chunks[1, 0] = 99.0  # predictions for other ticks never count
+    assert np.allclose(temporal_ensemble(chunks, 3, 0.0), [7 / 3, 70 / 3])
+    assert np.allclose(temporal_ensemble(chunks, 1, 0.5), [1.0, 10.0])  # an episode's first tick
+    w = np.exp(-0.5 * np.array([2.0, 1.0, 0.0]))  # newest first; the oldest weighs exp(0)
+    assert np.allclose(temporal_ensemble(chunks, 3, 0.5), (w @ np.array([[1, 10], [2, 20], [4, 40]])) / w.sum())
+    with pytest.raises(ValueError):
+        temporal_ensemble(chunks, 0, 0.1)
+
+
+def test_action_chunk_targets_hold_still_past_the_end():
+    joints = np.arange(4.0)[:, None] * np.ones((4, 6))
+    actions = np.concatenate([joints + 1.0, np.full((4, 1), 0.05)], axis=1)
+    y = action_targets({"joints": joints}, actions, "offset", chunk=3).reshape(4, 3, 7)
+    assert np.allclose(y[0, :, 0], [1.0, 2.0, 3.0])  # actions 0, 1, 2 less joints 0
+    assert np.allclose(y[3, :, 0], [1.0, 1.0, 1.0])  # the last action repeated
+    assert np.allclose(y[..., 6], 0.05)
+    assert np.allclose(action_targets({"joints": joints}, actions, "offset", chunk=1),
+                       np.concatenate([actions[:, :6] - joints, actions[:, 6:]], axis=1))  # today's single action
+
+
+def test_privileged_features_see_the_grasp_symmetry_not_the_quaternion_sign():
+    orders = symmetry_orders()
+    assert orders == (12, 6)  # the cup's six diameters, the nut's three flat pairs
+
+    def poses(cup_yaw, nut_yaw, sign=1.0):
+        row = []
+        for yaw in (cup_yaw, nut_yaw):
+            q = RotationMatrix.MakeZRotation(yaw).ToQuaternion().wxyz() * sign
+            row += [0.6, 0.1, 0.0, *q]
+        return np.array([row])
+
+    base = privileged_features(poses(0.2, 0.4), orders)
+    assert np.allclose(privileged_features(poses(0.2 + np.pi / 6, 0.4 + np.pi / 3), orders), base)
+    assert np.allclose(privileged_features(poses(0.2, 0.4, sign=-1.0), orders), base)
+    assert not np.allclose(privileged_features(poses(0.3, 0.4), orders), base)
+
+
+def _sources_of(diagram, system):
+    """Names of the (system, output port) pairs feeding `system`'s inputs in `diagram`."""
+    return {(src.get_name(), src.get_output_port(int(o)).get_name())
+            for (dst, _), (src, o) in diagram.connection_map().items() if dst is system}
+
+
+def test_no_replay_diagram_but_the_privileged_diagnostic_gives_the_policy_an_object_pose(scenario, tiny_policy,
+                                                                                      tiny_nut_skill):
+    from hmlfd.replay.episode import build_replay_diagram
+
+    nut_only = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
+    bundle = load_bundle(tiny_policy[0])
+    for mode in ("lstm", "hierarchical"):
+        rd = build_replay_diagram(nut_only, mode, bundle, tiny_nut_skill[0])
+        learned = [rd.controller.encoder, rd.controller.controller] + ([rd.switch] if rd.switch is not None else [])
+        fed = set().union(*(_sources_of(rd.diagram, s) for s in learned))
+        station = {port for name, port in fed if name == rd.station.get_name()}
+        assert station and not station & {"object_poses", "body_poses", "plant_state"}, (mode, station)
+        assert "rgb_left" in station and "rgb_right" in station
+    # the diagnostic does read them, and says it needs a privileged bundle
+    with pytest.raises(Exception, match="privileged bundle"):
+        build_replay_diagram(scenario, "privileged", bundle)
+
+
+@pytest.fixture(scope="module")
+def privileged_policy(two_demos, tmp_path_factory):
+    from hmlfd.learning.recurrent import RecurrentConfig
+    from hmlfd.learning.train_policy import Schedule, train_policy
+
+    tiny = Schedule(encoder_epochs=0, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=3, sequence_batch=2,
+                    sequence_lr=3e-3)
+    out = tmp_path_factory.mktemp("privileged") / "bundle"
+    train_policy([two_demos], out, schedule=tiny, recurrent=RecurrentConfig(observation="privileged", chunk=4),
+                 make_figures=False, comparison=False)
+    return out
+
+
+def test_privileged_bundle_runs_its_diagnostic_mode(scenario, privileged_policy):
+    from hmlfd.replay.episode import build_replay_diagram, run_replay_episode
+
+    bundle = load_bundle(privileged_policy)
+    assert bundle.encoder is None and bundle.config.recurrent.chunk == 4 and bundle.config.filter_window == 1
+    rd = build_replay_diagram(scenario, "privileged", bundle)
+    fed = _sources_of(rd.diagram, rd.controller.encoder)
+    assert fed == {(rd.station.get_name(), "object_poses")}
+    result = run_replay_episode(rd, seed=5, until=0.45)
+    assert result.sim_time == pytest.approx(0.45) and list(result.step_success) == [-1] * 6
+    with pytest.raises(Exception, match="vision bundle"):
+        build_replay_diagram(scenario, "lstm", bundle)
+
+
+def test_dagger_run_killed_mid_round_keeps_its_rollouts_and_last_policy(two_demos, privileged_policy, tmp_path):
+    """Two rounds of two rollouts; the run is stopped (SIGTERM) once round 1 has stored a rollout.
+    The aggregated file loads in training with each episode's source and round, and round 0's
+    policy loads."""
+    from hmlfd.learning.demo_data import load_demonstrations
+    from hmlfd.recording.dataset import read_dataset_info
+
+    out = tmp_path / "dagger"
+    proc = subprocess.Popen(
+        [sys.executable, str(SCRIPTS / "dagger.py"), "--data", two_demos, "--policy", privileged_policy,
+         "--modes", "privileged", "--rounds", "2", "--episodes", "2", "--eval-episodes", "1", "--sequence-epochs", "2",
+         "--seed", "300000", "--out", out], cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 900
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            if (out / "round_0" / "policy" / "policy.pt").exists() and (out / "dagger.h5").exists() \
+                    and len(read_dataset_info(out / "dagger.h5")["demos"]) > 2:
+                break
+            time.sleep(0.5)
+        assert proc.poll() is None, proc.stdout.read()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    names = read_dataset_info(out / "dagger.h5")["demos"]
+    assert len(names) >= 3
+    demos = load_demonstrations([two_demos, out / "dagger.h5"])
+    kinds = [(d.kind, d.round) for d in demos]
+    assert ("demonstration", -1) in kinds and ("dagger", 0) in kinds and ("dagger", 1) in kinds
+    with h5py.File(out / "dagger.h5", "r") as f:
+        a = f["data/demo_0"].attrs
+        assert a["source"] == "dagger" and a["mode"] == "privileged" and 0.0 <= a["beta"] <= 1.0
+        assert f["data/demo_0/obs/object_poses"].shape[1] == 14
+    bundle = load_bundle(out / "round_0" / "policy")
+    assert bundle.config.recurrent.observation == "privileged"
+    summary = (out / "dagger.json").read_text()
+    assert '"round": 0' in summary and '"labelled_steps"' in summary
