@@ -1,6 +1,6 @@
 """Joint-space motion segments shared by the scripted controllers (demonstrator, pick)."""
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -31,6 +31,33 @@ class Segment:
     @property
     def t_end(self):
         return self.t0 + self.T
+
+    @property
+    def is_move(self) -> bool:
+        return self.T > 0 and float(np.max(np.abs(self.q1 - self.q0))) > 1e-9
+
+    def progress(self, q) -> tuple[float, float]:
+        """Where joints `q` are along the move: (the fraction b of the way, 0..1, of the nearest
+        point of the straight joint-space path, and the largest joint distance to that point)."""
+        d = self.q1 - self.q0
+        b = float(np.clip(np.dot(np.asarray(q) - self.q0, d) / max(float(np.dot(d, d)), 1e-12), 0.0, 1.0))
+        return b, float(np.max(np.abs(np.asarray(q) - (self.q0 + b * d))))
+
+    def retimed(self, q, t: float, tolerance: float) -> "Segment":
+        """This move with its clock set to where joints `q` are along its path, when at time `t`
+        the two differ by more than `tolerance` seconds (else itself): the expert keeps pace with
+        an arm that someone else drove slower or faster than the plan."""
+        b, _ = self.progress(q)
+        s_arm = float(np.interp(b, _BLEND, _S))
+        s_clock = float(np.clip((t - self.t0) / self.T, 0.0, 1.0))
+        if abs(s_arm - s_clock) * self.T <= tolerance:
+            return self
+        return replace(self, t0=t - s_arm * self.T)
+
+
+# the minimum-jerk profile tabulated, to invert it: s (time fraction) for a blend b (path fraction)
+_S = np.linspace(0.0, 1.0, 2001)
+_BLEND = _S**3 * (10 - 15 * _S + 6 * _S * _S)
 
 
 def move_duration(q0, q1, speed_fraction: float, min_time: float) -> float:

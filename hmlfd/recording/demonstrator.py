@@ -41,10 +41,11 @@ NOISE_FREQUENCIES = (0.15, 0.6)  # Hz, range of the perturbation's sinusoids (3 
 RUNNING, DONE, FAILED = 0, 1, -1
 
 # The expert's tolerances (expert=True only)
-REPLAN_DEVIATION = 0.15  # rad (largest joint): farther than this from the plan, replan from where the arm is
+RETIME_TOLERANCE = 0.1  # s: an arm this far ahead of or behind the move's clock sets the clock (one recorder sample)
+REPLAN_DEVIATION = 0.1  # rad (largest joint): farther than this from the move's path, replan from where the arm is
 ARRIVAL_TOLERANCE = 0.02  # rad: a move is over when the arm is this close to its end
 CONTACT_ARRIVAL_TOLERANCE = 0.008  # rad: ... and this close before the gripper closes or opens
-ARRIVAL_TIMEOUT = 2.0  # s past a move's end after which the expert goes on regardless
+ARRIVAL_TIMEOUT = 2.0  # s past a free move's scheduled end after which the expert goes on regardless
 OBJECT_MOVED = 0.015  # m the object may move from where its grasp was planned before the pick starts over
 EMPTY_GRASP_OPENING = 0.01  # m: a gripper closed this far holds nothing
 FALLEN_TILT_DEG = 30.0  # an object to pick tilted more than this has fallen over: no top-down grasp reaches it
@@ -208,9 +209,17 @@ class ScriptedDemonstrator(LeafSystem):
         if st.status != RUNNING:
             return EventStatus.DidNothing()
         spec = context.get_abstract_parameter(self._spec).get_value()
+        retimed = st
+        if self._expert and st.segment is not None and st.segment.is_move:
+            retimed = replace(st, segment=st.segment.retimed(self._measured(context)[0], t, RETIME_TOLERANCE))
         try:
-            if st.segment is not None and t < st.segment.t_end and not (self._expert and self._off_plan(context, st, t)):
-                return EventStatus.DidNothing()
+            if st.segment is not None and not self._segment_over(context, retimed, t) \
+                    and not (self._expert and self._off_plan(context, retimed, t)):
+                if retimed is st or retimed.segment is st.segment:
+                    return EventStatus.DidNothing()
+                state.get_mutable_abstract_state(self._plan).set_value(retimed)
+                return EventStatus.Succeeded()
+            st = retimed
             if self._expert and st.segment is not None:
                 st = self._expert_check(context, st, t)
                 if st is None:  # waiting for the arm to arrive
@@ -227,9 +236,21 @@ class ScriptedDemonstrator(LeafSystem):
         g = float(self.get_input_port(2).Eval(context)[0])
         return q, g
 
-    def _off_plan(self, context, st: DemoState, t: float) -> bool:
+    def _segment_over(self, context, st: DemoState, t: float) -> bool:
+        """A scheduled segment is over at its end time; the expert's move when the arm is at
+        its end (it waits for the arm, up to ARRIVAL_TIMEOUT, in _expert_check)."""
+        if self._expert and st.segment.is_move and st.segment.progress(self._measured(context)[0])[0] > 0.999:
+            return True
+        return t >= st.segment.t_end
+
+    def _deviation(self, context, st: DemoState) -> float:
         q, _ = self._measured(context)
-        return float(np.max(np.abs(q - st.segment.at(t)[0]))) > REPLAN_DEVIATION or self._world_says(context, st) is not None
+        if st.segment.is_move:
+            return st.segment.progress(q)[1]
+        return float(np.max(np.abs(q - st.segment.q1)))
+
+    def _off_plan(self, context, st: DemoState, t: float) -> bool:
+        return self._deviation(context, st) > REPLAN_DEVIATION or self._world_says(context, st) is not None
 
     def _world_says(self, context, st: DemoState):
         """When the world is not what the current phase assumes: (step, phase, memory, reason),
@@ -306,15 +327,16 @@ class ScriptedDemonstrator(LeafSystem):
             step, phase, memory, reason = says
             return replace(st, step=step, phase=phase, segment=here, message=reason,
                            memory={**st.memory, **memory} if phase >= 0 else memory)
-        if float(np.max(np.abs(q - st.segment.at(t)[0]))) > REPLAN_DEVIATION:
+        if self._deviation(context, st) > REPLAN_DEVIATION:
             # redo this step's last move (a close or an open redoes the move into contact)
             phase = st.phase - 1 if (st.phase % 4) == 2 else st.phase
             return replace(st, phase=phase - 1, segment=here)
-        if t >= st.segment.t_end:
-            contact = st.step < NUM_STEPS and (st.phase % 4) == 1  # the descent / the lowering
-            tolerance = CONTACT_ARRIVAL_TOLERANCE if contact else ARRIVAL_TOLERANCE
-            if float(np.max(np.abs(q - st.segment.q1))) > tolerance and t < st.segment.t_end + ARRIVAL_TIMEOUT:
-                return None
+        contact = st.step < NUM_STEPS and (st.phase % 4) == 1  # the descent / the lowering
+        tolerance = CONTACT_ARRIVAL_TOLERANCE if contact else ARRIVAL_TOLERANCE
+        arrived = float(np.max(np.abs(q - st.segment.q1))) <= tolerance
+        # into contact only once there; a free move goes on after a while (something in the way)
+        if not arrived and (contact or t < st.segment.t_end + ARRIVAL_TIMEOUT):
+            return None
         return st
 
     def _next(self, context, st: DemoState, spec: EpisodeSpec, t: float) -> DemoState:
