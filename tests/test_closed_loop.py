@@ -134,10 +134,13 @@ def test_privileged_features_see_the_grasp_symmetry_not_the_quaternion_sign():
             row += [0.6, 0.1, 0.0, *q]
         return np.array([row])
 
-    base = privileged_features(poses(0.2, 0.4), orders)
-    assert np.allclose(privileged_features(poses(0.2 + np.pi / 6, 0.4 + np.pi / 3), orders), base)
-    assert np.allclose(privileged_features(poses(0.2, 0.4, sign=-1.0), orders), base)
-    assert not np.allclose(privileged_features(poses(0.3, 0.4), orders), base)
+    # the tcp 40 cm above the objects, pointing down
+    ee = np.array([[0.6, 0.1, 0.4, *RotationMatrix.MakeXRotation(np.pi).ToQuaternion().wxyz()]])
+    base = privileged_features(poses(0.2, 0.4), ee, orders)
+    assert np.allclose(privileged_features(poses(0.2 + np.pi / 6, 0.4 + np.pi / 3), ee, orders), base)
+    assert np.allclose(privileged_features(poses(0.2, 0.4, sign=-1.0), ee, orders), base)
+    assert not np.allclose(privileged_features(poses(0.3, 0.4), ee, orders), base)
+    assert np.allclose(base[0, 3:6], [0.0, 0.0, 0.4])  # seen from the gripper: straight ahead, 40 cm
 
 
 def _sources_of(diagram, system):
@@ -184,7 +187,7 @@ def test_privileged_bundle_runs_its_diagnostic_mode(scenario, privileged_policy)
     assert bundle.encoder is None and bundle.config.recurrent.chunk == 4 and bundle.config.filter_window == 1
     rd = build_replay_diagram(scenario, "privileged", bundle)
     fed = _sources_of(rd.diagram, rd.controller.encoder)
-    assert fed == {(rd.station.get_name(), "object_poses")}
+    assert (rd.station.get_name(), "object_poses") in fed
     result = run_replay_episode(rd, seed=5, until=0.45)
     assert result.sim_time == pytest.approx(0.45) and list(result.step_success) == [-1] * 6
     with pytest.raises(Exception, match="vision bundle"):

@@ -15,6 +15,12 @@ Presets:
 
 Inputs are uint8 RGB images (B, 128, 128, 3) as recorded; depth targets are metres, clipped to
 `depth_range` (the wrist camera's far plane) and scaled to [0, 1].
+
+Features that locate things (`locate_objects`): an auxiliary head on the same 256 features
+regresses, for the cup and the nut, the position in the left wrist camera's frame (m) and
+whether it is in that camera's view, trained beside the depth reconstruction from the objects'
+true poses (recorded for training only; replay never gives them to the policy). Training shifts
+each image pair at random by up to `random_shift` pixels (robomimic's and DrQ's augmentation).
 """
 
 from dataclasses import dataclass
@@ -36,6 +42,8 @@ class EncoderConfig:
     output_channels: int = 1
     depth_range: float = 2.0       # metres; the wrist depth camera's far plane
     dropout: float = 0.0
+    locate_objects: int = 0        # objects the auxiliary head locates (0: none; 2: cup and nut)
+    random_shift: int = 0          # pixels of random-shift augmentation in training (0: none)
 
 
 ENCODER_PRESETS = {
@@ -74,6 +82,8 @@ class StereoDepthEncoder(nn.Module):
                 nn.ConvTranspose2d(16, cfg.output_channels, 4, stride=2, padding=1))
         else:
             raise HmlfdError(f"unknown encoder preset {cfg.preset!r} (choose from {', '.join(ENCODER_PRESETS)})")
+        # per object: position in the left camera's frame (3, in units of LOCATION_SCALE) + in-view logit
+        self.locator = nn.Linear(FEATURES, 4 * cfg.locate_objects) if cfg.locate_objects else None
 
     def _images(self, rgb: torch.Tensor) -> torch.Tensor:
         size = self.cfg.image_size
@@ -89,6 +99,27 @@ class StereoDepthEncoder(nn.Module):
     def forward(self, stereo: torch.Tensor) -> torch.Tensor:
         """(B, 2, H, W, 3) uint8 stereo pairs -> (B, C, 64, 64) depth in [0, 1] units of depth_range."""
         return self.decoder(self.features(stereo[:, 0], stereo[:, 1]))
+
+    def locate(self, features: torch.Tensor) -> torch.Tensor:
+        """(B, 256) features -> (B, objects, 4): position in the left camera's frame (m) and the in-view logit."""
+        out = self.locator(features).reshape(len(features), -1, 4)
+        return torch.cat([out[..., :3] * LOCATION_SCALE, out[..., 3:]], dim=-1)
+
+
+LOCATION_SCALE = 0.5  # m: the locator's outputs are positions in these units
+
+
+def random_shift(stereo: torch.Tensor, pixels: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """(B, 2, H, W, 3) uint8 stereo pairs, each image shifted by its own random offset of up to
+    `pixels` in x and y (edge pixels repeated), as robomimic's and DrQ's augmentation."""
+    if pixels <= 0:
+        return stereo
+    B, P, H, W, C = stereo.shape
+    images = stereo.reshape(B * P, H, W, C).permute(0, 3, 1, 2).float()
+    padded = nn.functional.pad(images, (pixels,) * 4, mode="replicate")
+    offsets = torch.randint(0, 2 * pixels + 1, (B * P, 2), generator=generator).tolist()
+    shifted = torch.stack([padded[i, :, y:y + H, x:x + W] for i, (y, x) in enumerate(offsets)])
+    return shifted.to(torch.uint8).permute(0, 2, 3, 1).reshape(B, P, H, W, C)
 
 
 def depth_targets(depth: np.ndarray, cfg: EncoderConfig) -> torch.Tensor:

@@ -5,8 +5,10 @@ task 2: if it fails too, perception is not what limits the learned controller, c
 diagnostic, never a vision result, and only the `privileged` replay mode wires it (a test checks
 that no other replay diagram gives the policy an object pose).
 
-Per object (cup, then nut), 6 numbers: position xyz (m), cos and sin of n * yaw, and the z
-component of the object's up axis (1 upright, 0 on its side). n is the order of the object's
+Per object (cup, then nut), 9 numbers: position xyz (m) in the world and in the tcp's frame (where
+the object is as seen from the gripper, which makes "move towards it" a near-linear function of
+the inputs), cos and sin of n * yaw, and the z component of the object's up axis (1 upright,
+0 on its side). n is the order of the object's
 grasp-set symmetry, 2 x its number of fingertip pairs (the cup's six diameters repeat every 30
 degrees, n = 12; the nut's three flats every 60, n = 6): every yaw that offers the same grasps
 gives the same numbers, and there is no jump where a raw quaternion or yaw angle wraps.
@@ -20,7 +22,7 @@ from hmlfd.world.models import load_grasp_points
 
 OBJECTS = ("cup", "nut")
 POSE_SIZE = 7  # xyz + wxyz, as the station's object_poses port and the dataset hold them
-PER_OBJECT = 6
+PER_OBJECT = 9
 PRIVILEGED_FEATURES = PER_OBJECT * len(OBJECTS)
 
 
@@ -28,31 +30,91 @@ def symmetry_orders(objects=OBJECTS) -> tuple[int, ...]:
     return tuple(2 * len(load_grasp_points(name).pairs()) for name in objects)
 
 
-def privileged_features(object_poses: np.ndarray, orders: tuple[int, ...]) -> np.ndarray:
-    """(T, 14) true poses (xyz + wxyz per object) -> (T, 12) features (see the module's docstring)."""
-    poses = np.asarray(object_poses, dtype=np.float64)
+def _rotation(q: np.ndarray) -> np.ndarray:
+    """(T, 4) unit quaternions wxyz -> (T, 3, 3) rotation matrices."""
+    w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1)], axis=1)
+
+
+def privileged_features(object_poses: np.ndarray, ee_pose: np.ndarray, orders: tuple[int, ...]) -> np.ndarray:
+    """(T, 14) true poses (xyz + wxyz per object) and (T, 7) tcp poses -> (T, 18) features (see
+    the module's docstring)."""
+    poses, ee = np.asarray(object_poses, dtype=np.float64), np.asarray(ee_pose, dtype=np.float64)
     if poses.ndim != 2 or poses.shape[1] != POSE_SIZE * len(orders) or not np.all(np.isfinite(poses)):
         raise HmlfdError(f"object poses must be a finite (T, {POSE_SIZE * len(orders)}) array, got {poses.shape}")
+    if ee.shape != (len(poses), POSE_SIZE) or not np.all(np.isfinite(ee)):
+        raise HmlfdError(f"tcp poses must be a finite ({len(poses)}, {POSE_SIZE}) array, got {ee.shape}")
+    R_WT = _rotation(ee[:, 3:])
     parts = []
     for k, n in enumerate(orders):
         p, q = poses[:, POSE_SIZE * k:POSE_SIZE * k + 3], poses[:, POSE_SIZE * k + 3:POSE_SIZE * (k + 1)]
-        q = q / np.linalg.norm(q, axis=1, keepdims=True)
-        w, x, y, z = q.T
-        yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-        up_z = 1 - 2 * (x * x + y * y)  # R[2, 2]
-        parts.append(np.column_stack([p, np.cos(n * yaw), np.sin(n * yaw), up_z]))
+        R = _rotation(q)
+        yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+        in_tcp = np.einsum("tji,tj->ti", R_WT, p - ee[:, :3])  # R_WT^T (p - p_WT)
+        parts.append(np.column_stack([p, in_tcp, np.cos(n * yaw), np.sin(n * yaw), R[:, 2, 2]]))
     return np.concatenate(parts, axis=1)
 
 
 class PrivilegedFeatureSystem(LeafSystem):
-    """object_poses (14, the station's true poses) -> features (12). Diagnostic only."""
+    """object_poses (14, the station's true poses), ee_pose (7) -> features (18). Diagnostic only."""
 
     def __init__(self):
         super().__init__()
         self._orders = symmetry_orders()
         self.DeclareVectorInputPort("object_poses", POSE_SIZE * len(OBJECTS))
+        self.DeclareVectorInputPort("ee_pose", POSE_SIZE)
         self.DeclareVectorOutputPort("features", PRIVILEGED_FEATURES, self._calc)
 
     def _calc(self, context, output):
-        poses = self.get_input_port(0).Eval(context)
-        output.SetFromVector(privileged_features(poses[None], self._orders)[0])
+        poses, ee = self.get_input_port(0).Eval(context), self.get_input_port(1).Eval(context)
+        output.SetFromVector(privileged_features(poses[None], ee[None], self._orders)[0])
+
+
+def left_camera_in_tcp(scenario):
+    """(X_TcpCamera, tan of half the field of view) of the left wrist camera (port rgb_left):
+    the frame the encoder's auxiliary head locates objects in."""
+    from pydrake.multibody.parsing import ModelDirectives, ProcessModelDirectives
+    from pydrake.multibody.plant import MultibodyPlant
+
+    from hmlfd.world.models import make_parser
+
+    cameras = [c for c in scenario.cameras if c.rgb_port == "rgb_left"]
+    if not cameras:
+        raise HmlfdError("the scenario has no rgb_left camera to locate objects in")
+    config = cameras[0].config
+    plant = MultibodyPlant(0.0)
+    ProcessModelDirectives(ModelDirectives(directives=scenario.directives), make_parser(plant))
+    plant.Finalize()
+    context = plant.CreateDefaultContext()
+    model, frame = config.X_PB.base_frame.split("::")
+    base = plant.GetFrameByName(frame, plant.GetModelInstanceByName(model))
+    tcp = plant.GetFrameByName(scenario.gripper.tcp_frame, plant.GetModelInstanceByName(scenario.gripper.model_instance))
+    X_TcpBase = base.CalcPose(context, tcp)
+    intrinsics = config.MakeCameras()[0].core().intrinsics()
+    tan_half = 0.5 * min(intrinsics.width() / intrinsics.focal_x(), intrinsics.height() / intrinsics.focal_y())
+    return X_TcpBase @ config.X_PB.GetDeterministicValue(), float(tan_half)
+
+
+def object_locations(ee_pose: np.ndarray, object_poses: np.ndarray, X_TcpCamera, tan_half_fov: float,
+                     max_range: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """(T, objects, 3) each object's position in the camera's frame (m) and (T, objects) whether
+    it is in the camera's field of view (in front, within the frustum, nearer than max_range),
+    from the recorded tcp poses (T, 7) and true object poses (T, 7 x objects)."""
+    from pydrake.common.eigen_geometry import Quaternion
+    from pydrake.math import RigidTransform
+
+    ee, objects = np.asarray(ee_pose, float), np.asarray(object_poses, float)
+    n = objects.shape[1] // POSE_SIZE
+    positions = np.zeros((len(ee), n, 3))
+    for t in range(len(ee)):
+        q = ee[t, 3:] / np.linalg.norm(ee[t, 3:])
+        X_CW = (RigidTransform(Quaternion(q), ee[t, :3]) @ X_TcpCamera).inverse()
+        for k in range(n):
+            positions[t, k] = X_CW @ objects[t, POSE_SIZE * k:POSE_SIZE * k + 3]
+    z = positions[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inside = (np.abs(positions[..., 0]) < tan_half_fov * z) & (np.abs(positions[..., 1]) < tan_half_fov * z)
+    return positions, (z > 0.02) & (z < max_range) & inside

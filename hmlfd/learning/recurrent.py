@@ -48,6 +48,10 @@ class RecurrentConfig:
     action_weight: float = 1.0  # weight of the action MSE beside the action-type cross-entropy
     observation: str = "vision"  # or "privileged": true object poses, a diagnostic
     chunk: int = 1  # actions predicted per step (ACT's k)
+    # 0: train on whole demonstrations; W: on W-step windows from a zero state (robomimic's RNN
+    # horizon), and replay resets the LSTM state every W steps, so no step count can be memorized
+    horizon: int = 0
+    input_noise: float = 0.0  # std of Gaussian noise on the normalized inputs in training
 
     def __post_init__(self):
         object.__setattr__(self, "state_inputs", tuple(self.state_inputs))  # a saved config holds a list
@@ -62,6 +66,8 @@ class RecurrentConfig:
             raise HmlfdError(f"observation must be one of {', '.join(OBSERVATIONS)}, got {self.observation!r}")
         if not (isinstance(self.chunk, int) and self.chunk >= 1):
             raise HmlfdError(f"chunk must be a whole number >= 1, got {self.chunk!r}")
+        if not (isinstance(self.horizon, int) and self.horizon >= 0):
+            raise HmlfdError(f"horizon must be a whole number >= 0, got {self.horizon!r}")
 
     @property
     def feature_dim(self) -> int:
@@ -89,6 +95,8 @@ class RecurrentPolicy(nn.Module):
         """(B, T, input_dim) -> ({'action_type': (B, T, 3) logits, 'action': (B, T, 7 * chunk)}, (h, c))."""
         if inputs.ndim != 3 or inputs.shape[-1] != self.cfg.input_dim:
             raise HmlfdError(f"the recurrent model expects (B, T, {self.cfg.input_dim}) inputs, got {tuple(inputs.shape)}")
+        if self.training and self.cfg.input_noise > 0:
+            inputs = inputs + self.cfg.input_noise * torch.randn_like(inputs)
         core, state = self.lstm(self.dropout(inputs), state)
         out = {}
         if self.action_type_head is not None:
@@ -99,16 +107,30 @@ class RecurrentPolicy(nn.Module):
 
 
 def sequence_loss(model: RecurrentPolicy, outputs: dict, batch: dict) -> torch.Tensor:
-    """Masked softmax cross-entropy on action types and/or MSE on normalized actions."""
+    """Masked softmax cross-entropy on action types and/or MSE on normalized actions (weighted
+    per chunk element by batch['chunk_weight'] when given)."""
     mask = batch["mask"]
     loss = torch.zeros(())
     if "action_type" in outputs:
         ce = nn.functional.cross_entropy(outputs["action_type"].transpose(1, 2), batch["action_type"], reduction="none")
         loss = loss + (ce * mask).sum() / mask.sum()
     if "action" in outputs:
-        se = ((outputs["action"] - batch["action"]) ** 2).mean(dim=-1)
-        loss = loss + model.cfg.action_weight * (se * mask).sum() / mask.sum()
+        B, T, _ = outputs["action"].shape
+        se = ((outputs["action"] - batch["action"]) ** 2).reshape(B, T, model.cfg.chunk, ACTION_DIM).mean(dim=-1)
+        chunk_weight = batch.get("chunk_weight", torch.ones_like(se))  # which of a chunk's actions count
+        weight = chunk_weight * mask[..., None]
+        loss = loss + model.cfg.action_weight * (se * weight).sum() / weight.sum().clamp(min=1.0)
     return loss
+
+
+def chunk_weights(length: int, chunk: int, kind: str) -> np.ndarray:
+    """(T, chunk) which of each step's chunk targets teach: all of a demonstration's (its future
+    actions are the teacher's plan); only the first of a DAgger rollout's (its later actions were
+    labelled at states the learner went on to visit, not what the teacher would have done)."""
+    weights = np.ones((length, chunk))
+    if kind == "dagger":
+        weights[:, 1:] = 0.0
+    return weights
 
 
 def state_vector(ee_pose, joints, joint_velocity, gripper, keys) -> np.ndarray:

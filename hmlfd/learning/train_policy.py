@@ -18,7 +18,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 
+from hmlfd import DEFAULT_SCENARIO
 from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import write_text_atomically
@@ -26,12 +28,16 @@ from hmlfd.learning import figures
 from hmlfd.learning.action_types import ACTION_TYPE_NAMES, ActionTypeConfig, action_types
 from hmlfd.learning.bundle import PolicyBundle, PolicyConfig, load_encoder, save_bundle
 from hmlfd.learning.demo_data import load_demonstrations
-from hmlfd.learning.encoder import ENCODER_PRESETS, StereoDepthEncoder, depth_targets, encode_frames, rmse_loss
-from hmlfd.learning.privileged import privileged_features, symmetry_orders
+from hmlfd.learning.encoder import (
+    ENCODER_PRESETS, LOCATION_SCALE, StereoDepthEncoder, depth_targets, encode_frames, random_shift, rmse_loss)
+from hmlfd.learning.privileged import left_camera_in_tcp, object_locations, privileged_features, symmetry_orders
 from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
 from hmlfd.learning.recurrent import (
-    JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, RecurrentConfig, RecurrentPolicy, PolicyNormalization, action_targets, robot_state, sequence_loss)
+    ACTION_DIM, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyNormalization, RecurrentConfig, RecurrentPolicy,
+    action_targets, chunk_weights, robot_state, sequence_loss)
+from hmlfd.recording.dataset import read_dataset_info
 from hmlfd.training import fit
+from hmlfd.world.scenario import load_scenario, scenario_from_yaml
 
 
 @dataclass(frozen=True)
@@ -53,11 +59,80 @@ SCHEDULES = {
 NEAR_TRANSITION_S = 1.0
 
 
-def train_encoder(encoder: StereoDepthEncoder, demos, schedule: Schedule, seed: int) -> list[float]:
+class EncoderObjective(torch.nn.Module):
+    """The encoder as trained: random-shift augmentation in training, then the depth
+    reconstruction and, with `locate_objects`, the auxiliary head's object locations."""
+
+    def __init__(self, encoder: StereoDepthEncoder):
+        super().__init__()
+        self.encoder = encoder
+
+    def forward(self, stereo):
+        if self.training:
+            stereo = random_shift(stereo, self.encoder.cfg.random_shift)
+        features = self.encoder.features(stereo[:, 0], stereo[:, 1])
+        locations = self.encoder.locate(features).flatten(1) if self.encoder.locator is not None else None
+        return self.encoder.decoder(features), locations
+
+
+def location_targets(demo, encoder_cfg, camera) -> np.ndarray:
+    """(T, objects * 4): each object's position in the left camera's frame (m) and whether it is in view."""
+    positions, in_view = object_locations(demo.obs["ee_pose"], demo.obs["object_poses"], *camera)
+    return np.concatenate([positions, in_view[..., None]], axis=-1).reshape(len(demo), -1)[:, :4 * encoder_cfg.locate_objects]
+
+
+def location_loss(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Position RMSE (in LOCATION_SCALE units) over the objects in view, plus the in-view cross-entropy."""
+    p, t = predicted.reshape(len(predicted), -1, 4), target.reshape(len(target), -1, 4)
+    seen = t[..., 3]
+    squared = ((p[..., :3] - t[..., :3]) ** 2).sum(-1) / LOCATION_SCALE ** 2
+    position = torch.sqrt((squared * seen).sum() / seen.sum().clamp(min=1.0) + 1e-12)
+    return position + 0.1 * nn.functional.binary_cross_entropy_with_logits(p[..., 3], seen)
+
+
+def train_encoder(encoder: StereoDepthEncoder, demos, schedule: Schedule, seed: int, camera=None) -> list[float]:
     stereo = torch.from_numpy(np.concatenate([np.stack([d.obs["rgb_left"], d.obs["rgb_right"]], axis=1) for d in demos]))
-    targets = torch.cat([depth_targets(d.obs["depth"], encoder.cfg) for d in demos])
-    return fit(encoder, stereo, targets, rmse_loss, schedule.encoder_epochs, schedule.encoder_batch,
+    depth = torch.cat([depth_targets(d.obs["depth"], encoder.cfg) for d in demos])
+    parts = [depth.flatten(1)]
+    if encoder.locator is not None:
+        parts.append(torch.from_numpy(np.concatenate([location_targets(d, encoder.cfg, camera) for d in demos])).float())
+    targets = torch.cat(parts, dim=1)
+    depth_size = depth[0].numel()
+    shape = depth.shape[1:]
+
+    def loss(outputs, packed):
+        reconstruction, locations = outputs
+        total = rmse_loss(reconstruction, packed[:, :depth_size].reshape(-1, *shape))
+        if locations is not None:
+            total = total + location_loss(locations, packed[:, depth_size:])
+        return total
+
+    return fit(EncoderObjective(encoder), stereo, targets, loss, schedule.encoder_epochs, schedule.encoder_batch,
                schedule.encoder_lr, "encoder", seed)
+
+
+@torch.no_grad()
+def location_errors(encoder: StereoDepthEncoder, demos, camera, batch: int = 128) -> dict:
+    """On `demos` (held out): each object's mean position error (cm) over the frames it is in
+    view, and how often the in-view head is right."""
+    encoder.eval()
+    names = ("cup", "nut")[:encoder.cfg.locate_objects]
+    errors, correct, frames = {n: [] for n in names}, 0, 0
+    for d in demos:
+        target = location_targets(d, encoder.cfg, camera).reshape(len(d), -1, 4)
+        out = []
+        for i in range(0, len(d), batch):
+            features = encoder.features(torch.from_numpy(d.obs["rgb_left"][i:i + batch]),
+                                        torch.from_numpy(d.obs["rgb_right"][i:i + batch]))
+            out.append(encoder.locate(features).numpy())
+        predicted = np.concatenate(out)
+        for k, name in enumerate(names):
+            seen = target[:, k, 3] > 0.5
+            errors[name] += list(100 * np.linalg.norm(predicted[seen, k, :3] - target[seen, k, :3], axis=1))
+        correct += int(np.sum((predicted[..., 3] > 0) == (target[..., 3] > 0.5)))
+        frames += target[..., 3].size
+    return {"position_error_cm": {n: float(np.mean(e)) if e else None for n, e in errors.items()},
+            "in_view_accuracy": correct / max(frames, 1)}
 
 
 @torch.no_grad()
@@ -82,15 +157,33 @@ def padded(sequences: list[np.ndarray], dtype=torch.float32) -> torch.Tensor:
     return torch.as_tensor(out, dtype=dtype)
 
 
+WINDOW_BATCH = 32  # windows per step when training on windows
+
+
+def windows(sequences: list[np.ndarray], length: int) -> list[np.ndarray]:
+    """Every sequence cut into windows of `length` steps, starting each length / 2 steps (the last
+    window ends with the sequence)."""
+    out = []
+    for seq in sequences:
+        starts = list(range(0, max(len(seq) - length, 0) + 1, max(length // 2, 1)))
+        if starts[-1] + length < len(seq):
+            starts.append(len(seq) - length)
+        out += [seq[s:s + length] for s in starts]
+    return out
+
+
 def sequence_batch(inputs, targets, labels) -> tuple[torch.Tensor, torch.Tensor]:
-    """(inputs (B, T, D), packed targets (B, T, 7 * chunk + 2): normalized actions, action type, mask)."""
+    """(inputs (B, T, D), packed targets (B, T, 8 * chunk + 2): normalized actions and chunk weights, action type, mask)."""
     masks = [np.ones((len(x), 1)) for x in inputs]
     packed = [np.concatenate([y, lab[:, None], m], axis=1) for y, lab, m in zip(targets, labels, masks)]
     return padded(inputs), padded(packed)
 
 
-def unpack_targets(packed: torch.Tensor) -> dict:
-    return {"action": packed[..., :-2], "action_type": packed[..., -2].long(), "mask": packed[..., -1]}
+def unpack_targets(packed: torch.Tensor, chunk: int) -> dict:
+    """Packed (B, T, 8 * chunk + 2): normalized actions (7 * chunk), chunk weights (chunk), action type, mask."""
+    n = ACTION_DIM * chunk
+    return {"action": packed[..., :n], "chunk_weight": packed[..., n:n + chunk], "action_type": packed[..., -2].long(),
+            "mask": packed[..., -1]}
 
 
 def train_recurrent(cfg: RecurrentConfig, x, y, schedule: Schedule, seed: int) -> tuple[RecurrentPolicy, list[float]]:
@@ -98,7 +191,7 @@ def train_recurrent(cfg: RecurrentConfig, x, y, schedule: Schedule, seed: int) -
     model = RecurrentPolicy(cfg)
 
     def loss(outputs, packed):
-        return sequence_loss(model, outputs[0], unpack_targets(packed))
+        return sequence_loss(model, outputs[0], unpack_targets(packed, cfg.chunk))
 
     losses = fit(model, x, y, loss, schedule.sequence_epochs, schedule.sequence_batch, schedule.sequence_lr,
                  f"{cfg.mode} LSTM", seed)
@@ -168,7 +261,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
                  action_config: ActionTypeConfig = ActionTypeConfig(), schedule: Schedule | None = None,
                  make_figures: bool = True, recurrent: RecurrentConfig = RecurrentConfig(),
                  comparison: bool = True, ensemble_decay: float = PolicyConfig.ensemble_decay,
-                 max_demos: int | None = None) -> dict:
+                 max_demos: int | None = None, encoder_options: dict | None = None) -> dict:
     if preset not in ENCODER_PRESETS:
         raise HmlfdError(f"unknown preset {preset!r} (choose from {', '.join(ENCODER_PRESETS)})")
     schedule = schedule or SCHEDULES[preset]
@@ -192,16 +285,25 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     elif encoder_dir is not None:
         encoder_cfg, encoder = load_encoder(encoder_dir, preset)
     else:
+        encoder_cfg = replace(encoder_cfg, **(encoder_options or {}))
         encoder = StereoDepthEncoder(encoder_cfg)
     t = time.perf_counter()
+    camera = None
+    if encoder is not None and encoder.locator is not None:
+        missing = [d.source for d in demos if "object_poses" not in d.obs]
+        if missing:
+            raise HmlfdError(f"locating objects needs obs/object_poses, which {missing[0]} lacks "
+                             "(record the demonstrations again with this version)")
+        yaml = read_dataset_info(Path(paths[0]))["scenario"]
+        camera = left_camera_in_tcp(scenario_from_yaml(yaml) if yaml else load_scenario(DEFAULT_SCENARIO))
     if encoder is not None and schedule.encoder_epochs:
-        encoder_losses = train_encoder(encoder, train, schedule, seed)
+        encoder_losses = train_encoder(encoder, train, schedule, seed, camera)
     timings["encoder"] = time.perf_counter() - t
     # 2. features, 3. action types, robot state
     t = time.perf_counter()
     raw_inputs, targets, labels = [], [], []
     for d in demos:
-        features = (privileged_features(d.obs["object_poses"], orders) if privileged
+        features = (privileged_features(d.obs["object_poses"], d.obs["ee_pose"], orders) if privileged
                     else encode_frames(encoder, d.obs["rgb_left"], d.obs["rgb_right"]))
         raw_inputs.append(np.concatenate([features, robot_state(d.obs, rate_hz, recurrent.state_inputs)], axis=1))
         targets.append(action_targets(d.obs, d.actions, recurrent.joint_target, recurrent.chunk))
@@ -211,8 +313,14 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     normalization = PolicyNormalization.fit([x for x, k in zip(raw_inputs, is_train) if k],
                                             [y for y, k in zip(targets, is_train) if k])
     inputs = [normalization.inputs(x) for x in raw_inputs]
-    norm_targets = [normalization.targets(y) for y in targets]
-    x, y = sequence_batch(_part(inputs, is_train, True), _part(norm_targets, is_train, True), _part(labels, is_train, True))
+    # each step's chunk weights ride with its targets (see chunk_weights)
+    norm_targets = [np.concatenate([normalization.targets(y), chunk_weights(len(y), recurrent.chunk, d.kind)], axis=1)
+                    for y, d in zip(targets, demos)]
+    train_x, train_y, train_labels = (_part(v, is_train, True) for v in (inputs, norm_targets, labels))
+    if recurrent.horizon:
+        train_x, train_y, train_labels = (windows(v, recurrent.horizon) for v in (train_x, train_y, train_labels))
+        schedule = replace(schedule, sequence_batch=max(schedule.sequence_batch, WINDOW_BATCH))
+    x, y = sequence_batch(train_x, train_y, train_labels)
     # 4. the three recurrent models
     t = time.perf_counter()
     models, final_losses = {}, {}
@@ -231,7 +339,9 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
         "encoder": {"epochs": schedule.encoder_epochs, "from": str(encoder_dir) if encoder_dir else None,
                     "final_loss": encoder_losses[-1] if encoder_losses else None,
                     "train_rmse_m": reconstruction_rmse_m(encoder, train[:4]) if encoder else None,
-                    "valid_rmse_m": reconstruction_rmse_m(encoder, valid) if encoder else None},
+                    "valid_rmse_m": reconstruction_rmse_m(encoder, valid) if encoder else None,
+                    "locate_objects": encoder_cfg.locate_objects, "random_shift": encoder_cfg.random_shift,
+                    "held_out_locations": location_errors(encoder, valid, camera) if camera else None},
         "final_loss": final_losses, "action_types": vars(action_config),
         "state_inputs": list(recurrent.state_inputs), "joint_target": recurrent.joint_target,
         "observation": recurrent.observation, "chunk": recurrent.chunk,
@@ -280,9 +390,13 @@ def write_figures(folder: Path, encoder, valid, labels, predictions, demos, acti
 
 def summary_lines(m: dict) -> list[str]:
     jr, jn = m["joint_rmse"], m["joint_rmse_near_transitions"]
+    located = m["encoder"].get("held_out_locations")
     return [
         (f"encoder depth RMSE on held-out frames: {100 * m['encoder']['valid_rmse_m']:.1f} cm"
-     if m["encoder"]["valid_rmse_m"] is not None else "no encoder: the privileged diagnostic reads true object poses"),
+         if m["encoder"]["valid_rmse_m"] is not None else "no encoder: the privileged diagnostic reads true object poses"),
+        *([("object position error on held-out frames in view: "
+            + ", ".join(f"{n} {v:.1f} cm" if v is not None else f"{n} -" for n, v in located["position_error_cm"].items())
+            + f"; in view right in {100 * located['in_view_accuracy']:.0f} %")] if located else []),
         "action types (" + ", ".join(ACTION_TYPE_NAMES) + "): macro-F1 "
         + ", ".join(f"{n} {v:.3f}" for n, v in m["action_type_macro_f1_by_model"].items())
         + "; timing error " + ", ".join(f"{n} {v:.1f}" if v is not None else f"{n} -"
@@ -320,8 +434,19 @@ def main(argv=None) -> int:
     p.add_argument("--chunk", type=positive_int, default=RecurrentConfig.chunk,
                    help="actions predicted per step (ACT's action chunk, executed with temporal ensembling; 1: the next "
                    "action alone)")
+    p.add_argument("--horizon", type=non_negative_int, default=RecurrentConfig.horizon, metavar="STEPS",
+                   help="train the LSTM on windows of this many steps from a zero state, and reset its state this "
+                   "often at replay (robomimic's RNN horizon; default 0: whole demonstrations, never reset)")
+    p.add_argument("--hidden", type=positive_int, default=RecurrentConfig.hidden, help="LSTM width (default %(default)s)")
+    p.add_argument("--input-noise", type=non_negative_float, default=RecurrentConfig.input_noise,
+                   help="std of Gaussian noise added to the LSTM's normalized inputs in training (default 0)")
     p.add_argument("--ensemble-decay", type=non_negative_float, default=PolicyConfig.ensemble_decay,
                    help="temporal ensembling weight exp(-m i), i = 0 for the oldest chunk's prediction (default %(default)s)")
+    p.add_argument("--locate-objects", action="store_true",
+                   help="give a new encoder the auxiliary head that locates the cup and the nut in the left camera's "
+                   "frame (trained from the recorded true poses, which replay never gives the policy)")
+    p.add_argument("--random-shift", type=non_negative_int, default=0, metavar="PIXELS",
+                   help="random-shift augmentation of a new encoder's training images (default 0: none; robomimic uses 4)")
     p.add_argument("--max-demos", type=positive_int, help="use only the first N demonstrations of each file "
                    "(every tenth held out, as recorded; a learning curve over the same file)")
     p.add_argument("--no-comparison", action="store_true",
@@ -341,12 +466,15 @@ def main(argv=None) -> int:
         schedule = replace(schedule, sequence_epochs=max(args.sequence_epochs, 1))
     action_config = ActionTypeConfig(args.window, ActionTypeConfig.threshold, args.grasp_offset, args.release_offset)
     recurrent = RecurrentConfig(state_inputs=tuple(args.state_inputs), joint_target=args.joint_target,
-                                observation=args.observation, chunk=args.chunk)
+                                observation=args.observation, chunk=args.chunk, horizon=args.horizon,
+                                input_noise=args.input_noise, hidden=args.hidden)
     if args.observation == "privileged" and args.encoder is not None:
         raise HmlfdError("--encoder: the privileged diagnostic has no encoder")
     metrics = train_policy(args.data, args.out, args.preset, args.encoder, args.seed, action_config, schedule,
                            make_figures=not args.no_figures, recurrent=recurrent, comparison=not args.no_comparison,
-                           ensemble_decay=args.ensemble_decay, max_demos=args.max_demos)
+                           ensemble_decay=args.ensemble_decay, max_demos=args.max_demos,
+                           encoder_options={"locate_objects": 2 if args.locate_objects else 0,
+                                            "random_shift": args.random_shift})
     print(f"policy ({args.preset}) trained on {metrics['demos']['train']} demonstrations in {metrics['train_s']:.0f} s "
           f"-> {args.out}")
     for line in summary_lines(metrics):

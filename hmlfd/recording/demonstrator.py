@@ -220,11 +220,14 @@ class ScriptedDemonstrator(LeafSystem):
                 state.get_mutable_abstract_state(self._plan).set_value(retimed)
                 return EventStatus.Succeeded()
             st = retimed
+            replanned = False
             if self._expert and st.segment is not None:
-                st = self._expert_check(context, st, t)
+                st, replanned = self._expert_check(context, st, t)
                 if st is None:  # waiting for the arm to arrive
                     return EventStatus.DidNothing()
             new = self._next(context, st, spec, t)
+            if replanned and new.segment is not None and new.segment.is_move:
+                new = replace(new, segment=flying_start(new.segment, spec.speed_fraction))
         except _PlanningFailure as e:
             new = replace(st, step=e.step, status=FAILED, message=f"step {e.step + 1} ({STEP_NAMES[e.step]}): {e}")
         state.get_mutable_abstract_state(self._plan).set_value(new)
@@ -319,25 +322,26 @@ class ScriptedDemonstrator(LeafSystem):
         return float(np.linalg.norm(poses[self._body[name]].translation() - tcp.translation())) < HELD_DISTANCE
 
     def _expert_check(self, context, st: DemoState, t: float):
-        """The plan to go on from (a phase to redo, a step to go back to), or None to wait."""
+        """(the plan to go on from (a phase to redo, a step to go back to), or None to wait;
+        whether the arm was off its path, so the redone move starts in motion)."""
         q, g = self._measured(context)
         here = Segment(t, 0.0, q, q, st.segment.g1, st.segment.g1)
         says = self._world_says(context, st)
         if says is not None:  # go on from there, from where the arm is
             step, phase, memory, reason = says
             return replace(st, step=step, phase=phase, segment=here, message=reason,
-                           memory={**st.memory, **memory} if phase >= 0 else memory)
+                           memory={**st.memory, **memory} if phase >= 0 else memory), False
         if self._deviation(context, st) > REPLAN_DEVIATION:
             # redo this step's last move (a close or an open redoes the move into contact)
             phase = st.phase - 1 if (st.phase % 4) == 2 else st.phase
-            return replace(st, phase=phase - 1, segment=here)
+            return replace(st, phase=phase - 1, segment=here), True
         contact = st.step < NUM_STEPS and (st.phase % 4) == 1  # the descent / the lowering
         tolerance = CONTACT_ARRIVAL_TOLERANCE if contact else ARRIVAL_TOLERANCE
         arrived = float(np.max(np.abs(q - st.segment.q1))) <= tolerance
         # into contact only once there; a free move goes on after a while (something in the way)
         if not arrived and (contact or t < st.segment.t_end + ARRIVAL_TIMEOUT):
-            return None
-        return st
+            return None, False
+        return st, False
 
     def _next(self, context, st: DemoState, spec: EpisodeSpec, t: float) -> DemoState:
         if st.segment is None:  # first call: start from home, gripper open
@@ -472,6 +476,19 @@ class _PhasePlanner:
 
     def place_retreat(self, where):
         return self.move(self.memory["q_above"], min_time=SLOW_SEGMENT_TIME), self.memory
+
+
+FLYING_START = 0.25  # time fraction of its profile at which a move redone from off the path starts
+
+
+def flying_start(segment: Segment, speed_fraction: float) -> Segment:
+    """The move `segment` (from where the arm is to its goal) as the tail of a longer one, so it
+    starts at FLYING_START of its profile, in motion, instead of from rest: an arm that a learner
+    drove off the path is told to go on at the teacher's pace, not to start over slowly."""
+    b = FLYING_START**3 * (10 - 15 * FLYING_START + 6 * FLYING_START**2)
+    q0 = (segment.q0 - b * segment.q1) / (1 - b)
+    T = move_duration(q0, segment.q1, speed_fraction, segment.T)
+    return replace(segment, t0=segment.t0 - FLYING_START * T, T=T, q0=q0)
 
 
 def _cup_in_box(demo: ScriptedDemonstrator, poses) -> bool:

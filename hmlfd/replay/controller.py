@@ -62,7 +62,7 @@ class CombinedLstmControllerSystem(LeafSystem):
         rc = cfg.recurrent
         self._lstm_shape = (rc.layers, 1, rc.hidden)
         self._state_inputs, self._joint_target = rc.state_inputs, rc.joint_target
-        self._chunk, self._decay = rc.chunk, cfg.ensemble_decay
+        self._chunk, self._decay, self._reset_every = rc.chunk, cfg.ensemble_decay, rc.horizon
         if self._chunk > 1:
             self._window = 1  # temporal ensembling smooths a chunked policy
         self.DeclareVectorInputPort("features", rc.feature_dim)
@@ -115,7 +115,10 @@ class CombinedLstmControllerSystem(LeafSystem):
         velocity = (joints - self._state(context, self._last_joints)) * self._rate if taken > 0 else np.zeros(ARM_DOF)
         state_inputs = state_vector(ee_pose[None], joints[None], velocity[None], gripper[None], self._state_inputs)
         x = self._norm.inputs(np.concatenate([features[None], state_inputs], axis=1))
-        hc = torch.from_numpy(self._state(context, self._lstm).astype(np.float32)).reshape(2, *self._lstm_shape)
+        lstm = self._state(context, self._lstm)
+        if self._reset_every and int(taken) % self._reset_every == 0:  # trained on windows from a zero state
+            lstm = np.zeros_like(lstm)
+        hc = torch.from_numpy(lstm.astype(np.float32)).reshape(2, *self._lstm_shape)
         with torch.no_grad():
             out, (h, c) = self._model(torch.from_numpy(x)[None], (hc[0].contiguous(), hc[1].contiguous()))
         chunk = self._norm.actions(out["action"][0].numpy(), joints[None], self._joint_target)[0]  # (chunk, 7)
@@ -180,10 +183,17 @@ def add_learned_controller(builder: DiagramBuilder, bundle: PolicyBundle, name: 
     controller = builder.AddNamedSystem(f"{name}_controller", CombinedLstmControllerSystem(bundle, filter_window))
     builder.Connect(encoder.GetOutputPort("features"), controller.GetInputPort("features"))
     image = (lambda port: None) if privileged else encoder.GetInputPort
+    if privileged:  # the gripper's own pose, to see the objects from it; the caller feeds ee_pose once
+        from pydrake.systems.primitives import PassThrough
+
+        ee_pose = builder.AddNamedSystem(f"{name}_ee_pose", PassThrough(7))
+        builder.Connect(ee_pose.get_output_port(), controller.GetInputPort("ee_pose"))
+        builder.Connect(ee_pose.get_output_port(), encoder.GetInputPort("ee_pose"))
     return LearnedControllerPorts(
         rgb_left=image("rgb_left"), rgb_right=image("rgb_right"),
         object_poses=encoder.GetInputPort("object_poses") if privileged else None,
-        ee_pose=controller.GetInputPort("ee_pose"), joints=controller.GetInputPort("joints"),
+        ee_pose=ee_pose.get_input_port() if privileged else controller.GetInputPort("ee_pose"),
+        joints=controller.GetInputPort("joints"),
         gripper=controller.GetInputPort("gripper"), joint_command=controller.GetOutputPort("joint_command"),
         gripper_command=controller.GetOutputPort("gripper_command"), action_type=controller.GetOutputPort("action_type"),
         encoder=encoder, controller=controller)
