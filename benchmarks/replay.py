@@ -2,8 +2,9 @@
 """Closed-loop replay speed on this machine: the learned controller (encoder + combined LSTM)
 drives the station at 10 Hz with its wrist stereo cameras rendering, from the initial state of
 one episode seed. Prints the real-time factor (simulated / wall seconds) and the milliseconds of
-one 10 Hz step split into rendering (both stereo images), encoder, LSTM step and physics (the
-station alone, same command rate, no cameras), each measured on its own in the same run.
+one 10 Hz step split into rendering (both stereo images), encoder, LSTM step (its action-chunk
+head included), temporal ensembling of the chunks, and physics (the station alone, same command
+rate, no cameras), each measured on its own in the same run.
 
 With --skills the hierarchical mode (grasp skills on the wrist depth image) is timed too, on
 the same seed and length.
@@ -22,6 +23,7 @@ from hmlfd import DEFAULT_SCENARIO
 from hmlfd.learning.bundle import PolicyBundle, PolicyConfig, load_bundle
 from hmlfd.learning.encoder import ENCODER_PRESETS, StereoDepthEncoder
 from hmlfd.learning.recurrent import PolicyNormalization, RecurrentConfig, RecurrentPolicy
+from hmlfd.replay.controller import temporal_ensemble
 from hmlfd.replay.episode import build_replay_diagram, run_replay_episode
 from hmlfd.world.scenario import load_scenario
 from hmlfd.recording.demonstrator import sample_episode
@@ -29,11 +31,22 @@ from hmlfd.world.station import set_robot_configuration
 from record import physics_only_rtf  # benchmarks/record.py, beside this file
 
 
-def random_bundle(preset: str) -> PolicyBundle:
-    cfg = PolicyConfig(preset=preset, encoder=ENCODER_PRESETS[preset])
-    n = cfg.recurrent.input_dim
-    norm = PolicyNormalization(np.zeros(n), np.ones(n), np.zeros(7), np.full(7, 1e-3))
-    return PolicyBundle(cfg, StereoDepthEncoder(cfg.encoder).eval(), RecurrentPolicy(RecurrentConfig()).eval(), norm)
+def random_bundle(preset: str, chunk: int) -> PolicyBundle:
+    recurrent = RecurrentConfig(chunk=chunk)
+    cfg = PolicyConfig(preset=preset, encoder=ENCODER_PRESETS[preset], recurrent=recurrent,
+                       filter_window=PolicyConfig.filter_window if chunk == 1 else 1)
+    n, m = recurrent.input_dim, recurrent.output_dim
+    norm = PolicyNormalization(np.zeros(n), np.ones(n), np.zeros(m), np.full(m, 1e-3))
+    return PolicyBundle(cfg, StereoDepthEncoder(cfg.encoder).eval(), RecurrentPolicy(recurrent).eval(), norm)
+
+
+def ensemble_ms(chunk: int, repeats: int) -> float:
+    """ACT's temporal ensembling of `chunk` stored chunks, once per 10 Hz step."""
+    chunks = np.random.default_rng(0).normal(size=(chunk, chunk, 7))
+    start = time.perf_counter()
+    for _ in range(repeats):
+        temporal_ensemble(chunks, chunk, 0.1)
+    return 1e3 * (time.perf_counter() - start) / repeats
 
 
 def render_ms_per_step(rd, seed: int, repeats: int) -> float:
@@ -77,6 +90,8 @@ def main():
     p.add_argument("--policy", help="policy bundle folder (default: random weights of --preset)")
     p.add_argument("--skills", help="grasp skill library: also time the hierarchical mode")
     p.add_argument("--preset", default="default", choices=sorted(ENCODER_PRESETS))
+    p.add_argument("--chunk", type=int, default=10, help="action chunk of the random-weight policy (default 10; "
+                   "a --policy brings its own)")
     p.add_argument("--seconds", type=float, default=10.0, help="simulated seconds of closed-loop replay")
     p.add_argument("--seed", type=int, default=100000)
     p.add_argument("--repeats", type=int, default=50)
@@ -84,22 +99,24 @@ def main():
     args = p.parse_args()
     torch.set_num_threads(2)
     scenario = load_scenario(DEFAULT_SCENARIO)
-    bundle = load_bundle(args.policy) if args.policy else random_bundle(args.preset)
+    bundle = load_bundle(args.policy) if args.policy else random_bundle(args.preset, args.chunk)
+    chunk = bundle.config.recurrent.chunk
     rd = build_replay_diagram(scenario, "lstm", bundle)
     run_replay_episode(rd, args.seed, until=0.2)  # warm-up: renderer pipelines, torch kernels
     result = run_replay_episode(rd, args.seed, until=args.seconds)
     rtf = result.sim_time / result.wall_time
     step_ms = {"render": render_ms_per_step(rd, args.seed, args.repeats)}
     step_ms["encoder"], step_ms["lstm"] = inference_ms(bundle, args.repeats)
+    step_ms["ensemble"] = ensemble_ms(chunk, args.repeats)
     # the station alone, holding still with the objects in place, no camera read
     step_ms["physics"] = 100.0 / physics_only_rtf(scenario, sample_episode(scenario, args.seed), args.seconds)
     total = 1e3 * result.wall_time / (result.sim_time * 10)
-    print(f"closed-loop replay ({bundle.config.preset}{', ' + args.policy if args.policy else ', random weights'}): "
+    print(f"closed-loop replay ({bundle.config.preset}, chunk {chunk}{', ' + args.policy if args.policy else ', random weights'}): "
           f"{result.sim_time:.1f} s simulated in {result.wall_time:.1f} s, real-time factor {rtf:.2f}")
     print(f"one 10 Hz step: {total:.1f} ms in the loop; measured apart: " +
           ", ".join(f"{k} {v:.2f} ms" for k, v in step_ms.items()) + f" (sum {sum(step_ms.values()):.1f} ms)")
     figures = {"real_time_factor": rtf, "step_ms": step_ms, "loop_ms_per_step": total,
-               "preset": bundle.config.preset, "simulated_s": result.sim_time}
+               "preset": bundle.config.preset, "chunk": chunk, "simulated_s": result.sim_time}
     if args.skills:
         rd_h = build_replay_diagram(scenario, "hierarchical", bundle, args.skills)
         run_replay_episode(rd_h, args.seed, until=0.2)

@@ -163,6 +163,8 @@ class ScriptedDemonstrator(LeafSystem):
         self.DeclareVectorOutputPort("gripper_command", 1, self._calc_gripper, plan_ticket | {self.time_ticket()})
         self.DeclareVectorOutputPort("step_index", 1, self._calc_step, plan_ticket)
         self.DeclareVectorOutputPort("status", 1, self._calc_status, plan_ticket)
+        # expert mode: how far (rad, largest joint) the arm is from the current move's path
+        self.DeclareVectorOutputPort("deviation", 1, self._calc_deviation, plan_ticket | {self.all_input_ports_ticket()})
 
     # ---- public helpers -------------------------------------------------------------------
     def set_episode(self, context, spec: EpisodeSpec) -> None:
@@ -198,6 +200,10 @@ class ScriptedDemonstrator(LeafSystem):
 
     def _calc_step(self, context, output):
         output.SetFromVector([self.plan(context).step])
+
+    def _calc_deviation(self, context, output):
+        st = self.plan(context)
+        output.SetFromVector([self._deviation(context, st) if st.segment is not None and st.status == RUNNING else 0.0])
 
     def _calc_status(self, context, output):
         output.SetFromVector([self.plan(context).status])

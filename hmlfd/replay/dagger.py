@@ -34,25 +34,33 @@ from hmlfd.world.station import build_station, station_handles
 
 ROLLOUT_MODES = ("lstm", "hierarchical", "privileged")
 SWITCH_PERIOD = 1.0  # s: who drives (teacher or learner) is drawn anew this often
+INTERVENE_DEVIATION = 0.08  # rad off the teacher's path at which it takes the arm for a window
 ARM_DOF = 6
 
 
 class CommandMixer(LeafSystem):
     """learner_joint_command, learner_gripper_command, expert_joint_command,
-    expert_gripper_command -> joint_command, gripper_command, expert_driving (1 or 0).
-    Every `period` seconds the teacher takes the arm with probability beta, drawn from the
-    episode's seed and the window's index; the choice lives in the context's discrete state,
-    beta and the seed in its numeric parameters (`set_episode`)."""
+    expert_gripper_command, expert_deviation -> joint_command, gripper_command, expert_driving
+    (1 or 0). Every `period` seconds the teacher takes the arm with probability beta, drawn from
+    the episode's seed and the window's index; and it steps in for a window whenever the arm is
+    more than `intervene` rad off its path (HG-DAgger's gate, with the teacher as the gatekeeper),
+    so a rollout goes on past the learner's mistakes instead of ending in a knocked-over cup. The
+    choice lives in the context's discrete state, beta and the seed in its numeric parameters
+    (`set_episode`)."""
 
-    def __init__(self, period: float = SWITCH_PERIOD):
+    def __init__(self, period: float = SWITCH_PERIOD, intervene: float = INTERVENE_DEVIATION, rate_hz: float = 10.0):
         super().__init__()
-        self._period = float(period)
+        self._period, self._intervene = float(period), float(intervene)
         for who in ("learner", "expert"):
             self.DeclareVectorInputPort(f"{who}_joint_command", ARM_DOF)
             self.DeclareVectorInputPort(f"{who}_gripper_command", 1)
+        self.DeclareVectorInputPort("expert_deviation", 1)
         self._episode = self.DeclareNumericParameter(_vector([0.0, 0.0]))  # seed, beta
         self._driving = self.DeclareDiscreteState(1)
+        self._intervened_until = self.DeclareDiscreteState(1)  # s
+        self._drawn = self.DeclareDiscreteState(1)  # this window's draw
         self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, self._draw)
+        self.DeclarePeriodicDiscreteUpdateEvent(1.0 / rate_hz, 0.0, self._gate)
         self.DeclareInitializationDiscreteUpdateEvent(self._draw)
         tickets = {self.discrete_state_ticket(self._driving), self.all_input_ports_ticket()}
         self.DeclareVectorOutputPort("joint_command", ARM_DOF, lambda c, o: o.SetFromVector(self._pick(c, "joint")),
@@ -71,7 +79,19 @@ class CommandMixer(LeafSystem):
         seed, beta = context.get_numeric_parameter(self._episode).get_value()
         window = int(round(context.get_time() / self._period))
         teacher = np.random.default_rng([int(seed), 3, window]).random() < beta
-        discrete_state.get_mutable_vector(self._driving).SetFromVector([1.0 if teacher else 0.0])
+        discrete_state.get_mutable_vector(self._drawn).SetFromVector([1.0 if teacher else 0.0])
+        self._decide(context, discrete_state, teacher)
+
+    def _gate(self, context, discrete_state):
+        self._decide(context, discrete_state, context.get_discrete_state(self._drawn).get_value()[0] > 0.5)
+
+    def _decide(self, context, discrete_state, drawn: bool):
+        t = context.get_time()
+        until = context.get_discrete_state(self._intervened_until).get_value()[0]
+        if self._intervene > 0 and self.GetInputPort("expert_deviation").Eval(context)[0] > self._intervene:
+            until = t + self._period
+        discrete_state.get_mutable_vector(self._intervened_until).SetFromVector([until])
+        discrete_state.get_mutable_vector(self._driving).SetFromVector([1.0 if drawn or t < until else 0.0])
 
     def _pick(self, context, what: str) -> np.ndarray:
         who = "expert" if context.get_discrete_state(self._driving).get_value()[0] > 0.5 else "learner"
@@ -84,10 +104,12 @@ def _vector(values):
     return BasicVector(np.asarray(values, dtype=float))
 
 
-def build_dagger_diagram(scenario: Scenario, mode: str, bundle, skills: Path | None = None) -> ReplayDiagram:
+def build_dagger_diagram(scenario: Scenario, mode: str, bundle, skills: Path | None = None,
+                         intervene: float = INTERVENE_DEVIATION) -> ReplayDiagram:
     """One function wires a DAgger rollout: station, the learned controller of `mode`, the
-    teacher in expert mode beside it, the mixer between them and the station, the recorder of
-    observations + the teacher's labels, and the task monitor."""
+    teacher in expert mode beside it, the mixer between them and the station (`intervene` rad
+    off the path hands the arm to the teacher; 0: never), the recorder of observations + the
+    teacher's labels, and the task monitor."""
     if mode not in ROLLOUT_MODES:
         raise HmlfdError(f"DAgger rolls out {', '.join(ROLLOUT_MODES)}, not {mode!r}")
     builder = DiagramBuilder()
@@ -100,7 +122,8 @@ def build_dagger_diagram(scenario: Scenario, mode: str, bundle, skills: Path | N
         plant, scenario, kinematics, DrakeIk(plant, h.arm, h.gripper, scenario.gripper.tcp_frame), expert=True))
     for name in ("joints", "body_poses", "gripper"):
         builder.Connect(station.GetOutputPort(name), expert.GetInputPort(name))
-    mixer = builder.AddNamedSystem("command_mixer", CommandMixer())
+    mixer = builder.AddNamedSystem("command_mixer", CommandMixer(intervene=intervene, rate_hz=scenario.recorder.rate_hz))
+    builder.Connect(expert.GetOutputPort("deviation"), mixer.GetInputPort("expert_deviation"))
     builder.Connect(policy.joint_command, mixer.GetInputPort("learner_joint_command"))
     builder.Connect(policy.gripper_command, mixer.GetInputPort("learner_gripper_command"))
     builder.Connect(expert.GetOutputPort("joint_command"), mixer.GetInputPort("expert_joint_command"))
@@ -147,19 +170,20 @@ class DaggerSettings:
     workers: int = 1
     sequence_epochs: int | None = None
     encoder_epochs: int | None = None
+    intervene: float = INTERVENE_DEVIATION
 
 
 _WORKER = {}
 
 
-def _init_rollout_worker(scenario_yaml: str, skills) -> None:
+def _init_rollout_worker(scenario_yaml: str, skills, intervene: float) -> None:
     import torch
 
     from hmlfd.world.scenario import scenario_from_yaml
 
     torch.set_num_threads(1)
     _WORKER.clear()
-    _WORKER.update(scenario=scenario_from_yaml(scenario_yaml), skills=skills, diagrams={})
+    _WORKER.update(scenario=scenario_from_yaml(scenario_yaml), skills=skills, diagrams={}, intervene=intervene)
 
 
 def _rollout(job):
@@ -169,21 +193,22 @@ def _rollout(job):
     mode, policy, seed, beta = job
     key = (mode, str(policy))
     if key not in _WORKER["diagrams"]:
-        _WORKER["diagrams"] = {key: build_dagger_diagram(_WORKER["scenario"], mode, load_bundle(policy), _WORKER["skills"])}
+        _WORKER["diagrams"] = {key: build_dagger_diagram(_WORKER["scenario"], mode, load_bundle(policy), _WORKER["skills"],
+                                                         _WORKER["intervene"])}
     return run_replay_episode(_WORKER["diagrams"][key], seed, beta=beta)
 
 
-def roll_out(scenario: Scenario, jobs: list, skills, workers: int, on_result) -> None:
+def roll_out(scenario: Scenario, jobs: list, skills, workers: int, on_result, intervene: float = INTERVENE_DEVIATION) -> None:
     """Runs (mode, policy, seed, beta) rollouts, in order, calling on_result(job, result) as each ends."""
     from hmlfd.parallel import worker_pool
     from hmlfd.world.scenario import scenario_to_yaml
 
     if workers > 1:
-        with worker_pool(workers, _init_rollout_worker, (scenario_to_yaml(scenario), skills)) as pool:
+        with worker_pool(workers, _init_rollout_worker, (scenario_to_yaml(scenario), skills, intervene)) as pool:
             for job, result in zip(jobs, pool.imap(_rollout, jobs)):
                 on_result(job, result)
     else:
-        _init_rollout_worker(scenario_to_yaml(scenario), skills)
+        _init_rollout_worker(scenario_to_yaml(scenario), skills, intervene)
         for job in jobs:
             on_result(job, _rollout(job))
 
@@ -211,7 +236,7 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
         schedule = replace(schedule, encoder_epochs=settings.encoder_epochs)
     rc = start_bundle.config.recurrent
     summary = {"data": [str(p) for p in settings.data], "start_policy": str(settings.policy), "modes": list(modes),
-               "betas": beta_schedule(settings.rounds, settings.beta0), "rounds": [],
+               "betas": beta_schedule(settings.rounds, settings.beta0), "intervene": settings.intervene, "rounds": [],
                "demonstrations": None, "eval_seed": settings.eval_seed, "eval_episodes": settings.eval_episodes}
     policy = Path(settings.policy)
     yaml = scenario_to_yaml(scenario)
@@ -232,7 +257,7 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
             progress(f"round {r} {mode} seed {seed}: {int(np.sum(result.step_success == 1))}/6 steps, {n} labelled "
                      f"steps{'; teacher: ' + result.expert_message if result.expert_message else ''}")
 
-        roll_out(scenario, jobs, settings.skills, settings.workers, store)
+        roll_out(scenario, jobs, settings.skills, settings.workers, store, settings.intervene)
         rollout_s = time.perf_counter() - t0
         policy = out / f"round_{r}" / "policy"
         t1 = time.perf_counter()
@@ -314,6 +339,9 @@ def main(argv=None) -> int:
     p.add_argument("--modes", default="lstm,hierarchical", help="learned modes to roll out: lstm and/or hierarchical, or privileged alone (default lstm,hierarchical)")
     p.add_argument("--beta", type=non_negative_float, default=0.5, help="probability that the teacher drives in round 0 "
                    "(default 0.5; 0 in the last round)")
+    p.add_argument("--intervene", type=non_negative_float, default=INTERVENE_DEVIATION, metavar="RAD",
+                   help="the teacher takes the arm for a window when it is this far off the teacher's path "
+                   "(default %(default)s; 0: only beta decides)")
     p.add_argument("--eval-episodes", type=positive_int, default=10, help="held-out episodes per mode after each round")
     p.add_argument("--eval-seed", type=non_negative_int, default=100_000, help="first held-out seed (default 100000)")
     p.add_argument("--sequence-epochs", type=positive_int, help="override the preset's LSTM epochs when retraining")
@@ -339,7 +367,7 @@ def main(argv=None) -> int:
             raise HmlfdError(f"--data {path}: no such file")
     settings = DaggerSettings(tuple(args.data), args.policy, args.skills, args.rounds, args.episodes, args.seed,
                               args.out, modes, args.beta, args.eval_episodes, args.eval_seed, args.workers,
-                              args.sequence_epochs, args.encoder_epochs)
+                              args.sequence_epochs, args.encoder_epochs, args.intervene)
     summary = run_dagger(settings, load_scenario(args.scenario))
     if args.json:
         print_json(summary)
