@@ -6,8 +6,10 @@ folder (default runs/demo/).
   nut_piles  generate nut piles (Algorithm 2) and their grasp labels
   cup_piles  the same for cups
   skills     train the two grasp skills (GPN) into the skill library
-  policy     train the encoder and the combined LSTM (Algorithm 3)
-  evaluate   closed-loop episodes from held-out seeds: scripted, lstm, hierarchical
+  policy     train the encoder and the combined LSTM (Algorithm 3), with the closed-loop levers of
+             RECIPE: action chunks, the encoder's object-locating heads, random-shift augmentation
+  privileged the same learner on the objects' true poses: the diagnostic upper bound
+  evaluate   closed-loop episodes from held-out seeds: scripted, lstm, hierarchical, privileged
   replay     MeshCat HTML of one hierarchical episode
   diagrams   pictures of the record, station and replay diagrams
   summary    summary.json: every stage's figures and wall time
@@ -54,6 +56,10 @@ SIZES = {
 # data shows how it steers back (see record_demonstrations.py --help).
 TEACHER = ["--joint-limit-set", "wrist_down", "--grasp-choices", "1", "--command-noise", "0.03"]
 EVAL_SEED = 100_000
+# The learner's closed-loop levers (README, "Closed loop: the ladder"): ACT's action chunks of one
+# second with temporal ensembling, and an encoder that also locates the cup and the nut, trained
+# with random shifts.
+RECIPE = ["--chunk", "10", "--locate-objects", "--random-shift", "4"]
 
 
 def make_parser() -> ArgumentParser:
@@ -70,7 +76,7 @@ def make_parser() -> ArgumentParser:
 
 def stage_commands(out: Path, size: Size, workers: int) -> list[tuple[str, list[list[str]]]]:
     w = ["--workers", str(workers)]
-    demos, skills, policy = out / "demos.h5", out / "skills", out / "policy"
+    demos, skills, policy, privileged = out / "demos.h5", out / "skills", out / "policy", out / "privileged"
     policy_size = (["--encoder-epochs", str(size.encoder_epochs)] if size.encoder_epochs else []) + (
         ["--sequence-epochs", str(size.sequence_epochs)] if size.sequence_epochs else [])
     return [
@@ -85,8 +91,12 @@ def stage_commands(out: Path, size: Size, workers: int) -> list[tuple[str, list[
                         str(out / "plots" / "cup_pile_labels.png"), *w, "--json"]]),
         ("skills", [["train_gpn.py", "--data", str(out / "piles" / f"{o}.h5"), "--out", str(skills / o),
                      "--epochs", str(size.gpn_epochs), "--json"] for o in ("nut", "cup")]),
-        ("policy", [["train_policy.py", "--data", str(demos), "--out", str(policy), *policy_size, "--json"]]),
-        ("evaluate", [["evaluate_policy.py", "--policy", str(policy), "--skills", str(skills), "--episodes",
+        ("policy", [["train_policy.py", "--data", str(demos), "--out", str(policy), *RECIPE, *policy_size, "--json"]]),
+        ("privileged", [["train_policy.py", "--data", str(demos), "--out", str(privileged), "--observation",
+                         "privileged", "--chunk", "10", "--no-comparison", "--no-figures",
+                         *(["--sequence-epochs", str(size.sequence_epochs)] if size.sequence_epochs else []), "--json"]]),
+        ("evaluate", [["evaluate_policy.py", "--policy", str(policy), "--skills", str(skills), "--privileged-policy",
+                       str(privileged), "--modes", "scripted,lstm,hierarchical,privileged", "--episodes",
                        str(size.episodes), "--seed", str(EVAL_SEED), "--out", str(out / "evaluation.json"),
                        "--figure", str(out / "plots" / "evaluation.png"), *w, "--json"]]),
         ("replay", [["replay.py", "--policy", str(policy), "--skills", str(skills), "--seed", str(EVAL_SEED),
@@ -147,13 +157,15 @@ def summarize(out: Path, size_name: str, stages: dict) -> dict:
                   for o in ("nut", "cup")},
         "skills": {o: {k: result("skills", i).get(k) for k in ("train_piles", "train_s", "valid")}
                    for i, o in enumerate(("nut", "cup"))},
-        "policy": {k: policy.get(k) for k in ("action_type_macro_f1", "joint_rmse", "gripper_rmse_mm", "train_s")},
+        "policy": {**{k: policy.get(k) for k in ("action_type_macro_f1", "joint_rmse", "gripper_rmse_mm", "train_s", "chunk")},
+                   "held_out_locations": (policy.get("encoder") or {}).get("held_out_locations")},
+        "privileged_policy": {k: result("privileged").get(k) for k in ("joint_rmse", "train_s", "chunk")},
         "evaluation": {"modes": evaluation.get("modes"), "num_episodes": evaluation.get("num_episodes"),
                        "seed": evaluation.get("seed")},
         "files": {
             "demonstrations": "demos.h5", "demonstration_html": "demo.html", "replay_html": "replay.html",
             "evaluation": "evaluation.json", "plots": "plots/", "diagrams": "diagrams/", "policy": "policy/",
-            "skills": "skills/", "logs": "logs/",
+            "skills": "skills/", "privileged_policy": "privileged/", "logs": "logs/",
         },
     }
 
@@ -192,7 +204,8 @@ def main(argv=None) -> int:
     print(f"\nmain job done in {summary['total_wall_s'] / 60:.1f} min of stage time: {out}/summary.json")
     modes = summary["evaluation"]["modes"] or {}
     for mode, s in modes.items():
-        print(f"  {mode:<13} full task {s['success_rate'] * 100:.0f}% over {s['n']} episodes")
+        note = " (a diagnostic: true object poses, not a vision result)" if mode == "privileged" else ""
+        print(f"  {mode:<13} full task {s['success_rate'] * 100:.0f}% over {s['n']} episodes{note}")
     print(f"  open {out}/replay.html and {out}/demo.html in a browser; plots in {out}/plots/")
     if args.json:
         print_json(summary)

@@ -159,7 +159,6 @@ class LearnedControllerPorts:
 
     rgb_left: object
     rgb_right: object
-    object_poses: object
     ee_pose: object
     joints: object
     gripper: object
@@ -168,6 +167,7 @@ class LearnedControllerPorts:
     action_type: object
     encoder: LeafSystem  # StereoDepthEncoderSystem, or PrivilegedFeatureSystem for the diagnostic
     controller: CombinedLstmControllerSystem
+    object_poses: object = None
 
 
 def add_learned_controller(builder: DiagramBuilder, bundle: PolicyBundle, name: str = "learned",
