@@ -232,3 +232,26 @@ def test_dagger_run_killed_mid_round_keeps_its_rollouts_and_last_policy(two_demo
     assert bundle.config.recurrent.observation == "privileged"
     summary = (out / "dagger.json").read_text()
     assert '"round": 0' in summary and '"labelled_steps"' in summary
+
+
+def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos, tmp_path, scenario):
+    """An encoder with the object-locating heads, trained with random shifts: training reports the
+    held-out position error from the recorded true poses, and the replay diagram of its bundle
+    reads images only."""
+    from hmlfd.learning.recurrent import RecurrentConfig
+    from hmlfd.learning.train_policy import Schedule, train_policy
+    from hmlfd.replay.episode import build_replay_diagram
+
+    tiny = Schedule(encoder_epochs=1, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=2, sequence_batch=2,
+                    sequence_lr=3e-3)
+    metrics = train_policy([two_demos], tmp_path / "bundle", schedule=tiny, make_figures=False, comparison=False,
+                           recurrent=RecurrentConfig(chunk=3), encoder_options={"locate_objects": 2, "random_shift": 4})
+    located = metrics["encoder"]["held_out_locations"]
+    assert set(located["position_error_cm"]) == {"cup", "nut"}
+    assert all(v is None or (np.isfinite(v) and v > 0) for v in located["position_error_cm"].values())
+    assert 0.0 <= located["in_view_accuracy"] <= 1.0
+    bundle = load_bundle(tmp_path / "bundle")
+    assert bundle.config.encoder.locate_objects == 2 and bundle.encoder.locator is not None
+    rd = build_replay_diagram(scenario, "lstm", bundle)
+    fed = _sources_of(rd.diagram, rd.controller.encoder) | _sources_of(rd.diagram, rd.controller.controller)
+    assert not {port for _, port in fed} & {"object_poses", "body_poses"}
