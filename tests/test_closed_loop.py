@@ -255,3 +255,15 @@ def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos
     rd = build_replay_diagram(scenario, "lstm", bundle)
     fed = _sources_of(rd.diagram, rd.controller.encoder) | _sources_of(rd.diagram, rd.controller.controller)
     assert not {port for _, port in fed} & {"object_poses", "body_poses"}
+
+
+def test_diagnose_grasps_reports_each_seed(privileged_policy):
+    from conftest import last_json, run_script
+
+    proc = run_script("diagnose_grasps.py", "--policy", privileged_policy, "--mode", "privileged", "--episodes", 1,
+                      "--seconds", 2, "--json", check=True)
+    out = last_json(proc.stdout)
+    assert len(out["episodes"]) == 1 and out["episodes"][0]["seed"] == 100000
+    assert out["closed"] in (0, 1)
+    bad = run_script("diagnose_grasps.py", "--policy", privileged_policy, "--mode", "lstm")
+    assert bad.returncode == 2 and "vision bundle" in bad.stderr

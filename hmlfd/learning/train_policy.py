@@ -330,6 +330,10 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     timings["recurrent"] = time.perf_counter() - t
     metrics, predictions = evaluate(models, valid, _part(inputs, is_train, False), _part(labels, is_train, False),
                                     normalization, rate_hz)
+    # the same figure on the training demonstrations: how far the held-out one is from memorizing
+    train_metrics, _ = evaluate({"combined": models["combined"]}, train, _part(inputs, is_train, True),
+                                _part(labels, is_train, True), normalization, rate_hz)
+    metrics["joint_rmse_train"] = {"combined": train_metrics["joint_rmse"]["combined"]}
     train_s = time.perf_counter() - start
     metrics.update({
         "preset": preset, "seed": seed, "data": [str(p) for p in paths],
@@ -401,7 +405,8 @@ def summary_lines(m: dict) -> list[str]:
         + ", ".join(f"{n} {v:.3f}" for n, v in m["action_type_macro_f1_by_model"].items())
         + "; timing error " + ", ".join(f"{n} {v:.1f}" if v is not None else f"{n} -"
                                         for n, v in m["transition_timing_error_steps"].items()) + " steps",
-        "joint-action RMSE (rad): " + ", ".join(f"{n} {v:.4f}" for n, v in jr.items()),
+        "joint-action RMSE (rad): " + ", ".join(f"{n} {v:.4f}" for n, v in jr.items())
+        + (f"; on the training demonstrations: combined {m['joint_rmse_train']['combined']:.4f}" if "joint_rmse_train" in m else ""),
         f"  within +-{NEAR_TRANSITION_S:g} s of transitions: " + ", ".join(f"{n} {v:.4f}" for n, v in jn.items()),
     ]
 
