@@ -123,6 +123,16 @@ def test_action_chunk_targets_hold_still_past_the_end():
                        np.concatenate([actions[:, :6] - joints, actions[:, 6:]], axis=1))  # today's single action
 
 
+def test_chunk_weights_teach_a_rollouts_later_actions_only_while_the_teacher_drove():
+    from hmlfd.learning.recurrent import chunk_weights
+
+    assert np.all(chunk_weights(4, 3) == 1.0)  # a demonstration: the teacher's plan throughout
+    w = chunk_weights(6, 3, np.array([1, 1, 0, 1, 1, 1]))
+    assert w[:, 0].tolist() == [1] * 6  # the teacher's answer at the state itself always teaches
+    assert w[0].tolist() == [1, 1, 0] and w[1].tolist() == [1, 0, 0] and w[2].tolist() == [1, 0, 0]
+    assert w[3].tolist() == [1, 1, 1]
+
+
 def test_privileged_features_see_the_grasp_symmetry_not_the_quaternion_sign():
     orders = symmetry_orders()
     assert orders == (12, 6)  # the cup's six diameters, the nut's three flat pairs
@@ -228,6 +238,8 @@ def test_dagger_run_killed_mid_round_keeps_its_rollouts_and_last_policy(two_demo
         a = f["data/demo_0"].attrs
         assert a["source"] == "dagger" and a["mode"] == "privileged" and 0.0 <= a["beta"] <= 1.0
         assert f["data/demo_0/obs/object_poses"].shape[1] == 14
+        driving = f["data/demo_0/obs/expert_driving"][()]
+        assert driving.shape[1] == 1 and set(np.unique(driving)) <= {0.0, 1.0}
     bundle = load_bundle(out / "round_0" / "policy")
     assert bundle.config.recurrent.observation == "privileged"
     summary = (out / "dagger.json").read_text()

@@ -123,13 +123,20 @@ def sequence_loss(model: RecurrentPolicy, outputs: dict, batch: dict) -> torch.T
     return loss
 
 
-def chunk_weights(length: int, chunk: int, kind: str) -> np.ndarray:
-    """(T, chunk) which of each step's chunk targets teach: all of a demonstration's (its future
-    actions are the teacher's plan); only the first of a DAgger rollout's (its later actions were
-    labelled at states the learner went on to visit, not what the teacher would have done)."""
+def chunk_weights(length: int, chunk: int, expert_driving: np.ndarray | None = None) -> np.ndarray:
+    """(T, chunk) which of each step's chunk targets teach. A demonstration's all: its future
+    actions are the teacher's plan. A DAgger rollout's (`expert_driving`, (T,) or (T, 1), 1 where
+    the teacher drove): the first always, and action t + i only while the teacher drove from t
+    to t + i; the learner's own stretch was labelled at states it went on to reach, not what the
+    teacher would have done from t."""
     weights = np.ones((length, chunk))
-    if kind == "dagger":
-        weights[:, 1:] = 0.0
+    if expert_driving is None:
+        return weights
+    driving = np.asarray(expert_driving, dtype=float).reshape(-1) > 0.5
+    for i in range(1, chunk):
+        ahead = np.minimum(np.arange(length) + i, length - 1)
+        weights[:, i] = weights[:, i - 1] * driving[ahead]
+    weights[:, 1:] *= driving[:, None]
     return weights
 
 

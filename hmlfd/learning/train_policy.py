@@ -314,8 +314,9 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
                                             [y for y, k in zip(targets, is_train) if k])
     inputs = [normalization.inputs(x) for x in raw_inputs]
     # each step's chunk weights ride with its targets (see chunk_weights)
-    norm_targets = [np.concatenate([normalization.targets(y), chunk_weights(len(y), recurrent.chunk, d.kind)], axis=1)
-                    for y, d in zip(targets, demos)]
+    norm_targets = [np.concatenate([normalization.targets(y), chunk_weights(
+        len(y), recurrent.chunk, d.obs.get("expert_driving", np.zeros(len(y))) if d.kind == "dagger" else None)], axis=1)
+        for y, d in zip(targets, demos)]
     train_x, train_y, train_labels = (_part(v, is_train, True) for v in (inputs, norm_targets, labels))
     if recurrent.horizon:
         train_x, train_y, train_labels = (windows(v, recurrent.horizon) for v in (train_x, train_y, train_labels))

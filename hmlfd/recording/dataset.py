@@ -38,9 +38,11 @@ OBS_KEYS = {
     "rgb_right": ((128, 128, 3), np.uint8),
     "depth": ((128, 128, 1), np.float32),
     "object_poses": ((14,), np.float64),
+    "expert_driving": ((1,), np.float64),
 }
-# keys that older files lack; whatever needs one says so when it is missing
-OPTIONAL_OBS_KEYS = ("object_poses",)
+# keys that older files lack (object_poses) or only DAgger rollouts hold (expert_driving: 1 where
+# the teacher drove the arm); whatever needs one says so when it is missing
+OPTIONAL_OBS_KEYS = ("object_poses", "expert_driving")
 IMAGE_KEYS = ("rgb_left", "rgb_right", "depth")
 ACTION_DIM = 7
 ENV_NAME = "hmlfd-task2"

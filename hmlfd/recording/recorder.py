@@ -45,10 +45,12 @@ class EpisodeLog:
 
 
 class DemonstrationRecorder(LeafSystem):
-    def __init__(self, rate_hz: float = 10.0, max_depth: float = 2.0):
+    def __init__(self, rate_hz: float = 10.0, max_depth: float = 2.0, extra_inputs: dict | None = None):
+        """`extra_inputs` (name -> size) are recorded too (a DAgger rollout's expert_driving)."""
         super().__init__()
         self._max_depth = float(max_depth)
-        for name, size in VECTOR_INPUTS.items():
+        self._vector_inputs = {**VECTOR_INPUTS, **(extra_inputs or {})}
+        for name, size in self._vector_inputs.items():
             self.DeclareVectorInputPort(name, size)
         for name in RGB_INPUTS:
             self.DeclareAbstractInputPort(name, AbstractValue.Make(ImageRgba8U()))
@@ -65,7 +67,7 @@ class DemonstrationRecorder(LeafSystem):
 
     def _sample(self, context):
         sample = {"time": np.array([context.get_time()])}
-        for name in VECTOR_INPUTS:
+        for name in self._vector_inputs:
             sample[name] = np.array(self.GetInputPort(name).Eval(context), dtype=np.float64)
         for name in RGB_INPUTS:
             sample[name] = np.array(self.GetInputPort(name).Eval(context).data[:, :, :3], dtype=np.uint8)

@@ -130,8 +130,9 @@ def build_dagger_diagram(scenario: Scenario, mode: str, bundle, skills: Path | N
     builder.Connect(expert.GetOutputPort("gripper_command"), mixer.GetInputPort("expert_gripper_command"))
     builder.Connect(mixer.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
     builder.Connect(mixer.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
-    recorder = builder.AddNamedSystem("rollout_recorder",
-                                      DemonstrationRecorder(scenario.recorder.rate_hz, scenario.recorder.max_depth))
+    recorder = builder.AddNamedSystem("rollout_recorder", DemonstrationRecorder(
+        scenario.recorder.rate_hz, scenario.recorder.max_depth, extra_inputs={"expert_driving": 1}))
+    builder.Connect(mixer.GetOutputPort("expert_driving"), recorder.GetInputPort("expert_driving"))
     for name in VECTOR_INPUTS:  # the labels are the teacher's commands, whoever drove
         source = expert if name in ("step_index", "joint_command", "gripper_command") else station
         builder.Connect(source.GetOutputPort(name), recorder.GetInputPort(name))
