@@ -27,7 +27,8 @@ from pydrake.systems.framework import EventStatus, LeafSystem
 from hmlfd.kinematics.motion import Segment, move_duration
 from hmlfd.kinematics.ur10_ik import JOINT_WEIGHTS, Ur10Kinematics
 from hmlfd.world.models import load_grasp_points
-from hmlfd.world.predicates import HELD_DISTANCE, LIFTED_HEIGHT, NUM_STEPS, STEP_NAMES, is_upright
+from hmlfd.world.predicates import (
+    HELD_DISTANCE, LIFTED_HEIGHT, NUM_STEPS, STEP_NAMES, TaskPoses, cup_in_box, is_upright, nut_in_cup, step_passed)
 from hmlfd.world.scenario import Scenario
 
 MIN_SEGMENT_TIME = 0.5  # s
@@ -221,7 +222,7 @@ class ScriptedDemonstrator(LeafSystem):
         try:
             if st.segment is not None and not self._segment_over(context, retimed, t) \
                     and not (self._expert and self._off_plan(context, retimed, t)):
-                if retimed is st or retimed.segment is st.segment:
+                if retimed.segment is st.segment:
                     return EventStatus.DidNothing()
                 state.get_mutable_abstract_state(self._plan).set_value(retimed)
                 return EventStatus.Succeeded()
@@ -274,14 +275,15 @@ class ScriptedDemonstrator(LeafSystem):
         if kind == "pick":
             name = PICK_PHASES[st.phase]
             # a learner may be ahead of the plan: what the next steps build is already there
-            if st.step == 0 and name == "above" and _cup_in_box(self, poses):
+            world = self._task_poses(poses)
+            if st.step == 0 and name == "above" and cup_in_box(world, self._scenario.task):
                 return 1, len(PLACE_PHASES) - 1, {}, "the cup is in the box already"
-            if st.step == 2 and name == "above" and _nut_in_cup(self, poses):
+            if st.step == 2 and name == "above" and nut_in_cup(world, self._scenario.task):
                 return 3, len(PLACE_PHASES) - 1, {}, "the nut is in the cup already"
             # ... or behind it: what earlier steps built must still hold
-            if st.step == 2 and name == "above" and not _cup_in_box(self, poses):
+            if st.step == 2 and name == "above" and not cup_in_box(world, self._scenario.task):
                 return 0, -1, {}, "the cup is not in the box"
-            if st.step == 4 and name == "above" and not _nut_in_cup(self, poses):
+            if st.step == 4 and name == "above" and not nut_in_cup(world, self._scenario.task):
                 return 2, -1, {}, "the nut is not in the cup"
             if not is_upright(poses[self._body[target]], FALLEN_TILT_DEG):
                 raise _PlanningFailure(f"the {target} fell over", st.step)
@@ -301,7 +303,7 @@ class ScriptedDemonstrator(LeafSystem):
         held = "nut" if target == "cup_rim" else "cup"
         name = PLACE_PHASES[st.phase]
         if name in ("transit", "lower") and not self._holds(poses, tcp, held):
-            if self._placed(st.step, poses):  # put down where it belongs, by someone else
+            if step_passed(st.step, self._task_poses(poses), self._scenario.task):  # put down where it belongs, by someone else
                 return st.step, len(PLACE_PHASES) - 1, {}, f"the {held} is in place already"
             return st.step - 1, -1, {}, f"the {held} was dropped"
         return None
@@ -313,12 +315,9 @@ class ScriptedDemonstrator(LeafSystem):
             return float(poses[self._body["box"]].translation()[2]) + self._scenario.task.box_floor_height
         return 0.0
 
-    def _placed(self, step: int, poses) -> bool:
-        from hmlfd.world.predicates import TaskPoses, step_passed
-
-        box = poses[self._body["box"]]
-        return step_passed(step, TaskPoses(poses[self._body["cup"]], poses[self._body["nut"]], box, box),
-                           self._scenario.task)
+    def _task_poses(self, poses) -> TaskPoses:
+        b = self._body
+        return TaskPoses(poses[b["cup"]], poses[b["nut"]], poses[b["box"]], poses[self._tcp_body] @ self._X_BTcp)
 
     def _opening(self, name) -> float:
         width = min(float(np.linalg.norm(b - a)) for a, b in self._grasps[name])
@@ -495,20 +494,6 @@ def flying_start(segment: Segment, speed_fraction: float) -> Segment:
     q0 = (segment.q0 - b * segment.q1) / (1 - b)
     T = move_duration(q0, segment.q1, speed_fraction, segment.T)
     return replace(segment, t0=segment.t0 - FLYING_START * T, T=T, q0=q0)
-
-
-def _cup_in_box(demo: ScriptedDemonstrator, poses) -> bool:
-    from hmlfd.world.predicates import TaskPoses, cup_in_box
-
-    box = poses[demo._body["box"]]
-    return cup_in_box(TaskPoses(poses[demo._body["cup"]], poses[demo._body["nut"]], box, box), demo._scenario.task)
-
-
-def _nut_in_cup(demo: ScriptedDemonstrator, poses) -> bool:
-    from hmlfd.world.predicates import TaskPoses, nut_in_cup
-
-    box = poses[demo._body["box"]]
-    return nut_in_cup(TaskPoses(poses[demo._body["cup"]], poses[demo._body["nut"]], box, box), demo._scenario.task)
 
 
 def perturbation(seed: int, t: float) -> np.ndarray:
