@@ -3,7 +3,6 @@ ensembling, the privileged diagnostic kept out of every other replay diagram, an
 on the real simulator."""
 
 import dataclasses
-import os
 import signal
 import subprocess
 import sys
