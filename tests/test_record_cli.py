@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 import pytest
 
-from hmlfd.recording.dataset import OBS_KEYS, load_demo, read_dataset_info
+from hmlfd.recording.dataset import OBS_KEYS, ROLLOUT_ONLY_OBS_KEYS, load_demo, read_dataset_info
 from hmlfd.world.predicates import STEP_NAMES
 
 from conftest import SCRIPTS, last_json, run_script
@@ -34,8 +34,12 @@ def test_dataset_schema_and_dtypes(recorded, scenario):
         assert int(demo.attrs["seed"]) == 3 and bool(demo.attrs["success"])
         assert demo.attrs["step_success"].tolist() == [1] * 6
         for key, (shape, dtype) in OBS_KEYS.items():
+            if key in ROLLOUT_ONLY_OBS_KEYS:  # who drove: DAgger rollouts only
+                assert key not in demo["obs"]
+                continue
             ds = demo["obs"][key]
             assert ds.shape == (n,) + shape and ds.dtype == dtype, key
+        assert demo.attrs["source"] == "demonstration"
         assert demo["obs"]["rgb_left"].compression == "gzip"
         assert demo["actions"].shape == (n, 7) and demo["actions"].dtype == np.float64
         assert demo["dones"].shape == (n,) and demo["dones"][-1] == 1 and demo["dones"][:-1].sum() == 0

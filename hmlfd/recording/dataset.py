@@ -43,6 +43,7 @@ OBS_KEYS = {
 # keys that older files lack (object_poses) or only DAgger rollouts hold (expert_driving: 1 where
 # the teacher drove the arm); whatever needs one says so when it is missing
 OPTIONAL_OBS_KEYS = ("object_poses", "expert_driving")
+ROLLOUT_ONLY_OBS_KEYS = ("expert_driving",)
 IMAGE_KEYS = ("rgb_left", "rgb_right", "depth")
 ACTION_DIM = 7
 ENV_NAME = "hmlfd-task2"
