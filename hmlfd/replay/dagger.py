@@ -245,7 +245,7 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
         t0 = time.perf_counter()
         jobs = [(mode, policy, settings.seed + r * settings.episodes + i, beta)
                 for i in range(settings.episodes) for mode in modes]
-        labelled = {"episodes": 0, "steps": 0, "teacher_steps": 0}
+        labelled = {"episodes": 0, "steps": 0}
 
         def store(job, result):
             mode, _, seed, b = job
