@@ -103,17 +103,13 @@ def object_locations(ee_pose: np.ndarray, object_poses: np.ndarray, X_TcpCamera,
     """(T, objects, 3) each object's position in the camera's frame (m) and (T, objects) whether
     it is in the camera's field of view (in front, within the frustum, nearer than max_range),
     from the recorded tcp poses (T, 7) and true object poses (T, 7 x objects)."""
-    from pydrake.common.eigen_geometry import Quaternion
-    from pydrake.math import RigidTransform
-
     ee, objects = np.asarray(ee_pose, float), np.asarray(object_poses, float)
     n = objects.shape[1] // POSE_SIZE
-    positions = np.zeros((len(ee), n, 3))
-    for t in range(len(ee)):
-        q = ee[t, 3:] / np.linalg.norm(ee[t, 3:])
-        X_CW = (RigidTransform(Quaternion(q), ee[t, :3]) @ X_TcpCamera).inverse()
-        for k in range(n):
-            positions[t, k] = X_CW @ objects[t, POSE_SIZE * k:POSE_SIZE * k + 3]
+    R_WT = _rotation(ee[:, 3:])
+    R_WC = R_WT @ X_TcpCamera.rotation().matrix()
+    p_WC = ee[:, :3] + R_WT @ X_TcpCamera.translation()
+    points = objects.reshape(len(objects), n, POSE_SIZE)[..., :3]
+    positions = np.einsum("tji,tkj->tki", R_WC, points - p_WC[:, None])  # R_WC^T (p_WO - p_WC)
     z = positions[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         inside = (np.abs(positions[..., 0]) < tan_half_fov * z) & (np.abs(positions[..., 1]) < tan_half_fov * z)

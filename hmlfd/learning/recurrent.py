@@ -133,10 +133,8 @@ def chunk_weights(length: int, chunk: int, expert_driving: np.ndarray | None = N
     if expert_driving is None:
         return weights
     driving = np.asarray(expert_driving, dtype=float).reshape(-1) > 0.5
-    for i in range(1, chunk):
-        ahead = np.minimum(np.arange(length) + i, length - 1)
-        weights[:, i] = weights[:, i - 1] * driving[ahead]
-    weights[:, 1:] *= driving[:, None]
+    ahead = driving[np.minimum(np.arange(length)[:, None] + np.arange(chunk)[None], length - 1)]  # (T, chunk)
+    weights[:, 1:] = np.cumprod(ahead, axis=1)[:, 1:]
     return weights
 
 

@@ -252,6 +252,13 @@ def evaluate(models: dict, demos, inputs, labels, normalization: PolicyNormaliza
     return metrics, predictions
 
 
+def _require_object_poses(demos, what: str) -> None:
+    missing = [d.source for d in demos if "object_poses" not in d.obs]
+    if missing:
+        raise HmlfdError(f"{what} needs obs/object_poses, which {missing[0]} lacks "
+                         "(record the demonstrations again with this version)")
+
+
 def _part(items: list, is_train: list[bool], train_part: bool) -> list:
     """The items of the training (or the held-out) demonstrations, in order."""
     return [v for v, k in zip(items, is_train) if k == train_part]
@@ -277,10 +284,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     privileged = recurrent.observation == "privileged"
     encoder_cfg, encoder, encoder_losses = ENCODER_PRESETS[preset], None, []
     if privileged:
-        missing = [d.source for d in demos if "object_poses" not in d.obs]
-        if missing:
-            raise HmlfdError(f"the privileged diagnostic needs obs/object_poses, which {missing[0]} lacks "
-                             "(record the demonstrations again with this version)")
+        _require_object_poses(demos, "the privileged diagnostic")
         orders = symmetry_orders()
     elif encoder_dir is not None:
         encoder_cfg, encoder = load_encoder(encoder_dir, preset)
@@ -290,10 +294,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     t = time.perf_counter()
     camera = None
     if encoder is not None and encoder.locator is not None:
-        missing = [d.source for d in demos if "object_poses" not in d.obs]
-        if missing:
-            raise HmlfdError(f"locating objects needs obs/object_poses, which {missing[0]} lacks "
-                             "(record the demonstrations again with this version)")
+        _require_object_poses(demos, "locating objects")
         yaml = read_dataset_info(Path(paths[0]))["scenario"]
         camera = left_camera_in_tcp(scenario_from_yaml(yaml) if yaml else load_scenario(DEFAULT_SCENARIO))
     if encoder is not None and schedule.encoder_epochs:

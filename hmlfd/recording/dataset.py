@@ -108,8 +108,7 @@ def append_episode(path: Path, scenario_yaml: str, rate_hz: float, result, start
 def _write_demo(group, result, attrs: dict) -> None:
     obs, actions, dones = episode_arrays(result.data)
     group.attrs["seed"] = result.seed
-    group.attrs["source"] = attrs.get("source", "demonstration")
-    for key, value in attrs.items():
+    for key, value in {"source": "demonstration", **attrs}.items():
         group.attrs[key] = value
     group.attrs["success"] = bool(result.success)
     group.attrs["step_success"] = np.asarray(result.step_success, dtype=np.int8)

@@ -270,12 +270,12 @@ class ScriptedDemonstrator(LeafSystem):
             return None
         poses = self.get_input_port(1).Eval(context)
         kind, target = STEPS[st.step]
-        tcp = poses[self._tcp_body] @ self._X_BTcp
+        world = self._task_poses(poses)
+        tcp = world.tcp
         _, g = self._measured(context)
         if kind == "pick":
             name = PICK_PHASES[st.phase]
             # a learner may be ahead of the plan: what the next steps build is already there
-            world = self._task_poses(poses)
             if st.step == 0 and name == "above" and cup_in_box(world, self._scenario.task):
                 return 1, len(PLACE_PHASES) - 1, {}, "the cup is in the box already"
             if st.step == 2 and name == "above" and nut_in_cup(world, self._scenario.task):
@@ -303,7 +303,7 @@ class ScriptedDemonstrator(LeafSystem):
         held = "nut" if target == "cup_rim" else "cup"
         name = PLACE_PHASES[st.phase]
         if name in ("transit", "lower") and not self._holds(poses, tcp, held):
-            if step_passed(st.step, self._task_poses(poses), self._scenario.task):  # put down where it belongs, by someone else
+            if step_passed(st.step, world, self._scenario.task):  # put down where it belongs, by someone else
                 return st.step, len(PLACE_PHASES) - 1, {}, f"the {held} is in place already"
             return st.step - 1, -1, {}, f"the {held} was dropped"
         return None

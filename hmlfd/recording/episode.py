@@ -28,40 +28,55 @@ class RecordDiagram:
     meshcat: object = None
 
 
+def add_teacher(builder: DiagramBuilder, station, scenario: Scenario, name: str = "scripted_demonstrator",
+                expert: bool = False) -> ScriptedDemonstrator:
+    """Adds the scripted teacher (in expert mode: answering from any state), reading the
+    station's joints, gripper and body poses; its commands are left for the caller to connect."""
+    h = station_handles(station, scenario)
+    kinematics = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
+                                           scenario.gripper.tcp_frame)
+    teacher = builder.AddNamedSystem(name, ScriptedDemonstrator(
+        h.plant, scenario, kinematics, DrakeIk(h.plant, h.arm, h.gripper, scenario.gripper.tcp_frame), expert=expert))
+    for port in ("joints", "body_poses", "gripper"):
+        builder.Connect(station.GetOutputPort(port), teacher.GetInputPort(port))
+    return teacher
+
+
+def add_recorder(builder: DiagramBuilder, station, teacher: ScriptedDemonstrator, scenario: Scenario,
+                 name: str = "demonstration_recorder", extra_inputs: dict | None = None) -> DemonstrationRecorder:
+    """Adds a recorder of the station's observations with the teacher's commands and step index
+    as the labels (whoever drives the arm); `extra_inputs` are left for the caller to connect."""
+    recorder = builder.AddNamedSystem(name, DemonstrationRecorder(scenario.recorder.rate_hz,
+                                                                  scenario.recorder.max_depth, extra_inputs))
+    for port in VECTOR_INPUTS:
+        source = teacher if port in ("step_index", "joint_command", "gripper_command") else station
+        builder.Connect(source.GetOutputPort(port), recorder.GetInputPort(port))
+    for port in RGB_INPUTS + DEPTH_INPUTS:
+        builder.Connect(station.GetOutputPort(port), recorder.GetInputPort(port))
+    return recorder
+
+
+def add_task_monitor(builder: DiagramBuilder, station, scenario: Scenario) -> TaskMonitor:
+    """Adds the TaskMonitor, reading the station's body poses (its step_index is left unconnected)."""
+    h = station_handles(station, scenario)
+    tcp = h.plant.GetFrameByName(scenario.gripper.tcp_frame, h.gripper)
+    monitor = builder.AddNamedSystem(
+        "task_monitor", TaskMonitor(h.plant, scenario.task, tcp.body().index(), tcp.GetFixedPoseInBodyFrame()))
+    builder.Connect(station.GetOutputPort("body_poses"), monitor.GetInputPort("body_poses"))
+    return monitor
+
+
 def build_record_diagram(scenario: Scenario, meshcat=None, expert: bool = False) -> RecordDiagram:
     """One function wires the whole record diagram; MeshCat is optional. `expert` makes the
     demonstrator answer from any state (see ScriptedDemonstrator)."""
     builder = DiagramBuilder()
     station = builder.AddSystem(build_station(scenario, meshcat))
-    h = station_handles(station, scenario)
-    plant = h.plant
-    plant_context = plant.CreateDefaultContext()
-    kinematics = Ur10Kinematics.from_plant(plant, plant_context, h.arm, h.gripper, scenario.gripper.tcp_frame)
-    demonstrator = builder.AddNamedSystem(
-        "scripted_demonstrator",
-        ScriptedDemonstrator(plant, scenario, kinematics, DrakeIk(plant, h.arm, h.gripper, scenario.gripper.tcp_frame),
-                             expert=expert),
-    )
-    recorder = builder.AddNamedSystem(
-        "demonstration_recorder", DemonstrationRecorder(scenario.recorder.rate_hz, scenario.recorder.max_depth)
-    )
-    tcp = plant.GetFrameByName(scenario.gripper.tcp_frame, h.gripper)
-    monitor = builder.AddNamedSystem(
-        "task_monitor", TaskMonitor(plant, scenario.task, tcp.body().index(), tcp.GetFixedPoseInBodyFrame())
-    )
-
-    builder.Connect(station.GetOutputPort("joints"), demonstrator.GetInputPort("joints"))
-    builder.Connect(station.GetOutputPort("body_poses"), demonstrator.GetInputPort("body_poses"))
-    builder.Connect(station.GetOutputPort("gripper"), demonstrator.GetInputPort("gripper"))
+    demonstrator = add_teacher(builder, station, scenario, expert=expert)
     builder.Connect(demonstrator.GetOutputPort("driven_joint_command"), station.GetInputPort("joint_command"))
     builder.Connect(demonstrator.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
-    builder.Connect(station.GetOutputPort("body_poses"), monitor.GetInputPort("body_poses"))
+    recorder = add_recorder(builder, station, demonstrator, scenario)
+    monitor = add_task_monitor(builder, station, scenario)
     builder.Connect(demonstrator.GetOutputPort("step_index"), monitor.GetInputPort("step_index"))
-    for name in VECTOR_INPUTS:
-        source = demonstrator if name in ("step_index", "joint_command", "gripper_command") else station
-        builder.Connect(source.GetOutputPort(name), recorder.GetInputPort(name))
-    for name in RGB_INPUTS + DEPTH_INPUTS:
-        builder.Connect(station.GetOutputPort(name), recorder.GetInputPort(name))
     diagram = builder.Build()
     diagram.set_name("record_demonstrations")
     return RecordDiagram(scenario, diagram, station, demonstrator, recorder, monitor, meshcat)

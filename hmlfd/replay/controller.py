@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.systems.primitives import PassThrough
 from pydrake.systems.sensors import ImageRgba8U
 
 from hmlfd.learning.bundle import PolicyBundle
@@ -175,25 +176,22 @@ def add_learned_controller(builder: DiagramBuilder, bundle: PolicyBundle, name: 
     """Adds the encoder (or, for a privileged bundle, the true-pose features) and the
     combined-LSTM controller to `builder`, wires features between them, and returns the input
     and output ports left for the caller to connect."""
-    privileged = bundle.config.recurrent.observation == "privileged"
-    if privileged:
-        encoder = builder.AddNamedSystem(f"{name}_privileged_features", PrivilegedFeatureSystem())
-    else:
-        encoder = builder.AddNamedSystem(f"{name}_encoder", StereoDepthEncoderSystem(bundle.encoder))
     controller = builder.AddNamedSystem(f"{name}_controller", CombinedLstmControllerSystem(bundle, filter_window))
-    builder.Connect(encoder.GetOutputPort("features"), controller.GetInputPort("features"))
-    image = (lambda port: None) if privileged else encoder.GetInputPort
-    if privileged:  # the gripper's own pose, to see the objects from it; the caller feeds ee_pose once
-        from pydrake.systems.primitives import PassThrough
-
+    if bundle.config.recurrent.observation == "privileged":
+        encoder = builder.AddNamedSystem(f"{name}_privileged_features", PrivilegedFeatureSystem())
+        # the gripper's own pose, to see the objects from: the caller feeds ee_pose once, to both
         ee_pose = builder.AddNamedSystem(f"{name}_ee_pose", PassThrough(7))
         builder.Connect(ee_pose.get_output_port(), controller.GetInputPort("ee_pose"))
         builder.Connect(ee_pose.get_output_port(), encoder.GetInputPort("ee_pose"))
+        inputs = {"rgb_left": None, "rgb_right": None, "object_poses": encoder.GetInputPort("object_poses"),
+                  "ee_pose": ee_pose.get_input_port()}
+    else:
+        encoder = builder.AddNamedSystem(f"{name}_encoder", StereoDepthEncoderSystem(bundle.encoder))
+        inputs = {"rgb_left": encoder.GetInputPort("rgb_left"), "rgb_right": encoder.GetInputPort("rgb_right"),
+                  "object_poses": None, "ee_pose": controller.GetInputPort("ee_pose")}
+    builder.Connect(encoder.GetOutputPort("features"), controller.GetInputPort("features"))
     return LearnedControllerPorts(
-        rgb_left=image("rgb_left"), rgb_right=image("rgb_right"),
-        object_poses=encoder.GetInputPort("object_poses") if privileged else None,
-        ee_pose=ee_pose.get_input_port() if privileged else controller.GetInputPort("ee_pose"),
-        joints=controller.GetInputPort("joints"),
-        gripper=controller.GetInputPort("gripper"), joint_command=controller.GetOutputPort("joint_command"),
+        **inputs, joints=controller.GetInputPort("joints"), gripper=controller.GetInputPort("gripper"),
+        joint_command=controller.GetOutputPort("joint_command"),
         gripper_command=controller.GetOutputPort("gripper_command"), action_type=controller.GetOutputPort("action_type"),
         encoder=encoder, controller=controller)

@@ -24,13 +24,10 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem
 
 from hmlfd.errors import HmlfdError
 from hmlfd.files import write_text_atomically
-from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
-from hmlfd.recording.demonstrator import ScriptedDemonstrator
-from hmlfd.recording.recorder import DEPTH_INPUTS, RGB_INPUTS, VECTOR_INPUTS, DemonstrationRecorder
+from hmlfd.recording.episode import add_recorder, add_task_monitor, add_teacher
 from hmlfd.replay.episode import ReplayDiagram, add_policy
-from hmlfd.world.predicates import TaskMonitor
 from hmlfd.world.scenario import Scenario
-from hmlfd.world.station import build_station, station_handles
+from hmlfd.world.station import build_station
 
 ROLLOUT_MODES = ("lstm", "hierarchical", "privileged")
 SWITCH_PERIOD = 1.0  # s: who drives (teacher or learner) is drawn anew this often
@@ -115,13 +112,7 @@ def build_dagger_diagram(scenario: Scenario, mode: str, bundle, skills: Path | N
     builder = DiagramBuilder()
     station = builder.AddSystem(build_station(scenario))
     policy = add_policy(builder, station, scenario, mode, bundle, skills)
-    h = station_handles(station, scenario)
-    plant = h.plant
-    kinematics = Ur10Kinematics.from_plant(plant, plant.CreateDefaultContext(), h.arm, h.gripper, scenario.gripper.tcp_frame)
-    expert = builder.AddNamedSystem("expert", ScriptedDemonstrator(
-        plant, scenario, kinematics, DrakeIk(plant, h.arm, h.gripper, scenario.gripper.tcp_frame), expert=True))
-    for name in ("joints", "body_poses", "gripper"):
-        builder.Connect(station.GetOutputPort(name), expert.GetInputPort(name))
+    expert = add_teacher(builder, station, scenario, name="expert", expert=True)
     mixer = builder.AddNamedSystem("command_mixer", CommandMixer(intervene=intervene, rate_hz=scenario.recorder.rate_hz))
     builder.Connect(expert.GetOutputPort("deviation"), mixer.GetInputPort("expert_deviation"))
     builder.Connect(policy.joint_command, mixer.GetInputPort("learner_joint_command"))
@@ -130,18 +121,11 @@ def build_dagger_diagram(scenario: Scenario, mode: str, bundle, skills: Path | N
     builder.Connect(expert.GetOutputPort("gripper_command"), mixer.GetInputPort("expert_gripper_command"))
     builder.Connect(mixer.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
     builder.Connect(mixer.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
-    recorder = builder.AddNamedSystem("rollout_recorder", DemonstrationRecorder(
-        scenario.recorder.rate_hz, scenario.recorder.max_depth, extra_inputs={"expert_driving": 1}))
+    # the labels are the teacher's commands, whoever drove
+    recorder = add_recorder(builder, station, expert, scenario, name="rollout_recorder",
+                            extra_inputs={"expert_driving": 1})
     builder.Connect(mixer.GetOutputPort("expert_driving"), recorder.GetInputPort("expert_driving"))
-    for name in VECTOR_INPUTS:  # the labels are the teacher's commands, whoever drove
-        source = expert if name in ("step_index", "joint_command", "gripper_command") else station
-        builder.Connect(source.GetOutputPort(name), recorder.GetInputPort(name))
-    for name in RGB_INPUTS + DEPTH_INPUTS:
-        builder.Connect(station.GetOutputPort(name), recorder.GetInputPort(name))
-    tcp = plant.GetFrameByName(scenario.gripper.tcp_frame, h.gripper)
-    monitor = builder.AddNamedSystem(
-        "task_monitor", TaskMonitor(plant, scenario.task, tcp.body().index(), tcp.GetFixedPoseInBodyFrame()))
-    builder.Connect(station.GetOutputPort("body_poses"), monitor.GetInputPort("body_poses"))
+    monitor = add_task_monitor(builder, station, scenario)
     diagram = builder.Build()
     diagram.set_name(f"dagger_{mode}")
     return ReplayDiagram(scenario, mode, diagram, station, policy.controller, monitor, policy.switch,

@@ -27,7 +27,8 @@ from hmlfd import DIAGRAMS_DIR
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.bundle import PolicyBundle
 from hmlfd.recording.demonstrator import sample_episode
-from hmlfd.recording.episode import advance_episode, build_record_diagram, initial_object_poses, run_episode
+from hmlfd.recording.episode import (
+    add_task_monitor, advance_episode, build_record_diagram, initial_object_poses, run_episode)
 from hmlfd.replay.controller import LearnedControllerPorts, add_learned_controller
 from hmlfd.world.predicates import NUM_STEPS, TaskMonitor, object_positions
 from hmlfd.world.scenario import Scenario
@@ -153,11 +154,7 @@ def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | N
     builder.Connect(policy.joint_command, station.GetInputPort("joint_command"))
     builder.Connect(policy.gripper_command, station.GetInputPort("gripper_command"))
     ports, switch = policy.controller, policy.switch
-    h = station_handles(station, scenario)
-    tcp = h.plant.GetFrameByName(scenario.gripper.tcp_frame, h.gripper)
-    monitor = builder.AddNamedSystem(
-        "task_monitor", TaskMonitor(h.plant, scenario.task, tcp.body().index(), tcp.GetFixedPoseInBodyFrame()))
-    builder.Connect(station.GetOutputPort("body_poses"), monitor.GetInputPort("body_poses"))
+    monitor = add_task_monitor(builder, station, scenario)
     diagram = builder.Build()
     diagram.set_name(f"replay_{mode}")
     return ReplayDiagram(scenario, mode, diagram, station, ports, monitor, switch, meshcat=meshcat)
