@@ -122,6 +122,70 @@ def test_action_chunk_targets_hold_still_past_the_end():
                        np.concatenate([actions[:, :6] - joints, actions[:, 6:]], axis=1))  # today's single action
 
 
+def test_pose_arithmetic_round_trips_and_survives_half_turns():
+    from pydrake.math import RollPitchYaw
+
+    from hmlfd.kinematics.poses import compose_relative, matrix_rotvecs, relative_poses, rotvec_matrices
+
+    rng = np.random.default_rng(0)
+    R = np.stack([RotationMatrix(RollPitchYaw(rng.uniform(-np.pi, np.pi, 3))).matrix() for _ in range(200)]
+                 + [RotationMatrix.MakeXRotation(np.pi).matrix(), RotationMatrix.MakeZRotation(np.pi - 1e-5).matrix(),
+                    np.eye(3)])
+    assert np.allclose(rotvec_matrices(matrix_rotvecs(R)), R, atol=1e-9)
+    X = np.tile(np.eye(4), (len(R), 1, 1))
+    X[:, :3, :3], X[:, :3, 3] = R, rng.normal(size=(len(R), 3))
+    Y = X[::-1].copy()
+    assert np.allclose(compose_relative(X, relative_poses(X, Y)), Y, atol=1e-9)
+    assert np.allclose(relative_poses(X, X), 0.0, atol=1e-9)
+
+
+def test_tcp_action_targets_solve_back_to_the_commanded_joints(scenario):
+    from hmlfd.kinematics.ur10_ik import Ur10Kinematics
+
+    kinematics = Ur10Kinematics.from_scenario(scenario)
+    assert Ur10Kinematics.from_vector(kinematics.to_vector()).to_vector() == kinematics.to_vector()
+    ramp = np.linspace(0.0, 0.2, 5)[:, None] * np.array([1.0, -0.5, 0.5, 0.3, 0.2, -0.4])
+    joints = np.asarray(scenario.arm.home) + ramp
+    actions = np.concatenate([joints + 0.03, np.full((5, 1), 0.05)], axis=1)
+    y = action_targets({"joints": joints}, actions, "tcp", chunk=2, kinematics=kinematics).reshape(5, 2, 7)
+    q, solved = kinematics.solve_relative(joints, y[:, 0, :6])
+    assert solved.all() and np.allclose(q, actions[:, :6], atol=1e-6)
+    q, _ = kinematics.solve_relative(joints[:-1], y[:-1, 1, :6])  # the chunk's second: the next command
+    assert np.allclose(q, actions[1:, :6], atol=1e-6)
+    assert np.allclose(y[..., 6], 0.05)
+    far = y[:, 0, :6].copy()
+    far[:, 2] += 5.0  # 5 m along the tcp's z: out of reach, so the arm holds still
+    q, solved = kinematics.solve_relative(joints, far)
+    assert not solved.any() and np.allclose(q, joints)
+    with pytest.raises(Exception, match="kinematics"):
+        action_targets({"joints": joints}, actions, "tcp")
+
+
+def test_aimed_action_head_follows_its_anchor_with_gain_one():
+    import torch
+
+    from hmlfd.learning.recurrent import PolicyNormalization, RecurrentConfig, RecurrentPolicy
+
+    cfg = RecurrentConfig(observation="privileged", joint_target="tcp", chunk=2, anchors=("cup",),
+                          state_inputs=("gripper",), box=(0.6, -0.5, 0.0))
+    D, O = cfg.input_dim, cfg.output_dim
+    norm = PolicyNormalization(np.zeros(D), np.full(D, 0.5), np.full(O, 0.1), np.full(O, 0.2))
+    model = RecurrentPolicy(cfg, norm).eval()
+    with torch.no_grad():
+        model.action_head.weight.zero_()
+        model.action_head.bias.zero_()
+        model.action_head.bias[O::2] = 20.0  # each chunk action's aim (cup, tcp): all on the cup
+    x = torch.randn(1, 3, D)
+    with torch.no_grad():
+        out, _ = model(x)
+    y = norm.actions(out["action"][0].numpy(), np.zeros((3, 6)), "tcp")  # (3, 2, 7)
+    cup_in_tcp = 0.5 * x[0, :, 0:3].numpy()  # the raw input: the cup seen from the tcp
+    assert np.allclose(y[..., :3], cup_in_tcp[:, None], atol=1e-4)
+    assert np.allclose(y[..., 3:], 0.1, atol=1e-6)  # the rest of the action as the plain head gives it
+    with pytest.raises(Exception, match="tcp"):
+        RecurrentConfig(anchors=("cup",), observation="privileged")
+
+
 def test_chunk_weights_teach_a_rollouts_later_actions_only_while_the_teacher_drove():
     from hmlfd.learning.recurrent import chunk_weights
 
@@ -145,11 +209,19 @@ def test_privileged_features_see_the_grasp_symmetry_not_the_quaternion_sign():
 
     # the tcp 40 cm above the objects, pointing down
     ee = np.array([[0.6, 0.1, 0.4, *RotationMatrix.MakeXRotation(np.pi).ToQuaternion().wxyz()]])
-    base = privileged_features(poses(0.2, 0.4), ee, orders)
-    assert np.allclose(privileged_features(poses(0.2 + np.pi / 6, 0.4 + np.pi / 3), ee, orders), base)
-    assert np.allclose(privileged_features(poses(0.2, 0.4, sign=-1.0), ee, orders), base)
-    assert not np.allclose(privileged_features(poses(0.3, 0.4), ee, orders), base)
-    assert np.allclose(base[0, 3:6], [0.0, 0.0, 0.4])  # seen from the gripper: straight ahead, 40 cm
+    box = (0.6, -0.5, 0.0)
+    base = privileged_features(poses(0.2, 0.4), ee, orders, box)
+    assert np.allclose(privileged_features(poses(0.2 + np.pi / 6, 0.4 + np.pi / 3), ee, orders, box), base)
+    assert np.allclose(privileged_features(poses(0.2, 0.4, sign=-1.0), ee, orders, box), base)
+    assert not np.allclose(privileged_features(poses(0.3, 0.4), ee, orders, box), base)
+    assert np.allclose(base[0, :3], [0.0, 0.0, 0.4])  # seen from the gripper: straight ahead, 40 cm
+    assert np.allclose(base[0, 3:6], [0.0, 0.0, 0.6])  # on the table, 60 cm from the box in y
+    # the gripper turned by a cup's symmetry step sees the same cup; by half a step, another grasp
+    turned = ee.copy()
+    turned[0, 3:] = (RotationMatrix.MakeZRotation(np.pi / 6) @ RotationMatrix.MakeXRotation(np.pi)).ToQuaternion().wxyz()
+    assert np.allclose(privileged_features(poses(0.2, 0.4), turned, orders, box)[0, 6:8], base[0, 6:8])
+    turned[0, 3:] = (RotationMatrix.MakeZRotation(np.pi / 12) @ RotationMatrix.MakeXRotation(np.pi)).ToQuaternion().wxyz()
+    assert not np.allclose(privileged_features(poses(0.2, 0.4), turned, orders, box)[0, 6:8], base[0, 6:8])
 
 
 def _sources_of(diagram, system):
@@ -201,6 +273,29 @@ def test_privileged_bundle_runs_its_diagnostic_mode(scenario, privileged_policy)
     assert result.sim_time == pytest.approx(0.45) and list(result.step_success) == [-1] * 6
     with pytest.raises(Exception, match="vision bundle"):
         build_replay_diagram(scenario, "lstm", bundle)
+
+
+def test_tcp_frame_bundle_keeps_its_kinematics_and_commands_joints_near_the_arm(two_demos, scenario, tmp_path):
+    from hmlfd.learning.recurrent import RecurrentConfig
+    from hmlfd.learning.train_policy import Schedule, train_policy
+    from hmlfd.replay.episode import build_replay_diagram
+
+    tiny = Schedule(encoder_epochs=0, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=3, sequence_batch=2,
+                    sequence_lr=3e-3)
+    metrics = train_policy([two_demos], tmp_path / "tcp", schedule=tiny, make_figures=False, comparison=False,
+                           recurrent=RecurrentConfig(observation="privileged", chunk=3, joint_target="tcp"))
+    assert metrics["joint_target"] == "tcp" and np.isfinite(metrics["joint_rmse"]["combined"])
+    bundle = load_bundle(tmp_path / "tcp")
+    assert len(bundle.config.kinematics) == 32
+    rd = build_replay_diagram(scenario, "privileged", bundle)
+    context = rd.diagram.CreateDefaultContext()
+    set_robot_configuration(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario, scenario.arm.home,
+                            scenario.gripper.max_opening)
+    Simulator(rd.diagram, context).AdvanceTo(0.45)
+    command = rd.controller.joint_command.Eval(rd.controller.controller.GetMyContextFromRoot(context))
+    joints = rd.station.GetOutputPort("joints").Eval(rd.station.GetMyContextFromRoot(context))
+    assert rd.controller.controller.samples_taken(rd.controller.controller.GetMyContextFromRoot(context)) == 5
+    assert np.all(np.isfinite(command)) and np.max(np.abs(command - joints)) < 0.5  # the nearest IK branch
 
 
 def test_dagger_run_killed_mid_round_keeps_its_rollouts_and_last_policy(two_demos, privileged_policy, tmp_path):

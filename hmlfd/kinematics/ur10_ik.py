@@ -63,12 +63,36 @@ class Ur10Kinematics:
         tcp = plant.GetFrameByName(tcp_frame, gripper)
         return cls(base.CalcPoseInWorld(plant_context), tcp.CalcPose(plant_context, flange))
 
+    @classmethod
+    def from_scenario(cls, scenario) -> "Ur10Kinematics":
+        """The arm as the scenario places it, without building the station."""
+        from hmlfd.world.models import scenario_plant
+
+        plant, context = scenario_plant(scenario)
+        return cls.from_plant(plant, context, plant.GetModelInstanceByName(scenario.arm.model_instance),
+                              plant.GetModelInstanceByName(scenario.gripper.model_instance), scenario.gripper.tcp_frame)
+
+    def to_vector(self) -> tuple:
+        """The two fixed frames as 32 numbers (X_WBase, X_FlangeTcp, row-major 4 x 4): what a
+        policy bundle keeps to turn its tcp-frame actions into joints."""
+        return tuple(float(v) for X in (self.X_WBase, self.X_FlangeTcp) for v in X.GetAsMatrix4().ravel())
+
+    @classmethod
+    def from_vector(cls, values) -> "Ur10Kinematics":
+        m = np.asarray(values, dtype=np.float64).reshape(2, 4, 4)
+        return cls(RigidTransform(m[0]), RigidTransform(m[1]))
+
     # ---- forward kinematics ----------------------------------------------------------------
     def flange_in_base(self, q) -> np.ndarray:
         return ur_analytic_ik.ur10.forward_kinematics(*map(float, q))
 
     def tcp_pose(self, q) -> RigidTransform:
         return self.X_WBase @ RigidTransform(self.flange_in_base(q)) @ self.X_FlangeTcp
+
+    def tcp_matrices(self, joints) -> np.ndarray:
+        """(T, 6) joint vectors -> (T, 4, 4) tcp poses in the world."""
+        W, F = self.X_WBase.GetAsMatrix4(), self.X_FlangeTcp.GetAsMatrix4()
+        return np.stack([W @ self.flange_in_base(q) @ F for q in np.asarray(joints, dtype=np.float64)])
 
     def link_heights(self, q) -> np.ndarray:
         """World z of the elbow, the wrist origins and the flange (the tcp is the target)."""
@@ -89,6 +113,23 @@ class Ur10Kinematics:
             if np.all(np.isfinite(q)) and np.all(self.link_heights(q) > self.min_link_height):
                 out.extend(_wraps(np.asarray(q, float), lower, upper))
         return out
+
+    def solve_relative(self, joints, relative, max_step: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+        """(T, 6) joints and (T, 6) tcp targets relative to the tcp those joints give ([p, rotation
+        vector] in the tcp's frame, kinematics/poses.py) -> (T, 6) the analytic solution nearest
+        each row's joints, and (T,) which rows were solved. A row with no solution, or whose
+        nearest one is more than `max_step` rad away in some joint (another branch), keeps its
+        joints: the arm holds still rather than flip its elbow."""
+        from hmlfd.kinematics.poses import compose_relative
+
+        joints = np.asarray(joints, dtype=np.float64)
+        targets = compose_relative(self.tcp_matrices(joints), relative)
+        out, solved = joints.copy(), np.zeros(len(joints), dtype=bool)
+        for i, (q, X) in enumerate(zip(joints, targets)):
+            result = self.solve(RigidTransform(X), q)
+            if result.q is not None and np.max(np.abs(result.q - q)) <= max_step:
+                out[i], solved[i] = result.q, True
+        return out, solved
 
     def solve(self, X_WTcp: RigidTransform, q_ref, lower=None, upper=None, drake_fallback=None) -> IkResult:
         """The analytic solution nearest to q_ref (weighted joint distance); if none is valid,
@@ -136,6 +177,23 @@ class DrakeIk:
         self.restarts = restarts
         self._seed = seed
         self._arm_q_index = plant.GetPositionsFromArray(arm, np.arange(plant.num_positions(), dtype=float)).astype(int)
+
+    def solve_relative(self, joints, relative, max_step: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+        """(T, 6) joints and (T, 6) tcp targets relative to the tcp those joints give ([p, rotation
+        vector] in the tcp's frame, kinematics/poses.py) -> (T, 6) the analytic solution nearest
+        each row's joints, and (T,) which rows were solved. A row with no solution, or whose
+        nearest one is more than `max_step` rad away in some joint (another branch), keeps its
+        joints: the arm holds still rather than flip its elbow."""
+        from hmlfd.kinematics.poses import compose_relative
+
+        joints = np.asarray(joints, dtype=np.float64)
+        targets = compose_relative(self.tcp_matrices(joints), relative)
+        out, solved = joints.copy(), np.zeros(len(joints), dtype=bool)
+        for i, (q, X) in enumerate(zip(joints, targets)):
+            result = self.solve(RigidTransform(X), q)
+            if result.q is not None and np.max(np.abs(result.q - q)) <= max_step:
+                out[i], solved[i] = result.q, True
+        return out, solved
 
     def solve(self, X_WTcp: RigidTransform, q_ref, lower=None, upper=None):
         from pydrake.multibody.inverse_kinematics import InverseKinematics

@@ -16,7 +16,7 @@ from hmlfd.learning.action_types import ActionTypeConfig
 from hmlfd.learning.encoder import ENCODER_PRESETS, EncoderConfig, StereoDepthEncoder
 from hmlfd.learning.recurrent import PolicyNormalization, RecurrentConfig, RecurrentPolicy
 
-FORMAT_VERSION = 3  # 3: observation (vision or privileged) and action chunks; 2 (no such fields) still loads
+FORMAT_VERSION = 3  # 3: observation (vision or privileged), action chunks, tcp actions; 2 (no such fields) still loads
 READABLE_FORMATS = (2, FORMAT_VERSION)
 BUNDLE_NAME = "policy.pt"
 
@@ -30,6 +30,15 @@ class PolicyConfig:
     rate_hz: float = 10.0
     filter_window: int = 10  # moving average over predicted joints at replay (thesis §5.3)
     ensemble_decay: float = 0.1  # temporal ensembling of action chunks: weight exp(-m i), i = 0 the oldest
+    # a tcp-frame policy's arm, as Ur10Kinematics.to_vector gives it (32 numbers): replay turns
+    # its actions into joints with it; () for joint-space policies
+    kinematics: tuple = ()
+
+    def __post_init__(self):
+        object.__setattr__(self, "kinematics", tuple(float(v) for v in self.kinematics))
+        if (self.recurrent.joint_target == "tcp") != (len(self.kinematics) == 32):
+            raise HmlfdError("a policy has the arm's kinematics (32 numbers) exactly when its actions are tcp poses, "
+                             f"got {len(self.kinematics)} numbers for joint target {self.recurrent.joint_target!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -40,7 +49,8 @@ class PolicyConfig:
             return PolicyConfig(
                 preset=d["preset"], encoder=EncoderConfig(**d["encoder"]), recurrent=RecurrentConfig(**d["recurrent"]),
                 action_types=ActionTypeConfig(**d["action_types"]), rate_hz=float(d["rate_hz"]),
-                filter_window=int(d["filter_window"]), ensemble_decay=float(d.get("ensemble_decay", 0.1)))
+                filter_window=int(d["filter_window"]), ensemble_decay=float(d.get("ensemble_decay", 0.1)),
+                kinematics=tuple(d.get("kinematics", ())))
         except (KeyError, TypeError) as e:
             raise HmlfdError(f"policy config does not match this version of hmlfd ({e})") from None
 

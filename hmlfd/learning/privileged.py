@@ -5,19 +5,25 @@ task 2: if it fails too, perception is not what limits the learned controller, c
 diagnostic, never a vision result, and only the `privileged` replay mode wires it (a test checks
 that no other replay diagram gives the policy an object pose).
 
-Per object (cup, then nut), 9 numbers: position xyz (m) in the world and in the tcp's frame (where
-the object is as seen from the gripper, which makes "move towards it" a near-linear function of
-the inputs), cos and sin of n * yaw, and the z component of the object's up axis (1 upright,
-0 on its side). n is the order of the object's
-grasp-set symmetry, 2 x its number of fingertip pairs (the cup's six diameters repeat every 30
-degrees, n = 12; the nut's three flats every 60, n = 6): every yaw that offers the same grasps
-gives the same numbers, and there is no jump where a raw quaternion or yaw angle wraps.
+Per object (cup, then nut), 9 numbers:
+- its position in the tcp's frame (m): where it is as seen from the gripper, which makes "move
+  towards it" the same function of the inputs wherever it stands;
+- its height above the table, and its x and y from the box (the workcell's fixed landmark): where
+  it is in the task (on the table, in the box, in the cup) without saying where in the room;
+- cos and sin of n * (its yaw less the tcp's): how far the gripper must turn to grasp it, with n
+  the order of the object's grasp-set symmetry, 2 x its number of fingertip pairs (the cup's six
+  diameters repeat every 30 degrees, n = 12; the nut's three flats every 60, n = 6), so every yaw
+  that offers the same grasps gives the same numbers and no wrap of an angle makes a jump;
+- the z component of its up axis (1 upright, 0 on its side).
+None of them is a position in the room: a policy fed these and tcp-frame actions does the same
+thing for a cup 10 cm further left (the world's x and y enter only through the box).
 """
 
 import numpy as np
 from pydrake.systems.framework import LeafSystem
 
 from hmlfd.errors import HmlfdError
+from hmlfd.kinematics.poses import quaternion_matrices
 from hmlfd.world.models import load_grasp_points
 
 OBJECTS = ("cup", "nut")
@@ -30,65 +36,67 @@ def symmetry_orders(objects=OBJECTS) -> tuple[int, ...]:
     return tuple(2 * len(load_grasp_points(name).pairs()) for name in objects)
 
 
-def _rotation(q: np.ndarray) -> np.ndarray:
-    """(T, 4) unit quaternions wxyz -> (T, 3, 3) rotation matrices."""
-    w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1)], axis=1)
-
-
-def privileged_features(object_poses: np.ndarray, ee_pose: np.ndarray, orders: tuple[int, ...]) -> np.ndarray:
-    """(T, 14) true poses (xyz + wxyz per object) and (T, 7) tcp poses -> (T, 18) features (see
-    the module's docstring)."""
+def privileged_features(object_poses: np.ndarray, ee_pose: np.ndarray, orders: tuple[int, ...], box) -> np.ndarray:
+    """(T, 14) true poses (xyz + wxyz per object), (T, 7) tcp poses and the box's position (3)
+    -> (T, 18) features (see the module's docstring)."""
     poses, ee = np.asarray(object_poses, dtype=np.float64), np.asarray(ee_pose, dtype=np.float64)
     if poses.ndim != 2 or poses.shape[1] != POSE_SIZE * len(orders) or not np.all(np.isfinite(poses)):
         raise HmlfdError(f"object poses must be a finite (T, {POSE_SIZE * len(orders)}) array, got {poses.shape}")
     if ee.shape != (len(poses), POSE_SIZE) or not np.all(np.isfinite(ee)):
         raise HmlfdError(f"tcp poses must be a finite ({len(poses)}, {POSE_SIZE}) array, got {ee.shape}")
-    R_WT = _rotation(ee[:, 3:])
+    box = np.asarray(box, dtype=np.float64)
+    if box.shape != (3,):
+        raise HmlfdError(f"the box's position must be 3 numbers, got shape {box.shape}")
+    R_WT = quaternion_matrices(ee[:, 3:])
+    tcp_yaw = np.arctan2(R_WT[:, 1, 0], R_WT[:, 0, 0])
     parts = []
     for k, n in enumerate(orders):
         p, q = poses[:, POSE_SIZE * k:POSE_SIZE * k + 3], poses[:, POSE_SIZE * k + 3:POSE_SIZE * (k + 1)]
-        R = _rotation(q)
-        yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+        R = quaternion_matrices(q)
+        turn = np.arctan2(R[:, 1, 0], R[:, 0, 0]) - tcp_yaw
         in_tcp = np.einsum("tji,tj->ti", R_WT, p - ee[:, :3])  # R_WT^T (p - p_WT)
-        parts.append(np.column_stack([p, in_tcp, np.cos(n * yaw), np.sin(n * yaw), R[:, 2, 2]]))
+        parts.append(np.column_stack([in_tcp, p[:, 2], p[:, :2] - box[:2], np.cos(n * turn), np.sin(n * turn),
+                                      R[:, 2, 2]]))
     return np.concatenate(parts, axis=1)
 
 
 class PrivilegedFeatureSystem(LeafSystem):
     """object_poses (14, the station's true poses), ee_pose (7) -> features (18). Diagnostic only."""
 
-    def __init__(self):
+    def __init__(self, box):
         super().__init__()
         self._orders = symmetry_orders()
+        self._box = np.asarray(box, dtype=np.float64)
         self.DeclareVectorInputPort("object_poses", POSE_SIZE * len(OBJECTS))
         self.DeclareVectorInputPort("ee_pose", POSE_SIZE)
         self.DeclareVectorOutputPort("features", PRIVILEGED_FEATURES, self._calc)
 
     def _calc(self, context, output):
         poses, ee = self.get_input_port(0).Eval(context), self.get_input_port(1).Eval(context)
-        output.SetFromVector(privileged_features(poses[None], ee[None], self._orders)[0])
+        output.SetFromVector(privileged_features(poses[None], ee[None], self._orders, self._box)[0])
+
+
+def box_position(scenario) -> tuple:
+    """The box's origin in the world (m): the workcell's fixed landmark, welded in the scenario."""
+    from hmlfd.world.models import scenario_plant
+
+    name = scenario.task.box_model
+    plant, context = scenario_plant(scenario)
+    if not plant.HasBodyNamed(name):
+        raise HmlfdError(f"the scenario has no body named {name!r} (task.box_model)")
+    return tuple(float(v) for v in plant.EvalBodyPoseInWorld(context, plant.GetBodyByName(name)).translation())
 
 
 def left_camera_in_tcp(scenario):
     """(X_TcpCamera, tan of half the field of view) of the left wrist camera (port rgb_left):
     the frame the encoder's auxiliary head locates objects in."""
-    from pydrake.multibody.parsing import ModelDirectives, ProcessModelDirectives
-    from pydrake.multibody.plant import MultibodyPlant
-
-    from hmlfd.world.models import make_parser
+    from hmlfd.world.models import scenario_plant
 
     cameras = [c for c in scenario.cameras if c.rgb_port == "rgb_left"]
     if not cameras:
         raise HmlfdError("the scenario has no rgb_left camera to locate objects in")
     config = cameras[0].config
-    plant = MultibodyPlant(0.0)
-    ProcessModelDirectives(ModelDirectives(directives=scenario.directives), make_parser(plant))
-    plant.Finalize()
-    context = plant.CreateDefaultContext()
+    plant, context = scenario_plant(scenario)
     model, frame = config.X_PB.base_frame.split("::")
     base = plant.GetFrameByName(frame, plant.GetModelInstanceByName(model))
     tcp = plant.GetFrameByName(scenario.gripper.tcp_frame, plant.GetModelInstanceByName(scenario.gripper.model_instance))
@@ -105,7 +113,7 @@ def object_locations(ee_pose: np.ndarray, object_poses: np.ndarray, X_TcpCamera,
     from the recorded tcp poses (T, 7) and true object poses (T, 7 x objects)."""
     ee, objects = np.asarray(ee_pose, float), np.asarray(object_poses, float)
     n = objects.shape[1] // POSE_SIZE
-    R_WT = _rotation(ee[:, 3:])
+    R_WT = quaternion_matrices(ee[:, 3:])
     R_WC = R_WT @ X_TcpCamera.rotation().matrix()
     p_WC = ee[:, :3] + R_WT @ X_TcpCamera.translation()
     points = objects.reshape(len(objects), n, POSE_SIZE)[..., :3]

@@ -12,10 +12,16 @@ visual features (`observation: vision`, all the robot has, never an object pose)
 privileged diagnostic only, the objects' true poses (`privileged`, see privileged.py).
 
 The action head predicts an action chunk (ACT, Zhao et al. 2023): the next `chunk` actions
-(chunk = 1 is the next action alone), each the joint targets as an offset from the current
-joints (`joint_target: offset`) or as joint values (`absolute`), plus the gripper command, in
-normalized units; `PolicyNormalization` turns them back into radians and metres. Replay
-executes chunks with temporal ensembling (replay/controller.py).
+(chunk = 1 is the next action alone), each the arm's target as an offset from the current
+joints (`joint_target: offset`), as joint values (`absolute`) or as the tcp pose the commanded
+joints give, relative to the current tcp in its own frame (`tcp`: xyz and a rotation vector,
+kinematics/poses.py; replay turns it into joints with the closed-form IK), plus the gripper
+command, in normalized units; `PolicyNormalization` turns them back into radians and metres.
+Replay executes chunks with temporal ensembling (replay/controller.py).
+
+Why `tcp`: in the tcp's frame, "move to the cup" is the same action wherever the cup stands
+(the observation gives the cup's position in that frame too), while the joint offsets that do
+it change with the arm's configuration; 20 demonstrations do not cover that map.
 """
 
 from dataclasses import dataclass
@@ -27,13 +33,17 @@ from torch import nn
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.action_types import ACTION_TYPE_NAMES
 from hmlfd.learning.encoder import FEATURES
-from hmlfd.learning.privileged import PRIVILEGED_FEATURES
+from hmlfd.kinematics.poses import quaternion_matrices, relative_poses
+from hmlfd.learning.privileged import PER_OBJECT, PRIVILEGED_FEATURES
 
 MODES = ("segmentation", "controller", "combined")
 ACTION_DIM = 7  # 6 joint targets + 1 gripper command
 STD_FLOOR = 1e-3  # rad, m or feature units
-STATE_SIZES = {"ee_pose": 7, "joints": 6, "joint_velocity": 6, "gripper": 1}
-JOINT_TARGETS = ("offset", "absolute")
+# box_in_tcp: the box's origin (the workcell's fixed landmark) in the tcp's frame, tcp_height: the
+# tcp's z above the table; both from the arm's own pose, neither a position in the room
+STATE_SIZES = {"ee_pose": 7, "joints": 6, "joint_velocity": 6, "gripper": 1, "box_in_tcp": 3, "tcp_height": 1}
+JOINT_TARGETS = ("offset", "absolute", "tcp")
+ANCHORS = ("cup", "nut", "box")
 OBSERVATIONS = {"vision": FEATURES, "privileged": PRIVILEGED_FEATURES}
 
 
@@ -52,9 +62,27 @@ class RecurrentConfig:
     # horizon), and replay resets the LSTM state every W steps, so no step count can be memorized
     horizon: int = 0
     input_noise: float = 0.0  # std of Gaussian noise on the normalized inputs in training
+    # the box's origin in the world (m), which box_in_tcp and the privileged features see from
+    # the tcp; () when neither is used
+    box: tuple = ()
+    # tcp-frame policies only: points the action head may aim at (see RecurrentPolicy): the cup's
+    # and the nut's positions in the tcp frame (privileged features) and box_in_tcp
+    anchors: tuple = ()
 
     def __post_init__(self):
         object.__setattr__(self, "state_inputs", tuple(self.state_inputs))  # a saved config holds a list
+        object.__setattr__(self, "box", tuple(float(v) for v in self.box))  # training fills it from the scenario
+        object.__setattr__(self, "anchors", tuple(self.anchors))
+        if self.anchors:
+            if self.joint_target != "tcp":
+                raise HmlfdError("anchors need tcp-frame actions (joint target tcp)")
+            unknown = [a for a in self.anchors if a not in ANCHORS]
+            if unknown or len(set(self.anchors)) != len(self.anchors):
+                raise HmlfdError(f"anchors must be distinct names from {', '.join(ANCHORS)}, got {list(self.anchors)}")
+            if "box" in self.anchors and "box_in_tcp" not in self.state_inputs:
+                raise HmlfdError("the box anchor needs the box_in_tcp state input")
+            if {"cup", "nut"} & set(self.anchors) and self.observation != "privileged":
+                raise HmlfdError("the cup and nut anchors need the privileged observation (their true positions)")
         if self.mode not in MODES:
             raise HmlfdError(f"unknown recurrent mode {self.mode!r} (choose from {', '.join(MODES)})")
         unknown = [k for k in self.state_inputs if k not in STATE_SIZES]
@@ -81,20 +109,43 @@ class RecurrentConfig:
     def output_dim(self) -> int:
         return ACTION_DIM * self.chunk
 
+    def anchor_columns(self) -> list[int]:
+        """Where each anchor's tcp-frame xyz starts among the (raw) inputs."""
+        starts = {"cup": 0, "nut": PER_OBJECT}  # privileged features: each object's position in the tcp frame first
+        if "box_in_tcp" in self.state_inputs:
+            before = self.state_inputs[:self.state_inputs.index("box_in_tcp")]
+            starts["box"] = self.feature_dim + sum(STATE_SIZES[k] for k in before)
+        return [starts[a] for a in self.anchors]
+
 
 class RecurrentPolicy(nn.Module):
-    def __init__(self, cfg: RecurrentConfig):
+    """The LSTM core and its heads. With `cfg.anchors`, each chunk action's tcp position is aimed:
+    a softmax over the anchors and the tcp itself (weights w) blends their tcp-frame positions,
+    and the head adds a residual, p = sum_a w_a anchor_a + r. The teacher's moves are of that
+    form (the way from here to a point beside the cup: p = s (cup + offset) for s from 0 to 1), so
+    a policy that has learned where it aims follows the cup wherever it stands, with gain one,
+    instead of regressing a cup-to-motion map from 20 examples that shrinks towards their mean."""
+
+    def __init__(self, cfg: RecurrentConfig, normalization: "PolicyNormalization | None" = None):
         super().__init__()
         self.cfg = cfg
         self.dropout = nn.Dropout(cfg.input_dropout)
         self.lstm = nn.LSTM(cfg.input_dim, cfg.hidden, cfg.layers, batch_first=True)
         self.action_type_head = nn.Linear(cfg.hidden, len(ACTION_TYPE_NAMES)) if cfg.mode != "controller" else None
-        self.action_head = nn.Linear(cfg.hidden, cfg.output_dim) if cfg.mode != "segmentation" else None
+        aims = (len(cfg.anchors) + 1) * cfg.chunk if cfg.anchors else 0
+        self.action_head = nn.Linear(cfg.hidden, cfg.output_dim + aims) if cfg.mode != "segmentation" else None
+        if cfg.anchors:  # the statistics that turn inputs and targets into metres, saved with the weights
+            n = normalization
+            for name, size, value in (("input_mean", cfg.input_dim, n and n.input_mean), ("input_std", cfg.input_dim, n and n.input_std),
+                                      ("target_mean", cfg.output_dim, n and n.target_mean),
+                                      ("target_std", cfg.output_dim, n and n.target_std)):
+                self.register_buffer(name, torch.zeros(size) if value is None else torch.as_tensor(value, dtype=torch.float32))
 
     def forward(self, inputs: torch.Tensor, state=None):
         """(B, T, input_dim) -> ({'action_type': (B, T, 3) logits, 'action': (B, T, 7 * chunk)}, (h, c))."""
         if inputs.ndim != 3 or inputs.shape[-1] != self.cfg.input_dim:
             raise HmlfdError(f"the recurrent model expects (B, T, {self.cfg.input_dim}) inputs, got {tuple(inputs.shape)}")
+        clean = inputs
         if self.training and self.cfg.input_noise > 0:
             inputs = inputs + self.cfg.input_noise * torch.randn_like(inputs)
         core, state = self.lstm(self.dropout(inputs), state)
@@ -102,8 +153,23 @@ class RecurrentPolicy(nn.Module):
         if self.action_type_head is not None:
             out["action_type"] = self.action_type_head(core)
         if self.action_head is not None:
-            out["action"] = self.action_head(core)
+            head = self.action_head(core)
+            out["action"] = head if not self.cfg.anchors else self._aimed(head, clean, out)
         return out, state
+
+    def _aimed(self, head: torch.Tensor, inputs: torch.Tensor, out: dict) -> torch.Tensor:
+        B, T, _ = head.shape
+        k, n = self.cfg.chunk, len(self.cfg.anchors) + 1
+        action = head[..., :self.cfg.output_dim].reshape(B, T, k, ACTION_DIM)
+        weights = torch.softmax(head[..., self.cfg.output_dim:].reshape(B, T, k, n), dim=-1)
+        raw = inputs * self.input_std + self.input_mean
+        points = torch.stack([raw[..., c:c + 3] for c in self.cfg.anchor_columns()] + [torch.zeros_like(raw[..., :3])],
+                             dim=2)  # (B, T, n, 3) in the tcp frame; the last is the tcp itself
+        mean = self.target_mean.reshape(k, ACTION_DIM)[:, :3]
+        std = self.target_std.reshape(k, ACTION_DIM)[:, :3]
+        position = torch.einsum("btka,btad->btkd", weights, points) + action[..., :3] * std
+        out["aim"] = weights
+        return torch.cat([(position - mean) / std, action[..., 3:]], dim=-1).reshape(B, T, -1)
 
 
 def sequence_loss(model: RecurrentPolicy, outputs: dict, batch: dict) -> torch.Tensor:
@@ -138,28 +204,44 @@ def chunk_weights(length: int, chunk: int, expert_driving: np.ndarray | None = N
     return weights
 
 
-def state_vector(ee_pose, joints, joint_velocity, gripper, keys) -> np.ndarray:
-    """(T, n) the robot-state inputs named by `keys`, in that order, from (T, k) arrays."""
-    parts = {"ee_pose": ee_pose, "joints": joints, "joint_velocity": joint_velocity, "gripper": gripper}
+def state_vector(ee_pose, joints, joint_velocity, gripper, keys, box=()) -> np.ndarray:
+    """(T, n) the robot-state inputs named by `keys`, in that order, from (T, k) arrays (and the
+    box's world position, for box_in_tcp)."""
+    ee_pose = np.asarray(ee_pose, dtype=np.float64)
+    parts = {"ee_pose": ee_pose, "joints": joints, "joint_velocity": joint_velocity, "gripper": gripper,
+             "tcp_height": ee_pose[:, 2:3]}
+    if "box_in_tcp" in keys:
+        if len(box) != 3:
+            raise HmlfdError(f"the box_in_tcp input needs the box's position (3 numbers), got {tuple(box)}")
+        R_WT = quaternion_matrices(ee_pose[:, 3:])
+        parts["box_in_tcp"] = np.einsum("tji,tj->ti", R_WT, np.asarray(box, dtype=np.float64) - ee_pose[:, :3])
     return np.concatenate([np.asarray(parts[k], dtype=np.float64) for k in keys], axis=1)
 
 
-def robot_state(obs: dict, rate_hz: float, keys) -> np.ndarray:
+def robot_state(obs: dict, rate_hz: float, keys, box=()) -> np.ndarray:
     """A demonstration's state inputs; the joint velocity is the finite difference (0 at the first step)."""
     joints = np.asarray(obs["joints"], dtype=np.float64)
     velocity = np.concatenate([np.zeros((1, joints.shape[1])), np.diff(joints, axis=0)]) * rate_hz
-    return state_vector(obs["ee_pose"], joints, velocity, obs["gripper"], keys)
+    return state_vector(obs["ee_pose"], joints, velocity, obs["gripper"], keys, box)
 
 
-def action_targets(obs: dict, actions: np.ndarray, joint_target: str, chunk: int = 1) -> np.ndarray:
+def action_targets(obs: dict, actions: np.ndarray, joint_target: str, chunk: int = 1, kinematics=None) -> np.ndarray:
     """(T, 7 * chunk) what the action head learns: for i < chunk, action t + i (the last action
     repeated past the end: the arm holds still), its joint targets less the current joints for
-    `offset`, and its gripper command."""
+    `offset`, as they are for `absolute`, as the tcp pose they give relative to the current tcp
+    for `tcp` (which needs `kinematics`, a Ur10Kinematics), and its gripper command."""
     actions = np.asarray(actions, dtype=np.float64)
     T = len(actions)
-    ahead = actions[np.minimum(np.arange(T)[:, None] + np.arange(chunk)[None], T - 1)]  # (T, chunk, 7)
-    joints = ahead[..., :6] - np.asarray(obs["joints"])[:, None] if joint_target == "offset" else ahead[..., :6]
-    return np.concatenate([joints, ahead[..., 6:]], axis=2).reshape(T, -1)
+    index = np.minimum(np.arange(T)[:, None] + np.arange(chunk)[None], T - 1)  # (T, chunk)
+    ahead = actions[index]  # (T, chunk, 7)
+    if joint_target == "tcp":
+        if kinematics is None:
+            raise HmlfdError("tcp-frame action targets need the arm's kinematics")
+        now, commanded = kinematics.tcp_matrices(obs["joints"]), kinematics.tcp_matrices(actions[:, :6])
+        arm = relative_poses(now[:, None], commanded[index])
+    else:
+        arm = ahead[..., :6] - np.asarray(obs["joints"])[:, None] if joint_target == "offset" else ahead[..., :6]
+    return np.concatenate([arm, ahead[..., 6:]], axis=2).reshape(T, -1)
 
 
 @dataclass
@@ -184,7 +266,8 @@ class PolicyNormalization:
 
     def actions(self, predicted: np.ndarray, joints: np.ndarray, joint_target: str) -> np.ndarray:
         """Normalized action-head output (T, 7 * chunk) + current joints (T, 6) -> (T, chunk, 7):
-        the chunk's joint targets (rad) and gripper commands (m)."""
+        the chunk's joint targets (rad), or for `tcp` its tcp poses relative to the current tcp
+        (m, rad), and gripper commands (m)."""
         y = (predicted * self.target_std + self.target_mean).reshape(len(predicted), -1, ACTION_DIM)
         arm = np.asarray(joints)[:, None] + y[..., :6] if joint_target == "offset" else y[..., :6]
         return np.concatenate([arm, y[..., 6:]], axis=2)

@@ -103,7 +103,8 @@ def lstm_boundaries(policy_dir: Path, demos) -> dict:
     out = {name: [] for name in models}
     for d in demos:
         features = encode_frames(bundle.encoder, d.obs["rgb_left"], d.obs["rgb_right"])
-        x = bundle.normalization.inputs(np.concatenate([features, robot_state(d.obs, d.rate_hz, bundle.config.recurrent.state_inputs)],
+        x = bundle.normalization.inputs(np.concatenate([features, robot_state(d.obs, d.rate_hz, bundle.config.recurrent.state_inputs,
+                                                                                  bundle.config.recurrent.box)],
                                                          axis=1))
         for name, model in models.items():
             labels = predict(model, x)["action_type"].argmax(axis=1)

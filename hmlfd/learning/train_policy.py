@@ -24,16 +24,17 @@ from hmlfd import DEFAULT_SCENARIO
 from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import write_text_atomically
+from hmlfd.kinematics.ur10_ik import Ur10Kinematics
 from hmlfd.learning import figures
 from hmlfd.learning.action_types import ACTION_TYPE_NAMES, ActionTypeConfig, action_types
 from hmlfd.learning.bundle import PolicyBundle, PolicyConfig, load_encoder, save_bundle
 from hmlfd.learning.demo_data import load_demonstrations
 from hmlfd.learning.encoder import (
     ENCODER_PRESETS, LOCATION_SCALE, StereoDepthEncoder, depth_targets, encode_frames, random_shift, rmse_loss)
-from hmlfd.learning.privileged import left_camera_in_tcp, object_locations, privileged_features, symmetry_orders
+from hmlfd.learning.privileged import box_position, left_camera_in_tcp, object_locations, privileged_features, symmetry_orders
 from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
 from hmlfd.learning.recurrent import (
-    ACTION_DIM, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyNormalization, RecurrentConfig, RecurrentPolicy,
+    ACTION_DIM, ANCHORS, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyNormalization, RecurrentConfig, RecurrentPolicy,
     action_targets, chunk_weights, robot_state, sequence_loss)
 from hmlfd.recording.dataset import read_dataset_info
 from hmlfd.training import fit
@@ -186,15 +187,16 @@ def unpack_targets(packed: torch.Tensor, chunk: int) -> dict:
             "mask": packed[..., -1]}
 
 
-def train_recurrent(cfg: RecurrentConfig, x, y, schedule: Schedule, seed: int) -> tuple[RecurrentPolicy, list[float]]:
+def train_recurrent(cfg: RecurrentConfig, x, y, schedule: Schedule, seed: int,
+                    normalization: PolicyNormalization | None = None) -> tuple[RecurrentPolicy, list[float]]:
     torch.manual_seed(seed)
-    model = RecurrentPolicy(cfg)
+    model = RecurrentPolicy(cfg, normalization)
 
     def loss(outputs, packed):
         return sequence_loss(model, outputs[0], unpack_targets(packed, cfg.chunk))
 
     losses = fit(model, x, y, loss, schedule.sequence_epochs, schedule.sequence_batch, schedule.sequence_lr,
-                 f"{cfg.mode} LSTM", seed)
+                 f"{cfg.mode} LSTM", seed, clip_norm=1.0, cosine=True)
     return model, losses
 
 
@@ -205,8 +207,10 @@ def predict(model: RecurrentPolicy, inputs: np.ndarray) -> dict:
     return {k: v[0].numpy() for k, v in out.items()}
 
 
-def evaluate(models: dict, demos, inputs, labels, normalization: PolicyNormalization, rate_hz: float) -> tuple[dict, dict]:
-    """Metrics over the held-out demos, and the per-demo predictions (for the figures)."""
+def evaluate(models: dict, demos, inputs, labels, normalization: PolicyNormalization, rate_hz: float,
+             kinematics=None) -> tuple[dict, dict]:
+    """Metrics over the held-out demos, and the per-demo predictions (for the figures). A tcp
+    policy's actions are scored as the joints replay would command (`kinematics` solves them)."""
     radius = int(round(NEAR_TRANSITION_S * rate_hz))
     predictions = {name: [] for name in models}
     truth_types, near, errors = [], [], {"hold": []}
@@ -222,6 +226,8 @@ def evaluate(models: dict, demos, inputs, labels, normalization: PolicyNormaliza
             if "action" in out:
                 # the chunk's first action is the next one: the figure a chunk of 1 is scored by
                 entry["action"] = normalization.actions(out["action"], demo.obs["joints"], model.cfg.joint_target)[:, 0]
+                if model.cfg.joint_target == "tcp":
+                    entry["action"][:, :6] = kinematics.solve_relative(demo.obs["joints"], entry["action"][:, :6])[0]
                 errors.setdefault(name, []).append(entry["action"][:, :6] - demo.actions[:, :6])
                 errors.setdefault(f"{name}_gripper", []).append(entry["action"][:, 6] - demo.actions[:, 6])
             predictions[name].append(entry)
@@ -293,10 +299,13 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
         encoder = StereoDepthEncoder(encoder_cfg)
     t = time.perf_counter()
     camera = None
+    yaml = read_dataset_info(Path(paths[0]))["scenario"]
+    scenario = scenario_from_yaml(yaml) if yaml else load_scenario(DEFAULT_SCENARIO)
     if encoder is not None and encoder.locator is not None:
         _require_object_poses(demos, "locating objects")
-        yaml = read_dataset_info(Path(paths[0]))["scenario"]
-        camera = left_camera_in_tcp(scenario_from_yaml(yaml) if yaml else load_scenario(DEFAULT_SCENARIO))
+        camera = left_camera_in_tcp(scenario)
+    kinematics = Ur10Kinematics.from_scenario(scenario) if recurrent.joint_target == "tcp" else None
+    recurrent = replace(recurrent, box=box_position(scenario))
     if encoder is not None and schedule.encoder_epochs:
         encoder_losses = train_encoder(encoder, train, schedule, seed, camera)
     timings["encoder"] = time.perf_counter() - t
@@ -304,10 +313,11 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     t = time.perf_counter()
     raw_inputs, targets, labels = [], [], []
     for d in demos:
-        features = (privileged_features(d.obs["object_poses"], d.obs["ee_pose"], orders) if privileged
+        features = (privileged_features(d.obs["object_poses"], d.obs["ee_pose"], orders, recurrent.box) if privileged
                     else encode_frames(encoder, d.obs["rgb_left"], d.obs["rgb_right"]))
-        raw_inputs.append(np.concatenate([features, robot_state(d.obs, rate_hz, recurrent.state_inputs)], axis=1))
-        targets.append(action_targets(d.obs, d.actions, recurrent.joint_target, recurrent.chunk))
+        raw_inputs.append(np.concatenate([features, robot_state(d.obs, rate_hz, recurrent.state_inputs, recurrent.box)],
+                                         axis=1))
+        targets.append(action_targets(d.obs, d.actions, recurrent.joint_target, recurrent.chunk, kinematics))
         labels.append(action_types(d.obs["gripper"], action_config))
     timings["features"] = time.perf_counter() - t
     is_train = [not d.valid for d in demos]
@@ -327,14 +337,14 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     t = time.perf_counter()
     models, final_losses = {}, {}
     for mode in ("segmentation", "controller", "combined") if comparison else ("combined",):
-        models[mode], losses = train_recurrent(replace(recurrent, mode=mode), x, y, schedule, seed)
+        models[mode], losses = train_recurrent(replace(recurrent, mode=mode), x, y, schedule, seed, normalization)
         final_losses[mode] = losses[-1]
     timings["recurrent"] = time.perf_counter() - t
     metrics, predictions = evaluate(models, valid, _part(inputs, is_train, False), _part(labels, is_train, False),
-                                    normalization, rate_hz)
+                                    normalization, rate_hz, kinematics)
     # the same figure on the training demonstrations: how far the held-out one is from memorizing
     train_metrics, _ = evaluate({"combined": models["combined"]}, train, _part(inputs, is_train, True),
-                                _part(labels, is_train, True), normalization, rate_hz)
+                                _part(labels, is_train, True), normalization, rate_hz, kinematics)
     metrics["joint_rmse_train"] = {"combined": train_metrics["joint_rmse"]["combined"]}
     train_s = time.perf_counter() - start
     metrics.update({
@@ -357,7 +367,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     config = PolicyConfig(preset=preset, encoder=encoder_cfg, recurrent=models["combined"].cfg,
                           action_types=action_config, rate_hz=rate_hz,
                           filter_window=PolicyConfig.filter_window if recurrent.chunk == 1 else 1,
-                          ensemble_decay=ensemble_decay)
+                          ensemble_decay=ensemble_decay, kinematics=kinematics.to_vector() if kinematics else ())
     out_dir = Path(out_dir)
     save_bundle(out_dir, PolicyBundle(config, encoder, models["combined"], normalization,
                                       {"metrics": json.loads(json.dumps(metrics)), "hmlfd_data": [str(p) for p in paths]},
@@ -434,7 +444,9 @@ def main(argv=None) -> int:
     p.add_argument("--state-inputs", nargs="+", default=list(RecurrentConfig.state_inputs), metavar="KEY",
                    help=f"robot state the LSTMs read beside the visual features (from {', '.join(STATE_SIZES)})")
     p.add_argument("--joint-target", default=RecurrentConfig.joint_target, choices=JOINT_TARGETS,
-                   help="predict the next joint targets as an offset from the current joints, or as joint values")
+                   help="what the action head predicts for the arm: joint targets as an offset from the current "
+                        "joints, as joint values, or (tcp) the tcp pose relative to the current tcp, turned into "
+                        "joints by IK at replay")
     p.add_argument("--observation", default=RecurrentConfig.observation, choices=sorted(OBSERVATIONS),
                    help="vision: camera features (the policy); privileged: the objects' true poses, a diagnostic "
                    "that measures the learner's upper bound (replay mode 'privileged' only)")
@@ -445,6 +457,11 @@ def main(argv=None) -> int:
                    help="train the LSTM on windows of this many steps from a zero state, and reset its state this "
                    "often at replay (robomimic's RNN horizon; default 0: whole demonstrations, never reset)")
     p.add_argument("--hidden", type=positive_int, default=RecurrentConfig.hidden, help="LSTM width (default %(default)s)")
+    p.add_argument("--anchors", nargs="*", default=[], choices=ANCHORS, metavar="NAME",
+                   help="tcp-frame policies: let the action head aim at these points (cup and nut: the "
+                   "privileged diagnostic's true positions; box: box_in_tcp), see RecurrentPolicy")
+    p.add_argument("--input-dropout", type=non_negative_float, default=RecurrentConfig.input_dropout,
+                   help="dropout on the LSTM's inputs in training (default %(default)s)")
     p.add_argument("--input-noise", type=non_negative_float, default=RecurrentConfig.input_noise,
                    help="std of Gaussian noise added to the LSTM's normalized inputs in training (default 0)")
     p.add_argument("--ensemble-decay", type=non_negative_float, default=PolicyConfig.ensemble_decay,
@@ -474,7 +491,8 @@ def main(argv=None) -> int:
     action_config = ActionTypeConfig(args.window, ActionTypeConfig.threshold, args.grasp_offset, args.release_offset)
     recurrent = RecurrentConfig(state_inputs=tuple(args.state_inputs), joint_target=args.joint_target,
                                 observation=args.observation, chunk=args.chunk, horizon=args.horizon,
-                                input_noise=args.input_noise, hidden=args.hidden)
+                                input_noise=args.input_noise, hidden=args.hidden, input_dropout=args.input_dropout,
+                                anchors=tuple(args.anchors))
     if args.observation == "privileged" and args.encoder is not None:
         raise HmlfdError("--encoder: the privileged diagnostic has no encoder")
     metrics = train_policy(args.data, args.out, args.preset, args.encoder, args.seed, action_config, schedule,

@@ -417,6 +417,12 @@ class _PhasePlanner:
     def raised(X: RigidTransform, dz: float) -> RigidTransform:
         return RigidTransform(X.rotation(), X.translation() + [0.0, 0.0, dz])
 
+    def approached_from(self, X: RigidTransform, dz: float) -> RigidTransform:
+        """The pose `dz` above X, moved sideways by up to approach_jitter (the phase's own draw)."""
+        j = self.cfg.approach_jitter
+        side = self.rng.uniform(-j, j, 2) if j > 0 else np.zeros(2)
+        return RigidTransform(X.rotation(), X.translation() + [side[0], side[1], dz])
+
     # -- pick --
     def pick_above(self, obj):
         X_WO = self.pose(obj)
@@ -433,7 +439,7 @@ class _PhasePlanner:
             raise _PlanningFailure(f"no reachable grasp of the {obj} at {np.round(X_WO.translation(), 3).tolist()}")
         candidates.sort(key=lambda c: c[0])
         _, X_grasp, q_grasp, width = candidates[int(self.rng.integers(min(self.cfg.grasp_choices, len(candidates))))]
-        X_pre = self.raised(X_grasp, self.spec.approach_height)
+        X_pre = self.approached_from(X_grasp, self.spec.approach_height)
         q_pre = self.ik(X_pre, q_grasp, "pre-grasp")
         opening = min(self.d._scenario.gripper.max_opening, width + GRIP_MARGIN)
         self.memory.update(X_grasp=X_grasp, q_grasp=q_grasp, opening=opening, X_WO=X_WO)
@@ -468,7 +474,7 @@ class _PhasePlanner:
         X_WTarget = RigidTransform(RotationMatrix.MakeZRotation(yaw), np.ravel(p))
         X_release = X_WTarget @ X_OTcp
         q_release = self.ik(X_release, self.last.q1, f"release over the {where}")
-        X_above = self.raised(X_release, self.spec.approach_height)
+        X_above = self.approached_from(X_release, self.spec.approach_height)
         q_above = self.ik(X_above, q_release, f"approach to the {where}")
         self.memory.update(q_release=q_release, q_above=q_above)
         return self.move(q_above), self.memory

@@ -56,6 +56,10 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--command-noise", type=non_negative_float, metavar="RAD",
                    help="DART-style perturbation of the executed joint commands in free-space moves (std, "
                    "rad); the dataset stores the clean plan (default: the scenario's, 0)")
+    p.add_argument("--approach-jitter", type=non_negative_float, metavar="M",
+                   help="move the point above each grasp and release sideways by up to this much (m), so "
+                   "that descents come in at a slant and show a learner how to steer in (default: the "
+                   "scenario's, 0)")
     p.add_argument("--joint-limit-set", metavar="NAME",
                    help="teach with this one of the scenario's joint-limit sets only (one wrist branch), "
                    "not a random one per episode")
@@ -67,13 +71,16 @@ def make_parser() -> ArgumentParser:
 
 
 def teacher_scenario(scenario, args):
-    """The scenario with the teacher narrowed by --command-noise, --joint-limit-set, --grasp-choices.
+    """The scenario with the teacher set by --command-noise, --approach-jitter, --joint-limit-set,
+    --grasp-choices.
     A policy learns from demonstrations by regression, so a teacher whose choice between two
     motions is not visible in the images (which wrist branch, which of three grasps) teaches it
     their average; these flags take such choices away."""
     demo = scenario.demonstrator
     if args.command_noise is not None:
         demo = replace(demo, command_noise=args.command_noise)
+    if args.approach_jitter is not None:
+        demo = replace(demo, approach_jitter=args.approach_jitter)
     if args.grasp_choices is not None:
         demo = replace(demo, grasp_choices=args.grasp_choices)
     if args.joint_limit_set is not None:

@@ -13,7 +13,9 @@
   - a policy that predicts action chunks runs ACT's temporal ensembling: the command for this
     tick is the mean of every stored chunk's prediction for this tick, weighted exp(-m i) with
     i = 0 for the oldest chunk (`temporal_ensemble`). Each chunk's joint targets are stored as
-    joint values (its offsets added to the joints it was predicted from), so no prediction lags.
+    joint values (its offsets added to the joints it was predicted from), so no prediction lags;
+    a tcp-frame policy's as tcp poses in the world, averaged as seen from the tcp now, and the
+    mean turned into joints by the closed-form IK (the nearest branch; no solution: hold still).
 - `add_learned_controller(builder, bundle)`: adds both (or, for the privileged diagnostic,
   `PrivilegedFeatureSystem` in place of the encoder), wired to each other, and returns the ports
   a caller connects.
@@ -28,6 +30,8 @@ from pydrake.systems.framework import DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import PassThrough
 from pydrake.systems.sensors import ImageRgba8U
 
+from hmlfd.kinematics.poses import compose_relative, relative_poses, vector_poses, world_vectors
+from hmlfd.kinematics.ur10_ik import Ur10Kinematics
 from hmlfd.learning.bundle import PolicyBundle
 from hmlfd.learning.encoder import FEATURES, StereoDepthEncoder
 from hmlfd.learning.privileged import PrivilegedFeatureSystem
@@ -62,10 +66,12 @@ class CombinedLstmControllerSystem(LeafSystem):
         self._window = max(int(cfg.filter_window if filter_window is None else filter_window), 1)
         rc = cfg.recurrent
         self._lstm_shape = (rc.layers, 1, rc.hidden)
-        self._state_inputs, self._joint_target = rc.state_inputs, rc.joint_target
+        self._state_inputs, self._joint_target, self._box = rc.state_inputs, rc.joint_target, rc.box
         self._chunk, self._decay, self._reset_every = rc.chunk, cfg.ensemble_decay, rc.horizon
         if self._chunk > 1:
             self._window = 1  # temporal ensembling smooths a chunked policy
+        # a tcp-frame policy's actions become joints through the closed-form IK
+        self._kinematics = Ur10Kinematics.from_vector(cfg.kinematics) if self._joint_target == "tcp" else None
         self.DeclareVectorInputPort("features", rc.feature_dim)
         self.DeclareVectorInputPort("ee_pose", 7)
         self.DeclareVectorInputPort("joints", ARM_DOF)
@@ -101,7 +107,7 @@ class CombinedLstmControllerSystem(LeafSystem):
         joints = self.get_input_port(2).Eval(context)
         state.get_mutable_vector(self._lstm).SetZero()
         state.get_mutable_vector(self._last_joints).SetFromVector(joints)
-        stay = np.zeros(ARM_DOF) if self._joint_target == "offset" else joints
+        stay = joints if self._joint_target == "absolute" else np.zeros(ARM_DOF)
         state.get_mutable_vector(self._window_state).SetFromVector(np.tile(stay, self._window))
         state.get_mutable_vector(self._joint_command_state).SetFromVector(joints)
         state.get_mutable_vector(self._chunks).SetZero()
@@ -114,7 +120,8 @@ class CombinedLstmControllerSystem(LeafSystem):
         gripper = self.get_input_port(3).Eval(context)
         gripper_command, _, taken = self._state(context, self._command)
         velocity = (joints - self._state(context, self._last_joints)) * self._rate if taken > 0 else np.zeros(ARM_DOF)
-        state_inputs = state_vector(ee_pose[None], joints[None], velocity[None], gripper[None], self._state_inputs)
+        state_inputs = state_vector(ee_pose[None], joints[None], velocity[None], gripper[None], self._state_inputs,
+                                    self._box)
         x = self._norm.inputs(np.concatenate([features[None], state_inputs], axis=1))
         lstm = self._state(context, self._lstm)
         if self._reset_every and int(taken) % self._reset_every == 0:  # trained on windows from a zero state
@@ -124,14 +131,23 @@ class CombinedLstmControllerSystem(LeafSystem):
             out, (h, c) = self._model(torch.from_numpy(x)[None], (hc[0].contiguous(), hc[1].contiguous()))
         chunk = self._norm.actions(out["action"][0].numpy(), joints[None], self._joint_target)[0]  # (chunk, 7)
         action_type = float(out["action_type"][0, -1].argmax())
+        tcp_now = self._kinematics.tcp_matrices(joints[None])[0] if self._kinematics else None
+        if tcp_now is not None:  # stored as world poses: they stay put while the arm moves
+            chunk = np.concatenate([world_vectors(compose_relative(tcp_now, chunk[:, :6])), chunk[:, 6:]], axis=1)
         chunks = self._state(context, self._chunks).reshape(self._chunk, self._chunk, ACTION_DIM)
         chunks = np.concatenate([chunk[None], chunks[:-1]])
-        action = temporal_ensemble(chunks, min(int(taken) + 1, self._chunk), self._decay)
+        seen = chunks  # what the ensemble averages: for a tcp policy, each prediction seen from the tcp now
+        if tcp_now is not None:
+            seen = np.concatenate([relative_poses(tcp_now, vector_poses(chunks[..., :6])), chunks[..., 6:]], axis=2)
+        action = temporal_ensemble(seen, min(int(taken) + 1, self._chunk), self._decay)
         state.get_mutable_vector(self._chunks).SetFromVector(chunks.reshape(-1))
         prediction = action[:ARM_DOF] - joints if self._joint_target == "offset" else action[:ARM_DOF]
         window = self._state(context, self._window_state).reshape(self._window, ARM_DOF)
         window = np.concatenate([window[1:], prediction[None]])
-        command = window.mean(axis=0) + (joints if self._joint_target == "offset" else 0.0)
+        if self._joint_target == "tcp":
+            command = self._kinematics.solve_relative(joints[None], window.mean(axis=0)[None])[0][0]
+        else:
+            command = window.mean(axis=0) + (joints if self._joint_target == "offset" else 0.0)
         state.get_mutable_vector(self._lstm).SetFromVector(torch.cat([h, c]).reshape(-1).numpy().astype(float))
         state.get_mutable_vector(self._last_joints).SetFromVector(joints)
         state.get_mutable_vector(self._window_state).SetFromVector(window.reshape(-1))
@@ -178,7 +194,7 @@ def add_learned_controller(builder: DiagramBuilder, bundle: PolicyBundle, name: 
     and output ports left for the caller to connect."""
     controller = builder.AddNamedSystem(f"{name}_controller", CombinedLstmControllerSystem(bundle, filter_window))
     if bundle.config.recurrent.observation == "privileged":
-        encoder = builder.AddNamedSystem(f"{name}_privileged_features", PrivilegedFeatureSystem())
+        encoder = builder.AddNamedSystem(f"{name}_privileged_features", PrivilegedFeatureSystem(bundle.config.recurrent.box))
         # the gripper's own pose, to see the objects from: the caller feeds ee_pose once, to both
         ee_pose = builder.AddNamedSystem(f"{name}_ee_pose", PassThrough(7))
         builder.Connect(ee_pose.get_output_port(), controller.GetInputPort("ee_pose"))

@@ -41,6 +41,18 @@ class GraspPoints:
         return np.array([[g.fingertip_a, g.fingertip_b] for g in self.grasps], dtype=float)
 
 
+def scenario_plant(scenario):
+    """The scenario's models alone in a finalized MultibodyPlant, and its default context: for
+    fixed frames (cameras, the arm's base, the tcp) without building the station."""
+    from pydrake.multibody.parsing import ModelDirectives, ProcessModelDirectives
+    from pydrake.multibody.plant import MultibodyPlant
+
+    plant = MultibodyPlant(0.0)
+    ProcessModelDirectives(ModelDirectives(directives=scenario.directives), make_parser(plant))
+    plant.Finalize()
+    return plant, plant.CreateDefaultContext()
+
+
 def grasp_points_path(object_name: str) -> Path:
     return MODELS_DIR / "objects" / f"{object_name}.grasps.yaml"
 

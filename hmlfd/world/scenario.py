@@ -99,6 +99,10 @@ class DemonstratorConfig:
     # plan), while the recorder stores the clean plan. A policy trained on it sees how the
     # teacher steers back. 0 records the plan as is.
     command_noise: float = 0.0
+    # m: the point above each grasp and each release is moved sideways by up to this much (x and
+    # y, uniform), so the descent onto it comes in at a slant. A learner that arrives beside the
+    # cup then has seen the teacher steer in while going down; 0 descends straight.
+    approach_jitter: float = 0.0
 
 
 @dataclass
