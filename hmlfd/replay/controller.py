@@ -80,16 +80,21 @@ class CombinedLstmControllerSystem(LeafSystem):
         self._lstm = self.DeclareDiscreteState(lstm_size)
         self._last_joints = self.DeclareDiscreteState(ARM_DOF)
         self._window_state = self.DeclareDiscreteState(self._window * ARM_DOF)  # the filter's window
+        # the command at the last tick and its target for the next (the same for chunk 1), and
+        # the last tick's time: between ticks the command moves from one to the other in a
+        # straight line, so that the station's discrete derivative hands the arm the velocity of
+        # the motion, as the teacher's continuous command did, not a spike and then zero
         self._joint_command_state = self.DeclareDiscreteState(ARM_DOF)
+        self._joint_next_state = self.DeclareDiscreteState(ARM_DOF)
+        self._tick_state = self.DeclareDiscreteState(1)
         # the last `chunk` chunks, newest first, as joint values + gripper (chunk x chunk x 7)
         self._chunks = self.DeclareDiscreteState(self._chunk * self._chunk * ACTION_DIM)
         # gripper command (1), action type (1), samples taken (1)
         self._command = self.DeclareDiscreteState(3)
         self.DeclareInitializationDiscreteUpdateEvent(self._start)
         self.DeclarePeriodicDiscreteUpdateEvent(1.0 / self._rate, 0.0, self._step)
-        self.DeclareVectorOutputPort("joint_command", ARM_DOF,
-                                     lambda c, o: o.SetFromVector(self._state(c, self._joint_command_state)),
-                                     prerequisites_of_calc={self.discrete_state_ticket(self._joint_command_state)})
+        self.DeclareVectorOutputPort("joint_command", ARM_DOF, self._calc_joint_command,
+                                     prerequisites_of_calc={self.time_ticket(), self.xd_ticket()})
         self.DeclareVectorOutputPort("gripper_command", 1, lambda c, o: o.SetAtIndex(0, self._state(c, self._command)[0]),
                                      prerequisites_of_calc={self.discrete_state_ticket(self._command)})
         self.DeclareVectorOutputPort("action_type", 1, lambda c, o: o.SetAtIndex(0, self._state(c, self._command)[1]),
@@ -98,6 +103,18 @@ class CombinedLstmControllerSystem(LeafSystem):
     def samples_taken(self, context) -> int:
         """How many 10 Hz steps the LSTM has taken in this context."""
         return int(self._state(context, self._command)[2])
+
+    def _joints_for(self, arm: np.ndarray, joints: np.ndarray) -> np.ndarray:
+        """The joint command for an arm action: an offset from the joints, joint values, or a
+        tcp pose relative to the tcp now (solved by the closed-form IK)."""
+        if self._joint_target == "tcp":
+            return self._kinematics.solve_relative(joints[None], arm[None])[0][0]
+        return arm + (joints if self._joint_target == "offset" else 0.0)
+
+    def _calc_joint_command(self, context, output):
+        start, end = self._state(context, self._joint_command_state), self._state(context, self._joint_next_state)
+        s = np.clip((context.get_time() - self._state(context, self._tick_state)[0]) * self._rate, 0.0, 1.0)
+        output.SetFromVector(start + s * (end - start))
 
     def _state(self, context, index) -> np.ndarray:
         return context.get_discrete_state(index).get_value()
@@ -110,6 +127,8 @@ class CombinedLstmControllerSystem(LeafSystem):
         stay = joints if self._joint_target == "absolute" else np.zeros(ARM_DOF)
         state.get_mutable_vector(self._window_state).SetFromVector(np.tile(stay, self._window))
         state.get_mutable_vector(self._joint_command_state).SetFromVector(joints)
+        state.get_mutable_vector(self._joint_next_state).SetFromVector(joints)
+        state.get_mutable_vector(self._tick_state).SetFromVector([context.get_time()])
         state.get_mutable_vector(self._chunks).SetZero()
         state.get_mutable_vector(self._command).SetFromVector([self.get_input_port(3).Eval(context)[0], 0.0, 0.0])
 
@@ -139,15 +158,19 @@ class CombinedLstmControllerSystem(LeafSystem):
         seen = chunks  # what the ensemble averages: for a tcp policy, each prediction seen from the tcp now
         if tcp_now is not None:
             seen = np.concatenate([relative_poses(tcp_now, vector_poses(chunks[..., :6])), chunks[..., 6:]], axis=2)
-        action = temporal_ensemble(seen, min(int(taken) + 1, self._chunk), self._decay)
+        available = min(int(taken) + 1, self._chunk)
+        action = temporal_ensemble(seen, available, self._decay)
         state.get_mutable_vector(self._chunks).SetFromVector(chunks.reshape(-1))
         prediction = action[:ARM_DOF] - joints if self._joint_target == "offset" else action[:ARM_DOF]
         window = self._state(context, self._window_state).reshape(self._window, ARM_DOF)
         window = np.concatenate([window[1:], prediction[None]])
-        if self._joint_target == "tcp":
-            command = self._kinematics.solve_relative(joints[None], window.mean(axis=0)[None])[0][0]
-        else:
-            command = window.mean(axis=0) + (joints if self._joint_target == "offset" else 0.0)
+        command = self._joints_for(window.mean(axis=0), joints)
+        following = command  # chunk 1: no prediction for the next tick, hold
+        if self._chunk > 1:
+            ahead = temporal_ensemble(seen, min(available, self._chunk - 1), self._decay, ahead=1)
+            following = self._joints_for(ahead[:ARM_DOF] - (joints if self._joint_target == "offset" else 0.0), joints)
+        state.get_mutable_vector(self._joint_next_state).SetFromVector(following)
+        state.get_mutable_vector(self._tick_state).SetFromVector([context.get_time()])
         state.get_mutable_vector(self._lstm).SetFromVector(torch.cat([h, c]).reshape(-1).numpy().astype(float))
         state.get_mutable_vector(self._last_joints).SetFromVector(joints)
         state.get_mutable_vector(self._window_state).SetFromVector(window.reshape(-1))
@@ -155,16 +178,17 @@ class CombinedLstmControllerSystem(LeafSystem):
         state.get_mutable_vector(self._command).SetFromVector([action[ARM_DOF], action_type, taken + 1])
 
 
-def temporal_ensemble(chunks: np.ndarray, available: int, decay: float) -> np.ndarray:
+def temporal_ensemble(chunks: np.ndarray, available: int, decay: float, ahead: int = 0) -> np.ndarray:
     """ACT's temporal ensembling. `chunks` (k, k, d): row j is the chunk predicted j ticks ago
     (row 0 the newest), its element i the prediction for i ticks after it was made, so
-    chunks[j, j] is row j's prediction for now. Only the newest `available` rows count (an
-    episode's first ticks have fewer). Weights exp(-decay * i) with i = 0 for the oldest
-    prediction; returns the weighted mean (d,)."""
+    chunks[j, j] is row j's prediction for now (chunks[j, j + ahead]: for `ahead` ticks from
+    now). Only the newest `available` rows count (an episode's first ticks have fewer; at most
+    k - ahead). Weights exp(-decay * i) with i = 0 for the oldest prediction; returns the
+    weighted mean (d,)."""
     n = int(available)
-    if not 1 <= n <= len(chunks):
-        raise ValueError(f"available must be 1..{len(chunks)}, got {available}")
-    predictions = chunks[np.arange(n), np.arange(n)]  # newest first
+    if not 1 <= n <= len(chunks) - ahead:
+        raise ValueError(f"available must be 1..{len(chunks) - ahead}, got {available}")
+    predictions = chunks[np.arange(n), np.arange(n) + ahead]  # newest first
     weights = np.exp(-decay * np.arange(n)[::-1])  # the oldest (last row) gets exp(0)
     return weights @ predictions / weights.sum()
 
