@@ -350,17 +350,31 @@ def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos
 
     tiny = Schedule(encoder_epochs=1, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=2, sequence_batch=2,
                     sequence_lr=3e-3)
+    recurrent = RecurrentConfig(chunk=3, joint_target="tcp", anchors=("cup", "nut", "box"),
+                                state_inputs=("box_in_tcp", "tcp_height", "gripper"))
     metrics = train_policy([two_demos], tmp_path / "bundle", schedule=tiny, make_figures=False, comparison=False,
-                           recurrent=RecurrentConfig(chunk=3), encoder_options={"locate_objects": 2, "random_shift": 4})
+                           recurrent=recurrent, encoder_options={"locate_objects": 2, "random_shift": 4})
     located = metrics["encoder"]["held_out_locations"]
     assert set(located["position_error_cm"]) == {"cup", "nut"}
     assert all(v is None or (np.isfinite(v) and v > 0) for v in located["position_error_cm"].values())
     assert 0.0 <= located["in_view_accuracy"] <= 1.0
     bundle = load_bundle(tmp_path / "bundle")
     assert bundle.config.encoder.locate_objects == 2 and bundle.encoder.locator is not None
+    rc = bundle.config.recurrent  # the LSTM aims with what the head locates, seen from the tcp
+    assert rc.located == 2 and len(rc.camera) == 16 and rc.feature_dim == 256 + 8
     rd = build_replay_diagram(scenario, "lstm", bundle)
     fed = _sources_of(rd.diagram, rd.controller.encoder) | _sources_of(rd.diagram, rd.controller.controller)
     assert not {port for _, port in fed} & {"object_poses", "body_poses"}
+    context = rd.diagram.CreateDefaultContext()
+    set_robot_configuration(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario, scenario.arm.home,
+                            scenario.gripper.max_opening)
+    Simulator(rd.diagram, context).AdvanceTo(0.25)
+    encoder_context = rd.controller.encoder.GetMyContextFromRoot(context)
+    assert rd.controller.encoder.GetOutputPort("features").Eval(encoder_context).shape == (264,)
+    assert np.all(np.isfinite(rd.controller.joint_command.Eval(rd.controller.controller.GetMyContextFromRoot(context))))
+    with pytest.raises(Exception, match="locate"):  # anchors on objects no one locates
+        train_policy([two_demos], tmp_path / "unlocated", schedule=tiny, make_figures=False, comparison=False,
+                     recurrent=recurrent)
 
 
 def test_diagnose_grasps_reports_each_seed(privileged_policy):

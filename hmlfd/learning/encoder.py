@@ -109,6 +109,16 @@ class StereoDepthEncoder(nn.Module):
 LOCATION_SCALE = 0.5  # m: the locator's outputs are positions in these units
 
 
+def located_features(encoder: StereoDepthEncoder, features: np.ndarray, X_TcpCamera: np.ndarray) -> np.ndarray:
+    """(T, 256) features -> (T, 4 n): the n located objects' positions in the tcp's frame (m, xyz
+    each, object after object), then their in-view logits: what a vision policy aims with."""
+    with torch.no_grad():
+        out = encoder.locate(torch.from_numpy(np.asarray(features, dtype=np.float32))).numpy().astype(np.float64)
+    X = np.asarray(X_TcpCamera, dtype=np.float64).reshape(4, 4)
+    in_tcp = out[..., :3] @ X[:3, :3].T + X[:3, 3]  # (T, n, 3)
+    return np.concatenate([in_tcp.reshape(len(out), -1), out[..., 3]], axis=1)
+
+
 def random_shift(stereo: torch.Tensor, pixels: int, generator: torch.Generator | None = None) -> torch.Tensor:
     """(B, 2, H, W, 3) uint8 stereo pairs, each image shifted by its own random offset of up to
     `pixels` in x and y (edge pixels repeated), as robomimic's and DrQ's augmentation."""

@@ -44,6 +44,7 @@ STD_FLOOR = 1e-3  # rad, m or feature units
 STATE_SIZES = {"ee_pose": 7, "joints": 6, "joint_velocity": 6, "gripper": 1, "box_in_tcp": 3, "tcp_height": 1}
 JOINT_TARGETS = ("offset", "absolute", "tcp")
 ANCHORS = ("cup", "nut", "box")
+LOCATED_SIZE = 4  # per located object: xyz in the tcp frame and the in-view logit
 OBSERVATIONS = {"vision": FEATURES, "privileged": PRIVILEGED_FEATURES}
 
 
@@ -68,38 +69,38 @@ class RecurrentConfig:
     # tcp-frame policies only: points the action head may aim at (see RecurrentPolicy): the cup's
     # and the nut's positions in the tcp frame (privileged features) and box_in_tcp
     anchors: tuple = ()
+    # vision: how many objects (cup, then nut) the encoder's locating head finds, whose tcp-frame
+    # positions and in-view logits follow the visual features (encoder.located_features), and
+    # the left camera's pose in the tcp frame (4 x 4, row-major) that turns them into it
+    located: int = 0
+    camera: tuple = ()
 
     def __post_init__(self):
         object.__setattr__(self, "state_inputs", tuple(self.state_inputs))  # a saved config holds a list
         object.__setattr__(self, "box", tuple(float(v) for v in self.box))  # training fills it from the scenario
         object.__setattr__(self, "anchors", tuple(self.anchors))
-        if self.anchors:
-            if self.joint_target != "tcp":
-                raise HmlfdError("anchors need tcp-frame actions (joint target tcp)")
-            unknown = [a for a in self.anchors if a not in ANCHORS]
-            if unknown or len(set(self.anchors)) != len(self.anchors):
-                raise HmlfdError(f"anchors must be distinct names from {', '.join(ANCHORS)}, got {list(self.anchors)}")
-            if "box" in self.anchors and "box_in_tcp" not in self.state_inputs:
-                raise HmlfdError("the box anchor needs the box_in_tcp state input")
-            if {"cup", "nut"} & set(self.anchors) and self.observation != "privileged":
-                raise HmlfdError("the cup and nut anchors need the privileged observation (their true positions)")
-        if self.mode not in MODES:
-            raise HmlfdError(f"unknown recurrent mode {self.mode!r} (choose from {', '.join(MODES)})")
-        unknown = [k for k in self.state_inputs if k not in STATE_SIZES]
-        if unknown or len(set(self.state_inputs)) != len(self.state_inputs):
-            raise HmlfdError(f"state inputs must be distinct names from {', '.join(STATE_SIZES)}, got {list(self.state_inputs)}")
-        if self.joint_target not in JOINT_TARGETS:
-            raise HmlfdError(f"joint target must be one of {', '.join(JOINT_TARGETS)}, got {self.joint_target!r}")
-        if self.observation not in OBSERVATIONS:
-            raise HmlfdError(f"observation must be one of {', '.join(OBSERVATIONS)}, got {self.observation!r}")
-        if not (isinstance(self.chunk, int) and self.chunk >= 1):
-            raise HmlfdError(f"chunk must be a whole number >= 1, got {self.chunk!r}")
-        if not (isinstance(self.horizon, int) and self.horizon >= 0):
-            raise HmlfdError(f"horizon must be a whole number >= 0, got {self.horizon!r}")
+        object.__setattr__(self, "camera", tuple(float(v) for v in self.camera))
+        if self.anchors and self.joint_target != "tcp":
+            raise HmlfdError("anchors need tcp-frame actions (joint target tcp)")
+        unknown = [a for a in self.anchors if a not in ANCHORS]
+        if unknown or len(set(self.anchors)) != len(self.anchors):
+            raise HmlfdError(f"anchors must be distinct names from {', '.join(ANCHORS)}, got {list(self.anchors)}")
+
+    def check_sources(self) -> None:
+        """That every anchor and located object has what it is read from; training calls it once
+        the scenario has filled in the box and the camera."""
+        if self.located and (self.observation != "vision" or len(self.camera) != 16):
+            raise HmlfdError("located objects need the vision observation and the camera's pose in the tcp frame (16 numbers)")
+        if "box" in self.anchors and "box_in_tcp" not in self.state_inputs:
+            raise HmlfdError("the box anchor needs the box_in_tcp state input")
+        needed = max([ANCHORS.index(a) + 1 for a in self.anchors if a != "box"], default=0)
+        if needed and self.observation != "privileged" and self.located < needed:
+            raise HmlfdError("the cup and nut anchors need their positions: the privileged observation, or an "
+                             "encoder that locates them (--locate-objects)")
 
     @property
     def feature_dim(self) -> int:
-        return OBSERVATIONS[self.observation]
+        return OBSERVATIONS[self.observation] + LOCATED_SIZE * self.located
 
     @property
     def input_dim(self) -> int:
@@ -111,7 +112,10 @@ class RecurrentConfig:
 
     def anchor_columns(self) -> list[int]:
         """Where each anchor's tcp-frame xyz starts among the (raw) inputs."""
-        starts = {"cup": 0, "nut": PER_OBJECT}  # privileged features: each object's position in the tcp frame first
+        if self.observation == "privileged":  # each object's position in the tcp frame first
+            starts = {"cup": 0, "nut": PER_OBJECT}
+        else:  # the located objects' positions follow the visual features
+            starts = {"cup": FEATURES, "nut": FEATURES + 3}
         if "box_in_tcp" in self.state_inputs:
             before = self.state_inputs[:self.state_inputs.index("box_in_tcp")]
             starts["box"] = self.feature_dim + sum(STATE_SIZES[k] for k in before)

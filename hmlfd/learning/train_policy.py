@@ -30,7 +30,8 @@ from hmlfd.learning.action_types import ACTION_TYPE_NAMES, ActionTypeConfig, act
 from hmlfd.learning.bundle import PolicyBundle, PolicyConfig, load_encoder, save_bundle
 from hmlfd.learning.demo_data import load_demonstrations
 from hmlfd.learning.encoder import (
-    ENCODER_PRESETS, LOCATION_SCALE, StereoDepthEncoder, depth_targets, encode_frames, random_shift, rmse_loss)
+    ENCODER_PRESETS, LOCATION_SCALE, StereoDepthEncoder, depth_targets, encode_frames, located_features, random_shift,
+    rmse_loss)
 from hmlfd.learning.privileged import box_position, left_camera_in_tcp, object_locations, privileged_features, symmetry_orders
 from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
 from hmlfd.learning.recurrent import (
@@ -258,6 +259,19 @@ def evaluate(models: dict, demos, inputs, labels, normalization: PolicyNormaliza
     return metrics, predictions
 
 
+def policy_inputs(recurrent: RecurrentConfig, encoder, obs: dict, rate_hz: float) -> np.ndarray:
+    """(T, input_dim) what the LSTM reads at each step of a recording, before normalization:
+    the observation's features (visual, plus located objects, or the privileged ones), then the
+    robot state."""
+    if recurrent.observation == "privileged":
+        features = privileged_features(obs["object_poses"], obs["ee_pose"], symmetry_orders(), recurrent.box)
+    else:
+        features = encode_frames(encoder, obs["rgb_left"], obs["rgb_right"])
+        if recurrent.located:
+            features = np.concatenate([features, located_features(encoder, features, recurrent.camera)], axis=1)
+    return np.concatenate([features, robot_state(obs, rate_hz, recurrent.state_inputs, recurrent.box)], axis=1)
+
+
 def _require_object_poses(demos, what: str) -> None:
     missing = [d.source for d in demos if "object_poses" not in d.obs]
     if missing:
@@ -291,7 +305,6 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     encoder_cfg, encoder, encoder_losses = ENCODER_PRESETS[preset], None, []
     if privileged:
         _require_object_poses(demos, "the privileged diagnostic")
-        orders = symmetry_orders()
     elif encoder_dir is not None:
         encoder_cfg, encoder = load_encoder(encoder_dir, preset)
     else:
@@ -306,6 +319,10 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
         camera = left_camera_in_tcp(scenario)
     kinematics = Ur10Kinematics.from_scenario(scenario) if recurrent.joint_target == "tcp" else None
     recurrent = replace(recurrent, box=box_position(scenario))
+    if camera is not None:  # the LSTM reads what the locating head finds, in the tcp frame
+        recurrent = replace(recurrent, located=encoder_cfg.locate_objects,
+                            camera=tuple(camera[0].GetAsMatrix4().ravel()))
+    recurrent.check_sources()
     if encoder is not None and schedule.encoder_epochs:
         encoder_losses = train_encoder(encoder, train, schedule, seed, camera)
     timings["encoder"] = time.perf_counter() - t
@@ -313,10 +330,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     t = time.perf_counter()
     raw_inputs, targets, labels = [], [], []
     for d in demos:
-        features = (privileged_features(d.obs["object_poses"], d.obs["ee_pose"], orders, recurrent.box) if privileged
-                    else encode_frames(encoder, d.obs["rgb_left"], d.obs["rgb_right"]))
-        raw_inputs.append(np.concatenate([features, robot_state(d.obs, rate_hz, recurrent.state_inputs, recurrent.box)],
-                                         axis=1))
+        raw_inputs.append(policy_inputs(recurrent, encoder, d.obs, rate_hz))
         targets.append(action_targets(d.obs, d.actions, recurrent.joint_target, recurrent.chunk, kinematics))
         labels.append(action_types(d.obs["gripper"], action_config))
     timings["features"] = time.perf_counter() - t

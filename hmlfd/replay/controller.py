@@ -33,26 +33,33 @@ from pydrake.systems.sensors import ImageRgba8U
 from hmlfd.kinematics.poses import compose_relative, relative_poses, vector_poses, world_vectors
 from hmlfd.kinematics.ur10_ik import Ur10Kinematics
 from hmlfd.learning.bundle import PolicyBundle
-from hmlfd.learning.encoder import FEATURES, StereoDepthEncoder
+from hmlfd.learning.encoder import FEATURES, StereoDepthEncoder, located_features
 from hmlfd.learning.privileged import PrivilegedFeatureSystem
-from hmlfd.learning.recurrent import ACTION_DIM, state_vector
+from hmlfd.learning.recurrent import ACTION_DIM, LOCATED_SIZE, state_vector
 
 ARM_DOF = 6
 
 
 class StereoDepthEncoderSystem(LeafSystem):
-    def __init__(self, encoder: StereoDepthEncoder):
+    """rgb_left, rgb_right -> features: the visual features, then (for a policy that reads them,
+    `located` > 0) the located objects' tcp-frame positions and in-view logits."""
+
+    def __init__(self, encoder: StereoDepthEncoder, located: int = 0, camera=()):
         super().__init__()
         self._encoder = encoder.eval()
+        self._located, self._camera = located, np.asarray(camera, dtype=np.float64)
         self.DeclareAbstractInputPort("rgb_left", AbstractValue.Make(ImageRgba8U()))
         self.DeclareAbstractInputPort("rgb_right", AbstractValue.Make(ImageRgba8U()))
-        self.DeclareVectorOutputPort("features", FEATURES, self._calc)
+        self.DeclareVectorOutputPort("features", FEATURES + LOCATED_SIZE * located, self._calc)
 
     def _calc(self, context, output):
         images = [torch.from_numpy(np.ascontiguousarray(self.GetInputPort(name).Eval(context).data[None, :, :, :3]))
                   for name in ("rgb_left", "rgb_right")]
         with torch.no_grad():
-            output.SetFromVector(self._encoder.features(*images)[0].numpy().astype(float))
+            features = self._encoder.features(*images).numpy().astype(float)
+        if self._located:
+            features = np.concatenate([features, located_features(self._encoder, features, self._camera)], axis=1)
+        output.SetFromVector(features[0])
 
 
 class CombinedLstmControllerSystem(LeafSystem):
@@ -226,7 +233,8 @@ def add_learned_controller(builder: DiagramBuilder, bundle: PolicyBundle, name: 
         inputs = {"rgb_left": None, "rgb_right": None, "object_poses": encoder.GetInputPort("object_poses"),
                   "ee_pose": ee_pose.get_input_port()}
     else:
-        encoder = builder.AddNamedSystem(f"{name}_encoder", StereoDepthEncoderSystem(bundle.encoder))
+        encoder = builder.AddNamedSystem(f"{name}_encoder", StereoDepthEncoderSystem(
+            bundle.encoder, bundle.config.recurrent.located, bundle.config.recurrent.camera))
         inputs = {"rgb_left": encoder.GetInputPort("rgb_left"), "rgb_right": encoder.GetInputPort("rgb_right"),
                   "object_poses": None, "ee_pose": controller.GetInputPort("ee_pose")}
     builder.Connect(encoder.GetOutputPort("features"), controller.GetInputPort("features"))
