@@ -73,3 +73,31 @@ def test_drake_fallback_solves_what_the_closed_form_is_not_asked(arm, scenario):
     q = DrakeIk(h.plant, h.arm, h.gripper).solve(X, scenario.arm.home)
     assert q is not None
     assert np.linalg.norm(kin.tcp_pose(q).translation() - X.translation()) < 2e-4
+
+
+def test_motion_primitives_time_every_pick_alike(arm, scenario):
+    from hmlfd.motion import primitives as motion
+
+    _, _, kin = arm
+    start = motion.here(scenario.arm.home, 0.1, 2.0)
+    assert start.T == 0.0 and start.g1 == 0.1
+    q_near = np.asarray(scenario.arm.home) + 0.01
+    # a short move still takes its least time; into contact, the longer one
+    assert motion.free_move(start, q_near, 2.0, 0.5).T == motion.MIN_SEGMENT_TIME
+    descent = motion.contact_move(start, q_near, 2.0, 0.5)
+    assert descent.T == motion.SLOW_SEGMENT_TIME and descent.g1 == 0.1
+    closing = motion.close(descent, 3.0)
+    assert closing.T == motion.CLOSE_TIME and closing.g1 == 0.0 and np.allclose(closing.q1, q_near)
+    assert np.isclose(closing.at(3.0 + motion.CLOSE_RAMP * motion.CLOSE_TIME)[1], 0.0)
+    opening = motion.release(closing, 0.08, 5.0)
+    assert opening.T == motion.OPEN_TIME and opening.at(5.0 + motion.OPEN_RAMP * motion.OPEN_TIME)[1] == 0.08
+    # a grasp from above: the pre-grasp straight over it, the nearer of the two 180-degree turns
+    X = kin.tcp_pose(scenario.arm.home)
+    X_grasp = RigidTransform(RotationMatrix.MakeXRotation(np.pi), X.translation() - [0.0, 0.0, 0.2])
+    q_pre, q_grasp = motion.top_down_joints(lambda X, q: kin.solve(X, q).q, X_grasp, scenario.arm.home, 0.1)
+    assert np.allclose(kin.tcp_pose(q_pre).translation(), X_grasp.translation() + [0.0, 0.0, 0.1], atol=1e-6)
+    assert np.allclose(kin.tcp_pose(q_grasp).translation(), X_grasp.translation(), atol=1e-6)
+    turned = motion.top_down_joints(lambda X, q: kin.solve(X, q).q,
+                                    RigidTransform(X_grasp.rotation() @ RotationMatrix.MakeZRotation(np.pi),
+                                                   X_grasp.translation()), scenario.arm.home, 0.1)
+    assert np.allclose(turned[0], q_pre, atol=1e-6)  # the same grasp either way round

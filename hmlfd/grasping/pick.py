@@ -16,7 +16,7 @@ import numpy as np
 from pydrake.common.eigen_geometry import Quaternion
 from pydrake.common.value import AbstractValue
 from pydrake.geometry import CollisionFilterDeclaration, GeometrySet
-from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import AddModel, ModelDirective
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
@@ -24,16 +24,14 @@ from pydrake.systems.framework import DiagramBuilder, EventStatus, LeafSystem
 from hmlfd import DIAGRAMS_DIR
 from hmlfd.errors import HmlfdError
 from hmlfd.grasping.piles import PileScenario, load_pile_scenario
-from hmlfd.kinematics.motion import Segment, move_duration
+from hmlfd.kinematics.motion import Segment
+from hmlfd.motion import primitives as motion
 from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
 from hmlfd.world.models import load_grasp_points
 from hmlfd.world.scenario import Scenario, load_typed_yaml
 from hmlfd.world.station import build_station, set_robot_configuration, station_handles
 
 DEFAULT_PICK_SCENARIO = DIAGRAMS_DIR / "pick.yaml"
-CLOSE_TIME = 0.9  # s: the command ramps to closed over the first 2/3, the rest lets it settle
-SLOW_SEGMENT_TIME = 0.8  # s, the least time for the descent and the lift
-
 PHASES = ("above", "descend", "close", "lift", "hold")
 RUNNING, DONE, FAILED = 0, 1, -1
 
@@ -146,62 +144,37 @@ class PickController(LeafSystem):
             return replace(st, phase=len(PHASES), status=DONE)
         if phase == 0:
             return self._plan_approach(context, t)
-        seg = st.segment
+        seg, speed = st.segment, self._cfg.speed_fraction
         if PHASES[phase] == "descend":
-            q1 = st.q_grasp
-            T = move_duration(seg.q1, q1, self._cfg.speed_fraction, SLOW_SEGMENT_TIME)
-            return replace(st, phase=phase, segment=Segment(t, T, seg.q1, q1, seg.g1, seg.g1))
+            return replace(st, phase=phase, segment=motion.contact_move(seg, st.q_grasp, t, speed))
         if PHASES[phase] == "close":
-            return replace(st, phase=phase, segment=Segment(t, CLOSE_TIME, seg.q1, seg.q1, seg.g1, 0.0, 2 / 3))
+            return replace(st, phase=phase, segment=motion.close(seg, t))
         if PHASES[phase] == "lift":
-            X = self._kin.tcp_pose(seg.q1)
-            q1 = self._ik(RigidTransform(X.rotation(), X.translation() + [0, 0, self._cfg.lift_height]), seg.q1)
+            q1 = self._ik(motion.raised(self._kin.tcp_pose(seg.q1), self._cfg.lift_height), seg.q1)
             if q1 is None:
                 return replace(st, phase=phase, status=FAILED, message="lift pose unreachable")
-            T = move_duration(seg.q1, q1, self._cfg.speed_fraction, SLOW_SEGMENT_TIME)
-            return replace(st, phase=phase, segment=Segment(t, T, seg.q1, q1, 0.0, 0.0))
-        return replace(st, phase=phase, segment=Segment(t, self._cfg.hold_time, seg.q1, seg.q1, 0.0, 0.0))
+            return replace(st, phase=phase, segment=motion.contact_move(seg, q1, t, speed))
+        return replace(st, phase=phase, segment=motion.hold(seg, self._cfg.hold_time, t))
 
     def _plan_approach(self, context, t) -> PickState:
         q0 = np.asarray(self.get_input_port(0).Eval(context), float)
-        start = Segment(t, 0.0, q0, q0, self._opening, self._opening)
+        start = motion.here(q0, self._opening, t)
         score = float(self.get_input_port(2).Eval(context)[0])
         X_grasp = self.get_input_port(1).Eval(context)
         if score <= 0.0:
             return PickState(0, start, FAILED, "no grasp proposed", None, X_grasp, score)
         p = X_grasp.translation()
         X_grasp = RigidTransform(X_grasp.rotation(), [p[0], p[1], max(p[2], self._min_z)])
-        best = plan_top_down_grasp(self._ik, X_grasp, q0, self._cfg.approach_height)
+        best = motion.top_down_joints(self._ik, X_grasp, q0, self._cfg.approach_height)
         if best is None:
             p = np.round(X_grasp.translation(), 3).tolist()
             return PickState(0, start, FAILED, f"grasp at {p} unreachable", None, X_grasp, score)
         q_pre, q_grasp = best
-        T = move_duration(q0, q_pre, self._cfg.speed_fraction, SLOW_SEGMENT_TIME)
-        return PickState(0, Segment(t, T, q0, q_pre, self._opening, self._opening), RUNNING, "", q_grasp,
+        return PickState(0, motion.free_move(start, q_pre, t, self._cfg.speed_fraction), RUNNING, "", q_grasp,
                          X_grasp, score)
 
     def _ik(self, X, q_ref):
         return self._kin.solve(X, q_ref, self._lower, self._upper, self._drake_ik).q
-
-
-def plan_top_down_grasp(ik, X_grasp: RigidTransform, q0, approach_height: float):
-    """(q_pre, q_grasp) for a grasp from straight above, `approach_height` over it, or None if
-    unreachable. A parallel gripper grasps the same way turned by 180 degrees: of the two, the
-    one whose pre-grasp is nearer q0 wins. `ik(X, q_ref)` returns joints or None."""
-    best = None
-    for turn in (0.0, np.pi):
-        X = RigidTransform(X_grasp.rotation() @ RotationMatrix.MakeZRotation(turn), X_grasp.translation())
-        q_pre = ik(_raised(X, approach_height), q0)
-        q_grasp = ik(X, q_pre) if q_pre is not None else None
-        if q_grasp is not None:
-            cost = float(np.abs(q_pre - q0).sum())
-            if best is None or cost < best[0]:
-                best = (cost, q_pre, q_grasp)
-    return None if best is None else best[1:]
-
-
-def _raised(X: RigidTransform, dz: float) -> RigidTransform:
-    return RigidTransform(X.rotation(), X.translation() + [0.0, 0.0, dz])
 
 
 # ---- the diagram ----------------------------------------------------------------------------

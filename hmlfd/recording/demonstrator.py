@@ -25,18 +25,15 @@ from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 from pydrake.systems.framework import EventStatus, LeafSystem
 
 from hmlfd.kinematics.motion import Segment, move_duration
-from hmlfd.kinematics.ur10_ik import JOINT_WEIGHTS, Ur10Kinematics
+from hmlfd.kinematics.ur10_ik import Ur10Kinematics
+from hmlfd.motion import primitives as motion
+from hmlfd.motion.primitives import GRIP_MARGIN
 from hmlfd.world.models import load_grasp_points
 from hmlfd.world.predicates import (
     HELD_DISTANCE, LIFTED_HEIGHT, NUM_STEPS, STEP_NAMES, TaskPoses, cup_in_box, is_upright, nut_in_cup, step_passed)
 from hmlfd.world.scenario import Scenario
 
-MIN_SEGMENT_TIME = 0.5  # s
-SLOW_SEGMENT_TIME = 1.0  # s, the least time for a move into or out of contact
-CLOSE_TIME = 1.2  # s of closing (the first 2/3 ramps the command, the rest lets it settle)
-OPEN_TIME = 0.8  # s
 SETTLE_TIME = 0.6  # s held still at the very end, before the last step is scored
-GRIP_MARGIN = 0.006  # m of opening beyond the grasp points' spacing
 NOISE_FREQUENCIES = (0.15, 0.6)  # Hz, range of the perturbation's sinusoids (3 per joint)
 
 RUNNING, DONE, FAILED = 0, 1, -1
@@ -330,7 +327,7 @@ class ScriptedDemonstrator(LeafSystem):
         """(the plan to go on from (a phase to redo, a step to go back to), or None to wait;
         whether the arm was off its path, so the redone move starts in motion)."""
         q, g = self._measured(context)
-        here = Segment(t, 0.0, q, q, st.segment.g1, st.segment.g1)
+        here = motion.here(q, st.segment.g1, t)
         says = self._world_says(context, st)
         if says is not None:  # go on from there, from where the arm is
             step, phase, memory, reason = says
@@ -351,7 +348,7 @@ class ScriptedDemonstrator(LeafSystem):
     def _next(self, context, st: DemoState, spec: EpisodeSpec, t: float) -> DemoState:
         if st.segment is None:  # first call: start from home, gripper open
             q, g = np.asarray(self.get_input_port(0).Eval(context), float), self._scenario.gripper.max_opening
-            st = replace(st, segment=Segment(t, 0.0, q, q, g, g))
+            st = replace(st, segment=motion.here(q, g, t))
         step, phase = st.step, st.phase + 1
         if step >= NUM_STEPS:  # the final settle has elapsed
             return replace(st, status=DONE)
@@ -360,9 +357,7 @@ class ScriptedDemonstrator(LeafSystem):
         if phase >= len(phases):
             step, phase = step + 1, 0
             if step >= NUM_STEPS:
-                seg = st.segment
-                hold = Segment(t, SETTLE_TIME, seg.q1, seg.q1, seg.g1, seg.g1)
-                return replace(st, step=step, phase=0, segment=hold)
+                return replace(st, step=step, phase=0, segment=motion.hold(st.segment, SETTLE_TIME, t))
             kind, target = STEPS[step]
             phases = PICK_PHASES if kind == "pick" else PLACE_PHASES
         poses = self.get_input_port(1).Eval(context)
@@ -404,24 +399,16 @@ class _PhasePlanner:
             raise _PlanningFailure(f"unreachable {what} pose at {p.tolist()}: {result.reason}")
         return result.q
 
-    def move(self, q1, g1=None, min_time=MIN_SEGMENT_TIME):
-        q0, g0 = self.last.q1, self.last.g1
-        T = move_duration(q0, q1, self.spec.speed_fraction, min_time)
-        return Segment(self.t, T, q0, q1, g0, g0 if g1 is None else g1)
+    def free_move(self, q1, g1=None):
+        return motion.free_move(self.last, q1, self.t, self.spec.speed_fraction, g1)
 
-    def hold(self, g1, T, ramp):
-        q = self.last.q1
-        return Segment(self.t, T, q, q, self.last.g1, g1, ramp)
-
-    @staticmethod
-    def raised(X: RigidTransform, dz: float) -> RigidTransform:
-        return RigidTransform(X.rotation(), X.translation() + [0.0, 0.0, dz])
+    def contact_move(self, q1):
+        return motion.contact_move(self.last, q1, self.t, self.spec.speed_fraction)
 
     def approached_from(self, X: RigidTransform, dz: float) -> RigidTransform:
         """The pose `dz` above X, moved sideways by up to approach_jitter (the phase's own draw)."""
         j = self.cfg.approach_jitter
-        side = self.rng.uniform(-j, j, 2) if j > 0 else np.zeros(2)
-        return RigidTransform(X.rotation(), X.translation() + [side[0], side[1], dz])
+        return motion.raised(X, dz, self.rng.uniform(-j, j, 2) if j > 0 else (0.0, 0.0))
 
     # -- pick --
     def pick_above(self, obj):
@@ -433,7 +420,7 @@ class _PhasePlanner:
                 X = top_down_grasp(X_WO, fa, fb)
                 r = self.d._kin.solve(X, self.last.q1, self.lower, self.upper, None)
                 if r.q is not None:
-                    cost = float(np.sum(JOINT_WEIGHTS * np.abs(r.q - self.last.q1)))
+                    cost = motion.joint_cost(r.q, self.last.q1)
                     candidates.append((cost, X, r.q, float(np.linalg.norm(fb - fa))))
         if not candidates:
             raise _PlanningFailure(f"no reachable grasp of the {obj} at {np.round(X_WO.translation(), 3).tolist()}")
@@ -443,18 +430,18 @@ class _PhasePlanner:
         q_pre = self.ik(X_pre, q_grasp, "pre-grasp")
         opening = min(self.d._scenario.gripper.max_opening, width + GRIP_MARGIN)
         self.memory.update(X_grasp=X_grasp, q_grasp=q_grasp, opening=opening, X_WO=X_WO)
-        return self.move(q_pre, opening), self.memory
+        return self.free_move(q_pre, opening), self.memory
 
     def pick_descend(self, obj):
-        return self.move(self.memory["q_grasp"], min_time=SLOW_SEGMENT_TIME), self.memory
+        return self.contact_move(self.memory["q_grasp"]), self.memory
 
     def pick_close(self, obj):
-        return self.hold(0.0, CLOSE_TIME, 2 / 3), self.memory
+        return motion.close(self.last, self.t), self.memory
 
     def pick_lift(self, obj):
-        X_lift = self.raised(self.memory["X_grasp"], self.spec.lift_height)
+        X_lift = motion.raised(self.memory["X_grasp"], self.spec.lift_height)
         q_lift = self.ik(X_lift, self.last.q1, "lift")
-        return self.move(q_lift, min_time=SLOW_SEGMENT_TIME), self.memory
+        return self.contact_move(q_lift), self.memory
 
     # -- place --
     def place_transit(self, where):
@@ -477,16 +464,16 @@ class _PhasePlanner:
         X_above = self.approached_from(X_release, self.spec.approach_height)
         q_above = self.ik(X_above, q_release, f"approach to the {where}")
         self.memory.update(q_release=q_release, q_above=q_above)
-        return self.move(q_above), self.memory
+        return self.free_move(q_above), self.memory
 
     def place_lower(self, where):
-        return self.move(self.memory["q_release"], min_time=SLOW_SEGMENT_TIME), self.memory
+        return self.contact_move(self.memory["q_release"]), self.memory
 
     def place_open(self, where):
-        return self.hold(self.memory["opening"], OPEN_TIME, 0.5), self.memory
+        return motion.release(self.last, self.memory["opening"], self.t), self.memory
 
     def place_retreat(self, where):
-        return self.move(self.memory["q_above"], min_time=SLOW_SEGMENT_TIME), self.memory
+        return self.contact_move(self.memory["q_above"]), self.memory
 
 
 FLYING_START = 0.25  # time fraction of its profile at which a move redone from off the path starts

@@ -28,9 +28,9 @@ from pydrake.systems.framework import EventStatus, LeafSystem
 from pydrake.systems.sensors import ImageDepth32F
 
 from hmlfd.grasping.labels import depth_points
-from hmlfd.grasping.pick import CLOSE_TIME, SLOW_SEGMENT_TIME, plan_top_down_grasp
 from hmlfd.grasping.proposal import GraspProposal
-from hmlfd.kinematics.motion import Segment, move_duration
+from hmlfd.kinematics.motion import Segment
+from hmlfd.motion import primitives as motion
 from hmlfd.kinematics.ur10_ik import VELOCITY_LIMITS, Ur10Kinematics
 from hmlfd.learning.action_types import GRASP, RELEASE
 from hmlfd.world.scenario import HierarchyConfig
@@ -192,8 +192,8 @@ class HierarchicalSwitch(LeafSystem):
         if q_search is None:
             return self._fail(st, t, f"search pose {np.round(X.translation(), 3).tolist()} unreachable")
         g0 = float(self.get_input_port(2).Eval(context)[0])
-        T = move_duration(q0, q_search, self._cfg.speed_fraction, SLOW_SEGMENT_TIME)
-        return replace(st, segment=Segment(t, T, q0, q_search, g0, self._openings[obj]), floor_z=floor_z,
+        search = motion.free_move(motion.here(q0, g0, t), q_search, t, self._cfg.speed_fraction, self._openings[obj])
+        return replace(st, segment=search, floor_z=floor_z,
                        events=st.events + ((t, f"grasp {st.grasps_started} ({obj}): skill takes over"),))
 
     def _look(self, context, st: HierarchyState):
@@ -219,8 +219,7 @@ class HierarchicalSwitch(LeafSystem):
             q_view, X = self._look_from(seg.q1, xy, floor_z + cfg.view_height)
             if q_view is None:
                 return self._fail(st, t, f"view pose {np.round(X.translation(), 3).tolist()} unreachable")
-            T = move_duration(seg.q1, q_view, cfg.speed_fraction, SLOW_SEGMENT_TIME)
-            return replace(st, phase=phase, segment=Segment(t, T, seg.q1, q_view, seg.g1, seg.g1), floor_z=floor_z,
+            return replace(st, phase=phase, segment=motion.free_move(seg, q_view, t, cfg.speed_fraction), floor_z=floor_z,
                            X_grasp=X_found, events=st.events + ((t, f"grasp {st.grasps_started} ({obj}): found, score "
                                                                   f"{score:.2f} at {np.round(xy, 3).tolist()}"),))
         if name == "approach":
@@ -231,24 +230,19 @@ class HierarchicalSwitch(LeafSystem):
                 X_grasp, score = st.X_grasp, 0.0
             p = X_grasp.translation()
             X_grasp = RigidTransform(X_grasp.rotation(), [p[0], p[1], max(p[2], floor_z + cfg.min_tcp_height)])
-            best = plan_top_down_grasp(self._ik, X_grasp, seg.q1, cfg.approach_height)
+            best = motion.top_down_joints(self._ik, X_grasp, seg.q1, cfg.approach_height)
             if best is None:
                 return self._fail(st, t, f"grasp at {np.round(X_grasp.translation(), 3).tolist()} unreachable")
             q_pre, q_grasp = best
-            T = move_duration(seg.q1, q_pre, cfg.speed_fraction, SLOW_SEGMENT_TIME)
-            return replace(st, phase=phase, segment=Segment(t, T, seg.q1, q_pre, seg.g1, seg.g1), floor_z=floor_z,
+            return replace(st, phase=phase, segment=motion.free_move(seg, q_pre, t, cfg.speed_fraction), floor_z=floor_z,
                            q_grasp=q_grasp, X_grasp=X_grasp,
                            events=st.events + ((t, f"grasp {st.grasps_started} ({obj}): score {score:.2f} at "
                                                    f"{np.round(X_grasp.translation(), 3).tolist()}"),))
         if name == "descend":
-            T = move_duration(seg.q1, st.q_grasp, cfg.speed_fraction, SLOW_SEGMENT_TIME)
-            return replace(st, phase=phase, segment=Segment(t, T, seg.q1, st.q_grasp, seg.g1, seg.g1))
+            return replace(st, phase=phase, segment=motion.contact_move(seg, st.q_grasp, t, cfg.speed_fraction))
         if name == "close":
-            return replace(st, phase=phase, segment=Segment(t, CLOSE_TIME, seg.q1, seg.q1, seg.g1, 0.0, 2 / 3))
-        # lift
-        X = st.X_grasp
-        q_lift = self._ik(RigidTransform(X.rotation(), X.translation() + [0.0, 0.0, cfg.lift_height]), seg.q1)
+            return replace(st, phase=phase, segment=motion.close(seg, t))
+        q_lift = self._ik(motion.raised(st.X_grasp, cfg.lift_height), seg.q1)
         if q_lift is None:
             return self._fail(st, t, "lift pose unreachable")
-        T = move_duration(seg.q1, q_lift, cfg.speed_fraction, SLOW_SEGMENT_TIME)
-        return replace(st, phase=phase, segment=Segment(t, T, seg.q1, q_lift, 0.0, 0.0))
+        return replace(st, phase=phase, segment=motion.contact_move(seg, q_lift, t, cfg.speed_fraction))
