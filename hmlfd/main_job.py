@@ -7,7 +7,8 @@ folder (default runs/demo/).
   cup_piles  the same for cups
   skills     train the two grasp skills (GPN) into the skill library
   policy     train the encoder and the combined LSTM (Algorithm 3), with the closed-loop levers of
-             RECIPE: action chunks, the encoder's object-locating heads, random-shift augmentation
+             RECIPE: action chunks of tcp poses aimed at the located cup, nut and box, the
+             encoder's object-locating heads, random-shift augmentation
   privileged the same learner on the objects' true poses: the diagnostic upper bound
   evaluate   closed-loop episodes from held-out seeds: scripted, lstm, hierarchical, privileged
   replay     MeshCat HTML of one hierarchical episode
@@ -52,14 +53,18 @@ SIZES = {
     "quick": Size(demos=3, nut_piles=6, cup_piles=4, gpn_epochs=8, encoder_epochs=3, sequence_epochs=30, episodes=2),
 }
 # The teacher the policy learns from: one wrist branch and the cheapest grasp, so that no choice
-# it makes is invisible in the images, and DART-style perturbations in free space, so that the
-# data shows how it steers back (see record_demonstrations.py --help).
-TEACHER = ["--joint-limit-set", "wrist_down", "--grasp-choices", "1", "--command-noise", "0.03"]
+# it makes is invisible in the images, DART-style perturbations in free space and slanted
+# descents, so that the data shows how it steers back and in (see record_demonstrations.py --help).
+TEACHER = ["--joint-limit-set", "wrist_down", "--grasp-choices", "1", "--command-noise", "0.03",
+           "--approach-jitter", "0.03"]
 EVAL_SEED = 100_000
 # The learner's closed-loop levers (README, "Closed loop: the ladder"): ACT's action chunks of one
-# second with temporal ensembling, and an encoder that also locates the cup and the nut, trained
-# with random shifts.
-RECIPE = ["--chunk", "10", "--locate-objects", "--random-shift", "4"]
+# second with temporal ensembling, as tcp poses aimed at the cup, the nut and the box, read from
+# inputs that hold no position in the room; for vision, an encoder that also locates the cup and
+# the nut, trained with random shifts.
+CONTROL = ["--chunk", "10", "--joint-target", "tcp", "--state-inputs", "box_in_tcp", "tcp_height", "gripper",
+           "--anchors", "cup", "nut", "box"]
+RECIPE = [*CONTROL, "--locate-objects", "--random-shift", "4"]
 
 
 def make_parser() -> ArgumentParser:
@@ -93,7 +98,7 @@ def stage_commands(out: Path, size: Size, workers: int) -> list[tuple[str, list[
                      "--epochs", str(size.gpn_epochs), "--json"] for o in ("nut", "cup")]),
         ("policy", [["train_policy.py", "--data", str(demos), "--out", str(policy), *RECIPE, *policy_size, "--json"]]),
         ("privileged", [["train_policy.py", "--data", str(demos), "--out", str(privileged), "--observation",
-                         "privileged", "--chunk", "10", "--no-comparison", "--no-figures",
+                         "privileged", *CONTROL, "--no-comparison", "--no-figures",
                          *(["--sequence-epochs", str(size.sequence_epochs)] if size.sequence_epochs else []), "--json"]]),
         ("evaluate", [["evaluate_policy.py", "--policy", str(policy), "--skills", str(skills), "--privileged-policy",
                        str(privileged), "--modes", "scripted,lstm,hierarchical,privileged", "--episodes",

@@ -16,8 +16,11 @@ from hmlfd.learning.action_types import ActionTypeConfig
 from hmlfd.learning.encoder import ENCODER_PRESETS, EncoderConfig, StereoDepthEncoder
 from hmlfd.learning.recurrent import PolicyNormalization, RecurrentConfig, RecurrentPolicy
 
-FORMAT_VERSION = 3  # 3: observation (vision or privileged), action chunks, tcp actions; 2 (no such fields) still loads
-READABLE_FORMATS = (2, FORMAT_VERSION)
+# 3: observation (vision or privileged) and action chunks; 4: tcp actions, anchors, located
+# objects, and privileged features with no position in the room. 2 and 3 still load, but for a
+# privileged bundle, whose 18 features meant something else before 4.
+FORMAT_VERSION = 4
+READABLE_FORMATS = (2, 3, FORMAT_VERSION)
 BUNDLE_NAME = "policy.pt"
 
 
@@ -118,6 +121,9 @@ def load_bundle(directory: Path, expected: PolicyConfig | None = None) -> Policy
     path = _bundle_path(directory)
     blob = _read_blob(path)
     config = PolicyConfig.from_dict(blob["config"])
+    if config.recurrent.observation == "privileged" and blob["format"] < 4:
+        raise HmlfdError(f"{path} is a privileged bundle of format {blob['format']}, whose features this version "
+                         "reads differently: train it again with scripts/train_policy.py --observation privileged")
     if expected is not None and config != expected:
         diff = [k for k, v in expected.to_dict().items() if config.to_dict()[k] != v]
         raise HmlfdError(f"{path} was trained with another config (differs in {', '.join(diff)})")
