@@ -298,6 +298,17 @@ def test_tcp_frame_bundle_keeps_its_kinematics_and_commands_joints_near_the_arm(
     assert np.all(np.isfinite(command)) and np.max(np.abs(command - joints)) < 0.5  # the nearest IK branch
 
 
+def test_a_privileged_bundle_of_an_older_format_is_refused(privileged_policy, tmp_path):
+    import torch
+
+    blob = torch.load(privileged_policy / "policy.pt", weights_only=True)
+    blob["format"] = 3  # its features were the room positions then
+    (tmp_path / "old").mkdir()
+    torch.save(blob, tmp_path / "old" / "policy.pt")
+    with pytest.raises(Exception, match="train it again"):
+        load_bundle(tmp_path / "old")
+
+
 def test_dagger_run_killed_mid_round_keeps_its_rollouts_and_last_policy(two_demos, privileged_policy, tmp_path):
     """Two rounds of two rollouts; the run is stopped (SIGTERM) once round 1 has stored a rollout.
     The aggregated file loads in training with each episode's source and round, and round 0's
