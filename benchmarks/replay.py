@@ -3,7 +3,8 @@
 drives the station at 10 Hz with its wrist stereo cameras rendering, from the initial state of
 one episode seed. Prints the real-time factor (simulated / wall seconds) and the milliseconds of
 one 10 Hz step split into rendering (both stereo images), encoder, LSTM step (its action-chunk
-head included), temporal ensembling of the chunks, and physics (the station alone, same command
+head included), temporal ensembling of the chunks, a tcp-frame policy's poses and IK solves
+(tcp_ik), and physics (the station alone, same command
 rate, no cameras), each measured on its own in the same run.
 
 With --skills the hierarchical mode (grasp skills on the wrist depth image) is timed too, on
@@ -46,6 +47,28 @@ def ensemble_ms(chunk: int, repeats: int) -> float:
     start = time.perf_counter()
     for _ in range(repeats):
         temporal_ensemble(chunks, chunk, 0.1)
+    return 1e3 * (time.perf_counter() - start) / repeats
+
+
+def tcp_ms(bundle: PolicyBundle, home, repeats: int) -> float:
+    """A tcp-frame policy's own work per step: its chunks seen from the tcp now, and two
+    closed-form IK solves (this tick's target and the next's); 0 for a joint-space policy."""
+    if bundle.config.recurrent.joint_target != "tcp":
+        return 0.0
+    from hmlfd.kinematics.poses import relative_poses, vector_poses
+    from hmlfd.kinematics.ur10_ik import Ur10Kinematics
+
+    kinematics = Ur10Kinematics.from_vector(bundle.config.kinematics)
+    k = bundle.config.recurrent.chunk
+    joints = np.asarray(home, dtype=float)[None]
+    stored = np.zeros((k, k, 6))
+    target = np.array([[0.01, 0.0, 0.01, 0.0, 0.0, 0.02]])
+    start = time.perf_counter()
+    for _ in range(repeats):
+        now = kinematics.tcp_matrices(joints)[0]
+        relative_poses(now, vector_poses(stored))
+        kinematics.solve_relative(joints, target)
+        kinematics.solve_relative(joints, target)
     return 1e3 * (time.perf_counter() - start) / repeats
 
 
@@ -108,6 +131,7 @@ def main():
     step_ms = {"render": render_ms_per_step(rd, args.seed, args.repeats)}
     step_ms["encoder"], step_ms["lstm"] = inference_ms(bundle, args.repeats)
     step_ms["ensemble"] = ensemble_ms(chunk, args.repeats)
+    step_ms["tcp_ik"] = tcp_ms(bundle, scenario.arm.home, args.repeats)
     # the station alone, holding still with the objects in place, no camera read
     step_ms["physics"] = 100.0 / physics_only_rtf(scenario, sample_episode(scenario, args.seed), args.seconds)
     total = 1e3 * result.wall_time / (result.sim_time * 10)

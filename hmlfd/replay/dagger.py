@@ -297,8 +297,17 @@ def save_round_figure(summary: dict, path: Path) -> None:
     tmp.replace(path)
 
 
-def main(argv=None) -> int:
+def recorded_scenario(path: Path) -> Scenario:
+    """The scenario (the teacher's settings included) a demonstration file was recorded with."""
     from hmlfd import DEFAULT_SCENARIO
+    from hmlfd.recording.dataset import read_dataset_info
+    from hmlfd.world.scenario import load_scenario, scenario_from_yaml
+
+    yaml = read_dataset_info(Path(path))["scenario"]
+    return scenario_from_yaml(yaml) if yaml else load_scenario(DEFAULT_SCENARIO)
+
+
+def main(argv=None) -> int:
     from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int, print_json
     from hmlfd.world.scenario import load_scenario
 
@@ -331,7 +340,10 @@ def main(argv=None) -> int:
     p.add_argument("--eval-seed", type=non_negative_int, default=100_000, help="first held-out seed (default 100000)")
     p.add_argument("--sequence-epochs", type=positive_int, help="override the preset's LSTM epochs when retraining")
     p.add_argument("--encoder-epochs", type=non_negative_int, help="override the preset's encoder epochs when retraining")
-    p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO)
+    p.add_argument("--scenario", type=Path,
+                   help="scenario YAML (default: the one the first --data file was recorded with, so that the "
+                   "teacher who labels the rollouts is the teacher of the demonstrations: the same wrist "
+                   "branch, grasp choice and approaches)")
     p.add_argument("--workers", type=positive_int, default=1, help="simulation worker processes (default 1)")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
     args = p.parse_args(argv)
@@ -353,7 +365,7 @@ def main(argv=None) -> int:
     settings = DaggerSettings(tuple(args.data), args.policy, args.skills, args.rounds, args.episodes, args.seed,
                               args.out, modes, args.beta, args.eval_episodes, args.eval_seed, args.workers,
                               args.sequence_epochs, args.encoder_epochs, args.intervene)
-    summary = run_dagger(settings, load_scenario(args.scenario))
+    summary = run_dagger(settings, load_scenario(args.scenario) if args.scenario else recorded_scenario(args.data[0]))
     if args.json:
         print_json(summary)
     return 0
