@@ -309,6 +309,23 @@ def test_a_privileged_bundle_of_an_older_format_is_refused(privileged_policy, tm
         load_bundle(tmp_path / "old")
 
 
+def test_dagger_labels_with_the_teacher_who_recorded_the_demonstrations(two_demos, tmp_path):
+    import shutil
+
+    from hmlfd.replay.dagger import recorded_scenario
+    from hmlfd.world.scenario import scenario_from_yaml, scenario_to_yaml
+
+    path = tmp_path / "narrowed.h5"
+    shutil.copyfile(two_demos, path)
+    with h5py.File(path, "r+") as f:
+        scenario = scenario_from_yaml(f["data"].attrs["scenario"])
+        demo = dataclasses.replace(scenario.demonstrator, grasp_choices=1, approach_jitter=0.03,
+                                   joint_limit_sets=scenario.demonstrator.joint_limit_sets[:1])
+        f["data"].attrs["scenario"] = scenario_to_yaml(dataclasses.replace(scenario, demonstrator=demo))
+    teacher = recorded_scenario(path).demonstrator
+    assert (teacher.grasp_choices, teacher.approach_jitter, len(teacher.joint_limit_sets)) == (1, 0.03, 1)
+
+
 def test_dagger_run_killed_mid_round_keeps_its_rollouts_and_last_policy(two_demos, privileged_policy, tmp_path):
     """Two rounds of two rollouts; the run is stopped (SIGTERM) once round 1 has stored a rollout.
     The aggregated file loads in training with each episode's source and round, and round 0's
