@@ -80,6 +80,19 @@ class RecurrentConfig:
         object.__setattr__(self, "box", tuple(float(v) for v in self.box))  # training fills it from the scenario
         object.__setattr__(self, "anchors", tuple(self.anchors))
         object.__setattr__(self, "camera", tuple(float(v) for v in self.camera))
+        if self.mode not in MODES:
+            raise HmlfdError(f"unknown recurrent mode {self.mode!r} (choose from {', '.join(MODES)})")
+        unknown = [k for k in self.state_inputs if k not in STATE_SIZES]
+        if unknown or len(set(self.state_inputs)) != len(self.state_inputs):
+            raise HmlfdError(f"state inputs must be distinct names from {', '.join(STATE_SIZES)}, got {list(self.state_inputs)}")
+        if self.joint_target not in JOINT_TARGETS:
+            raise HmlfdError(f"joint target must be one of {', '.join(JOINT_TARGETS)}, got {self.joint_target!r}")
+        if self.observation not in OBSERVATIONS:
+            raise HmlfdError(f"observation must be one of {', '.join(OBSERVATIONS)}, got {self.observation!r}")
+        if not (isinstance(self.chunk, int) and self.chunk >= 1):
+            raise HmlfdError(f"chunk must be a whole number >= 1, got {self.chunk!r}")
+        if not (isinstance(self.horizon, int) and self.horizon >= 0):
+            raise HmlfdError(f"horizon must be a whole number >= 0, got {self.horizon!r}")
         if self.anchors and self.joint_target != "tcp":
             raise HmlfdError("anchors need tcp-frame actions (joint target tcp)")
         unknown = [a for a in self.anchors if a not in ANCHORS]
