@@ -312,7 +312,7 @@ def test_a_privileged_bundle_of_an_older_format_is_refused(privileged_policy, tm
 def test_dagger_labels_with_the_teacher_who_recorded_the_demonstrations(two_demos, tmp_path):
     import shutil
 
-    from hmlfd.replay.dagger import recorded_scenario
+    from hmlfd.recording.dataset import recorded_scenario
     from hmlfd.world.scenario import scenario_from_yaml, scenario_to_yaml
 
     path = tmp_path / "narrowed.h5"

@@ -6,9 +6,6 @@ relative rotations a policy predicts one second ahead are small.
 
 import numpy as np
 
-RELATIVE_POSE_SIZE = 6  # xyz + rotation vector
-
-
 def quaternion_matrices(q: np.ndarray) -> np.ndarray:
     """(T, 4) quaternions wxyz (normalized here) -> (T, 3, 3) rotation matrices."""
     w, x, y, z = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
@@ -52,15 +49,6 @@ def matrix_rotvecs(R: np.ndarray) -> np.ndarray:
         axis = axis * np.where(np.sum(axis * axis_sin[near_pi], axis=-1, keepdims=True) < 0, -1.0, 1.0)
         out[near_pi] = axis * angle[near_pi][..., None]
     return out
-
-
-def pose_matrices(ee_pose: np.ndarray) -> np.ndarray:
-    """(T, 7) poses xyz + wxyz -> (T, 4, 4)."""
-    ee_pose = np.asarray(ee_pose, dtype=np.float64)
-    X = np.tile(np.eye(4), (len(ee_pose), 1, 1))
-    X[:, :3, :3] = quaternion_matrices(ee_pose[:, 3:])
-    X[:, :3, 3] = ee_pose[:, :3]
-    return X
 
 
 def relative_poses(X_WA: np.ndarray, X_WB: np.ndarray) -> np.ndarray:

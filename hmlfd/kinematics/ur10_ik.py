@@ -178,23 +178,6 @@ class DrakeIk:
         self._seed = seed
         self._arm_q_index = plant.GetPositionsFromArray(arm, np.arange(plant.num_positions(), dtype=float)).astype(int)
 
-    def solve_relative(self, joints, relative, max_step: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-        """(T, 6) joints and (T, 6) tcp targets relative to the tcp those joints give ([p, rotation
-        vector] in the tcp's frame, kinematics/poses.py) -> (T, 6) the analytic solution nearest
-        each row's joints, and (T,) which rows were solved. A row with no solution, or whose
-        nearest one is more than `max_step` rad away in some joint (another branch), keeps its
-        joints: the arm holds still rather than flip its elbow."""
-        from hmlfd.kinematics.poses import compose_relative
-
-        joints = np.asarray(joints, dtype=np.float64)
-        targets = compose_relative(self.tcp_matrices(joints), relative)
-        out, solved = joints.copy(), np.zeros(len(joints), dtype=bool)
-        for i, (q, X) in enumerate(zip(joints, targets)):
-            result = self.solve(RigidTransform(X), q)
-            if result.q is not None and np.max(np.abs(result.q - q)) <= max_step:
-                out[i], solved[i] = result.q, True
-        return out, solved
-
     def solve(self, X_WTcp: RigidTransform, q_ref, lower=None, upper=None):
         from pydrake.multibody.inverse_kinematics import InverseKinematics
 

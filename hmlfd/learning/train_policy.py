@@ -20,7 +20,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from hmlfd import DEFAULT_SCENARIO
 from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import write_text_atomically
@@ -37,9 +36,8 @@ from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_
 from hmlfd.learning.recurrent import (
     ACTION_DIM, ANCHORS, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyNormalization, RecurrentConfig, RecurrentPolicy,
     action_targets, chunk_weights, robot_state, sequence_loss)
-from hmlfd.recording.dataset import read_dataset_info
+from hmlfd.recording.dataset import recorded_scenario
 from hmlfd.training import fit
-from hmlfd.world.scenario import load_scenario, scenario_from_yaml
 
 
 @dataclass(frozen=True)
@@ -312,8 +310,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
         encoder = StereoDepthEncoder(encoder_cfg)
     t = time.perf_counter()
     camera = None
-    yaml = read_dataset_info(Path(paths[0]))["scenario"]
-    scenario = scenario_from_yaml(yaml) if yaml else load_scenario(DEFAULT_SCENARIO)
+    scenario = recorded_scenario(paths[0])
     if encoder is not None and encoder.locator is not None:
         _require_object_poses(demos, "locating objects")
         camera = left_camera_in_tcp(scenario)

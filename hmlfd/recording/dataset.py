@@ -85,6 +85,16 @@ def read_dataset_info(path: Path) -> dict:
         raise HmlfdError(f"{path} is not a readable HDF5 dataset ({' '.join(str(e).split())})") from None
 
 
+def recorded_scenario(path: Path):
+    """The scenario a dataset was recorded with, the teacher's settings included (the default
+    scenario for a file that does not say)."""
+    from hmlfd import DEFAULT_SCENARIO
+    from hmlfd.world.scenario import load_scenario, scenario_from_yaml
+
+    yaml = read_dataset_info(Path(path))["scenario"]
+    return scenario_from_yaml(yaml) if yaml else load_scenario(DEFAULT_SCENARIO)
+
+
 def append_episode(path: Path, scenario_yaml: str, rate_hz: float, result, start_new: bool = False,
                    attrs: dict | None = None) -> str:
     """Adds one finished episode to `path` atomically (or, with start_new, replaces `path` by a

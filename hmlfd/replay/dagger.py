@@ -297,18 +297,9 @@ def save_round_figure(summary: dict, path: Path) -> None:
     tmp.replace(path)
 
 
-def recorded_scenario(path: Path) -> Scenario:
-    """The scenario (the teacher's settings included) a demonstration file was recorded with."""
-    from hmlfd import DEFAULT_SCENARIO
-    from hmlfd.recording.dataset import read_dataset_info
-    from hmlfd.world.scenario import load_scenario, scenario_from_yaml
-
-    yaml = read_dataset_info(Path(path))["scenario"]
-    return scenario_from_yaml(yaml) if yaml else load_scenario(DEFAULT_SCENARIO)
-
-
 def main(argv=None) -> int:
     from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int, print_json
+    from hmlfd.recording.dataset import recorded_scenario
     from hmlfd.world.scenario import load_scenario
 
     p = ArgumentParser(
