@@ -219,6 +219,26 @@ def test_chunk_weights_teach_a_rollouts_later_actions_only_while_the_teacher_dro
     assert w[3].tolist() == [1, 1, 1]
 
 
+def test_chunk_labels_take_a_rollouts_later_actions_from_the_teachers_plan_where_the_learner_drove():
+    from hmlfd.learning.recurrent import chunk_labels
+
+    T, chunk = 5, 3
+    actions = np.arange(T, dtype=float)[:, None] * np.ones((1, 7))  # action t: all t
+    driving = np.array([1, 1, 0, 0, 1])
+    plan = np.zeros((T, 4, 8))  # 4 ticks ahead; at step t, for action t + i: 100 + t + i
+    plan[..., :7] = 100 + np.arange(T)[:, None, None] + np.arange(4)[None, :, None]
+    plan[:, :2, 7] = 1.0  # covering 2 ticks (the move ends), 3 at step 0
+    plan[0, 2, 7] = 1.0
+    ahead, w = chunk_labels(actions, chunk, driving, plan.reshape(T, -1))
+    assert w[:, 0].tolist() == [1] * T and np.allclose(ahead[:, 0, 0], np.arange(T))  # the label itself
+    assert w[0].tolist() == [1, 1, 1] and np.allclose(ahead[0, :, 0], [0, 1, 102])  # drove to t+1, then the plan
+    assert w[1].tolist() == [1, 1, 0] and ahead[1, 1, 0] == 102  # the plan covers 2 ticks only
+    demo_ahead, demo_w = chunk_labels(actions, chunk)  # a demonstration: its own future actions
+    assert np.all(demo_w == 1) and np.allclose(demo_ahead[3, :, 0], [3, 4, 4])
+    old_ahead, old_w = chunk_labels(actions, chunk, driving)  # a rollout from before the plan was recorded
+    assert old_w[1].tolist() == [1, 0, 0] and np.allclose(old_ahead, demo_ahead)
+
+
 def test_privileged_features_see_the_grasp_symmetry_not_the_quaternion_sign():
     orders = symmetry_orders()
     assert orders == (12, 6)  # the cup's six diameters, the nut's three flat pairs
@@ -385,6 +405,15 @@ def test_dagger_run_killed_mid_round_keeps_its_rollouts_and_last_policy(two_demo
         assert f["data/demo_0/obs/object_poses"].shape[1] == 14
         driving = f["data/demo_0/obs/expert_driving"][()]
         assert driving.shape[1] == 1 and set(np.unique(driving)) <= {0.0, 1.0}
+        # the teacher's plan ahead: where the teacher drove on, its first tick is the next label
+        # (but where it retimed or replanned between two ticks)
+        plan = f["data/demo_0/obs/plan_ahead"][()].reshape(len(driving), -1, 8)
+        actions = f["data/demo_0/actions"][()]
+        covered = plan[:-1, 0, 7] > 0.5
+        assert covered.mean() > 0.5
+        followed = covered & (driving[:-1, 0] > 0.5) & (driving[1:, 0] > 0.5)
+        agree = np.max(np.abs(plan[:-1, 0, :7] - actions[:-1]), axis=1) < 1e-6
+        assert followed.sum() > 10 and agree[followed].mean() > 0.8
     bundle = load_bundle(out / "round_0" / "policy")
     assert bundle.config.recurrent.observation == "privileged"
     summary = (out / "dagger.json").read_text()

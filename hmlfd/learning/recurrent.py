@@ -221,6 +221,31 @@ def chunk_weights(length: int, chunk: int, expert_driving: np.ndarray | None = N
     return weights
 
 
+def chunk_labels(actions: np.ndarray, chunk: int, expert_driving: np.ndarray | None = None,
+                 plan_ahead: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """((T, chunk, 7) actions, (T, chunk) weights): what each step's chunk learns and which of it
+    counts. Element i of step t is action t + i (the last repeated past the end), weighted by
+    chunk_weights; where a DAgger rollout recorded the teacher's plan ahead ((T, ticks x 8),
+    recording/demonstrator.py's plan_ahead) and that plan covers tick t + i, an element that
+    chunk_weights leaves out is the plan's instead: what the teacher, answering at state t, would
+    command i ticks later. So a chunk predicted where the learner drove is taught whole, as a
+    demonstration's is, not its first action alone."""
+    actions = np.asarray(actions, dtype=np.float64)
+    T = len(actions)
+    index = np.minimum(np.arange(T)[:, None] + np.arange(chunk)[None], T - 1)  # (T, chunk)
+    ahead, weights = actions[index].copy(), chunk_weights(T, chunk, expert_driving)
+    if plan_ahead is not None and chunk > 1:
+        plan = np.asarray(plan_ahead, dtype=np.float64).reshape(T, -1, ACTION_DIM + 1)[:, :chunk]
+        covered = np.zeros((T, chunk), dtype=bool)
+        covered[:, :plan.shape[1]] = plan[..., ACTION_DIM] > 0.5
+        use = covered & (weights == 0)
+        use[:, 0] = False  # the first is the teacher's answer at the state itself, always taught
+        padded = np.zeros((T, chunk, ACTION_DIM))
+        padded[:, :plan.shape[1]] = plan[..., :ACTION_DIM]
+        ahead[use], weights[use] = padded[use], 1.0
+    return ahead, weights
+
+
 def state_vector(ee_pose, joints, joint_velocity, gripper, keys, box=()) -> np.ndarray:
     """(T, n) the robot-state inputs named by `keys`, in that order, from (T, k) arrays (and the
     box's world position, for box_in_tcp)."""
@@ -242,20 +267,24 @@ def robot_state(obs: dict, rate_hz: float, keys, box=()) -> np.ndarray:
     return state_vector(obs["ee_pose"], joints, velocity, obs["gripper"], keys, box)
 
 
-def action_targets(obs: dict, actions: np.ndarray, joint_target: str, chunk: int = 1, kinematics=None) -> np.ndarray:
+def action_targets(obs: dict, actions: np.ndarray, joint_target: str, chunk: int = 1, kinematics=None,
+                   ahead: np.ndarray | None = None) -> np.ndarray:
     """(T, 7 * chunk) what the action head learns: for i < chunk, action t + i (the last action
-    repeated past the end: the arm holds still), its joint targets less the current joints for
-    `offset`, as they are for `absolute`, as the tcp pose they give relative to the current tcp
-    for `tcp` (which needs `kinematics`, a Ur10Kinematics), and its gripper command."""
+    repeated past the end: the arm holds still; or `ahead` (T, chunk, 7), chunk_labels' actions),
+    its joint targets less the current joints for `offset`, as they are for `absolute`, as the
+    tcp pose they give relative to the current tcp for `tcp` (which needs `kinematics`, a
+    Ur10Kinematics), and its gripper command."""
     actions = np.asarray(actions, dtype=np.float64)
     T = len(actions)
-    index = np.minimum(np.arange(T)[:, None] + np.arange(chunk)[None], T - 1)  # (T, chunk)
-    ahead = actions[index]  # (T, chunk, 7)
+    if ahead is None:
+        index = np.minimum(np.arange(T)[:, None] + np.arange(chunk)[None], T - 1)  # (T, chunk)
+        ahead = actions[index]  # (T, chunk, 7)
     if joint_target == "tcp":
         if kinematics is None:
             raise HmlfdError("tcp-frame action targets need the arm's kinematics")
-        now, commanded = kinematics.tcp_matrices(obs["joints"]), kinematics.tcp_matrices(actions[:, :6])
-        arm = relative_poses(now[:, None], commanded[index])
+        now = kinematics.tcp_matrices(obs["joints"])
+        commanded = kinematics.tcp_matrices(ahead[..., :6].reshape(-1, 6)).reshape(T, chunk, 4, 4)
+        arm = relative_poses(now[:, None], commanded)
     else:
         arm = ahead[..., :6] - np.asarray(obs["joints"])[:, None] if joint_target == "offset" else ahead[..., :6]
     return np.concatenate([arm, ahead[..., 6:]], axis=2).reshape(T, -1)

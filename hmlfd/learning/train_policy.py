@@ -35,7 +35,7 @@ from hmlfd.learning.privileged import box_position, left_camera_in_tcp, object_l
 from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
 from hmlfd.learning.recurrent import (
     ACTION_DIM, ANCHORS, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyNormalization, RecurrentConfig, RecurrentPolicy,
-    action_targets, chunk_weights, robot_state, sequence_loss)
+    action_targets, chunk_labels, robot_state, sequence_loss)
 from hmlfd.recording.dataset import recorded_scenario
 from hmlfd.training import fit
 
@@ -325,20 +325,23 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     timings["encoder"] = time.perf_counter() - t
     # 2. features, 3. action types, robot state
     t = time.perf_counter()
-    raw_inputs, targets, labels = [], [], []
+    raw_inputs, targets, weights, labels = [], [], [], []
     for d in demos:
         raw_inputs.append(policy_inputs(recurrent, encoder, d.obs, rate_hz))
-        targets.append(action_targets(d.obs, d.actions, recurrent.joint_target, recurrent.chunk, kinematics))
+        rollout = d.kind == "dagger"
+        ahead, w = chunk_labels(d.actions, recurrent.chunk,
+                                d.obs.get("expert_driving", np.zeros(len(d))) if rollout else None,
+                                d.obs.get("plan_ahead") if rollout else None)
+        targets.append(action_targets(d.obs, d.actions, recurrent.joint_target, recurrent.chunk, kinematics, ahead))
+        weights.append(w)
         labels.append(action_types(d.obs["gripper"], action_config))
     timings["features"] = time.perf_counter() - t
     is_train = [not d.valid for d in demos]
     normalization = PolicyNormalization.fit([x for x, k in zip(raw_inputs, is_train) if k],
                                             [y for y, k in zip(targets, is_train) if k])
     inputs = [normalization.inputs(x) for x in raw_inputs]
-    # each step's chunk weights ride with its targets (see chunk_weights)
-    norm_targets = [np.concatenate([normalization.targets(y), chunk_weights(
-        len(y), recurrent.chunk, d.obs.get("expert_driving", np.zeros(len(y))) if d.kind == "dagger" else None)], axis=1)
-        for y, d in zip(targets, demos)]
+    # each step's chunk weights ride with its targets (see chunk_labels)
+    norm_targets = [np.concatenate([normalization.targets(y), w], axis=1) for y, w in zip(targets, weights)]
     train_x, train_y, train_labels = (_part(v, is_train, True) for v in (inputs, norm_targets, labels))
     if recurrent.horizon:
         train_x, train_y, train_labels = (windows(v, recurrent.horizon) for v in (train_x, train_y, train_labels))

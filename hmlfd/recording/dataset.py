@@ -9,7 +9,8 @@
                               step_index (T,1) float64; rgb_left, rgb_right (T,128,128,3) uint8;
                               depth (T,128,128,1) float32 metres; object_poses (T,14)
                               float64, the cup's and nut's true xyz + wxyz (training and the
-                              privileged diagnostic only; files from before it lack it)
+                              privileged diagnostic only; files from before it lack it);
+                              DAgger rollouts only: expert_driving (T,1) and plan_ahead (T,80)
   data/demo_<i>/actions       (T,7): next joint targets (6) + next gripper command (1)
   data/demo_<i>/dones         (T,) uint8, 1 on the last sample
   mask/train, mask/valid      demo names (every tenth demo is validation)
@@ -27,6 +28,7 @@ import numpy as np
 from hmlfd import __version__
 from hmlfd.errors import HmlfdError
 from hmlfd.files import updated_hdf5
+from hmlfd.recording.demonstrator import PLAN_AHEAD_TICKS, PLAN_AHEAD_WIDTH
 
 OBS_KEYS = {
     "ee_pose": ((7,), np.float64),
@@ -39,11 +41,13 @@ OBS_KEYS = {
     "depth": ((128, 128, 1), np.float32),
     "object_poses": ((14,), np.float64),
     "expert_driving": ((1,), np.float64),
+    "plan_ahead": ((PLAN_AHEAD_TICKS * PLAN_AHEAD_WIDTH,), np.float64),
 }
 # keys that older files lack (object_poses) or only DAgger rollouts hold (expert_driving: 1 where
-# the teacher drove the arm); whatever needs one says so when it is missing
-OPTIONAL_OBS_KEYS = ("object_poses", "expert_driving")
-ROLLOUT_ONLY_OBS_KEYS = ("expert_driving",)
+# the teacher drove the arm; plan_ahead: the teacher's move at the next ticks, recording/
+# demonstrator.py, which older rollouts lack); whatever needs one says so when it is missing
+OPTIONAL_OBS_KEYS = ("object_poses", "expert_driving", "plan_ahead")
+ROLLOUT_ONLY_OBS_KEYS = ("expert_driving", "plan_ahead")
 IMAGE_KEYS = ("rgb_left", "rgb_right", "depth")
 ACTION_DIM = 7
 ENV_NAME = "hmlfd-task2"

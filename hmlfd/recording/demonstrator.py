@@ -38,6 +38,14 @@ NOISE_FREQUENCIES = (0.15, 0.6)  # Hz, range of the perturbation's sinusoids (3 
 
 RUNNING, DONE, FAILED = 0, 1, -1
 
+# The plan ahead (plan_ahead port): the teacher's current move sampled at the next PLAN_AHEAD_TICKS
+# recorder ticks, per tick its joints (6), gripper (1) and 1 where the move still covers that
+# tick (0 past its end, where the teacher's next move is not planned yet). A DAgger rollout
+# records it so that every element of an action chunk is labelled from the state it was
+# predicted at, where the learner drove too.
+PLAN_AHEAD_TICKS = 10
+PLAN_AHEAD_WIDTH = 8
+
 # The expert's tolerances (expert=True only)
 RETIME_TOLERANCE = 0.1  # s: an arm this far ahead of or behind the move's clock sets the clock (one recorder sample)
 REPLAN_DEVIATION = 0.1  # rad (largest joint): farther than this from the move's path, replan from where the arm is
@@ -121,7 +129,9 @@ class ScriptedDemonstrator(LeafSystem):
     """Inputs: joints (6), body_poses (abstract). Outputs: joint_command (6, rad: the plan),
     driven_joint_command (6, rad: the plan plus the DART-style perturbation, what drives the
     arm; equal to joint_command when demonstrator.command_noise is 0), gripper_command (1, m),
-    step_index (1: 0..5, 6 when done), status (1: 0 running, 1 done, -1 failed). The plan lives
+    step_index (1: 0..5, 6 when done), status (1: 0 running, 1 done, -1 failed), deviation (1,
+    expert mode: rad off the current move's path), plan_ahead (PLAN_AHEAD_TICKS x 8: the
+    current move at the next recorder ticks, see plan_ahead). The plan lives
     in the context's abstract state; set the episode's randomness with `set_episode` before
     simulating."""
 
@@ -162,6 +172,9 @@ class ScriptedDemonstrator(LeafSystem):
         self.DeclareVectorOutputPort("status", 1, self._calc_status, plan_ticket)
         # expert mode: how far (rad, largest joint) the arm is from the current move's path
         self.DeclareVectorOutputPort("deviation", 1, self._calc_deviation, plan_ticket | {self.all_input_ports_ticket()})
+        self._tick = 1.0 / scenario.recorder.rate_hz
+        self.DeclareVectorOutputPort("plan_ahead", PLAN_AHEAD_TICKS * PLAN_AHEAD_WIDTH, self._calc_plan_ahead,
+                                     plan_ticket | {self.time_ticket()})
 
     # ---- public helpers -------------------------------------------------------------------
     def set_episode(self, context, spec: EpisodeSpec) -> None:
@@ -201,6 +214,9 @@ class ScriptedDemonstrator(LeafSystem):
     def _calc_deviation(self, context, output):
         st = self.plan(context)
         output.SetFromVector([self._deviation(context, st) if st.segment is not None and st.status == RUNNING else 0.0])
+
+    def _calc_plan_ahead(self, context, output):
+        output.SetFromVector(plan_ahead(self.plan(context), context.get_time(), self._tick).reshape(-1))
 
     def _calc_status(self, context, output):
         output.SetFromVector([self.plan(context).status])
@@ -483,6 +499,19 @@ class _PhasePlanner:
 
 
 FLYING_START = 0.25  # time fraction of its profile at which a move redone from off the path starts
+
+
+def plan_ahead(st: DemoState, t: float, tick: float, ticks: int = PLAN_AHEAD_TICKS) -> np.ndarray:
+    """(ticks, PLAN_AHEAD_WIDTH) the current segment at t + tick, ..., t + ticks * tick: joints,
+    gripper and whether the segment still covers that time (all 0 once the teacher is done)."""
+    out = np.zeros((ticks, PLAN_AHEAD_WIDTH))
+    if st.segment is None or st.status != RUNNING:
+        return out
+    for i in range(ticks):
+        ti = t + (i + 1) * tick
+        q, g = st.segment.at(ti)
+        out[i, :6], out[i, 6], out[i, 7] = q, g, float(ti <= st.segment.t_end + 1e-9)
+    return out
 
 
 def flying_start(segment: Segment, speed_fraction: float) -> Segment:

@@ -122,9 +122,11 @@ def build_dagger_diagram(scenario: Scenario, mode: str, bundle, skills: Path | N
     builder.Connect(mixer.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
     builder.Connect(mixer.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
     # the labels are the teacher's commands, whoever drove
+    # and its plan ahead, which labels a chunk's later actions where the learner drove
     recorder = add_recorder(builder, station, expert, scenario, name="rollout_recorder",
-                            extra_inputs={"expert_driving": 1})
+                            extra_inputs={"expert_driving": 1, "plan_ahead": expert.GetOutputPort("plan_ahead").size()})
     builder.Connect(mixer.GetOutputPort("expert_driving"), recorder.GetInputPort("expert_driving"))
+    builder.Connect(expert.GetOutputPort("plan_ahead"), recorder.GetInputPort("plan_ahead"))
     monitor = add_task_monitor(builder, station, scenario)
     diagram = builder.Build()
     diagram.set_name(f"dagger_{mode}")
