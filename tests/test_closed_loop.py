@@ -304,6 +304,41 @@ def privileged_policy(two_demos, tmp_path_factory):
     return out
 
 
+def test_an_ensemble_policy_is_its_members_mean_and_runs_in_replay(scenario, two_demos, tmp_path):
+    """Two LSTMs trained from seeds 0 and 1: the saved policy's outputs are their means, step by
+    step with the state carried, and the controller system runs it in a replay diagram."""
+    import torch
+
+    from hmlfd.learning.recurrent import PolicyEnsemble, RecurrentConfig
+    from hmlfd.learning.train_policy import Schedule, train_policy
+    from hmlfd.replay.episode import build_replay_diagram, run_replay_episode
+
+    tiny = Schedule(encoder_epochs=0, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=2, sequence_batch=2,
+                    sequence_lr=3e-3)
+    train_policy([two_demos], tmp_path / "ensemble", schedule=tiny, make_figures=False, comparison=False,
+                 recurrent=RecurrentConfig(observation="privileged", chunk=3, members=2))
+    bundle = load_bundle(tmp_path / "ensemble")
+    model = bundle.controller
+    assert isinstance(model, PolicyEnsemble) and len(model.members) == 2
+    a, b = model.members
+    assert not torch.allclose(a.lstm.weight_ih_l0, b.lstm.weight_ih_l0)  # two seeds, two runs
+    x = torch.randn(1, 5, model.cfg.input_dim)
+    with torch.no_grad():
+        whole, _ = model(x)
+        by_member = [m(x)[0] for m in model.members]
+        state, steps = None, []
+        for t in range(5):
+            out, state = model(x[:, t:t + 1], state)
+            steps.append(out["action"])
+    for key in ("action", "action_type"):
+        assert torch.allclose(whole[key], (by_member[0][key] + by_member[1][key]) / 2, atol=1e-6)
+    assert torch.allclose(torch.cat(steps, dim=1), whole["action"], atol=1e-5)
+    assert state[0].shape == (1, 1, 2 * model.cfg.hidden)
+    # the controller system holds the members' states side by side (a wrong size would raise)
+    result = run_replay_episode(build_replay_diagram(scenario, "privileged", bundle), seed=5, until=0.45)
+    assert result.sim_time == pytest.approx(0.45) and list(result.step_success) == [-1] * 6
+
+
 def test_privileged_bundle_runs_its_diagnostic_mode(scenario, privileged_policy):
     from hmlfd.replay.episode import build_replay_diagram, run_replay_episode
 

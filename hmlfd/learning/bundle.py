@@ -14,7 +14,7 @@ from hmlfd.errors import HmlfdError
 from hmlfd.files import atomic_output
 from hmlfd.learning.action_types import ActionTypeConfig
 from hmlfd.learning.encoder import ENCODER_PRESETS, EncoderConfig, StereoDepthEncoder
-from hmlfd.learning.recurrent import PolicyNormalization, RecurrentConfig, RecurrentPolicy
+from hmlfd.learning.recurrent import PolicyEnsemble, PolicyNormalization, RecurrentConfig, RecurrentPolicy, make_controller
 
 # 3: observation (vision or privileged) and action chunks; 4: tcp actions, anchors, located
 # objects, and privileged features with no position in the room. 2 and 3 still load, but for a
@@ -62,7 +62,7 @@ class PolicyConfig:
 class PolicyBundle:
     config: PolicyConfig
     encoder: StereoDepthEncoder | None  # None for the privileged diagnostic
-    controller: RecurrentPolicy
+    controller: RecurrentPolicy | PolicyEnsemble
     normalization: PolicyNormalization
     meta: dict = field(default_factory=dict)
     # the segmentation-only and controller-only LSTMs trained beside it, kept for comparisons
@@ -127,7 +127,7 @@ def load_bundle(directory: Path, expected: PolicyConfig | None = None) -> Policy
     if expected is not None and config != expected:
         diff = [k for k, v in expected.to_dict().items() if config.to_dict()[k] != v]
         raise HmlfdError(f"{path} was trained with another config (differs in {', '.join(diff)})")
-    controller = RecurrentPolicy(config.recurrent)
+    controller = make_controller(config.recurrent)
     encoder = None  # the privileged diagnostic reads object poses, not images
     if config.recurrent.observation == "vision":
         encoder = StereoDepthEncoder(config.encoder)

@@ -24,7 +24,7 @@ Why `tcp`: in the tcp's frame, "move to the cup" is the same action wherever the
 it change with the arm's configuration; 20 demonstrations do not cover that map.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -74,6 +74,10 @@ class RecurrentConfig:
     # the left camera's pose in the tcp frame (4 x 4, row-major) that turns them into it
     located: int = 0
     camera: tuple = ()
+    # LSTMs (core and heads) trained alike from seeds s, s + 1, ...: the policy is their mean
+    # (PolicyEnsemble). Training runs differ by ~20 points of closed-loop success on one data set;
+    # their mean is one policy that no single run's quirks decide
+    members: int = 1
 
     def __post_init__(self):
         object.__setattr__(self, "state_inputs", tuple(self.state_inputs))  # a saved config holds a list
@@ -91,6 +95,8 @@ class RecurrentConfig:
             raise HmlfdError(f"observation must be one of {', '.join(OBSERVATIONS)}, got {self.observation!r}")
         if not (isinstance(self.chunk, int) and self.chunk >= 1):
             raise HmlfdError(f"chunk must be a whole number >= 1, got {self.chunk!r}")
+        if not (isinstance(self.members, int) and self.members >= 1):
+            raise HmlfdError(f"members must be a whole number >= 1, got {self.members!r}")
         if not (isinstance(self.horizon, int) and self.horizon >= 0):
             raise HmlfdError(f"horizon must be a whole number >= 0, got {self.horizon!r}")
         if self.anchors and self.joint_target != "tcp":
@@ -187,6 +193,37 @@ class RecurrentPolicy(nn.Module):
         position = torch.einsum("btka,btad->btkd", weights, points) + action[..., :3] * std
         out["aim"] = weights
         return torch.cat([(position - mean) / std, action[..., 3:]], dim=-1).reshape(B, T, -1)
+
+
+class PolicyEnsemble(nn.Module):
+    """`cfg.members` RecurrentPolicy members read the same inputs; the outputs are their means
+    (the action, action-type logits and aims). The recurrent state is the members' states side by
+    side, (layers, B, members * hidden) each for h and c, so a caller holds one state as it would
+    for one LSTM."""
+
+    def __init__(self, cfg: RecurrentConfig, members: list[RecurrentPolicy] | None = None):
+        super().__init__()
+        self.cfg = cfg
+        single = replace(cfg, members=1)
+        if members is not None and (len(members) != cfg.members or any(m.cfg != single for m in members)):
+            raise HmlfdError(f"an ensemble of {cfg.members} needs that many members of its config")
+        self.members = nn.ModuleList(members or [RecurrentPolicy(single) for _ in range(cfg.members)])
+
+    def forward(self, inputs: torch.Tensor, state=None):
+        n = len(self.members)
+        split = [None] * n if state is None else list(zip(*(part.chunk(n, dim=-1) for part in state)))
+        outs, states = [], []
+        for member, member_state in zip(self.members, split):
+            out, new = member(inputs, None if member_state is None else tuple(t.contiguous() for t in member_state))
+            outs.append(out)
+            states.append(new)
+        mean = {k: torch.stack([o[k] for o in outs]).mean(dim=0) for k in outs[0]}
+        return mean, (torch.cat([h for h, _ in states], dim=-1), torch.cat([c for _, c in states], dim=-1))
+
+
+def make_controller(cfg: RecurrentConfig) -> nn.Module:
+    """An untrained controller of `cfg` (weights to be loaded): one LSTM, or an ensemble of them."""
+    return RecurrentPolicy(cfg) if cfg.members == 1 else PolicyEnsemble(cfg)
 
 
 def sequence_loss(model: RecurrentPolicy, outputs: dict, batch: dict) -> torch.Tensor:

@@ -34,7 +34,7 @@ from hmlfd.learning.encoder import (
 from hmlfd.learning.privileged import box_position, left_camera_in_tcp, object_locations, privileged_features, symmetry_orders
 from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
 from hmlfd.learning.recurrent import (
-    ACTION_DIM, ANCHORS, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyNormalization, RecurrentConfig, RecurrentPolicy,
+    ACTION_DIM, ANCHORS, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyEnsemble, PolicyNormalization, RecurrentConfig, RecurrentPolicy,
     action_targets, chunk_labels, robot_state, sequence_loss)
 from hmlfd.recording.dataset import recorded_scenario
 from hmlfd.training import fit
@@ -351,8 +351,13 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     t = time.perf_counter()
     models, final_losses = {}, {}
     for mode in ("segmentation", "controller", "combined") if comparison else ("combined",):
-        models[mode], losses = train_recurrent(replace(recurrent, mode=mode), x, y, schedule, seed, normalization)
-        final_losses[mode] = losses[-1]
+        # the comparison LSTMs are single; the policy has `members` from seeds seed, seed + 1, ...
+        members = recurrent.members if mode == "combined" else 1
+        runs = [train_recurrent(replace(recurrent, mode=mode, members=1), x, y, schedule, seed + k, normalization)
+                for k in range(members)]
+        models[mode] = runs[0][0] if members == 1 else PolicyEnsemble(
+            replace(recurrent, mode=mode), [model for model, _ in runs]).eval()
+        final_losses[mode] = float(np.mean([losses[-1] for _, losses in runs]))
     timings["recurrent"] = time.perf_counter() - t
     metrics, predictions = evaluate(models, valid, _part(inputs, is_train, False), _part(labels, is_train, False),
                                     normalization, rate_hz, kinematics)
@@ -471,6 +476,10 @@ def main(argv=None) -> int:
                    help="train the LSTM on windows of this many steps from a zero state, and reset its state this "
                    "often at replay (robomimic's RNN horizon; default 0: whole demonstrations, never reset)")
     p.add_argument("--hidden", type=positive_int, default=RecurrentConfig.hidden, help="LSTM width (default %(default)s)")
+    p.add_argument("--members", type=positive_int, default=RecurrentConfig.members, metavar="N",
+                   help="train the policy's LSTM N times, from seeds --seed .. --seed + N - 1, and let replay run their "
+                   "mean (an ensemble: one training run's quirks no longer decide the closed loop; N times the "
+                   "LSTM's training time; default %(default)s)")
     p.add_argument("--anchors", nargs="*", default=[], choices=ANCHORS, metavar="NAME",
                    help="tcp-frame policies: let the action head aim at these points (cup and nut: the "
                    "privileged diagnostic's true positions; box: box_in_tcp), see RecurrentPolicy")
@@ -506,7 +515,7 @@ def main(argv=None) -> int:
     recurrent = RecurrentConfig(state_inputs=tuple(args.state_inputs), joint_target=args.joint_target,
                                 observation=args.observation, chunk=args.chunk, horizon=args.horizon,
                                 input_noise=args.input_noise, hidden=args.hidden, input_dropout=args.input_dropout,
-                                anchors=tuple(args.anchors))
+                                anchors=tuple(args.anchors), members=args.members)
     if args.observation == "privileged" and args.encoder is not None:
         raise HmlfdError("--encoder: the privileged diagnostic has no encoder")
     metrics = train_policy(args.data, args.out, args.preset, args.encoder, args.seed, action_config, schedule,

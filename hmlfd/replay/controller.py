@@ -72,7 +72,7 @@ class CombinedLstmControllerSystem(LeafSystem):
         self._rate = cfg.rate_hz
         self._window = max(int(cfg.filter_window if filter_window is None else filter_window), 1)
         rc = cfg.recurrent
-        self._lstm_shape = (rc.layers, 1, rc.hidden)
+        self._lstm_shape = (rc.layers, 1, rc.members * rc.hidden)  # an ensemble's members side by side
         self._state_inputs, self._joint_target, self._box = rc.state_inputs, rc.joint_target, rc.box
         self._chunk, self._decay, self._reset_every = rc.chunk, cfg.ensemble_decay, rc.horizon
         if self._chunk > 1:
@@ -83,7 +83,7 @@ class CombinedLstmControllerSystem(LeafSystem):
         self.DeclareVectorInputPort("ee_pose", 7)
         self.DeclareVectorInputPort("joints", ARM_DOF)
         self.DeclareVectorInputPort("gripper", 1)
-        lstm_size = 2 * rc.layers * rc.hidden
+        lstm_size = 2 * rc.layers * rc.members * rc.hidden
         self._lstm = self.DeclareDiscreteState(lstm_size)
         self._last_joints = self.DeclareDiscreteState(ARM_DOF)
         self._window_state = self.DeclareDiscreteState(self._window * ARM_DOF)  # the filter's window
