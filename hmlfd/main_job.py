@@ -65,6 +65,10 @@ EVAL_SEED = 100_000
 CONTROL = ["--chunk", "10", "--joint-target", "tcp", "--state-inputs", "box_in_tcp", "tcp_height", "gripper",
            "--anchors", "cup", "nut", "box"]
 RECIPE = [*CONTROL, "--locate-objects", "--random-shift", "4"]
+# The diagnostic's LSTM is the mean of 3 trained from seeds 0-2: on true poses that ensemble
+# finished 40-50 % of held-out episodes where its members alone finished 5-40 % (README, "Closed
+# loop"). The vision policy keeps one: its limit is where the encoder locates the cup.
+PRIVILEGED_MEMBERS = ["--members", "3"]
 
 
 def make_parser() -> ArgumentParser:
@@ -98,7 +102,7 @@ def stage_commands(out: Path, size: Size, workers: int) -> list[tuple[str, list[
                      "--epochs", str(size.gpn_epochs), "--json"] for o in ("nut", "cup")]),
         ("policy", [["train_policy.py", "--data", str(demos), "--out", str(policy), *RECIPE, *policy_size, "--json"]]),
         ("privileged", [["train_policy.py", "--data", str(demos), "--out", str(privileged), "--observation",
-                         "privileged", *CONTROL, "--no-comparison", "--no-figures",
+                         "privileged", *CONTROL, *PRIVILEGED_MEMBERS, "--no-comparison", "--no-figures",
                          *(["--sequence-epochs", str(size.sequence_epochs)] if size.sequence_epochs else []), "--json"]]),
         ("evaluate", [["evaluate_policy.py", "--policy", str(policy), "--skills", str(skills), "--privileged-policy",
                        str(privileged), "--modes", "scripted,lstm,hierarchical,privileged", "--episodes",
