@@ -34,8 +34,8 @@ from hmlfd.learning.encoder import (
 from hmlfd.learning.privileged import box_position, left_camera_in_tcp, object_locations, privileged_features, symmetry_orders
 from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
 from hmlfd.learning.recurrent import (
-    ACTION_DIM, ANCHORS, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyEnsemble, PolicyNormalization, RecurrentConfig, RecurrentPolicy,
-    action_targets, chunk_labels, robot_state, sequence_loss)
+    ACTION_DIM, ANCHORS, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyEnsemble, PolicyNormalization, RecurrentConfig,
+    RecurrentPolicy, action_targets, chunk_labels, robot_state, sequence_loss)
 from hmlfd.recording.dataset import recorded_scenario
 from hmlfd.training import fit
 
