@@ -268,19 +268,19 @@ def chunk_labels(actions: np.ndarray, chunk: int, expert_driving: np.ndarray | N
     command i ticks later. So a chunk predicted where the learner drove is taught whole, as a
     demonstration's is, not its first action alone."""
     actions = np.asarray(actions, dtype=np.float64)
-    T = len(actions)
-    index = np.minimum(np.arange(T)[:, None] + np.arange(chunk)[None], T - 1)  # (T, chunk)
-    ahead, weights = actions[index].copy(), chunk_weights(T, chunk, expert_driving)
+    ahead, weights = actions[_ahead_index(len(actions), chunk)], chunk_weights(len(actions), chunk, expert_driving)
     if plan_ahead is not None and chunk > 1:
-        plan = np.asarray(plan_ahead, dtype=np.float64).reshape(T, -1, ACTION_DIM + 1)[:, :chunk]
-        covered = np.zeros((T, chunk), dtype=bool)
-        covered[:, :plan.shape[1]] = plan[..., ACTION_DIM] > 0.5
-        use = covered & (weights == 0)
+        plan = np.asarray(plan_ahead, dtype=np.float64).reshape(len(actions), -1, ACTION_DIM + 1)[:, :chunk]
+        n = plan.shape[1]  # the chunk's first n elements have a planned tick
+        use = (plan[..., ACTION_DIM] > 0.5) & (weights[:, :n] == 0)
         use[:, 0] = False  # the first is the teacher's answer at the state itself, always taught
-        padded = np.zeros((T, chunk, ACTION_DIM))
-        padded[:, :plan.shape[1]] = plan[..., :ACTION_DIM]
-        ahead[use], weights[use] = padded[use], 1.0
+        ahead[:, :n][use], weights[:, :n][use] = plan[..., :ACTION_DIM][use], 1.0
     return ahead, weights
+
+
+def _ahead_index(length: int, chunk: int) -> np.ndarray:
+    """(T, chunk) the step of each chunk element: t + i, the last step past the end."""
+    return np.minimum(np.arange(length)[:, None] + np.arange(chunk)[None], length - 1)
 
 
 def state_vector(ee_pose, joints, joint_velocity, gripper, keys, box=()) -> np.ndarray:
@@ -314,8 +314,7 @@ def action_targets(obs: dict, actions: np.ndarray, joint_target: str, chunk: int
     actions = np.asarray(actions, dtype=np.float64)
     T = len(actions)
     if ahead is None:
-        index = np.minimum(np.arange(T)[:, None] + np.arange(chunk)[None], T - 1)  # (T, chunk)
-        ahead = actions[index]  # (T, chunk, 7)
+        ahead = actions[_ahead_index(T, chunk)]  # (T, chunk, 7)
     if joint_target == "tcp":
         if kinematics is None:
             raise HmlfdError("tcp-frame action targets need the arm's kinematics")
