@@ -17,7 +17,7 @@ from pydrake.systems.analysis import Simulator
 
 from hmlfd import REPO_ROOT
 from hmlfd.learning.bundle import load_bundle
-from hmlfd.learning.privileged import privileged_features, symmetry_orders
+from hmlfd.learning.privileged import object_locations, object_symmetries, privileged_features
 from hmlfd.learning.recurrent import action_targets
 from hmlfd.recording.demonstrator import DONE, sample_episode
 from hmlfd.recording.episode import build_record_diagram, initial_object_poses
@@ -240,8 +240,8 @@ def test_chunk_labels_take_a_rollouts_later_actions_from_the_teachers_plan_where
 
 
 def test_privileged_features_see_the_grasp_symmetry_not_the_quaternion_sign():
-    orders = symmetry_orders()
-    assert orders == (12, 6)  # the cup's six diameters, the nut's three flat pairs
+    orders = object_symmetries()
+    assert [s.order for s in orders] == [12, 6]  # the cup's six diameters, the nut's three flat pairs
 
     def poses(cup_yaw, nut_yaw, sign=1.0):
         row = []
@@ -376,11 +376,39 @@ def test_tcp_frame_bundle_keeps_its_kinematics_and_commands_joints_near_the_arm(
     assert np.all(np.isfinite(command)) and np.max(np.abs(command - joints)) < 0.5  # the nearest IK branch
 
 
+def test_a_nut_turned_over_is_the_same_nut_to_the_features_and_the_locating_labels():
+    # closed loop, a learner's drop left the nut face down in the cup in 15 of 16 episodes lost
+    # at step 5: read at its bottom face, with a signed up axis, it was a nut no demonstration had
+    symmetries = object_symmetries()
+    X_WCup = RigidTransform([0.6, -0.5, 0.01])
+    X_WNut = RigidTransform(RotationMatrix.MakeZRotation(0.3), [0.601, -0.498, 0.018])
+    # the same body lying on its other face: turned about its own x axis (which maps its flats
+    # onto themselves), the frame's origin now on the top face, 20 mm up
+    X_WTurned = X_WNut @ RigidTransform([0.0, 0.0, 0.02]) @ RigidTransform(RotationMatrix.MakeXRotation(np.pi))
+
+    def row(X_nut):
+        return np.array([[*X_WCup.translation(), *X_WCup.rotation().ToQuaternion().wxyz(),
+                          *X_nut.translation(), *X_nut.rotation().ToQuaternion().wxyz()]])
+
+    ee = np.array([[0.62, -0.47, 0.3, *RotationMatrix.MakeXRotation(np.pi).ToQuaternion().wxyz()]])
+    box = (0.6, -0.5, 0.0)
+    upright, turned = privileged_features(row(X_WNut), ee, symmetries, box), privileged_features(row(X_WTurned), ee, symmetries, box)
+    assert np.allclose(turned, upright)
+    assert np.isclose(upright[0, 9 + 3], 0.018 + 0.01)  # the nut's height is its middle's
+    # the cup does not turn over: upside down it reads so
+    X_WCupDown = X_WCup @ RigidTransform(RotationMatrix.MakeXRotation(np.pi))
+    cup_down = np.array([[*X_WCupDown.translation(), *X_WCupDown.rotation().ToQuaternion().wxyz(), *row(X_WNut)[0, 7:]]])
+    assert np.isclose(privileged_features(cup_down, ee, symmetries, box)[0, 8], -1.0)
+    X_TcpCamera = RigidTransform([0.0, 0.05, 0.0])
+    (at_upright, _), (at_turned, _) = (object_locations(ee, row(X), X_TcpCamera, 0.5) for X in (X_WNut, X_WTurned))
+    assert np.allclose(at_turned, at_upright)
+
+
 def test_a_privileged_bundle_of_an_older_format_is_refused(privileged_policy, tmp_path):
     import torch
 
     blob = torch.load(privileged_policy / "policy.pt", weights_only=True)
-    blob["format"] = 3  # its features were the room positions then
+    blob["format"] = 4  # it read the nut at its bottom face then
     (tmp_path / "old").mkdir()
     torch.save(blob, tmp_path / "old" / "policy.pt")
     with pytest.raises(Exception, match="train it again"):

@@ -17,10 +17,12 @@ from hmlfd.learning.encoder import ENCODER_PRESETS, EncoderConfig, StereoDepthEn
 from hmlfd.learning.recurrent import PolicyEnsemble, PolicyNormalization, RecurrentConfig, RecurrentPolicy, make_controller
 
 # 3: observation (vision or privileged) and action chunks; 4: tcp actions, anchors, located
-# objects, and privileged features with no position in the room. 2 and 3 still load, but for a
-# privileged bundle, whose 18 features meant something else before 4.
-FORMAT_VERSION = 4
-READABLE_FORMATS = (2, 3, FORMAT_VERSION)
+# objects, and privileged features with no position in the room; 5: objects read at their grasp
+# file's located_at (the nut's middle), the nut's up axis unsigned. 2 to 4 still load, but for a
+# privileged bundle, whose 18 features meant something else before 5 (a vision bundle's located
+# objects are its own head's, whatever point it learned).
+FORMAT_VERSION = 5
+READABLE_FORMATS = (2, 3, 4, FORMAT_VERSION)
 BUNDLE_NAME = "policy.pt"
 
 
@@ -121,7 +123,7 @@ def load_bundle(directory: Path, expected: PolicyConfig | None = None) -> Policy
     path = _bundle_path(directory)
     blob = _read_blob(path)
     config = PolicyConfig.from_dict(blob["config"])
-    if config.recurrent.observation == "privileged" and blob["format"] < 4:
+    if config.recurrent.observation == "privileged" and blob["format"] < 5:
         raise HmlfdError(f"{path} is a privileged bundle of format {blob['format']}, whose features this version "
                          "reads differently: train it again with scripts/train_policy.py --observation privileged")
     if expected is not None and config != expected:

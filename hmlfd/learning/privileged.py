@@ -5,7 +5,8 @@ task 2: if it fails too, perception is not what limits the learned controller, c
 diagnostic, never a vision result, and only the `privileged` replay mode wires it (a test checks
 that no other replay diagram gives the policy an object pose).
 
-Per object (cup, then nut), 9 numbers:
+Per object (cup, then nut), 9 numbers, all read at the point it is located by (its grasp
+file's `located_at`: the cup's base centre, the nut's middle):
 - its position in the tcp's frame (m): where it is as seen from the gripper, which makes "move
   towards it" the same function of the inputs wherever it stands;
 - its height above the table, and its x and y from the box (the workcell's fixed landmark): where
@@ -14,10 +15,15 @@ Per object (cup, then nut), 9 numbers:
   the order of the object's grasp-set symmetry, 2 x its number of fingertip pairs (the cup's six
   diameters repeat every 30 degrees, n = 12; the nut's three flats every 60, n = 6), so every yaw
   that offers the same grasps gives the same numbers and no wrap of an angle makes a jump;
-- the z component of its up axis (1 upright, 0 on its side).
+- the z component of its up axis (1 upright, 0 on its side), unsigned for an object that turns
+  over (the nut: face down is the same nut; in closed loop a learner's drop turned it over in
+  15 of 16 episodes lost at step 5, and read at its bottom face with a signed axis it looked 2 cm
+  higher and upside down, a nut no demonstration had shown).
 None of them is a position in the room: a policy fed these and tcp-frame actions does the same
 thing for a cup 10 cm further left (the world's x and y enter only through the box).
 """
+
+from dataclasses import dataclass
 
 import numpy as np
 from pydrake.systems.framework import LeafSystem
@@ -32,13 +38,38 @@ PER_OBJECT = 9
 PRIVILEGED_FEATURES = PER_OBJECT * len(OBJECTS)
 
 
-def symmetry_orders(objects=OBJECTS) -> tuple[int, ...]:
-    return tuple(2 * len(load_grasp_points(name).pairs()) for name in objects)
+@dataclass(frozen=True)
+class ObjectSymmetry:
+    """What of an object's pose the features ignore: `order`, the yaw symmetry of its grasp set
+    (2 x its fingertip pairs); `located_at`, the point it is read at (object frame, m); and
+    `turns_over`, whether it is the same object lying on its other face."""
+
+    order: int
+    located_at: tuple
+    turns_over: bool
 
 
-def privileged_features(object_poses: np.ndarray, ee_pose: np.ndarray, orders: tuple[int, ...], box) -> np.ndarray:
-    """(T, 14) true poses (xyz + wxyz per object), (T, 7) tcp poses and the box's position (3)
-    -> (T, 18) features (see the module's docstring)."""
+def object_symmetries(objects=OBJECTS) -> tuple[ObjectSymmetry, ...]:
+    out = []
+    for name in objects:
+        points = load_grasp_points(name)
+        out.append(ObjectSymmetry(2 * len(points.pairs()), tuple(points.located_at), points.turns_over))
+    return tuple(out)
+
+
+def located_points(object_poses: np.ndarray, symmetries: tuple[ObjectSymmetry, ...]) -> np.ndarray:
+    """(T, objects) poses (xyz + wxyz each) -> (T, objects, 3) each object's located_at in the world."""
+    poses = np.asarray(object_poses, dtype=np.float64).reshape(len(object_poses), len(symmetries), POSE_SIZE)
+    R = quaternion_matrices(poses[..., 3:].reshape(-1, 4)).reshape(*poses.shape[:2], 3, 3)
+    offsets = np.array([s.located_at for s in symmetries], dtype=np.float64)  # (objects, 3)
+    return poses[..., :3] + np.einsum("tkij,kj->tki", R, offsets)
+
+
+def privileged_features(object_poses: np.ndarray, ee_pose: np.ndarray, symmetries: tuple[ObjectSymmetry, ...],
+                        box) -> np.ndarray:
+    """(T, 14) true poses (xyz + wxyz per object), (T, 7) tcp poses, the objects' symmetries and
+    the box's position (3) -> (T, 18) features (see the module's docstring)."""
+    orders = [s.order for s in symmetries]
     poses, ee = np.asarray(object_poses, dtype=np.float64), np.asarray(ee_pose, dtype=np.float64)
     if poses.ndim != 2 or poses.shape[1] != POSE_SIZE * len(orders) or not np.all(np.isfinite(poses)):
         raise HmlfdError(f"object poses must be a finite (T, {POSE_SIZE * len(orders)}) array, got {poses.shape}")
@@ -49,14 +80,16 @@ def privileged_features(object_poses: np.ndarray, ee_pose: np.ndarray, orders: t
         raise HmlfdError(f"the box's position must be 3 numbers, got shape {box.shape}")
     R_WT = quaternion_matrices(ee[:, 3:])
     tcp_yaw = np.arctan2(R_WT[:, 1, 0], R_WT[:, 0, 0])
+    points = located_points(poses, symmetries)
     parts = []
-    for k, n in enumerate(orders):
-        p, q = poses[:, POSE_SIZE * k:POSE_SIZE * k + 3], poses[:, POSE_SIZE * k + 3:POSE_SIZE * (k + 1)]
-        R = quaternion_matrices(q)
+    for k, (n, symmetry) in enumerate(zip(orders, symmetries)):
+        p, R = points[:, k], quaternion_matrices(poses[:, POSE_SIZE * k + 3:POSE_SIZE * (k + 1)])
+        # turned over, an object's x axis still lies along a grasp of the set it offers, so
+        # the yaw term needs no change
         turn = np.arctan2(R[:, 1, 0], R[:, 0, 0]) - tcp_yaw
+        up = np.abs(R[:, 2, 2]) if symmetry.turns_over else R[:, 2, 2]
         in_tcp = np.einsum("tji,tj->ti", R_WT, p - ee[:, :3])  # R_WT^T (p - p_WT)
-        parts.append(np.column_stack([in_tcp, p[:, 2], p[:, :2] - box[:2], np.cos(n * turn), np.sin(n * turn),
-                                      R[:, 2, 2]]))
+        parts.append(np.column_stack([in_tcp, p[:, 2], p[:, :2] - box[:2], np.cos(n * turn), np.sin(n * turn), up]))
     return np.concatenate(parts, axis=1)
 
 
@@ -65,7 +98,7 @@ class PrivilegedFeatureSystem(LeafSystem):
 
     def __init__(self, box):
         super().__init__()
-        self._orders = symmetry_orders()
+        self._symmetries = object_symmetries()
         self._box = np.asarray(box, dtype=np.float64)
         self.DeclareVectorInputPort("object_poses", POSE_SIZE * len(OBJECTS))
         self.DeclareVectorInputPort("ee_pose", POSE_SIZE)
@@ -73,7 +106,7 @@ class PrivilegedFeatureSystem(LeafSystem):
 
     def _calc(self, context, output):
         poses, ee = self.get_input_port(0).Eval(context), self.get_input_port(1).Eval(context)
-        output.SetFromVector(privileged_features(poses[None], ee[None], self._orders, self._box)[0])
+        output.SetFromVector(privileged_features(poses[None], ee[None], self._symmetries, self._box)[0])
 
 
 def box_position(scenario) -> tuple:
@@ -108,15 +141,16 @@ def left_camera_in_tcp(scenario):
 
 def object_locations(ee_pose: np.ndarray, object_poses: np.ndarray, X_TcpCamera, tan_half_fov: float,
                      max_range: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
-    """(T, objects, 3) each object's position in the camera's frame (m) and (T, objects) whether
-    it is in the camera's field of view (in front, within the frustum, nearer than max_range),
-    from the recorded tcp poses (T, 7) and true object poses (T, 7 x objects)."""
+    """(T, objects, 3) each object's position (its located_at, as the privileged features read
+    it) in the camera's frame (m) and (T, objects) whether it is in the camera's field of view
+    (in front, within the frustum, nearer than max_range), from the recorded tcp poses (T, 7)
+    and true object poses (T, 7 x objects: OBJECTS in order)."""
     ee, objects = np.asarray(ee_pose, float), np.asarray(object_poses, float)
     n = objects.shape[1] // POSE_SIZE
     R_WT = quaternion_matrices(ee[:, 3:])
     R_WC = R_WT @ X_TcpCamera.rotation().matrix()
     p_WC = ee[:, :3] + R_WT @ X_TcpCamera.translation()
-    points = objects.reshape(len(objects), n, POSE_SIZE)[..., :3]
+    points = located_points(objects, object_symmetries(OBJECTS[:n]))
     positions = np.einsum("tji,tkj->tki", R_WC, points - p_WC[:, None])  # R_WC^T (p_WO - p_WC)
     z = positions[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -31,7 +31,7 @@ from hmlfd.learning.demo_data import load_demonstrations
 from hmlfd.learning.encoder import (
     ENCODER_PRESETS, LOCATION_SCALE, StereoDepthEncoder, depth_targets, encode_frames, located_features, random_shift,
     rmse_loss)
-from hmlfd.learning.privileged import box_position, left_camera_in_tcp, object_locations, privileged_features, symmetry_orders
+from hmlfd.learning.privileged import box_position, left_camera_in_tcp, object_locations, object_symmetries, privileged_features
 from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
 from hmlfd.learning.recurrent import (
     ACTION_DIM, ANCHORS, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyEnsemble, PolicyNormalization, RecurrentConfig,
@@ -262,7 +262,7 @@ def policy_inputs(recurrent: RecurrentConfig, encoder, obs: dict, rate_hz: float
     the observation's features (visual, plus located objects, or the privileged ones), then the
     robot state."""
     if recurrent.observation == "privileged":
-        features = privileged_features(obs["object_poses"], obs["ee_pose"], symmetry_orders(), recurrent.box)
+        features = privileged_features(obs["object_poses"], obs["ee_pose"], object_symmetries(), recurrent.box)
     else:
         features = encode_frames(encoder, obs["rgb_left"], obs["rgb_right"])
         if recurrent.located:

@@ -35,6 +35,11 @@ class GraspPoints:
 
     cube_size: float = 0.01
     grasps: list[GraspPoint] = field(default_factory=list)
+    # the point (object frame, m) the learner's features and locating labels give for the
+    # object, and whether it is the same object lying on its other face (then that point is
+    # its middle, so turning it over does not move it)
+    located_at: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    turns_over: bool = False
 
     def pairs(self) -> np.ndarray:
         """All grasps as an array (num_grasps, 2, 3): fingertip a and b, object frame."""
@@ -64,4 +69,6 @@ def load_grasp_points(object_name: str) -> GraspPoints:
     points = load_typed_yaml(path, GraspPoints, "grasp points")
     if not points.grasps:
         raise HmlfdError(f"grasp points {path}: no grasps listed")
+    if len(points.located_at) != 3 or not np.all(np.isfinite(points.located_at)):
+        raise HmlfdError(f"grasp points {path}: located_at must be 3 finite numbers, got {points.located_at}")
     return points
