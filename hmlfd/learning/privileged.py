@@ -23,6 +23,7 @@ None of them is a position in the room: a policy fed these and tcp-frame actions
 thing for a cup 10 cm further left (the world's x and y enter only through the box).
 """
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,7 +50,8 @@ class ObjectSymmetry:
     turns_over: bool
 
 
-def object_symmetries(objects=OBJECTS) -> tuple[ObjectSymmetry, ...]:
+@functools.lru_cache(maxsize=8)  # read once: training asks for every demonstration
+def object_symmetries(objects: tuple = OBJECTS) -> tuple[ObjectSymmetry, ...]:
     out = []
     for name in objects:
         points = load_grasp_points(name)
@@ -57,22 +59,22 @@ def object_symmetries(objects=OBJECTS) -> tuple[ObjectSymmetry, ...]:
     return tuple(out)
 
 
-def located_points(object_poses: np.ndarray, symmetries: tuple[ObjectSymmetry, ...]) -> np.ndarray:
-    """(T, objects) poses (xyz + wxyz each) -> (T, objects, 3) each object's located_at in the world."""
+def object_frames(object_poses: np.ndarray, symmetries: tuple[ObjectSymmetry, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """(T, objects) poses (xyz + wxyz each) -> ((T, objects, 3) each object's located_at in the
+    world, (T, objects, 3, 3) its rotation)."""
     poses = np.asarray(object_poses, dtype=np.float64).reshape(len(object_poses), len(symmetries), POSE_SIZE)
     R = quaternion_matrices(poses[..., 3:].reshape(-1, 4)).reshape(*poses.shape[:2], 3, 3)
     offsets = np.array([s.located_at for s in symmetries], dtype=np.float64)  # (objects, 3)
-    return poses[..., :3] + np.einsum("tkij,kj->tki", R, offsets)
+    return poses[..., :3] + np.einsum("tkij,kj->tki", R, offsets), R
 
 
 def privileged_features(object_poses: np.ndarray, ee_pose: np.ndarray, symmetries: tuple[ObjectSymmetry, ...],
                         box) -> np.ndarray:
     """(T, 14) true poses (xyz + wxyz per object), (T, 7) tcp poses, the objects' symmetries and
     the box's position (3) -> (T, 18) features (see the module's docstring)."""
-    orders = [s.order for s in symmetries]
     poses, ee = np.asarray(object_poses, dtype=np.float64), np.asarray(ee_pose, dtype=np.float64)
-    if poses.ndim != 2 or poses.shape[1] != POSE_SIZE * len(orders) or not np.all(np.isfinite(poses)):
-        raise HmlfdError(f"object poses must be a finite (T, {POSE_SIZE * len(orders)}) array, got {poses.shape}")
+    if poses.ndim != 2 or poses.shape[1] != POSE_SIZE * len(symmetries) or not np.all(np.isfinite(poses)):
+        raise HmlfdError(f"object poses must be a finite (T, {POSE_SIZE * len(symmetries)}) array, got {poses.shape}")
     if ee.shape != (len(poses), POSE_SIZE) or not np.all(np.isfinite(ee)):
         raise HmlfdError(f"tcp poses must be a finite ({len(poses)}, {POSE_SIZE}) array, got {ee.shape}")
     box = np.asarray(box, dtype=np.float64)
@@ -80,10 +82,10 @@ def privileged_features(object_poses: np.ndarray, ee_pose: np.ndarray, symmetrie
         raise HmlfdError(f"the box's position must be 3 numbers, got shape {box.shape}")
     R_WT = quaternion_matrices(ee[:, 3:])
     tcp_yaw = np.arctan2(R_WT[:, 1, 0], R_WT[:, 0, 0])
-    points = located_points(poses, symmetries)
+    points, rotations = object_frames(poses, symmetries)
     parts = []
-    for k, (n, symmetry) in enumerate(zip(orders, symmetries)):
-        p, R = points[:, k], quaternion_matrices(poses[:, POSE_SIZE * k + 3:POSE_SIZE * (k + 1)])
+    for k, symmetry in enumerate(symmetries):
+        p, R, n = points[:, k], rotations[:, k], symmetry.order
         # turned over, an object's x axis still lies along a grasp of the set it offers, so
         # the yaw term needs no change
         turn = np.arctan2(R[:, 1, 0], R[:, 0, 0]) - tcp_yaw
@@ -150,7 +152,7 @@ def object_locations(ee_pose: np.ndarray, object_poses: np.ndarray, X_TcpCamera,
     R_WT = quaternion_matrices(ee[:, 3:])
     R_WC = R_WT @ X_TcpCamera.rotation().matrix()
     p_WC = ee[:, :3] + R_WT @ X_TcpCamera.translation()
-    points = located_points(objects, object_symmetries(OBJECTS[:n]))
+    points, _ = object_frames(objects, object_symmetries(OBJECTS[:n]))
     positions = np.einsum("tji,tkj->tki", R_WC, points - p_WC[:, None])  # R_WC^T (p_WO - p_WC)
     z = positions[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -1,5 +1,6 @@
 """Our model files (models/) as the Drake package `hmlfd`, and the objects' grasp points."""
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -72,3 +73,11 @@ def load_grasp_points(object_name: str) -> GraspPoints:
     if len(points.located_at) != 3 or not np.all(np.isfinite(points.located_at)):
         raise HmlfdError(f"grasp points {path}: located_at must be 3 finite numbers, got {points.located_at}")
     return points
+
+
+@functools.lru_cache(maxsize=8)
+def located_at(object_name: str) -> np.ndarray:
+    """The point an object is read at (its grasp file's located_at, object frame): the nut's middle."""
+    point = np.array(load_grasp_points(object_name).located_at, dtype=float)
+    point.setflags(write=False)  # shared by every caller
+    return point

@@ -1,7 +1,6 @@
 """Task 2 predicates, computed from plant state (body poses), and the TaskMonitor system that
 scores each of the six steps the moment the demonstrator (or a policy) finishes it."""
 
-import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -9,7 +8,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from hmlfd.world.models import load_grasp_points
+from hmlfd.world.models import located_at
 from hmlfd.world.scenario import TaskConfig, cup_room_in_box
 
 STEP_NAMES = (
@@ -56,14 +55,6 @@ def cup_in_box(p: TaskPoses, task: TaskConfig) -> bool:
     inside = np.all(np.abs(p_B[:2]) < cup_room_in_box(task, clearance=-0.005))  # 5 mm of slack for contact
     on_floor = abs(p_B[2] - task.box_floor_height) < RESTING_TOLERANCE
     return bool(inside and on_floor and is_upright(p.cup, task.upright_tolerance_deg))
-
-
-@functools.lru_cache(maxsize=8)
-def located_at(object_name: str) -> np.ndarray:
-    """The point an object is read at (its grasp file's located_at, object frame): the nut's middle."""
-    point = np.array(load_grasp_points(object_name).located_at, dtype=float)
-    point.setflags(write=False)  # shared by every caller
-    return point
 
 
 def nut_in_cup(p: TaskPoses, task: TaskConfig) -> bool:
