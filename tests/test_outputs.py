@@ -1,6 +1,8 @@
 """What people look at: the MeshCat HTML in a real browser, the plots, the diagram picture."""
 
+import os
 import shutil
+import signal
 import subprocess
 
 import numpy as np
@@ -12,13 +14,30 @@ from conftest import in_ci, run_script
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
-def screenshot(html, png, tmp_path):
-    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader",
-           "--enable-unsafe-swiftshader", "--disable-background-networking", "--disable-component-update",
-           "--disable-sync", "--no-first-run", f"--user-data-dir={tmp_path / 'chromium-profile'}",
-           "--window-size=800,600", "--virtual-time-budget=10000", f"--screenshot={png}", f"file://{html}"]
-    subprocess.run(cmd, capture_output=True, timeout=120)
-    return image.imread(png)[..., :3]
+def screenshot(html, png, tmp_path, attempts=3, seconds=90):
+    """Chromium's headless screenshot of `html`. Headless Chromium now and then writes nothing
+    and never exits (seen once in CI), so each try runs in its own process group, is killed
+    after `seconds`, and a fresh profile tries again."""
+    for attempt in range(attempts):
+        png.unlink(missing_ok=True)
+        cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--use-gl=swiftshader",
+               "--enable-unsafe-swiftshader", "--disable-background-networking", "--disable-component-update",
+               "--disable-sync", "--no-first-run", f"--user-data-dir={tmp_path / f'chromium-profile-{attempt}'}",
+               "--window-size=800,600", "--virtual-time-budget=10000", f"--screenshot={png}", f"file://{html}"]
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        try:
+            proc.wait(timeout=seconds)
+        except subprocess.TimeoutExpired:
+            pass
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        try:
+            return image.imread(png)[..., :3]
+        except (OSError, SyntaxError, ValueError):  # none written, or cut short by the kill
+            continue
+    pytest.fail(f"Chromium wrote no screenshot of {html} in {attempts} tries of {seconds} s")
 
 
 def test_meshcat_html_shows_the_scene(recorded, tmp_path):
