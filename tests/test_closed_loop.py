@@ -19,9 +19,10 @@ from hmlfd import REPO_ROOT
 from hmlfd.learning.bundle import load_bundle
 from hmlfd.learning.privileged import object_locations, object_symmetries, privileged_features
 from hmlfd.learning.recurrent import action_targets
-from hmlfd.recording.demonstrator import DONE, sample_episode
+from hmlfd.recording.demonstrator import CONTACT_ARRIVAL_TOLERANCE, DONE, sample_episode
 from hmlfd.recording.episode import build_record_diagram, initial_object_poses
 from hmlfd.replay.controller import temporal_ensemble
+from hmlfd.world.models import located_at
 from hmlfd.world.predicates import LIFTED_HEIGHT
 from hmlfd.world.station import set_robot_configuration, station_handles
 
@@ -117,6 +118,30 @@ def test_expert_goes_on_with_a_cup_pinched_by_its_wall(scenario):
     assert new.message == "the cup is in the gripper already"
     assert new.phase == 2 and new.segment.g1 == 0.0  # the close is done; the gripper stays shut
     assert demo._world_says(demo_context, dataclasses.replace(new, phase=3)) is None  # lifting it is no empty grasp
+
+
+def test_expert_lets_the_nut_go_where_it_drops_into_the_cup_before_its_joints_arrive(scenario):
+    """Lowering the nut, the arm still a few cm above the teacher's release pose: with the cup
+    right under the nut (its middle 3.5 cm above the rim, on the axis) the teacher says "open
+    now"; with the cup 2 cm aside it waits for the arm (a learner that lets go there hits the rim)."""
+    rd, context, simulator, h, plant_context = _expert_episode(scenario, seed=3)
+    demo = rd.demonstrator
+    demo_context = demo.GetMyContextFromRoot(context)
+    _advance_while(rd, context, simulator, lambda plan: (plan.step, plan.phase) != (3, 1), [])
+    plan = demo.plan(demo_context)
+    assert (plan.step, plan.phase) == (3, 1)  # lowering the nut towards the cup
+    q = h.plant.GetPositions(plant_context, h.arm)
+    assert np.max(np.abs(q - plan.segment.q1)) > CONTACT_ARRIVAL_TOLERANCE  # not there yet
+    X_WNut = h.plant.GetFreeBodyPose(plant_context, h.plant.GetBodyByName("nut"))
+    middle = (X_WNut @ located_at("nut")).ravel()
+    cup = h.plant.GetBodyByName("cup")
+    for aside, lets_go in ((0.02, False), (0.0, True)):
+        h.plant.SetFreeBodyPose(plant_context, cup, RigidTransform(
+            middle - [aside, 0.0, scenario.task.cup_height + 0.035]))
+        new, _ = demo._expert_check(demo_context, plan, context.get_time())
+        assert (new is not None) == lets_go, aside
+    opening = demo._next(demo_context, new, sample_episode(scenario, 3), context.get_time())
+    assert (opening.step, opening.phase, opening.segment.g1) == (3, 2, plan.memory["opening"])  # the gripper opens
 
 
 def test_temporal_ensembling_on_a_hand_made_sequence():

@@ -28,7 +28,7 @@ from hmlfd.kinematics.motion import Segment, move_duration
 from hmlfd.kinematics.ur10_ik import Ur10Kinematics
 from hmlfd.motion import primitives as motion
 from hmlfd.motion.primitives import GRIP_MARGIN
-from hmlfd.world.models import load_grasp_points
+from hmlfd.world.models import load_grasp_points, located_at
 from hmlfd.world.predicates import (
     HELD_DISTANCE, LIFTED_HEIGHT, NUM_STEPS, STEP_NAMES, TaskPoses, cup_in_box, is_upright, nut_in_cup, step_passed)
 from hmlfd.world.scenario import Scenario
@@ -54,6 +54,13 @@ CONTACT_ARRIVAL_TOLERANCE = 0.008  # rad: ... and this close before the gripper 
 ARRIVAL_TIMEOUT = 2.0  # s past a free move's scheduled end after which the expert goes on regardless
 OBJECT_MOVED = 0.015  # m the object may move from where its grasp was planned before the pick starts over
 FALLEN_TILT_DEG = 30.0  # an object to pick tilted more than this has fallen over: no top-down grasp reaches it
+# Where a held nut drops into the cup, whatever the joints: its middle this close to the cup's axis
+# and this high above the rim (the teacher's own release point is drop_clearance + half the nut
+# above it). A learner that holds the nut there is told to let go, not to home in on the teacher's
+# joints first: measured, in 8 of 18 DAgger rollouts the learner let go there, the nut fell in,
+# and every label until then said "keep it closed".
+RELEASE_RADIUS = 0.006  # m: the nut is 50 mm across its corners, the cup's opening 63 mm
+RELEASE_HEIGHT_ABOVE_RIM = (0.025, 0.045)  # m, of the nut's middle
 
 
 @dataclass(frozen=True)
@@ -352,6 +359,18 @@ class ScriptedDemonstrator(LeafSystem):
     def _holds(self, poses, tcp, name) -> bool:
         return float(np.linalg.norm(poses[self._body[name]].translation() - tcp.translation())) < HELD_DISTANCE
 
+    def _nut_over_cup(self, context, st: DemoState) -> bool:
+        """Lowering the nut (step 4) and it is where it drops into the cup when let go (RELEASE_*)."""
+        if STEPS[st.step] != ("place", "cup_rim") or PLACE_PHASES[st.phase] != "lower":
+            return False
+        world = self._task_poses(self.get_input_port(1).Eval(context))
+        if not self._holds(self.get_input_port(1).Eval(context), world.tcp, "nut") or not is_upright(world.nut, 20.0):
+            return False
+        middle = (world.cup.inverse() @ (world.nut @ located_at(self._scenario.task.nut_model))).ravel()
+        above_rim = middle[2] - self._scenario.task.cup_height
+        low, high = RELEASE_HEIGHT_ABOVE_RIM
+        return bool(np.hypot(middle[0], middle[1]) < RELEASE_RADIUS and low <= above_rim <= high)
+
     def _expert_check(self, context, st: DemoState, t: float):
         """(the plan to go on from (a phase to redo, a step to go back to), or None to wait;
         whether the arm was off its path, so the redone move starts in motion)."""
@@ -370,7 +389,7 @@ class ScriptedDemonstrator(LeafSystem):
             return replace(st, phase=phase - 1, segment=here), True
         contact = st.step < NUM_STEPS and (st.phase % 4) == 1  # the descent / the lowering
         tolerance = CONTACT_ARRIVAL_TOLERANCE if contact else ARRIVAL_TOLERANCE
-        arrived = float(np.max(np.abs(q - st.segment.q1))) <= tolerance
+        arrived = float(np.max(np.abs(q - st.segment.q1))) <= tolerance or (contact and self._nut_over_cup(context, st))
         # into contact only once there; a free move goes on after a while (something in the way)
         if not arrived and (contact or t < st.segment.t_end + ARRIVAL_TIMEOUT):
             return None, False
