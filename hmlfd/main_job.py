@@ -59,7 +59,7 @@ SIZES = {
 TEACHER = ["--joint-limit-set", "wrist_down", "--grasp-choices", "1", "--command-noise", "0.03",
            "--approach-jitter", "0.03", "--cup-shift", "0.03"]
 EVAL_SEED = 100_000
-# The learner's closed-loop levers (README, "Closed loop: the ladder"): ACT's action chunks of one
+# The learner's closed-loop levers (docs/closed_loop.md): ACT's action chunks of one
 # second with temporal ensembling, as tcp poses aimed at the cup, the nut and the box, read from
 # inputs that hold no position in the room; for vision, an encoder that also locates the cup and
 # the nut, trained with random shifts.
@@ -67,8 +67,8 @@ CONTROL = ["--chunk", "10", "--joint-target", "tcp", "--state-inputs", "box_in_t
            "--anchors", "cup", "nut", "box"]
 RECIPE = [*CONTROL, "--locate-objects", "--random-shift", "4"]
 # The diagnostic's LSTM is the mean of 3 trained from seeds 0-2: on true poses that ensemble
-# finished 40-50 % of held-out episodes where its members alone finished 5-40 % (README, "Closed
-# loop"). The vision policy keeps one: its limit is where the encoder locates the cup.
+# finished 40-50 % of held-out episodes where its members alone finished 5-40 % (docs/closed_loop.md,
+# "The round before"). The vision policy keeps one: its limit is where the encoder locates the cup.
 PRIVILEGED_MEMBERS = ["--members", "3"]
 
 

@@ -33,7 +33,7 @@ from hmlfd.resume import ResumableRun, fingerprint, text_fingerprint
 from hmlfd.viewer import add_meshcat_arguments, meshcat_from_args
 
 METHODS = ("gpn", "random", "oracle")
-DEFAULT_SEED = 900_000  # far from the training seeds the README uses (0 and up)
+DEFAULT_SEED = 900_000  # far from the training seeds the docs use (0 and up)
 
 
 def make_parser():

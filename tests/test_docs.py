@@ -1,0 +1,35 @@
+"""The docs as a reader follows them: every link and every repository path they name exists, and
+no path points outside the repository."""
+
+import re
+
+from hmlfd import REPO_ROOT
+
+DOCS = [REPO_ROOT / "README.md", *sorted((REPO_ROOT / "docs").glob("*.md"))]
+LINK = re.compile(r"\]\(([^)#\s]+)(?:#[^)]*)?\)")
+REPO_PATH = re.compile(r"`((?:hmlfd|scripts|benchmarks|models|diagrams|tests|docs)/[\w./-]*\w)`")
+
+
+def test_every_link_and_named_file_in_the_docs_exists():
+    missing = []
+    for doc in DOCS:
+        text = doc.read_text()
+        for target in LINK.findall(text):
+            if not target.startswith(("http://", "https://")) and not (doc.parent / target).exists():
+                missing.append(f"{doc.relative_to(REPO_ROOT)}: link {target}")
+        for path in REPO_PATH.findall(text):
+            if "<" not in path and "*" not in path and not (REPO_ROOT / path).exists():
+                missing.append(f"{doc.relative_to(REPO_ROOT)}: `{path}`")
+    assert len(DOCS) > 5 and not missing, "\n".join(missing)
+
+
+def test_no_doc_names_a_path_outside_the_repository():
+    outside = [f"{doc.relative_to(REPO_ROOT)}: {m}" for doc in DOCS
+               for m in re.findall(r"(?:\.\./shared|/work/|/tmp/|/home/)\S*", doc.read_text())]
+    assert not outside, "\n".join(outside)
+
+
+def test_the_readme_is_a_front_door():
+    lines = (REPO_ROOT / "README.md").read_text().splitlines()
+    assert len(lines) < 200, f"README.md has {len(lines)} lines; history and design notes go to docs/"
+    assert "make demo" in "\n".join(lines[:30]) and "make test" in "\n".join(lines[:30])
