@@ -122,8 +122,9 @@ def test_expert_goes_on_with_a_cup_pinched_by_its_wall(scenario):
 
 def test_expert_lets_the_nut_go_where_it_drops_into_the_cup_before_its_joints_arrive(scenario):
     """Lowering the nut, the arm still a few cm above the teacher's release pose: with the cup
-    right under the nut (its middle 3.5 cm above the rim, on the axis) the teacher says "open
-    now"; with the cup 2 cm aside it waits for the arm (a learner that lets go there hits the rim)."""
+    right under the nut (its middle 3.5 cm above the rim, or 1 cm inside the cup, on the axis) the
+    teacher says "open now", where the arm is; with the cup 2 cm aside it waits for the arm (a
+    learner that lets go there hits the rim)."""
     rd, context, simulator, h, plant_context = _expert_episode(scenario, seed=3)
     demo = rd.demonstrator
     demo_context = demo.GetMyContextFromRoot(context)
@@ -135,13 +136,15 @@ def test_expert_lets_the_nut_go_where_it_drops_into_the_cup_before_its_joints_ar
     X_WNut = h.plant.GetFreeBodyPose(plant_context, h.plant.GetBodyByName("nut"))
     middle = (X_WNut @ located_at("nut")).ravel()
     cup = h.plant.GetBodyByName("cup")
-    for aside, lets_go in ((0.02, False), (0.0, True)):
+    for aside, above_rim, lets_go in ((0.02, 0.035, False), (0.0, -0.01, True), (0.0, 0.035, True)):
         h.plant.SetFreeBodyPose(plant_context, cup, RigidTransform(
-            middle - [aside, 0.0, scenario.task.cup_height + 0.035]))
+            middle - [aside, 0.0, scenario.task.cup_height + above_rim]))
+        assert demo._off_plan(demo_context, plan, context.get_time()) == lets_go  # asked at once, mid-move
         new, _ = demo._expert_check(demo_context, plan, context.get_time())
-        assert (new is not None) == lets_go, aside
+        assert (new is not None) == lets_go, (aside, above_rim)
     opening = demo._next(demo_context, new, sample_episode(scenario, 3), context.get_time())
     assert (opening.step, opening.phase, opening.segment.g1) == (3, 2, plan.memory["opening"])  # the gripper opens
+    assert np.allclose(opening.segment.q1, q)  # where the arm is, not at the teacher's release pose
 
 
 def test_temporal_ensembling_on_a_hand_made_sequence():

@@ -54,13 +54,15 @@ CONTACT_ARRIVAL_TOLERANCE = 0.008  # rad: ... and this close before the gripper 
 ARRIVAL_TIMEOUT = 2.0  # s past a free move's scheduled end after which the expert goes on regardless
 OBJECT_MOVED = 0.015  # m the object may move from where its grasp was planned before the pick starts over
 FALLEN_TILT_DEG = 30.0  # an object to pick tilted more than this has fallen over: no top-down grasp reaches it
-# Where a held nut drops into the cup, whatever the joints: its middle this close to the cup's axis
-# and this high above the rim (the teacher's own release point is drop_clearance + half the nut
-# above it). A learner that holds the nut there is told to let go, not to home in on the teacher's
-# joints first: measured, in 8 of 18 DAgger rollouts the learner let go there, the nut fell in,
-# and every label until then said "keep it closed".
+# Where a held nut drops into the cup, whatever the joints: its middle this close to the cup's axis,
+# from this far below the rim (the nut fits through the cup's opening) to this far above it (the
+# teacher's own release point is drop_clearance + half the nut above it). A learner that holds
+# the nut there is told to let go, not to home in on the teacher's joints first. Measured, in 12
+# of 18 DAgger rollouts the learner carried the nut 0.3-1.2 cm below the rim, past the teacher's
+# release pose, and let go there, and the nut fell in; every label until then said "keep it closed
+# and go back up", and the retrained learner held the nut and never let go in 6 of 20 episodes.
 RELEASE_RADIUS = 0.006  # m: the nut is 50 mm across its corners, the cup's opening 63 mm
-RELEASE_HEIGHT_ABOVE_RIM = (0.025, 0.045)  # m, of the nut's middle
+RELEASE_HEIGHT_ABOVE_RIM = (-0.02, 0.045)  # m, of the nut's middle
 
 
 @dataclass(frozen=True)
@@ -288,7 +290,8 @@ class ScriptedDemonstrator(LeafSystem):
         return float(np.max(np.abs(q - st.segment.q1)))
 
     def _off_plan(self, context, st: DemoState, t: float) -> bool:
-        return self._deviation(context, st) > REPLAN_DEVIATION or self._world_says(context, st) is not None
+        return self._deviation(context, st) > REPLAN_DEVIATION or self._world_says(context, st) is not None \
+            or self._nut_over_cup(context, st)
 
     def _world_says(self, context, st: DemoState):
         """When the world is not what the current phase assumes: (step, phase, memory, reason),
@@ -360,8 +363,9 @@ class ScriptedDemonstrator(LeafSystem):
         return float(np.linalg.norm(poses[self._body[name]].translation() - tcp.translation())) < HELD_DISTANCE
 
     def _nut_over_cup(self, context, st: DemoState) -> bool:
-        """Lowering the nut (step 4) and it is where it drops into the cup when let go (RELEASE_*)."""
-        if STEPS[st.step] != ("place", "cup_rim") or PLACE_PHASES[st.phase] != "lower":
+        """Carrying the nut to the cup or lowering it (step 4), and it is where it drops into the cup
+        when let go (RELEASE_*)."""
+        if st.step >= NUM_STEPS or STEPS[st.step] != ("place", "cup_rim") or PLACE_PHASES[st.phase] not in ("transit", "lower"):
             return False
         world = self._task_poses(self.get_input_port(1).Eval(context))
         if not self._holds(self.get_input_port(1).Eval(context), world.tcp, "nut") or not is_upright(world.nut, 20.0):
@@ -383,13 +387,15 @@ class ScriptedDemonstrator(LeafSystem):
                 here = motion.here(q, 0.0, t)  # in the gripper already: it stays closed as the lift begins
             return replace(st, step=step, phase=phase, segment=here, message=reason,
                            memory={**st.memory, **memory} if phase >= 0 else memory), False
+        if self._nut_over_cup(context, st):  # let go here: the release holds the arm where it is
+            return replace(st, phase=PLACE_PHASES.index("lower"), segment=here), False
         if self._deviation(context, st) > REPLAN_DEVIATION:
             # redo this step's last move (a close or an open redoes the move into contact)
             phase = st.phase - 1 if (st.phase % 4) == 2 else st.phase
             return replace(st, phase=phase - 1, segment=here), True
         contact = st.step < NUM_STEPS and (st.phase % 4) == 1  # the descent / the lowering
         tolerance = CONTACT_ARRIVAL_TOLERANCE if contact else ARRIVAL_TOLERANCE
-        arrived = float(np.max(np.abs(q - st.segment.q1))) <= tolerance or (contact and self._nut_over_cup(context, st))
+        arrived = float(np.max(np.abs(q - st.segment.q1))) <= tolerance
         # into contact only once there; a free move goes on after a while (something in the way)
         if not arrived and (contact or t < st.segment.t_end + ARRIVAL_TIMEOUT):
             return None, False
