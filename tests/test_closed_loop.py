@@ -122,9 +122,9 @@ def test_expert_goes_on_with_a_cup_pinched_by_its_wall(scenario):
 
 def test_expert_lets_the_nut_go_where_it_drops_into_the_cup_before_its_joints_arrive(scenario):
     """Lowering the nut, the arm still a few cm above the teacher's release pose: with the cup
-    right under the nut (its middle 3.5 cm above the rim, or 1 cm inside the cup, on the axis) the
-    teacher says "open now", where the arm is; with the cup 2 cm aside it waits for the arm (a
-    learner that lets go there hits the rim)."""
+    right under the nut (its middle on the axis 3.5 cm above the rim, or 9 mm off it 1 cm inside the
+    cup) the teacher says "open now", where the arm is; with the cup 9 mm or 2 cm aside above the
+    rim it waits for the arm (a learner that lets go there hits the rim)."""
     rd, context, simulator, h, plant_context = _expert_episode(scenario, seed=3)
     demo = rd.demonstrator
     demo_context = demo.GetMyContextFromRoot(context)
@@ -136,7 +136,8 @@ def test_expert_lets_the_nut_go_where_it_drops_into_the_cup_before_its_joints_ar
     X_WNut = h.plant.GetFreeBodyPose(plant_context, h.plant.GetBodyByName("nut"))
     middle = (X_WNut @ located_at("nut")).ravel()
     cup = h.plant.GetBodyByName("cup")
-    for aside, above_rim, lets_go in ((0.02, 0.035, False), (0.0, -0.01, True), (0.0, 0.035, True)):
+    for aside, above_rim, lets_go in ((0.02, 0.035, False), (0.009, 0.035, False), (0.009, -0.01, True),
+                                      (0.0, 0.035, True)):
         h.plant.SetFreeBodyPose(plant_context, cup, RigidTransform(
             middle - [aside, 0.0, scenario.task.cup_height + above_rim]))
         assert demo._off_plan(demo_context, plan, context.get_time()) == lets_go  # asked at once, mid-move

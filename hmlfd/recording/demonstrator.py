@@ -62,6 +62,8 @@ FALLEN_TILT_DEG = 30.0  # an object to pick tilted more than this has fallen ove
 # release pose, and let go there, and the nut fell in; every label until then said "keep it closed
 # and go back up", and the retrained learner held the nut and never let go in 6 of 20 episodes.
 RELEASE_RADIUS = 0.006  # m: the nut is 50 mm across its corners, the cup's opening 63 mm
+RELEASE_RADIUS_IN_THE_OPENING = 0.012  # m, once the nut's lower half is below the rim (the wall guides it:
+# measured, let go 7-9 mm off the axis there, it fell in every time)
 RELEASE_HEIGHT_ABOVE_RIM = (-0.02, 0.045)  # m, of the nut's middle
 
 
@@ -373,7 +375,8 @@ class ScriptedDemonstrator(LeafSystem):
         middle = (world.cup.inverse() @ (world.nut @ located_at(self._scenario.task.nut_model))).ravel()
         above_rim = middle[2] - self._scenario.task.cup_height
         low, high = RELEASE_HEIGHT_ABOVE_RIM
-        return bool(np.hypot(middle[0], middle[1]) < RELEASE_RADIUS and low <= above_rim <= high)
+        radius = RELEASE_RADIUS_IN_THE_OPENING if above_rim < 0.005 else RELEASE_RADIUS
+        return bool(np.hypot(middle[0], middle[1]) < radius and low <= above_rim <= high)
 
     def _expert_check(self, context, st: DemoState, t: float):
         """(the plan to go on from (a phase to redo, a step to go back to), or None to wait;
