@@ -2,14 +2,24 @@
 
 import argparse
 import json
+import os
 import signal
 import sys
+import traceback
 
 from hmlfd.errors import HmlfdError
 
 
+DEBUG_ENV = "HMLFD_DEBUG"
+
+
 class ArgumentParser(argparse.ArgumentParser):
-    """argparse with a one-line error (no usage dump) and exit status 2."""
+    """argparse with a one-line error (no usage dump), exit status 2, and --debug."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.add_argument("--debug", action="store_true",
+                          help=f"on an error, also print the traceback behind its one line (or set {DEBUG_ENV}=1)")
 
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
@@ -46,14 +56,25 @@ def non_negative_float(text: str) -> float:
 
 
 def run(main, argv=None) -> None:
-    """Runs main(argv); an HmlfdError becomes one line on stderr and exit status 2."""
+    """Runs main(argv); an HmlfdError becomes one line on stderr and exit status 2 (with --debug
+    or HMLFD_DEBUG=1, after the traceback of what caused it)."""
     prog = sys.argv[0].rsplit("/", 1)[-1]
+    args = sys.argv[1:] if argv is None else list(argv)
+    debug = "--debug" in args or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+    if debug:
+        os.environ[DEBUG_ENV] = "1"  # and the commands it starts (the main job's stages)
     # `kill` stops a command the way Ctrl-C does, so that its finally blocks write what it finished
     # (a shell starts background jobs with SIGINT ignored, which leaves SIGTERM the way to stop them).
     signal.signal(signal.SIGTERM, _interrupt)
     try:
         code = main(argv)
     except HmlfdError as e:
+        if debug:
+            cause = e.__cause__ or e.__context__  # kept even where `from None` hides it
+            if cause is not None:
+                traceback.print_exception(cause, file=sys.stderr)
+                print("\nwhich became:\n", file=sys.stderr)
+            traceback.print_exception(e, file=sys.stderr)
         print(f"{prog}: error: {e}", file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:

@@ -73,6 +73,10 @@ def test_plot_bad_input(tmp_path):
     bad.write_text("not hdf5")
     proc = run_script("plot_demonstrations.py", "--data", bad)
     assert proc.returncode == 2 and "not a readable HDF5" in proc.stderr and "Traceback" not in proc.stderr
+    # --debug: the same line, last, after the traceback of what caused it (h5py's own error)
+    proc = run_script("plot_demonstrations.py", "--data", bad, "--debug")
+    assert proc.returncode == 2 and "Traceback" in proc.stderr and "h5py" in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith("plot_demonstrations.py: error: ") and "not a readable HDF5" in proc.stderr.strip().splitlines()[-1]
 
 
 def test_diagram_pictures_are_regenerated(tmp_path):
