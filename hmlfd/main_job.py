@@ -143,35 +143,47 @@ def run_stage(name: str, commands: list[list[str]], out: Path) -> dict:
             code = proc.wait()
             if code != 0:
                 raise HmlfdError(f"stage {name} failed ({command[0]} exited {code}); see {log_path}")
+            if "--json" not in command:
+                results.append(None)
+                continue
             try:
                 results.append(json.loads(last))
             except json.JSONDecodeError:
-                results.append(None)
+                raise HmlfdError(f"stage {name}: {command[0]} exited 0 but its last line is not its JSON summary; "
+                                 f"see {log_path}") from None
     return {"wall_s": round(time.perf_counter() - start, 1), "results": results}
 
 
 def summarize(out: Path, size_name: str, stages: dict) -> dict:
+    """summary.json from the stages' JSON summaries; a figure missing from one fails loudly (a
+    stage mark from another version of the main job: run it again with --fresh), not a null."""
     def result(name, k=0):
         r = stages.get(name, {}).get("results", [])
-        return r[k] if len(r) > k and r[k] else {}
+        if len(r) <= k or not isinstance(r[k], dict):
+            raise HmlfdError(f"stage {name} left no JSON summary (stages/{name}.json); run the main job with --fresh")
+        return r[k]
 
-    evaluation = result("evaluate")
+    def pick(name, keys, k=0, optional=()):
+        figures = result(name, k)
+        missing = [key for key in keys if key not in figures and key not in optional]
+        if missing:
+            raise HmlfdError(f"stage {name}'s JSON summary has no {', '.join(missing)} (stages/{name}.json); "
+                             "run the main job with --fresh")
+        return {key: figures.get(key) for key in keys}
+
     policy = result("policy")
     return {
         "size": size_name,
         "out": str(out),
         "wall_s": {name: s["wall_s"] for name, s in stages.items()},
         "total_wall_s": round(sum(s["wall_s"] for s in stages.values()), 1),
-        "demonstrations": {k: result("demos").get(k) for k in ("succeeded", "attempted", "wall_s")},
-        "piles": {o: {k: result(f"{o}_piles").get(k) for k in ("num_piles", "settled_fraction", "mean_positive_cells")}
-                  for o in ("nut", "cup")},
-        "skills": {o: {k: result("skills", i).get(k) for k in ("train_piles", "train_s", "valid")}
-                   for i, o in enumerate(("nut", "cup"))},
-        "policy": {**{k: policy.get(k) for k in ("action_type_macro_f1", "joint_rmse", "gripper_rmse_mm", "train_s", "chunk")},
+        "demonstrations": pick("demos", ("succeeded", "attempted", "wall_s")),
+        "piles": {o: pick(f"{o}_piles", ("num_piles", "settled_fraction", "mean_positive_cells")) for o in ("nut", "cup")},
+        "skills": {o: pick("skills", ("train_piles", "train_s", "valid"), i) for i, o in enumerate(("nut", "cup"))},
+        "policy": {**pick("policy", ("action_type_macro_f1", "joint_rmse", "gripper_rmse_mm", "train_s", "chunk")),
                    "held_out_locations": (policy.get("encoder") or {}).get("held_out_locations")},
-        "privileged_policy": {k: result("privileged").get(k) for k in ("joint_rmse", "train_s", "chunk")},
-        "evaluation": {"modes": evaluation.get("modes"), "num_episodes": evaluation.get("num_episodes"),
-                       "seed": evaluation.get("seed")},
+        "privileged_policy": pick("privileged", ("joint_rmse", "train_s", "chunk")),
+        "evaluation": pick("evaluate", ("modes", "num_episodes", "seed")),
         "files": {
             "demonstrations": "demos.h5", "demonstration_html": "demo.html", "replay_html": "replay.html",
             "evaluation": "evaluation.json", "plots": "plots/", "diagrams": "diagrams/", "policy": "policy/",
