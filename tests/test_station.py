@@ -91,3 +91,20 @@ def test_grasp_points_are_declared_for_each_graspable_object():
         assert points.cube_size > 0
         # each pair straddles the object's axis, at one height
         assert np.allclose(pairs[:, 0, :2], -pairs[:, 1, :2]) and np.allclose(pairs[:, 0, 2], pairs[:, 1, 2])
+
+
+@pytest.mark.parametrize("frame, says", [
+    ("nowhere", "camera 'wrist_left': no frame named 'nowhere'"),
+    ("rg2::nowhere", "camera 'wrist_left': model instance 'rg2' has no frame named 'nowhere'"),
+    ("nobody::rg2_base", "camera 'wrist_left': no model instance named 'nobody' (in 'nobody::rg2_base')"),
+])
+def test_a_camera_on_a_frame_the_plant_lacks_says_which(scenario, frame, says):
+    import copy
+
+    from hmlfd.errors import HmlfdError
+
+    bad = copy.deepcopy(scenario)
+    bad.cameras[0].config.X_PB.base_frame = frame
+    with pytest.raises(HmlfdError) as e:
+        build_station(bad)
+    assert str(e.value) == says

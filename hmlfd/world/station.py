@@ -46,7 +46,7 @@ from pydrake.systems.primitives import (
     StateInterpolatorWithDiscreteDerivative,
 )
 from pydrake.systems.sensors import RgbdSensor
-from pydrake.multibody.tree import BodyIndex, JointActuatorIndex, PdControllerGains
+from pydrake.multibody.tree import BodyIndex, JointActuatorIndex, ModelInstanceIndex, PdControllerGains
 
 from hmlfd.errors import HmlfdError
 from hmlfd.world.models import make_parser
@@ -278,10 +278,7 @@ def add_camera(builder, plant, render_scene: RenderScene, camera) -> None:
     """Adds one scenario camera (an RgbdSensor on its parent frame) and exports its ports."""
     config = camera.config
     frame_name = config.X_PB.base_frame or "world"
-    try:
-        frame = plant.GetFrameByName(frame_name) if "::" not in frame_name else _scoped_frame(plant, frame_name)
-    except Exception:
-        raise HmlfdError(f"camera {config.name!r}: no frame named {frame_name!r}") from None
+    frame = _frame_named(plant, frame_name, f"camera {config.name!r}")
     X_PB = config.X_PB.GetDeterministicValue()
     color, depth = config.MakeCameras()
     parent = render_scene.frame_of_body[int(frame.body().index())]
@@ -299,6 +296,21 @@ def add_camera(builder, plant, render_scene: RenderScene, camera) -> None:
     builder.ExportOutput(sensor.body_pose_in_world_output_port(), f"{config.name}_pose")
 
 
-def _scoped_frame(plant, scoped_name):
-    instance_name, frame_name = scoped_name.rsplit("::", 1)
-    return plant.GetFrameByName(frame_name, plant.GetModelInstanceByName(instance_name))
+def _frame_named(plant, name: str, what: str):
+    """The plant's frame `name` ("frame" or "model_instance::frame"); a missing or ambiguous one is
+    a one-line error about `what` wants it (checked, so that no other failure reads as this one)."""
+    if "::" in name:
+        instance_name, frame_name = name.rsplit("::", 1)
+        if not plant.HasModelInstanceNamed(instance_name):
+            raise HmlfdError(f"{what}: no model instance named {instance_name!r} (in {name!r})")
+        instance = plant.GetModelInstanceByName(instance_name)
+        if not plant.HasFrameNamed(frame_name, instance):
+            raise HmlfdError(f"{what}: model instance {instance_name!r} has no frame named {frame_name!r}")
+        return plant.GetFrameByName(frame_name, instance)
+    owners = [plant.GetModelInstanceName(i) for i in map(ModelInstanceIndex, range(plant.num_model_instances()))
+              if plant.HasFrameNamed(name, i)]
+    if not owners:
+        raise HmlfdError(f"{what}: no frame named {name!r}")
+    if len(owners) > 1:
+        raise HmlfdError(f"{what}: frame {name!r} is in {', '.join(owners)}; name one as 'instance::{name}'")
+    return plant.GetFrameByName(name)
