@@ -161,7 +161,9 @@ def _wraps(q, lower, upper):
 
 class DrakeIk:
     """Drake InverseKinematics + SNOPT on the station's plant: tcp position within
-    `position_tolerance` and orientation within `angle_tolerance` of the target."""
+    `position_tolerance` and orientation within `angle_tolerance` of the target. Each solve
+    evaluates kinematics in a context of its own (the IK writes positions into it), so no state
+    is shared by the diagram contexts or threads that call it."""
 
     def __init__(self, plant, arm, gripper, tcp_frame="tcp", position_tolerance=1e-4,
                  angle_tolerance=1e-3, restarts=0, seed=0):
@@ -170,7 +172,6 @@ class DrakeIk:
         self._plant = plant
         self._arm = arm
         self._tcp = plant.GetFrameByName(tcp_frame, gripper)
-        self._context = plant.CreateDefaultContext()
         self._solver = SnoptSolver()
         self.position_tolerance = position_tolerance
         self.angle_tolerance = angle_tolerance
@@ -183,10 +184,11 @@ class DrakeIk:
 
         lower = JOINT_LIMITS[0] if lower is None else np.asarray(lower, float)
         upper = JOINT_LIMITS[1] if upper is None else np.asarray(upper, float)
-        q_full = self._plant.GetPositions(self._context).copy()
+        context = self._plant.CreateDefaultContext()
+        q_full = self._plant.GetPositions(context).copy()
         rng = np.random.default_rng(self._seed)  # per call: the same target, the same answer
         for attempt in range(self.restarts + 1):
-            ik = InverseKinematics(self._plant, self._context, with_joint_limits=False)
+            ik = InverseKinematics(self._plant, context, with_joint_limits=False)
             q_var = ik.q()
             world = self._plant.world_frame()
             tol = np.full(3, self.position_tolerance)
