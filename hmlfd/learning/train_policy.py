@@ -282,11 +282,19 @@ def _part(items: list, is_train: list[bool], train_part: bool) -> list:
     return [v for v, k in zip(items, is_train) if k == train_part]
 
 
+ROLLOUT_FRAMES = ("all", "teacher", "learner")
+
+
 def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed: int = 0,
                  action_config: ActionTypeConfig = ActionTypeConfig(), schedule: Schedule | None = None,
                  make_figures: bool = True, recurrent: RecurrentConfig = RecurrentConfig(),
                  comparison: bool = True, ensemble_decay: float = PolicyConfig.ensemble_decay,
-                 max_demos: int | None = None, encoder_options: dict | None = None) -> dict:
+                 max_demos: int | None = None, encoder_options: dict | None = None,
+                 rollout_frames: str = "all") -> dict:
+    """`rollout_frames`: which frames of DAgger rollouts teach the actions ("all"; "teacher": where
+    the teacher drove, "learner": where the learner did; a diagnostic of what each part does)."""
+    if rollout_frames not in ROLLOUT_FRAMES:
+        raise HmlfdError(f"rollout_frames must be one of {', '.join(ROLLOUT_FRAMES)}, got {rollout_frames!r}")
     if preset not in ENCODER_PRESETS:
         raise HmlfdError(f"unknown preset {preset!r} (choose from {', '.join(ENCODER_PRESETS)})")
     schedule = schedule or SCHEDULES[preset]
@@ -333,6 +341,9 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
                                 d.obs.get("expert_driving", np.zeros(len(d))) if rollout else None,
                                 d.obs.get("plan_ahead") if rollout else None)
         targets.append(action_targets(d.obs, d.actions, recurrent.joint_target, recurrent.chunk, kinematics, ahead))
+        if rollout and rollout_frames != "all":  # the other driver's frames still run the LSTM, and teach nothing
+            driving = np.asarray(d.obs.get("expert_driving", np.zeros(len(d)))).reshape(-1) > 0.5
+            w = w * (driving if rollout_frames == "teacher" else ~driving)[:, None]
         weights.append(w)
         labels.append(action_types(d.obs["gripper"], action_config))
     timings["features"] = time.perf_counter() - t
@@ -367,7 +378,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     metrics["joint_rmse_train"] = {"combined": train_metrics["joint_rmse"]["combined"]}
     train_s = time.perf_counter() - start
     metrics.update({
-        "preset": preset, "seed": seed, "data": [str(p) for p in paths],
+        "preset": preset, "seed": seed, "data": [str(p) for p in paths], "rollout_frames": rollout_frames,
         "demos": {"train": len(train), "valid": len(valid)},
         "frames": {"train": sum(len(d) for d in train), "valid": sum(len(d) for d in valid)},
         "valid_demos": [d.source for d in valid],
@@ -498,6 +509,9 @@ def main(argv=None) -> int:
                    "(every tenth held out, as recorded; a learning curve over the same file)")
     p.add_argument("--no-comparison", action="store_true",
                    help="train the combined LSTM only (not the segmentation- and controller-only LSTMs beside it)")
+    p.add_argument("--rollout-frames", choices=ROLLOUT_FRAMES, default="all",
+                   help="which frames of DAgger rollouts (source: dagger) teach the actions: all (default), or "
+                   "only where the teacher drove, or only where the learner did (a diagnostic)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
@@ -522,7 +536,8 @@ def main(argv=None) -> int:
                            make_figures=not args.no_figures, recurrent=recurrent, comparison=not args.no_comparison,
                            ensemble_decay=args.ensemble_decay, max_demos=args.max_demos,
                            encoder_options={"locate_objects": 2 if args.locate_objects else 0,
-                                            "random_shift": args.random_shift})
+                                            "random_shift": args.random_shift},
+                           rollout_frames=args.rollout_frames)
     print(f"policy ({args.preset}) trained on {metrics['demos']['train']} demonstrations in {metrics['train_s']:.0f} s "
           f"-> {args.out}")
     for line in summary_lines(metrics):
