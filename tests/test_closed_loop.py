@@ -248,6 +248,16 @@ def test_chunk_weights_teach_a_rollouts_later_actions_only_while_the_teacher_dro
     assert w[3].tolist() == [1, 1, 1]
 
 
+def test_rollout_frames_keep_the_chosen_drivers_frames_only():
+    from hmlfd.learning.train_policy import rollout_frame_weights
+
+    weights = np.arange(1.0, 13.0).reshape(4, 3)
+    driving = np.array([[1.0], [0.0], [0.0], [1.0]])
+    assert np.array_equal(rollout_frame_weights(weights, driving, "all"), weights)
+    assert np.array_equal(rollout_frame_weights(weights, driving, "teacher"), weights * [[1], [0], [0], [1]])
+    assert np.array_equal(rollout_frame_weights(weights, driving, "learner"), weights * [[0], [1], [1], [0]])
+
+
 def test_chunk_labels_take_a_rollouts_later_actions_from_the_teachers_plan_where_the_learner_drove():
     from hmlfd.learning.recurrent import chunk_labels
 

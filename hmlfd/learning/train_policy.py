@@ -285,6 +285,16 @@ def _part(items: list, is_train: list[bool], train_part: bool) -> list:
 ROLLOUT_FRAMES = ("all", "teacher", "learner")
 
 
+def rollout_frame_weights(weights: np.ndarray, expert_driving: np.ndarray, which: str) -> np.ndarray:
+    """A rollout's (T, chunk) chunk weights with the frames that `which` leaves out zeroed: those
+    where the learner drove ("teacher"), or the teacher ("learner"). They still run the LSTM (its
+    state carries on through them); they teach nothing."""
+    if which == "all":
+        return weights
+    driving = np.asarray(expert_driving, dtype=float).reshape(-1) > 0.5
+    return weights * (driving if which == "teacher" else ~driving)[:, None]
+
+
 def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed: int = 0,
                  action_config: ActionTypeConfig = ActionTypeConfig(), schedule: Schedule | None = None,
                  make_figures: bool = True, recurrent: RecurrentConfig = RecurrentConfig(),
@@ -341,9 +351,8 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
                                 d.obs.get("expert_driving", np.zeros(len(d))) if rollout else None,
                                 d.obs.get("plan_ahead") if rollout else None)
         targets.append(action_targets(d.obs, d.actions, recurrent.joint_target, recurrent.chunk, kinematics, ahead))
-        if rollout and rollout_frames != "all":  # the other driver's frames still run the LSTM, and teach nothing
-            driving = np.asarray(d.obs.get("expert_driving", np.zeros(len(d)))).reshape(-1) > 0.5
-            w = w * (driving if rollout_frames == "teacher" else ~driving)[:, None]
+        if rollout:
+            w = rollout_frame_weights(w, d.obs.get("expert_driving", np.zeros(len(d))), rollout_frames)
         weights.append(w)
         labels.append(action_types(d.obs["gripper"], action_config))
     timings["features"] = time.perf_counter() - t
