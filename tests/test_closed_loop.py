@@ -256,6 +256,7 @@ def test_rollout_frames_keep_the_chosen_drivers_frames_only():
     assert np.array_equal(rollout_frame_weights(weights, driving, "all"), weights)
     assert np.array_equal(rollout_frame_weights(weights, driving, "teacher"), weights * [[1], [0], [0], [1]])
     assert np.array_equal(rollout_frame_weights(weights, driving, "learner"), weights * [[0], [1], [1], [0]])
+    assert np.array_equal(rollout_frame_weights(weights, driving, "teacher", 0.25), 0.25 * weights * [[1], [0], [0], [1]])
 
 
 def test_chunk_labels_take_a_rollouts_later_actions_from_the_teachers_plan_where_the_learner_drove():

@@ -285,10 +285,11 @@ def _part(items: list, is_train: list[bool], train_part: bool) -> list:
 ROLLOUT_FRAMES = ("all", "teacher", "learner")
 
 
-def rollout_frame_weights(weights: np.ndarray, expert_driving: np.ndarray, which: str) -> np.ndarray:
-    """A rollout's (T, chunk) chunk weights with the frames that `which` leaves out zeroed: those
-    where the learner drove ("teacher"), or the teacher ("learner"). They still run the LSTM (its
-    state carries on through them); they teach nothing."""
+def rollout_frame_weights(weights: np.ndarray, expert_driving: np.ndarray, which: str, scale: float = 1.0) -> np.ndarray:
+    """A rollout's (T, chunk) chunk weights times `scale`, with the frames that `which` leaves out
+    zeroed: those where the learner drove ("teacher"), or the teacher ("learner"). They still run
+    the LSTM (its state carries on through them); they teach nothing."""
+    weights = weights * float(scale)
     if which == "all":
         return weights
     driving = np.asarray(expert_driving, dtype=float).reshape(-1) > 0.5
@@ -300,7 +301,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
                  make_figures: bool = True, recurrent: RecurrentConfig = RecurrentConfig(),
                  comparison: bool = True, ensemble_decay: float = PolicyConfig.ensemble_decay,
                  max_demos: int | None = None, encoder_options: dict | None = None,
-                 rollout_frames: str = "all") -> dict:
+                 rollout_frames: str = "all", rollout_weight: float = 1.0) -> dict:
     """`rollout_frames`: which frames of DAgger rollouts teach the actions ("all"; "teacher": where
     the teacher drove, "learner": where the learner did; a diagnostic of what each part does)."""
     if rollout_frames not in ROLLOUT_FRAMES:
@@ -352,7 +353,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
                                 d.obs.get("plan_ahead") if rollout else None)
         targets.append(action_targets(d.obs, d.actions, recurrent.joint_target, recurrent.chunk, kinematics, ahead))
         if rollout:
-            w = rollout_frame_weights(w, d.obs.get("expert_driving", np.zeros(len(d))), rollout_frames)
+            w = rollout_frame_weights(w, d.obs.get("expert_driving", np.zeros(len(d))), rollout_frames, rollout_weight)
         weights.append(w)
         labels.append(action_types(d.obs["gripper"], action_config))
     timings["features"] = time.perf_counter() - t
@@ -387,7 +388,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     metrics["joint_rmse_train"] = {"combined": train_metrics["joint_rmse"]["combined"]}
     train_s = time.perf_counter() - start
     metrics.update({
-        "preset": preset, "seed": seed, "data": [str(p) for p in paths], "rollout_frames": rollout_frames,
+        "preset": preset, "seed": seed, "data": [str(p) for p in paths], "rollout_frames": rollout_frames, "rollout_weight": rollout_weight,
         "demos": {"train": len(train), "valid": len(valid)},
         "frames": {"train": sum(len(d) for d in train), "valid": sum(len(d) for d in valid)},
         "valid_demos": [d.source for d in valid],
@@ -521,6 +522,8 @@ def main(argv=None) -> int:
     p.add_argument("--rollout-frames", choices=ROLLOUT_FRAMES, default="all",
                    help="which frames of DAgger rollouts (source: dagger) teach the actions: all (default), or "
                    "only where the teacher drove, or only where the learner did (a diagnostic)")
+    p.add_argument("--rollout-weight", type=non_negative_float, default=1.0, metavar="W",
+                   help="weight of a DAgger rollout frame's action loss beside a demonstration frame's (default 1)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
@@ -546,7 +549,7 @@ def main(argv=None) -> int:
                            ensemble_decay=args.ensemble_decay, max_demos=args.max_demos,
                            encoder_options={"locate_objects": 2 if args.locate_objects else 0,
                                             "random_shift": args.random_shift},
-                           rollout_frames=args.rollout_frames)
+                           rollout_frames=args.rollout_frames, rollout_weight=args.rollout_weight)
     print(f"policy ({args.preset}) trained on {metrics['demos']['train']} demonstrations in {metrics['train_s']:.0f} s "
           f"-> {args.out}")
     for line in summary_lines(metrics):
