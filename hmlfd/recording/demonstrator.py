@@ -60,7 +60,7 @@ FALLEN_TILT_DEG = 30.0  # an object to pick tilted more than this has fallen ove
 # the nut there is told to let go, not to home in on the teacher's joints first. Measured, in 12
 # of 18 DAgger rollouts the learner carried the nut 0.3-1.2 cm below the rim, past the teacher's
 # release pose, and let go there, and the nut fell in; every label until then said "keep it closed
-# and go back up", and the retrained learner held the nut and never let go in 6 of 20 episodes.
+# and go back up" (docs/closed_loop.md, "the teacher's let go").
 RELEASE_RADIUS = 0.006  # m: the nut is 50 mm across its corners, the cup's opening 63 mm
 RELEASE_RADIUS_IN_THE_OPENING = 0.012  # m, once the nut's lower half is below the rim (the wall guides it:
 # measured, let go 7-9 mm off the axis there, it fell in every time)
@@ -367,10 +367,12 @@ class ScriptedDemonstrator(LeafSystem):
     def _nut_over_cup(self, context, st: DemoState) -> bool:
         """Carrying the nut to the cup or lowering it (step 4), and it is where it drops into the cup
         when let go (RELEASE_*)."""
-        if st.step >= NUM_STEPS or STEPS[st.step] != ("place", "cup_rim") or PLACE_PHASES[st.phase] not in ("transit", "lower"):
+        if st.step >= NUM_STEPS or st.phase < 0 or STEPS[st.step] != ("place", "cup_rim") \
+                or PLACE_PHASES[st.phase] not in ("transit", "lower"):
             return False
-        world = self._task_poses(self.get_input_port(1).Eval(context))
-        if not self._holds(self.get_input_port(1).Eval(context), world.tcp, "nut") or not is_upright(world.nut, 20.0):
+        poses = self.get_input_port(1).Eval(context)
+        world = self._task_poses(poses)
+        if not self._holds(poses, world.tcp, "nut") or not is_upright(world.nut, FALLEN_TILT_DEG):
             return False
         middle = (world.cup.inverse() @ (world.nut @ located_at(self._scenario.task.nut_model))).ravel()
         above_rim = middle[2] - self._scenario.task.cup_height
