@@ -259,6 +259,22 @@ def test_rollout_frames_keep_the_chosen_drivers_frames_only():
     assert np.array_equal(rollout_frame_weights(weights, driving, "teacher", 0.25), 0.25 * weights * [[1], [0], [0], [1]])
 
 
+def test_an_ignored_action_type_teaches_nothing():
+    import torch
+
+    from hmlfd.learning.recurrent import IGNORED_ACTION_TYPE, RecurrentConfig, RecurrentPolicy, sequence_loss
+
+    model = RecurrentPolicy(RecurrentConfig(mode="segmentation", state_inputs=("gripper",), observation="privileged"))
+    logits = torch.tensor([[[4.0, 0.0, 0.0], [0.0, 4.0, 0.0], [0.0, 0.0, 4.0]]])
+    mask = torch.ones(1, 3)
+    right = sequence_loss(model, {"action_type": logits}, {"action_type": torch.tensor([[0, 1, 2]]), "mask": mask})
+    # a wrong label where the type is ignored changes nothing; where it is taught, it costs
+    ignored = sequence_loss(model, {"action_type": logits},
+                            {"action_type": torch.tensor([[0, 1, IGNORED_ACTION_TYPE]]), "mask": mask})
+    wrong = sequence_loss(model, {"action_type": logits}, {"action_type": torch.tensor([[0, 1, 0]]), "mask": mask})
+    assert torch.isclose(ignored, right) and wrong > right + 1.0
+
+
 def test_chunk_labels_take_a_rollouts_later_actions_from_the_teachers_plan_where_the_learner_drove():
     from hmlfd.learning.recurrent import chunk_labels
 

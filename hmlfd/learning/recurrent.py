@@ -46,6 +46,7 @@ JOINT_TARGETS = ("offset", "absolute", "tcp")
 ANCHORS = ("cup", "nut", "box")
 LOCATED_SIZE = 4  # per located object: xyz in the tcp frame and the in-view logit
 OBSERVATIONS = {"vision": FEATURES, "privileged": PRIVILEGED_FEATURES}
+IGNORED_ACTION_TYPE = -1  # an action-type label that teaches nothing (sequence_loss leaves it out)
 
 
 @dataclass(frozen=True)
@@ -232,8 +233,10 @@ def sequence_loss(model: RecurrentPolicy, outputs: dict, batch: dict) -> torch.T
     mask = batch["mask"]
     loss = torch.zeros(())
     if "action_type" in outputs:
-        ce = nn.functional.cross_entropy(outputs["action_type"].transpose(1, 2), batch["action_type"], reduction="none")
-        loss = loss + (ce * mask).sum() / mask.sum()
+        labels = batch["action_type"]
+        taught = mask * (labels != IGNORED_ACTION_TYPE)
+        ce = nn.functional.cross_entropy(outputs["action_type"].transpose(1, 2), labels.clamp(min=0), reduction="none")
+        loss = loss + (ce * taught).sum() / taught.sum().clamp(min=1.0)
     if "action" in outputs:
         B, T, _ = outputs["action"].shape
         se = ((outputs["action"] - batch["action"]) ** 2).reshape(B, T, model.cfg.chunk, ACTION_DIM).mean(dim=-1)

@@ -34,7 +34,7 @@ from hmlfd.learning.encoder import (
 from hmlfd.learning.privileged import box_position, left_camera_in_tcp, object_locations, object_symmetries, privileged_features
 from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
 from hmlfd.learning.recurrent import (
-    ACTION_DIM, ANCHORS, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyEnsemble, PolicyNormalization, RecurrentConfig,
+    ACTION_DIM, ANCHORS, IGNORED_ACTION_TYPE, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyEnsemble, PolicyNormalization, RecurrentConfig,
     RecurrentPolicy, action_targets, chunk_labels, robot_state, sequence_loss)
 from hmlfd.recording.dataset import recorded_scenario
 from hmlfd.training import fit
@@ -301,7 +301,8 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
                  make_figures: bool = True, recurrent: RecurrentConfig = RecurrentConfig(),
                  comparison: bool = True, ensemble_decay: float = PolicyConfig.ensemble_decay,
                  max_demos: int | None = None, encoder_options: dict | None = None,
-                 rollout_frames: str = "all", rollout_weight: float = 1.0) -> dict:
+                 rollout_frames: str = "all", rollout_weight: float = 1.0,
+                 rollout_action_types: bool = True) -> dict:
     """`rollout_frames`: which frames of DAgger rollouts teach the actions ("all"; "teacher": where
     the teacher drove, "learner": where the learner did; a diagnostic of what each part does)."""
     if rollout_frames not in ROLLOUT_FRAMES:
@@ -363,7 +364,10 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     inputs = [normalization.inputs(x) for x in raw_inputs]
     # each step's chunk weights ride with its targets (see chunk_labels)
     norm_targets = [np.concatenate([normalization.targets(y), w], axis=1) for y, w in zip(targets, weights)]
-    train_x, train_y, train_labels = (_part(v, is_train, True) for v in (inputs, norm_targets, labels))
+    # a rollout's action types follow whoever drove the gripper; without them it teaches the actions only
+    taught_labels = labels if rollout_action_types else [
+        np.full_like(lab, IGNORED_ACTION_TYPE) if d.kind == "dagger" else lab for lab, d in zip(labels, demos)]
+    train_x, train_y, train_labels = (_part(v, is_train, True) for v in (inputs, norm_targets, taught_labels))
     if recurrent.horizon:
         train_x, train_y, train_labels = (windows(v, recurrent.horizon) for v in (train_x, train_y, train_labels))
         schedule = replace(schedule, sequence_batch=max(schedule.sequence_batch, WINDOW_BATCH))
@@ -389,6 +393,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     train_s = time.perf_counter() - start
     metrics.update({
         "preset": preset, "seed": seed, "data": [str(p) for p in paths], "rollout_frames": rollout_frames, "rollout_weight": rollout_weight,
+        "rollout_action_types": rollout_action_types,
         "demos": {"train": len(train), "valid": len(valid)},
         "frames": {"train": sum(len(d) for d in train), "valid": sum(len(d) for d in valid)},
         "valid_demos": [d.source for d in valid],
@@ -524,6 +529,9 @@ def main(argv=None) -> int:
                    "only where the teacher drove, or only where the learner did (a diagnostic)")
     p.add_argument("--rollout-weight", type=non_negative_float, default=1.0, metavar="W",
                    help="weight of a DAgger rollout frame's action loss beside a demonstration frame's (default 1)")
+    p.add_argument("--no-rollout-action-types", action="store_true",
+                   help="DAgger rollout frames do not teach the action-type head (their types, from the measured "
+                   "gripper, follow whoever drove it)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
@@ -549,7 +557,8 @@ def main(argv=None) -> int:
                            ensemble_decay=args.ensemble_decay, max_demos=args.max_demos,
                            encoder_options={"locate_objects": 2 if args.locate_objects else 0,
                                             "random_shift": args.random_shift},
-                           rollout_frames=args.rollout_frames, rollout_weight=args.rollout_weight)
+                           rollout_frames=args.rollout_frames, rollout_weight=args.rollout_weight,
+                           rollout_action_types=not args.no_rollout_action_types)
     print(f"policy ({args.preset}) trained on {metrics['demos']['train']} demonstrations in {metrics['train_s']:.0f} s "
           f"-> {args.out}")
     for line in summary_lines(metrics):
