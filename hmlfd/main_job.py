@@ -163,13 +163,13 @@ def summarize(out: Path, size_name: str, stages: dict) -> dict:
             raise HmlfdError(f"stage {name} left no JSON summary (stages/{name}.json); run the main job with --fresh")
         return r[k]
 
-    def pick(name, keys, k=0, optional=()):
+    def pick(name, keys, k=0):
         figures = result(name, k)
-        missing = [key for key in keys if key not in figures and key not in optional]
+        missing = [key for key in keys if key not in figures]
         if missing:
             raise HmlfdError(f"stage {name}'s JSON summary has no {', '.join(missing)} (stages/{name}.json); "
                              "run the main job with --fresh")
-        return {key: figures.get(key) for key in keys}
+        return {key: figures[key] for key in keys}
 
     policy = result("policy")
     return {

@@ -303,8 +303,10 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
                  max_demos: int | None = None, encoder_options: dict | None = None,
                  rollout_frames: str = "all", rollout_weight: float = 1.0,
                  rollout_action_types: bool = True) -> dict:
-    """`rollout_frames`: which frames of DAgger rollouts teach the actions ("all"; "teacher": where
-    the teacher drove, "learner": where the learner did; a diagnostic of what each part does)."""
+    """DAgger rollouts (a diagnostic of what each part does): `rollout_frames`, which of their
+    frames teach the actions ("all"; "teacher": where the teacher drove; "learner": where the
+    learner did); `rollout_weight`, their action loss beside a demonstration frame's;
+    `rollout_action_types`, whether they teach the action-type head."""
     if rollout_frames not in ROLLOUT_FRAMES:
         raise HmlfdError(f"rollout_frames must be one of {', '.join(ROLLOUT_FRAMES)}, got {rollout_frames!r}")
     if preset not in ENCODER_PRESETS:
@@ -392,8 +394,8 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     metrics["joint_rmse_train"] = {"combined": train_metrics["joint_rmse"]["combined"]}
     train_s = time.perf_counter() - start
     metrics.update({
-        "preset": preset, "seed": seed, "data": [str(p) for p in paths], "rollout_frames": rollout_frames, "rollout_weight": rollout_weight,
-        "rollout_action_types": rollout_action_types,
+        "preset": preset, "seed": seed, "data": [str(p) for p in paths],
+        "rollout_frames": rollout_frames, "rollout_weight": rollout_weight, "rollout_action_types": rollout_action_types,
         "demos": {"train": len(train), "valid": len(valid)},
         "frames": {"train": sum(len(d) for d in train), "valid": sum(len(d) for d in valid)},
         "valid_demos": [d.source for d in valid],
