@@ -16,6 +16,7 @@ from pydrake.multibody.math import SpatialVelocity
 from pydrake.systems.analysis import Simulator
 
 from hmlfd import REPO_ROOT
+from hmlfd.errors import HmlfdError
 from hmlfd.learning.bundle import load_bundle
 from hmlfd.learning.privileged import object_locations, object_symmetries, privileged_features
 from hmlfd.learning.recurrent import action_targets
@@ -586,3 +587,40 @@ def test_diagnose_grasps_reports_each_seed(privileged_policy):
     assert out["closed"] in (0, 1)
     bad = run_script("diagnose_grasps.py", "--policy", privileged_policy, "--mode", "lstm")
     assert bad.returncode == 2 and "vision bundle" in bad.stderr
+
+
+def test_the_privileged_diagnostic_can_see_located_poses_with_a_bias_and_a_jitter(scenario, privileged_policy):
+    """--pose-bias/--pose-noise: the features read the station's true poses moved by one draw per
+    episode and object plus one per tick; positions only, the same by seed, other by seed."""
+    from hmlfd.replay.episode import build_replay_diagram
+    from hmlfd.replay.pose_error import PoseError
+
+    bundle = load_bundle(privileged_policy)
+    assert build_replay_diagram(scenario, "privileged", bundle, pose_error=PoseError()).pose_error is None
+    rd = build_replay_diagram(scenario, "privileged", bundle, pose_error=PoseError(bias=0.02, noise=0.002))
+    assert _sources_of(rd.diagram, rd.controller.encoder) >= {("object_pose_error", "object_poses")}
+    assert (rd.station.get_name(), "object_poses") not in _sources_of(rd.diagram, rd.controller.encoder)
+
+    def errors(seed, times=(0.05, 0.25, 0.45)):
+        context = rd.diagram.CreateDefaultContext()
+        rd.pose_error.set_episode(rd.pose_error.GetMyMutableContextFromRoot(context), seed)
+        simulator = Simulator(rd.diagram, context)
+        out = []
+        for t in times:
+            simulator.AdvanceTo(t)
+            system_context = rd.pose_error.GetMyContextFromRoot(context)
+            seen = rd.pose_error.get_output_port().Eval(system_context).reshape(-1, 7)
+            true = rd.pose_error.get_input_port().Eval(system_context).reshape(-1, 7)
+            assert np.allclose(seen[:, 3:], true[:, 3:])  # orientations untouched
+            out.append(seen[:, :3] - true[:, :3])
+        return np.array(out)
+
+    a = errors(seed=3)
+    assert np.allclose(a, errors(seed=3)) and not np.allclose(a, errors(seed=4))
+    jitter = a - a.mean(axis=0)
+    assert 0 < np.abs(jitter).max() < 0.01  # a new tick draws new noise around the episode's bias
+    assert np.abs(a.mean(axis=0)).max() > 0.005  # the bias (std 2 cm) is there all episode
+    with pytest.raises(HmlfdError, match="privileged diagnostic"):
+        build_replay_diagram(scenario, "lstm", load_bundle(privileged_policy), pose_error=PoseError(noise=0.01))
+    with pytest.raises(HmlfdError, match="finite distance"):
+        PoseError(bias=-0.01)

@@ -53,6 +53,10 @@ def test_evaluate_policy_bad_inputs(tiny_policy, tmp_path):
     assert proc.returncode == 2 and "no grasp skill for 'cup'" in proc.stderr
     proc = run_script("evaluate_policy.py", "--modes", "lstm,flying")
     assert proc.returncode == 2 and "flying" in proc.stderr
+    proc = run_script("evaluate_policy.py", "--policy", tiny_policy[0], "--modes", "lstm", "--pose-noise", "0.01")
+    assert proc.returncode == 2 and "for mode privileged" in proc.stderr
+    proc = run_script("evaluate_policy.py", "--modes", "scripted", "--pose-bias", "-0.01")
+    assert proc.returncode == 2 and "--pose-bias" in proc.stderr
 
 
 def test_embedding_example_drives_its_own_plant(tiny_policy):

@@ -29,7 +29,9 @@ from hmlfd.learning.bundle import PolicyBundle
 from hmlfd.recording.demonstrator import sample_episode
 from hmlfd.recording.episode import (
     add_task_monitor, advance_episode, build_record_diagram, initial_object_poses, run_episode)
+from hmlfd.learning.privileged import POSE_SIZE
 from hmlfd.replay.controller import LearnedControllerPorts, add_learned_controller
+from hmlfd.replay.pose_error import ObjectPoseErrorSystem, PoseError
 from hmlfd.world.predicates import NUM_STEPS, TaskMonitor, object_positions
 from hmlfd.world.scenario import Scenario
 from hmlfd.world.station import build_station, set_robot_configuration, station_handles
@@ -55,6 +57,7 @@ class ReplayDiagram:
     expert: object = None
     mixer: object = None
     recorder: object = None
+    pose_error: object = None  # ObjectPoseErrorSystem, when the privileged diagnostic sees located poses
 
 
 @dataclass
@@ -115,12 +118,17 @@ class PolicyPorts:
     gripper_command: object
     controller: LearnedControllerPorts
     switch: object = None  # HierarchicalSwitch in hierarchical mode
+    pose_error: object = None  # ObjectPoseErrorSystem between the true poses and the diagnostic
 
 
 def add_policy(builder: DiagramBuilder, station, scenario: Scenario, mode: str, bundle: PolicyBundle,
-               skills: Path | None = None, filter_window: int | None = None) -> PolicyPorts:
+               skills: Path | None = None, filter_window: int | None = None,
+               pose_error: PoseError | None = None) -> PolicyPorts:
     """Adds the learned controller of `mode` (lstm, hierarchical or privileged), its observation
-    inputs wired from `station`, and returns its command outputs for the caller to connect."""
+    inputs wired from `station`, and returns its command outputs for the caller to connect.
+    `pose_error` (privileged only) moves the true poses by a perception stage's error first."""
+    if pose_error is not None and pose_error.any and mode != "privileged":
+        raise HmlfdError(f"a pose error is for the privileged diagnostic, not mode {mode!r}")
     if bundle is None:
         raise HmlfdError(f"mode {mode!r} needs a policy bundle")
     if mode == "hierarchical" and skills is None:
@@ -130,19 +138,29 @@ def add_policy(builder: DiagramBuilder, station, scenario: Scenario, mode: str, 
         wanted = "a privileged bundle (train_policy.py --observation privileged)" if mode == "privileged" else "a vision bundle"
         raise HmlfdError(f"mode {mode!r} needs {wanted}; this bundle's observation is {observation!r}")
     ports = add_learned_controller(builder, bundle, filter_window=filter_window)
+    error_system = None
     for name in ("rgb_left", "rgb_right", "object_poses", "ee_pose", "joints", "gripper"):
-        if getattr(ports, name) is not None:
-            builder.Connect(station.GetOutputPort(name), getattr(ports, name))
+        if getattr(ports, name) is None:
+            continue
+        source = station.GetOutputPort(name)
+        if name == "object_poses" and pose_error is not None and pose_error.any:
+            error_system = builder.AddNamedSystem("object_pose_error", ObjectPoseErrorSystem(
+                source.size() // POSE_SIZE, pose_error, scenario.recorder.rate_hz))
+            builder.Connect(source, error_system.get_input_port())
+            source = error_system.get_output_port()
+        builder.Connect(source, getattr(ports, name))
     if mode == "hierarchical":
         switch = add_hierarchy(builder, station, scenario, ports, skills)
         return PolicyPorts(switch.GetOutputPort("joint_command"), switch.GetOutputPort("gripper_command"), ports, switch)
-    return PolicyPorts(ports.joint_command, ports.gripper_command, ports)
+    return PolicyPorts(ports.joint_command, ports.gripper_command, ports, pose_error=error_system)
 
 
 def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | None = None,
-                         skills: Path | None = None, meshcat=None, filter_window: int | None = None) -> ReplayDiagram:
+                         skills: Path | None = None, meshcat=None, filter_window: int | None = None,
+                         pose_error: PoseError | None = None) -> ReplayDiagram:
     """One function wires the closed-loop diagram of each mode (see the module's docstring).
-    `filter_window` overrides the bundle's moving-average window (1: no filter)."""
+    `filter_window` overrides the bundle's moving-average window (1: no filter); `pose_error`
+    gives the privileged diagnostic located poses instead of true ones (replay/pose_error.py)."""
     if mode not in MODES:
         raise HmlfdError(f"unknown replay mode {mode!r} (choose from {', '.join(MODES)})")
     if mode == "scripted":
@@ -150,14 +168,15 @@ def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | N
         return ReplayDiagram(scenario, mode, rd.diagram, rd.station, monitor=rd.monitor, record=rd, meshcat=meshcat)
     builder = DiagramBuilder()
     station = builder.AddSystem(build_station(scenario, meshcat))
-    policy = add_policy(builder, station, scenario, mode, bundle, skills, filter_window)
+    policy = add_policy(builder, station, scenario, mode, bundle, skills, filter_window, pose_error)
     builder.Connect(policy.joint_command, station.GetInputPort("joint_command"))
     builder.Connect(policy.gripper_command, station.GetInputPort("gripper_command"))
     ports, switch = policy.controller, policy.switch
     monitor = add_task_monitor(builder, station, scenario)
     diagram = builder.Build()
     diagram.set_name(f"replay_{mode}")
-    return ReplayDiagram(scenario, mode, diagram, station, ports, monitor, switch, meshcat=meshcat)
+    return ReplayDiagram(scenario, mode, diagram, station, ports, monitor, switch, meshcat=meshcat,
+                         pose_error=policy.pose_error)
 
 
 def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
@@ -181,6 +200,8 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
     if rd.expert is not None:
         rd.expert.set_episode(rd.expert.GetMyMutableContextFromRoot(context), spec)
         rd.mixer.set_episode(rd.mixer.GetMyMutableContextFromRoot(context), seed, beta)
+    if rd.pose_error is not None:
+        rd.pose_error.set_episode(rd.pose_error.GetMyMutableContextFromRoot(context), seed)
     simulator = Simulator(rd.diagram, context)
     monitor_context = rd.monitor.GetMyContextFromRoot(context)
     scores = rd.monitor.GetOutputPort("step_success")

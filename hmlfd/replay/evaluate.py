@@ -19,11 +19,12 @@ import numpy as np
 from tqdm import tqdm
 
 from hmlfd import DEFAULT_SCENARIO
-from hmlfd.cli import ArgumentParser, non_negative_int, positive_int, print_json, run
+from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable
 from hmlfd.parallel import worker_pool
 from hmlfd.replay.episode import MODES, ReplayResult, build_replay_diagram, run_replay_episode
+from hmlfd.replay.pose_error import PoseError
 from hmlfd.resume import ResumableRun, fingerprint, text_fingerprint
 from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES
 from hmlfd.world.scenario import load_scenario, scenario_from_yaml, scenario_to_yaml
@@ -57,6 +58,12 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--workers", type=positive_int, default=1, help="worker processes (default 1)")
     p.add_argument("--out", type=Path, help="also write the JSON summary to this file, rewritten after every finished "
                    "episode (complete: false until the last), so that a stopped run can go on with --resume")
+    p.add_argument("--pose-bias", type=non_negative_float, default=0.0, metavar="M",
+                   help="privileged mode: move each object's position by an error drawn once per episode (std per "
+                   "axis, m), as a perception stage that is off the same way all episode would (default 0)")
+    p.add_argument("--pose-noise", type=non_negative_float, default=0.0, metavar="M",
+                   help="privileged mode: and by an error drawn anew every control tick (std per axis, m), as a "
+                   "perception stage that jitters (default 0); with both, how well objects must be located")
     p.add_argument("--resume", type=Path, metavar="FILE", help="go on with the stopped run whose --out this was: its "
                    "finished episodes are kept, the rest are run, and FILE (or --out) gets the whole; refused if "
                    "the arguments, scenario, policy or skills differ")
@@ -77,9 +84,9 @@ class EpisodeRunner:
     """The diagrams of one process, built once per mode on first use."""
 
     def __init__(self, scenario, policy: Path | None, skills: Path | None, seconds: float | None = None,
-                 privileged_policy: Path | None = None):
+                 privileged_policy: Path | None = None, pose_error: PoseError = PoseError()):
         self.scenario, self.policy, self.skills, self.seconds = scenario, policy, skills, seconds
-        self.privileged_policy = privileged_policy
+        self.privileged_policy, self.pose_error = privileged_policy, pose_error
         self._bundles = {}
         self._diagrams = {}
 
@@ -95,7 +102,8 @@ class EpisodeRunner:
 
     def diagram(self, mode: str):
         if mode not in self._diagrams:
-            self._diagrams[mode] = build_replay_diagram(self.scenario, mode, self.bundle(mode), self.skills)
+            self._diagrams[mode] = build_replay_diagram(self.scenario, mode, self.bundle(mode), self.skills,
+                                                        pose_error=self.pose_error if mode == "privileged" else None)
         return self._diagrams[mode]
 
     def __call__(self, mode: str, seed: int) -> ReplayResult:
@@ -105,19 +113,19 @@ class EpisodeRunner:
 _WORKER_RUNNER = None
 
 
-def _init_worker(scenario_yaml: str, policy, skills, seconds, privileged_policy) -> None:
+def _init_worker(scenario_yaml: str, policy, skills, seconds, privileged_policy, pose_error) -> None:
     import torch
 
     torch.set_num_threads(1)  # one simulation per core; torch's own threads would thrash
     global _WORKER_RUNNER
-    _WORKER_RUNNER = EpisodeRunner(scenario_from_yaml(scenario_yaml), policy, skills, seconds, privileged_policy)
+    _WORKER_RUNNER = EpisodeRunner(scenario_from_yaml(scenario_yaml), policy, skills, seconds, privileged_policy, pose_error)
 
 
 def _worker_episode(job):
     return _WORKER_RUNNER(*job)
 
 
-def summarize(records: list[dict], modes: list[str]) -> dict:
+def summarize(records: list[dict], modes: list[str], pose_error: PoseError = PoseError()) -> dict:
     """Per mode: n, full-task success rate, per-step success, mean simulated time, from
     `episode_record`s."""
     summary = {}
@@ -133,6 +141,9 @@ def summarize(records: list[dict], modes: list[str]) -> dict:
         }
         if mode in DIAGNOSTIC_MODES:
             summary[mode]["diagnostic"] = "true object poses in place of camera features; not a vision result"
+            if mode == "privileged" and pose_error.any:
+                summary[mode]["diagnostic"] = (f"object poses with a located error (bias {pose_error.bias} m, noise "
+                                               f"{pose_error.noise} m per axis) in place of camera features; not a vision result")
     return summary
 
 
@@ -182,6 +193,9 @@ def main(argv=None) -> int:
         raise HmlfdError("--privileged-policy is needed for mode privileged (train_policy.py --observation privileged)")
     if "hierarchical" in modes and args.skills is None:
         raise HmlfdError("--skills is needed for mode hierarchical")
+    pose_error = PoseError(args.pose_bias, args.pose_noise)
+    if pose_error.any and "privileged" not in modes:
+        raise HmlfdError("--pose-bias and --pose-noise are for mode privileged (add it to --modes)")
     if args.seconds is not None and not args.seconds > 0:
         raise HmlfdError(f"--seconds must be positive, got {args.seconds}")
     scenario = load_scenario(args.scenario)
@@ -190,6 +204,7 @@ def main(argv=None) -> int:
             check_writable(path, option)
     uses = {"policy": bool(learned), "privileged_policy": "privileged" in modes, "skills": "hierarchical" in modes}
     identity = {"modes": modes, "seed": args.seed, "num_episodes": args.episodes, "seconds": args.seconds,
+                **({"pose_error": [pose_error.bias, pose_error.noise]} if pose_error.any else {}),
                 "scenario": text_fingerprint(scenario_to_yaml(scenario)),
                 **{k: fingerprint(getattr(args, k)) if used else None for k, used in uses.items()}}
     run = ResumableRun(identity, "episodes", lambda e: (e["mode"], e["seed"]), args.out, args.resume)
@@ -206,7 +221,8 @@ def main(argv=None) -> int:
             "policy": str(args.policy) if args.policy else None,
             "privileged_policy": str(args.privileged_policy) if args.privileged_policy else None,
             "skills": str(args.skills) if args.skills else None,
-            "modes": summarize(records, modes),
+            "pose_error": {"bias": pose_error.bias, "noise": pose_error.noise},
+            "modes": summarize(records, modes, pose_error),
             "step_names": list(STEP_NAMES),
             "episodes": records,
             "wall_time": round(time.perf_counter() - start, 1),
@@ -220,7 +236,7 @@ def main(argv=None) -> int:
 
     _, interrupted, wall = evaluate_episodes(scenario, modes, args.seed, args.episodes, args.workers, args.policy,
                                              args.skills, args.privileged_policy, args.seconds, with_wall=True,
-                                             skip=set(run.finished), on_result=finished)
+                                             skip=set(run.finished), on_result=finished, pose_error=pose_error)
     out = run.with_identity(document(interrupted))
     records = out["episodes"]
     print(f"{len(records)} of {len(jobs)} episodes, {wall:.0f} s in this run (seeds {args.seed}..{args.seed + args.episodes - 1})"
@@ -246,12 +262,13 @@ def episode_record(r: ReplayResult) -> dict:
 
 def evaluate_episodes(scenario, modes, seed: int, episodes: int, workers: int = 1, policy: Path | None = None,
                       skills: Path | None = None, privileged_policy: Path | None = None, seconds: float | None = None,
-                      with_wall: bool = False, skip: set = frozenset(), on_result=None):
+                      with_wall: bool = False, skip: set = frozenset(), on_result=None,
+                      pose_error: PoseError = PoseError()):
     """Episodes seed .. seed + episodes - 1 of every mode but the (mode, seed) jobs in `skip`,
     with a progress bar: (results, interrupted[, wall seconds]); `on_result(result)` is called
     as each finishes. A bad bundle or skill library fails in one line before any episode;
     Ctrl-C stops early and keeps the results so far."""
-    runner = EpisodeRunner(scenario, policy, skills, seconds, privileged_policy)
+    runner = EpisodeRunner(scenario, policy, skills, seconds, privileged_policy, pose_error)
     for mode in modes:
         runner.diagram(mode)
     jobs = [(mode, seed + i) for i in range(episodes) for mode in modes if (mode, seed + i) not in skip]
@@ -269,7 +286,7 @@ def evaluate_episodes(scenario, modes, seed: int, episodes: int, workers: int = 
     try:
         if workers > 1 and jobs:
             with worker_pool(workers, _init_worker, (scenario_to_yaml(scenario), policy, skills, seconds,
-                                                     privileged_policy)) as pool:
+                                                     privileged_policy, pose_error)) as pool:
                 for r in pool.imap(_worker_episode, jobs):
                     finished(r)
         else:
