@@ -408,6 +408,14 @@ def test_privileged_bundle_runs_its_diagnostic_mode(scenario, privileged_policy)
     assert result.sim_time == pytest.approx(0.45) and list(result.step_success) == [-1] * 6
     with pytest.raises(Exception, match="vision bundle"):
         build_replay_diagram(scenario, "lstm", bundle)
+    # as one system: the diagnostic's inputs, and no cameras to place
+    from hmlfd.replay.controller import LearnedController
+
+    controller = LearnedController(bundle)
+    assert controller.cameras == () and controller.HasInputPort("object_poses")
+    assert not controller.HasInputPort("rgb_left") and controller.HasOutputPort("action_type")
+    with pytest.raises(HmlfdError, match="records no cameras"):
+        controller.add_cameras(None, None, None, None)
 
 
 def test_tcp_frame_bundle_keeps_its_kinematics_and_commands_joints_near_the_arm(two_demos, scenario, tmp_path):

@@ -98,3 +98,43 @@ def test_evaluate_policy_resumes_a_stopped_run(tiny_policy, tmp_path):
     proc = run_script("evaluate_policy.py", *common, "--resume", tmp_path / "nowhere.json")
     assert proc.returncode == 2 and "no such file" in proc.stderr
     assert stopped.read_text() == before
+
+
+def test_the_readme_embedding_snippet_runs_in_a_diagram_of_your_own(tiny_policy, tmp_path, monkeypatch):
+    """The README's LearnedController snippet, as written there (at most 15 lines), in the
+    embedding example's plant: the cameras it places see the scene, and the controller steps
+    and commands the arm."""
+    import importlib.util
+    import re
+
+    from pydrake.systems.analysis import Simulator
+    from pydrake.systems.framework import DiagramBuilder
+
+    from hmlfd import REPO_ROOT
+
+    readme = (REPO_ROOT / "README.md").read_text()
+    snippet = re.search(r"\*\*Embed\*\*.*?```python\n(.*?)```", readme, re.S).group(1)
+    assert len(snippet.strip().splitlines()) <= 15 and "LearnedController" in snippet
+    spec = importlib.util.spec_from_file_location("embed_controller", REPO_ROOT / "scripts" / "embed_controller.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    builder = DiagramBuilder()
+    plant, scene_graph, arm, gripper, to_arm, to_fingers = example.build_my_plant(builder)
+    (tmp_path / "policy").symlink_to(tiny_policy[0])
+    monkeypatch.chdir(tmp_path)
+    yours = dict(builder=builder, plant=plant, scene_graph=scene_graph, arm=arm, gripper=gripper, to_arm=to_arm,
+                 to_fingers=to_fingers)
+    exec(snippet, yours)
+    controller = yours["controller"]
+    assert [c.port for c in controller.cameras] == ["rgb_left", "rgb_right"]
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    plant.SetPositions(plant.GetMyMutableContextFromRoot(context), arm, example.HOME)
+    to_arm.set_initial_position(to_arm.GetMyMutableContextFromRoot(context), example.HOME)
+    Simulator(diagram, context).AdvanceTo(0.35)
+    assert controller.samples_taken(context) == 4  # 10 Hz: 0, 0.1, 0.2, 0.3
+    own = controller.GetMyContextFromRoot(context)
+    image = controller.GetInputPort("rgb_left").Eval(own).data
+    assert image.shape == (128, 128, 4) and image[..., :3].std() > 5  # a rendered scene, not one colour
+    command = controller.GetOutputPort("joint_command").Eval(own)
+    assert command.shape == (6,) and np.all(np.isfinite(command)) and np.abs(command - example.HOME).max() < 0.5

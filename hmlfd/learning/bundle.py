@@ -27,6 +27,45 @@ BUNDLE_NAME = "policy.pt"
 
 
 @dataclass(frozen=True)
+class CameraSpec:
+    """A camera whose images a vision policy was trained on: the input port it feeds, its image
+    size, vertical field of view and clipping range, and its body's pose in the gripper's tcp
+    frame (4 x 4, row-major). A diagram of your own places its cameras from these
+    (replay/controller.py, LearnedController.add_cameras)."""
+
+    port: str
+    width: int
+    height: int
+    fov_y_deg: float
+    clipping_near: float
+    clipping_far: float
+    X_TcpCamera: tuple
+
+    def __post_init__(self):
+        object.__setattr__(self, "X_TcpCamera", tuple(float(v) for v in self.X_TcpCamera))
+        if len(self.X_TcpCamera) != 16:
+            raise HmlfdError(f"camera {self.port!r}: its pose in the tcp frame is 16 numbers, got {len(self.X_TcpCamera)}")
+
+
+def training_cameras(scenario, ports=("rgb_left", "rgb_right")) -> tuple:
+    """The CameraSpecs of the scenario's cameras that export `ports` (the stereo pair)."""
+    import numpy as np
+
+    from hmlfd.learning.privileged import camera_in_tcp
+
+    specs = []
+    for port in ports:
+        X_TcpCamera, _ = camera_in_tcp(scenario, port)
+        config = next(c.config for c in scenario.cameras if c.rgb_port == port)
+        intrinsics = config.MakeCameras()[0].core().intrinsics()
+        fov_y = float(np.degrees(2.0 * np.arctan(0.5 * intrinsics.height() / intrinsics.focal_y())))
+        clipping = config.MakeCameras()[0].core().clipping()
+        specs.append(CameraSpec(port, intrinsics.width(), intrinsics.height(), fov_y, clipping.near(), clipping.far(),
+                                tuple(X_TcpCamera.GetAsMatrix4().ravel())))
+    return tuple(specs)
+
+
+@dataclass(frozen=True)
 class PolicyConfig:
     preset: str = "default"
     encoder: EncoderConfig = ENCODER_PRESETS["default"]
@@ -38,9 +77,14 @@ class PolicyConfig:
     # a tcp-frame policy's arm, as Ur10Kinematics.to_vector gives it (32 numbers): replay turns
     # its actions into joints with it; () for joint-space policies
     kinematics: tuple = ()
+    # a vision policy's cameras, as it was trained on them (CameraSpec each); () for the
+    # privileged diagnostic and for bundles trained before they were kept
+    cameras: tuple = ()
 
     def __post_init__(self):
         object.__setattr__(self, "kinematics", tuple(float(v) for v in self.kinematics))
+        object.__setattr__(self, "cameras", tuple(c if isinstance(c, CameraSpec) else CameraSpec(**c)
+                                                  for c in self.cameras))
         if (self.recurrent.joint_target == "tcp") != (len(self.kinematics) == 32):
             raise HmlfdError("a policy has the arm's kinematics (32 numbers) exactly when its actions are tcp poses, "
                              f"got {len(self.kinematics)} numbers for joint target {self.recurrent.joint_target!r}")
@@ -55,7 +99,7 @@ class PolicyConfig:
                 preset=d["preset"], encoder=EncoderConfig(**d["encoder"]), recurrent=RecurrentConfig(**d["recurrent"]),
                 action_types=ActionTypeConfig(**d["action_types"]), rate_hz=float(d["rate_hz"]),
                 filter_window=int(d["filter_window"]), ensemble_decay=float(d.get("ensemble_decay", 0.1)),
-                kinematics=tuple(d.get("kinematics", ())))
+                kinematics=tuple(d.get("kinematics", ())), cameras=tuple(d.get("cameras", ())))
         except (KeyError, TypeError) as e:
             raise HmlfdError(f"policy config does not match this version of hmlfd ({e})") from None
 

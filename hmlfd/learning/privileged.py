@@ -125,11 +125,17 @@ def box_position(scenario) -> tuple:
 def left_camera_in_tcp(scenario):
     """(X_TcpCamera, tan of half the field of view) of the left wrist camera (port rgb_left):
     the frame the encoder's auxiliary head locates objects in."""
+    return camera_in_tcp(scenario, "rgb_left")
+
+
+def camera_in_tcp(scenario, rgb_port: str):
+    """(X_TcpCamera, tan of half the field of view) of the camera whose colour image the
+    station exports as `rgb_port`: its body's pose in the gripper's tcp frame."""
     from hmlfd.world.models import scenario_plant
 
-    cameras = [c for c in scenario.cameras if c.rgb_port == "rgb_left"]
+    cameras = [c for c in scenario.cameras if c.rgb_port == rgb_port]
     if not cameras:
-        raise HmlfdError("the scenario has no rgb_left camera to locate objects in")
+        raise HmlfdError(f"the scenario has no camera exporting {rgb_port!r} (the policy's images come from it)")
     config = cameras[0].config
     plant, context = scenario_plant(scenario)
     model, frame = config.X_PB.base_frame.split("::")

@@ -26,7 +26,7 @@ from hmlfd.files import write_text_atomically
 from hmlfd.kinematics.ur10_ik import Ur10Kinematics
 from hmlfd.learning import figures
 from hmlfd.learning.action_types import ACTION_TYPE_NAMES, ActionTypeConfig, action_types
-from hmlfd.learning.bundle import PolicyBundle, PolicyConfig, load_encoder, save_bundle
+from hmlfd.learning.bundle import PolicyBundle, PolicyConfig, load_encoder, save_bundle, training_cameras
 from hmlfd.learning.demo_data import load_demonstrations
 from hmlfd.learning.encoder import (
     ENCODER_PRESETS, LOCATION_SCALE, StereoDepthEncoder, depth_targets, encode_frames, located_features, random_shift,
@@ -414,7 +414,8 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     config = PolicyConfig(preset=preset, encoder=encoder_cfg, recurrent=models["combined"].cfg,
                           action_types=action_config, rate_hz=rate_hz,
                           filter_window=PolicyConfig.filter_window if recurrent.chunk == 1 else 1,
-                          ensemble_decay=ensemble_decay, kinematics=kinematics.to_vector() if kinematics else ())
+                          ensemble_decay=ensemble_decay, kinematics=kinematics.to_vector() if kinematics else (),
+                          cameras=training_cameras(scenario) if recurrent.observation == "vision" else ())
     out_dir = Path(out_dir)
     save_bundle(out_dir, PolicyBundle(config, encoder, models["combined"], normalization,
                                       {"metrics": json.loads(json.dumps(metrics)), "hmlfd_data": [str(p) for p in paths]},

@@ -19,6 +19,11 @@
 - `add_learned_controller(builder, bundle)`: adds both (or, for the privileged diagnostic,
   `PrivilegedFeatureSystem` in place of the encoder), wired to each other, and returns the ports
   a caller connects.
+- `LearnedController(bundle)`: the same as one Diagram with named ports, for a diagram of your
+  own: inputs rgb_left, rgb_right (vision; object_poses for the diagnostic), ee_pose, joints,
+  gripper; outputs joint_command, gripper_command, action_type. It carries the cameras it was
+  trained with (`cameras`, `add_cameras`); the observation adapters are in world/station.py
+  (`add_frame_pose`, `add_gripper_opening`, `add_arm_joints`).
 """
 
 from dataclasses import dataclass
@@ -26,12 +31,15 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from pydrake.common.value import AbstractValue
-from pydrake.systems.framework import DiagramBuilder, LeafSystem
+from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams
+from pydrake.math import RigidTransform
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 from pydrake.systems.primitives import PassThrough
-from pydrake.systems.sensors import ImageRgba8U
+from pydrake.systems.sensors import CameraConfig, ImageRgba8U, RgbdSensor
 
 from hmlfd.kinematics.poses import compose_relative, relative_poses, vector_poses, world_vectors
 from hmlfd.kinematics.ur10_ik import Ur10Kinematics
+from hmlfd.errors import HmlfdError
 from hmlfd.learning.bundle import PolicyBundle
 from hmlfd.learning.encoder import FEATURES, StereoDepthEncoder, located_features
 from hmlfd.learning.privileged import PrivilegedFeatureSystem
@@ -243,3 +251,57 @@ def add_learned_controller(builder: DiagramBuilder, bundle: PolicyBundle, name: 
         joint_command=controller.GetOutputPort("joint_command"),
         gripper_command=controller.GetOutputPort("gripper_command"), action_type=controller.GetOutputPort("action_type"),
         encoder=encoder, controller=controller)
+
+
+LEARNED_INPUTS = ("rgb_left", "rgb_right", "object_poses", "ee_pose", "joints", "gripper")
+LEARNED_OUTPUTS = ("joint_command", "gripper_command", "action_type")
+
+
+class LearnedController(Diagram):
+    """The learned controller of a bundle as one Drake system (see the module's docstring for
+    its ports). `cameras` are the CameraSpecs it was trained with; `add_cameras` places them on
+    the gripper of a plant of your own."""
+
+    def __init__(self, bundle: PolicyBundle, filter_window: int | None = None, name: str = "learned_controller"):
+        super().__init__()
+        builder = DiagramBuilder()
+        ports = add_learned_controller(builder, bundle, filter_window=filter_window)
+        for port in LEARNED_INPUTS:
+            if getattr(ports, port) is not None:
+                builder.ExportInput(getattr(ports, port), port)
+        for port in LEARNED_OUTPUTS:
+            builder.ExportOutput(getattr(ports, port), port)
+        builder.BuildInto(self)
+        self.set_name(name)
+        self.cameras = bundle.config.cameras
+        self._lstm = ports.controller
+
+    def samples_taken(self, root_context) -> int:
+        """How many 10 Hz steps the LSTM has taken (`root_context`: the context of the diagram
+        that holds this one)."""
+        return self._lstm.samples_taken(self._lstm.GetMyContextFromRoot(root_context))
+
+    def add_cameras(self, builder: DiagramBuilder, plant, scene_graph, tcp_frame, renderer: str = "learned_cameras") -> dict:
+        """Adds one RgbdSensor per training camera, fixed where it was relative to `tcp_frame`
+        (the frame your gripper's tcp is; on the plant's body that carries it), rendering with a
+        VTK renderer named `renderer` (added to `scene_graph` if missing). Returns {input port
+        name: colour image output port}."""
+        if not self.cameras:
+            raise HmlfdError("this bundle records no cameras (the privileged diagnostic, or a policy trained before "
+                             "bundles kept them: train it again, or place cameras yourself)")
+        if not scene_graph.HasRenderer(renderer):
+            scene_graph.AddRenderer(renderer, MakeRenderEngineVtk(RenderEngineVtkParams()))
+        body = plant.GetBodyFrameIdOrThrow(tcp_frame.body().index())
+        X_BodyTcp = tcp_frame.GetFixedPoseInBodyFrame()
+        images = {}
+        for spec in self.cameras:
+            config = CameraConfig(width=spec.width, height=spec.height, focal=CameraConfig.FovDegrees(y=spec.fov_y_deg),
+                                  clipping_near=spec.clipping_near, clipping_far=spec.clipping_far,
+                                  renderer_name=renderer, depth=False)
+            color, depth = config.MakeCameras()
+            X_TcpCamera = RigidTransform(np.asarray(spec.X_TcpCamera).reshape(4, 4))
+            sensor = builder.AddNamedSystem(f"{self.get_name()}_{spec.port}_camera",
+                                            RgbdSensor(body, X_BodyTcp @ X_TcpCamera, color, depth))
+            builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
+            images[spec.port] = sensor.color_image_output_port()
+        return images

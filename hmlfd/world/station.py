@@ -71,6 +71,36 @@ class FramePoseSystem(LeafSystem):
         output.SetFromVector(np.concatenate([X_WF.translation(), X_WF.rotation().ToQuaternion().wxyz()]))
 
 
+def add_frame_pose(builder, plant, frame, name: str | None = None):
+    """Adds a FramePoseSystem that reads `frame`'s pose (7: xyz + wxyz, world) from the plant's
+    body poses; returns its output port. The observation adapter for a controller's ee_pose."""
+    system = FramePoseSystem(frame.body().index(), frame.GetFixedPoseInBodyFrame())
+    system = builder.AddNamedSystem(name, system) if name else builder.AddSystem(system)
+    builder.Connect(plant.get_body_poses_output_port(), system.get_input_port())
+    return system.get_output_port()
+
+
+def add_gripper_opening(builder, plant, gripper, name: str = "gripper_opening"):
+    """Adds the RG2's measured opening (1, m: the sum of its two finger strokes) from the
+    gripper's state; returns its output port."""
+    if plant.num_positions(gripper) != 2:
+        raise HmlfdError(f"a gripper opening is two finger strokes; model instance {plant.GetModelInstanceName(gripper)!r} "
+                         f"has {plant.num_positions(gripper)} positions")
+    opening = builder.AddNamedSystem(name, MatrixGain(np.array([[1.0, 1.0, 0.0, 0.0]])))
+    builder.Connect(plant.get_state_output_port(gripper), opening.get_input_port())
+    return opening.get_output_port()
+
+
+def add_arm_joints(builder, plant, arm, name: str = "arm_state"):
+    """Splits the arm's state: returns the (positions, velocities) output ports (6 each, rad)."""
+    if plant.num_positions(arm) != ARM_DOF or plant.num_velocities(arm) != ARM_DOF:
+        raise HmlfdError(f"the arm needs {ARM_DOF} joints; model instance {plant.GetModelInstanceName(arm)!r} has "
+                         f"{plant.num_positions(arm)}")
+    state = builder.AddNamedSystem(name, Demultiplexer([ARM_DOF, ARM_DOF]))
+    builder.Connect(plant.get_state_output_port(arm), state.get_input_port())
+    return state.get_output_port(0), state.get_output_port(1)
+
+
 @dataclass
 class StationHandles:
     """What a caller needs besides the ports: the plant and named subsystems."""
@@ -138,18 +168,12 @@ def build_station(scenario: Scenario, meshcat=None, visualizer_period: float = 1
     builder.Connect(to_fingers.get_output_port(), plant.get_desired_state_input_port(gripper))
     builder.ExportInput(to_fingers.get_input_port(), "gripper_command")
 
-    arm_state = builder.AddNamedSystem("arm_state", Demultiplexer([ARM_DOF, ARM_DOF]))
-    builder.Connect(plant.get_state_output_port(arm), arm_state.get_input_port())
-    builder.ExportOutput(arm_state.get_output_port(0), "joints")
-    builder.ExportOutput(arm_state.get_output_port(1), "joint_velocities")
-    opening = builder.AddNamedSystem("gripper_opening", MatrixGain(np.array([[1.0, 1.0, 0.0, 0.0]])))
-    builder.Connect(plant.get_state_output_port(gripper), opening.get_input_port())
-    builder.ExportOutput(opening.get_output_port(), "gripper")
-
+    joints, joint_velocities = add_arm_joints(builder, plant, arm)
+    builder.ExportOutput(joints, "joints")
+    builder.ExportOutput(joint_velocities, "joint_velocities")
+    builder.ExportOutput(add_gripper_opening(builder, plant, gripper), "gripper")
     tcp = plant.GetFrameByName(scenario.gripper.tcp_frame, gripper)
-    ee = builder.AddNamedSystem("ee_pose", FramePoseSystem(tcp.body().index(), tcp.GetFixedPoseInBodyFrame()))
-    builder.Connect(plant.get_body_poses_output_port(), ee.get_input_port())
-    builder.ExportOutput(ee.get_output_port(), "ee_pose")
+    builder.ExportOutput(add_frame_pose(builder, plant, tcp, "ee_pose"), "ee_pose")
     builder.ExportOutput(plant.get_body_poses_output_port(), "body_poses")
     task_objects = [scenario.task.cup_model, scenario.task.nut_model]
     if all(plant.HasBodyNamed(name) for name in task_objects):
