@@ -632,3 +632,25 @@ def test_the_privileged_diagnostic_can_see_located_poses_with_a_bias_and_a_jitte
         build_replay_diagram(scenario, "lstm", load_bundle(privileged_policy), pose_error=PoseError(noise=0.01))
     with pytest.raises(HmlfdError, match="finite distance"):
         PoseError(bias=-0.01)
+
+
+def test_dagger_with_dart_drives_the_teachers_windows_as_the_demonstrations_were_driven(scenario, privileged_policy):
+    """dagger.py --dart: where the teacher drives, the arm follows its command perturbed by the
+    scenario's command noise while the labels stay its clean plan; without it the arm is where
+    the label is (measured: 2.6 mrad at the 90th percentile, against 39 with DART)."""
+    from hmlfd.replay.dagger import build_dagger_diagram
+    from hmlfd.replay.episode import run_replay_episode
+
+    bundle = load_bundle(privileged_policy)
+    with pytest.raises(HmlfdError, match="command_noise"):
+        build_dagger_diagram(scenario, "privileged", bundle, dart=True)
+    noisy = dataclasses.replace(scenario, demonstrator=dataclasses.replace(scenario.demonstrator, command_noise=0.03))
+    off_label = {}
+    for dart in (False, True):
+        rd = build_dagger_diagram(noisy, "privileged", bundle, dart=dart)
+        wanted = "driven_joint_command" if dart else "joint_command"
+        assert ("expert", wanted) in _sources_of(rd.diagram, rd.mixer)
+        data = run_replay_episode(rd, seed=7, until=4.0, beta=1.0).data  # the teacher drives throughout
+        labels, joints = np.asarray(data["joint_command"]), np.asarray(data["joints"])
+        off_label[dart] = np.percentile(np.max(np.abs(joints - labels), axis=1), 90)  # rad, the worst joint
+    assert off_label[False] < 0.006 and off_label[True] > 0.015, off_label

@@ -102,11 +102,16 @@ def _vector(values):
 
 
 def build_dagger_diagram(scenario: Scenario, mode: str, bundle, skills: Path | None = None,
-                         intervene: float = INTERVENE_DEVIATION) -> ReplayDiagram:
+                         intervene: float = INTERVENE_DEVIATION, dart: bool = False) -> ReplayDiagram:
     """One function wires a DAgger rollout: station, the learned controller of `mode`, the
     teacher in expert mode beside it, the mixer between them and the station (`intervene` rad
     off the path hands the arm to the teacher; 0: never), the recorder of observations + the
-    teacher's labels, and the task monitor."""
+    teacher's labels, and the task monitor. With `dart`, where the teacher drives it drives as
+    it did in the demonstrations: its command perturbed by the scenario's command_noise (DART,
+    Laskey et al. 2017), its label still the clean plan."""
+    if dart and not scenario.demonstrator.command_noise > 0:
+        raise HmlfdError("DART driving needs the scenario's demonstrator.command_noise > 0 (the demonstrations' "
+                         "record_demonstrations.py --command-noise)")
     if mode not in ROLLOUT_MODES:
         raise HmlfdError(f"DAgger rolls out {', '.join(ROLLOUT_MODES)}, not {mode!r}")
     builder = DiagramBuilder()
@@ -117,7 +122,8 @@ def build_dagger_diagram(scenario: Scenario, mode: str, bundle, skills: Path | N
     builder.Connect(expert.GetOutputPort("deviation"), mixer.GetInputPort("expert_deviation"))
     builder.Connect(policy.joint_command, mixer.GetInputPort("learner_joint_command"))
     builder.Connect(policy.gripper_command, mixer.GetInputPort("learner_gripper_command"))
-    builder.Connect(expert.GetOutputPort("joint_command"), mixer.GetInputPort("expert_joint_command"))
+    builder.Connect(expert.GetOutputPort("driven_joint_command" if dart else "joint_command"),
+                    mixer.GetInputPort("expert_joint_command"))
     builder.Connect(expert.GetOutputPort("gripper_command"), mixer.GetInputPort("expert_gripper_command"))
     builder.Connect(mixer.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
     builder.Connect(mixer.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
@@ -158,19 +164,20 @@ class DaggerSettings:
     sequence_epochs: int | None = None
     encoder_epochs: int | None = None
     intervene: float = INTERVENE_DEVIATION
+    dart: bool = False  # the teacher drives with the demonstrations' command noise
 
 
 _WORKER = {}
 
 
-def _init_rollout_worker(scenario_yaml: str, skills, intervene: float) -> None:
+def _init_rollout_worker(scenario_yaml: str, skills, intervene: float, dart: bool = False) -> None:
     import torch
 
     from hmlfd.world.scenario import scenario_from_yaml
 
     torch.set_num_threads(1)
     _WORKER.clear()
-    _WORKER.update(scenario=scenario_from_yaml(scenario_yaml), skills=skills, diagrams={}, intervene=intervene)
+    _WORKER.update(scenario=scenario_from_yaml(scenario_yaml), skills=skills, diagrams={}, intervene=intervene, dart=dart)
 
 
 def _rollout(job):
@@ -181,21 +188,22 @@ def _rollout(job):
     key = (mode, str(policy))
     if key not in _WORKER["diagrams"]:
         _WORKER["diagrams"] = {key: build_dagger_diagram(_WORKER["scenario"], mode, load_bundle(policy), _WORKER["skills"],
-                                                         _WORKER["intervene"])}
+                                                         _WORKER["intervene"], _WORKER["dart"])}
     return run_replay_episode(_WORKER["diagrams"][key], seed, beta=beta)
 
 
-def roll_out(scenario: Scenario, jobs: list, skills, workers: int, on_result, intervene: float = INTERVENE_DEVIATION) -> None:
+def roll_out(scenario: Scenario, jobs: list, skills, workers: int, on_result, intervene: float = INTERVENE_DEVIATION,
+             dart: bool = False) -> None:
     """Runs (mode, policy, seed, beta) rollouts, in order, calling on_result(job, result) as each ends."""
     from hmlfd.parallel import worker_pool
     from hmlfd.world.scenario import scenario_to_yaml
 
     if workers > 1:
-        with worker_pool(workers, _init_rollout_worker, (scenario_to_yaml(scenario), skills, intervene)) as pool:
+        with worker_pool(workers, _init_rollout_worker, (scenario_to_yaml(scenario), skills, intervene, dart)) as pool:
             for job, result in zip(jobs, pool.imap(_rollout, jobs)):
                 on_result(job, result)
     else:
-        _init_rollout_worker(scenario_to_yaml(scenario), skills, intervene)
+        _init_rollout_worker(scenario_to_yaml(scenario), skills, intervene, dart)
         for job in jobs:
             on_result(job, _rollout(job))
 
@@ -223,7 +231,8 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
         schedule = replace(schedule, encoder_epochs=settings.encoder_epochs)
     rc = start_bundle.config.recurrent
     summary = {"data": [str(p) for p in settings.data], "start_policy": str(settings.policy), "modes": list(modes),
-               "betas": beta_schedule(settings.rounds, settings.beta0), "intervene": settings.intervene, "rounds": [],
+               "betas": beta_schedule(settings.rounds, settings.beta0), "intervene": settings.intervene,
+               "dart": settings.dart, "rounds": [],
                "demonstrations": None, "eval_seed": settings.eval_seed, "eval_episodes": settings.eval_episodes}
     policy = Path(settings.policy)
     yaml = scenario_to_yaml(scenario)
@@ -244,7 +253,7 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
             progress(f"round {r} {mode} seed {seed}: {int(np.sum(result.step_success == 1))}/6 steps, {n} labelled "
                      f"steps{'; teacher: ' + result.expert_message if result.expert_message else ''}")
 
-        roll_out(scenario, jobs, settings.skills, settings.workers, store, settings.intervene)
+        roll_out(scenario, jobs, settings.skills, settings.workers, store, settings.intervene, settings.dart)
         rollout_s = time.perf_counter() - t0
         policy = out / f"round_{r}" / "policy"
         t1 = time.perf_counter()
@@ -329,6 +338,9 @@ def main(argv=None) -> int:
     p.add_argument("--intervene", type=non_negative_float, default=INTERVENE_DEVIATION, metavar="RAD",
                    help="the teacher takes the arm for a window when it is this far off the teacher's path "
                    "(default %(default)s; 0: only beta decides)")
+    p.add_argument("--dart", action="store_true",
+                   help="where the teacher drives, perturb its command by the demonstrations' command noise (the "
+                   "scenario's demonstrator.command_noise), as when it recorded them; its labels stay its clean plan")
     p.add_argument("--eval-episodes", type=positive_int, default=10, help="held-out episodes per mode after each round")
     p.add_argument("--eval-seed", type=non_negative_int, default=100_000, help="first held-out seed (default 100000)")
     p.add_argument("--sequence-epochs", type=positive_int, help="override the preset's LSTM epochs when retraining")
@@ -357,8 +369,12 @@ def main(argv=None) -> int:
             raise HmlfdError(f"--data {path}: no such file")
     settings = DaggerSettings(tuple(args.data), args.policy, args.skills, args.rounds, args.episodes, args.seed,
                               args.out, modes, args.beta, args.eval_episodes, args.eval_seed, args.workers,
-                              args.sequence_epochs, args.encoder_epochs, args.intervene)
-    summary = run_dagger(settings, load_scenario(args.scenario) if args.scenario else recorded_scenario(args.data[0]))
+                              args.sequence_epochs, args.encoder_epochs, args.intervene, args.dart)
+    scenario = load_scenario(args.scenario) if args.scenario else recorded_scenario(args.data[0])
+    if args.dart and not scenario.demonstrator.command_noise > 0:
+        raise HmlfdError("--dart: the scenario's demonstrator.command_noise is 0 (record the demonstrations with "
+                         "--command-noise, or pass a --scenario that sets it)")
+    summary = run_dagger(settings, scenario)
     if args.json:
         print_json(summary)
     return 0
