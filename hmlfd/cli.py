@@ -11,12 +11,21 @@ from hmlfd.errors import HmlfdError
 
 
 DEBUG_ENV = "HMLFD_DEBUG"
+# the command's name in usage lines and errors when it runs as `hmlfd <command>` (commands.py),
+# in place of its script's name
+_COMMAND_NAME = {"prog": None}
+
+
+def set_command_name(prog: str) -> None:
+    _COMMAND_NAME["prog"] = prog
 
 
 class ArgumentParser(argparse.ArgumentParser):
     """argparse with a one-line error (no usage dump), exit status 2, and --debug."""
 
     def __init__(self, *args, **kwargs):
+        if _COMMAND_NAME["prog"]:
+            kwargs["prog"] = _COMMAND_NAME["prog"]
         super().__init__(*args, **kwargs)
         self.add_argument("--debug", action="store_true",
                           help=f"on an error, also print the traceback behind its one line (or set {DEBUG_ENV}=1)")

@@ -102,3 +102,37 @@ def test_replay_html_shows_the_scene(tiny_policy, tmp_path):
     r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
     table = (r - b > 0.15) & (r > g) & (g > b)
     assert table.mean() > 0.01, f"only {table.mean():.3%} table-coloured pixels"
+
+
+def test_the_hmlfd_console_command_runs_every_command(recorded, tmp_path, monkeypatch, capsys):
+    """pip's console command `hmlfd`: its list names every command, each command's --help is its
+    own (the prog `hmlfd <command>`), and one runs for real with the same one-line errors as
+    its script."""
+    import sys
+
+    from hmlfd import cli
+    from hmlfd.commands import COMMANDS, main
+
+    hmlfd = shutil.which("hmlfd", path=os.path.dirname(sys.executable))
+    assert hmlfd, "the console command is not installed (pip install -e .)"
+    listing = subprocess.run([hmlfd, "--help"], capture_output=True, text=True)
+    assert listing.returncode == 0 and all(f"  {name} " in listing.stdout for name in COMMANDS)
+    # every command's own --help, in this process (importing each in its own would take a minute)
+    monkeypatch.setattr(sys, "argv", ["hmlfd"])
+    monkeypatch.setitem(cli._COMMAND_NAME, "prog", None)
+    term = signal.getsignal(signal.SIGTERM)
+    try:
+        for name in COMMANDS:
+            with pytest.raises(SystemExit) as stop:
+                main([name, "--help"])
+            out = capsys.readouterr().out
+            assert stop.value.code == 0 and out.startswith(f"usage: hmlfd {name} ") and "--debug" in out, name
+    finally:
+        signal.signal(signal.SIGTERM, term)
+    proc = subprocess.run([hmlfd, "plot-demos", "--data", recorded["h5"], "--out", tmp_path], capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0 and len(proc.stdout.split()) == 5
+    proc = subprocess.run([hmlfd, "plot-demos", "--data", tmp_path / "none.h5"], capture_output=True, text=True)
+    assert proc.returncode == 2 and proc.stderr.startswith("hmlfd plot-demos: error: ") and "no such file" in proc.stderr
+    proc = subprocess.run([hmlfd, "fly"], capture_output=True, text=True)
+    assert proc.returncode == 2 and "unknown command 'fly'" in proc.stderr and "Traceback" not in proc.stderr

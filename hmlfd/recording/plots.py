@@ -113,3 +113,26 @@ def _save(fig, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def main(argv=None):
+    """plot_demonstrations.py / hmlfd plot-demos: the dataset's figures as PNG files."""
+    from hmlfd.cli import ArgumentParser, positive_int
+
+    p = ArgumentParser(prog="plot_demonstrations.py",
+                       description="Plot a demonstration dataset (thesis figures 3.6-3.10) as PNG files.")
+    p.add_argument("--data", type=Path, required=True, help="dataset from record_demonstrations.py")
+    p.add_argument("--out", type=Path, default=Path("runs/plots"), help="folder for the PNGs (default runs/plots)")
+    p.add_argument("--num-paths", type=positive_int, default=5, help="demos drawn in the 3D path plot (default 5)")
+    p.add_argument("--demo", help="demo for the time plots (default: the first)")
+    args = p.parse_args(argv)
+    if not args.data.is_file():
+        p.error(f"--data {args.data}: no such file")
+    for path in plot_dataset(args.data, args.out, args.num_paths, args.demo):
+        print(path)
+
+
+def cli() -> None:
+    from hmlfd.cli import run
+
+    run(main)

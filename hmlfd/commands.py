@@ -1,0 +1,49 @@
+"""`hmlfd <command> [options]`: every hmlfd command from one entry point (pip installs it as the
+console command `hmlfd`). Each command is the same as its script in scripts/ (the scripts are
+thin callers of the same modules), with the same options: `hmlfd <command> --help`."""
+
+import importlib
+import sys
+
+from hmlfd import cli
+
+# command -> (module with main(argv), what it does), in the pipeline's order
+COMMANDS = {
+    "demo": ("hmlfd.main_job", "the main job: every stage on the default scene (make demo)"),
+    "record": ("hmlfd.recording.record", "record scripted demonstrations of task 2 into HDF5"),
+    "plot-demos": ("hmlfd.recording.plots", "plot a demonstration dataset (thesis figures 3.6-3.10)"),
+    "piles": ("hmlfd.grasping.generate", "generate piles and their labelled grasps"),
+    "relabel-piles": ("hmlfd.grasping.relabel", "label existing piles again with the current grasp labels"),
+    "train-gpn": ("hmlfd.grasping.train", "train the grasp proposal network (a grasp skill)"),
+    "evaluate-grasping": ("hmlfd.grasping.evaluate", "pick from held-out piles with the skill and the baselines"),
+    "train-policy": ("hmlfd.learning.train_policy", "train the encoder and the combined LSTM (a policy bundle)"),
+    "segment-baselines": ("hmlfd.learning.segment_baselines", "statistical segmentation baselines for the action types"),
+    "replay": ("hmlfd.replay.replay_episode", "one closed-loop episode of a policy, with a MeshCat replay"),
+    "evaluate": ("hmlfd.replay.evaluate", "closed-loop evaluation of the modes on held-out seeds"),
+    "dagger": ("hmlfd.replay.dagger", "DAgger rounds: roll out, label with the teacher, retrain, evaluate"),
+    "diagnose-grasps": ("hmlfd.replay.diagnose", "where the learned pick closes, relative to the cup"),
+}
+
+
+def usage() -> str:
+    width = max(map(len, COMMANDS))
+    lines = [f"  {name:<{width}}  {what}" for name, (_, what) in COMMANDS.items()]
+    return ("usage: hmlfd <command> [options]   (hmlfd <command> --help for its options)\n\ncommands:\n"
+            + "\n".join(lines) + "\n")
+
+
+def main(argv=None) -> None:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage(), end="", file=sys.stdout if argv else sys.stderr)
+        sys.exit(0 if argv else 2)
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"hmlfd: error: unknown command {name!r} (choose from {', '.join(COMMANDS)}; see hmlfd --help)",
+              file=sys.stderr)
+        sys.exit(2)
+    module = importlib.import_module(COMMANDS[name][0])
+    prog = f"hmlfd {name}"
+    sys.argv[0] = prog  # the one-line errors name the command as the user typed it
+    cli.set_command_name(prog)
+    cli.run(module.main, rest)
