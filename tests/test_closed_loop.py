@@ -529,7 +529,7 @@ def test_dagger_run_killed_mid_round_keeps_its_rollouts_and_last_policy(two_demo
     assert ("demonstration", -1) in kinds and ("dagger", 0) in kinds and ("dagger", 1) in kinds
     with h5py.File(out / "dagger.h5", "r") as f:
         a = f["data/demo_0"].attrs
-        assert a["source"] == "dagger" and a["mode"] == "privileged" and 0.0 <= a["beta"] <= 1.0
+        assert a["source"] == "dagger" and a["mode"] == "privileged" and a["round"] == 0 and a["beta"] == 0.5
         assert f["data/demo_0/obs/object_poses"].shape[1] == 14
         driving = f["data/demo_0/obs/expert_driving"][()]
         assert driving.shape[1] == 1 and set(np.unique(driving)) <= {0.0, 1.0}

@@ -75,7 +75,7 @@ def test_evaluate_grasping_command(tmp_path, tiny_nut_skill):
     proc = run_script("evaluate_grasping.py", "--object", "nut", "--skill", library, "--num-piles", 1, "--seed", 900000,
                       "--scenario", scenario, "--html", tmp_path / "pick.html", "--json", check=True)
     summary = last_json(proc.stdout)
-    assert summary["n"] == 1 and 0.0 <= summary["success_rate"] <= 1.0
+    assert summary["n"] == 1 and summary["success_rate"] == summary["methods"]["gpn"]["successes"]  # of 1 pile
     assert set(summary["baselines"]) == {"random", "oracle"}
     for method in ("gpn", "random", "oracle"):
         s = summary["methods"][method]

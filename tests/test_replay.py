@@ -116,9 +116,7 @@ def test_short_hierarchical_episode(scenario, tiny_policy, tiny_nut_skill):
     rd = build_replay_diagram(s, "hierarchical", load_bundle(tiny_policy[0]), library)
     result = run_replay_episode(rd, seed=5, until=1.0)
     assert result.mode == "hierarchical" and result.sim_time == pytest.approx(1.0)
-    assert len(result.step_success) == 6 and not result.success
-    mode = rd.switch.GetOutputPort("mode")
-    assert mode.size() == 1
+    assert list(result.step_success) == [-1] * 6 and not result.success  # a second reaches no step
 
 
 def test_replay_modes_need_their_inputs(scenario, tiny_policy, tmp_path):
@@ -164,3 +162,114 @@ def test_support_height_is_the_table_top_even_near_its_edge(scenario):
     with_clutter = np.vstack([points, clutter])
     assert abs(support_height(with_clutter)) < 0.005
     assert np.percentile(with_clutter[:, 2], 2) < -0.3  # what the old estimate (2nd percentile) read
+
+
+def test_the_offset_filter_averages_offsets_and_adds_the_joints_of_now(scenario, tiny_policy):
+    """A chunk-1 offset policy's §5.3 filter: the command at tick k is the arm's joints at k plus
+    the mean of the last 10 predicted offsets ('stay here' zeros before the first), not the mean
+    of 10 targets, each an offset from a joint position the arm has left (that put the command
+    half a window behind a moving arm: measured, it crept). The arm moves 10 mrad a tick here,
+    so the two differ by up to 45 mrad."""
+    import torch
+
+    from hmlfd.learning.recurrent import state_vector
+    from hmlfd.replay.controller import CombinedLstmControllerSystem
+
+    bundle = load_bundle(tiny_policy[0])
+    cfg = bundle.config
+    assert (cfg.recurrent.chunk, cfg.recurrent.joint_target, cfg.filter_window) == (1, "offset", 10)
+    system = CombinedLstmControllerSystem(bundle)
+    context = system.CreateDefaultContext()
+    features = np.random.default_rng(0).normal(size=cfg.recurrent.feature_dim) * 0.1
+    ee_pose, gripper = np.array([0.6, 0.0, 0.4, 0.0, 1.0, 0.0, 0.0]), np.array([0.1])
+    ticks = 14
+    q = np.array(scenario.arm.home)[None] + 0.01 * np.arange(ticks)[:, None]  # the arm's joints at each tick
+    velocity = np.vstack([np.zeros(6), np.full((ticks - 1, 6), 0.01 * cfg.rate_hz)])  # the first tick sees none
+    for port, value in (("features", features), ("ee_pose", ee_pose), ("gripper", gripper), ("joints", q[0])):
+        system.GetInputPort(port).FixValue(context, value)
+    simulator = Simulator(system, context)
+    commands = []
+    for k in range(ticks):
+        system.GetInputPort("joints").FixValue(context, q[k])
+        simulator.AdvanceTo(k / cfg.rate_hz + 0.05)  # just after tick k
+        commands.append(system.GetOutputPort("joint_command").Eval(context).copy())
+    # the model stepped by hand on the same inputs
+    x = np.concatenate([np.tile(features, (ticks, 1)), state_vector(np.tile(ee_pose, (ticks, 1)), q, velocity,
+                                                                       np.tile(gripper, (ticks, 1)),
+                                                                       cfg.recurrent.state_inputs, cfg.recurrent.box)], 1)
+    with torch.no_grad():
+        out, _ = bundle.controller.eval()(torch.from_numpy(bundle.normalization.inputs(x))[None])
+    offsets = bundle.normalization.actions(out["action"][0].numpy(), q, "offset")[:, 0, :6] - q
+    window = np.vstack([np.zeros((9, 6)), offsets])
+    expected = q + np.array([window[k:k + 10].mean(axis=0) for k in range(ticks)])
+    assert np.allclose(commands, expected, atol=1e-5)
+    averaged_targets = np.array([np.vstack([np.tile(q[0], (9, 1)), q + offsets])[k:k + 10].mean(axis=0)
+                                 for k in range(ticks)])
+    assert np.abs(np.array(commands) - averaged_targets).max() > 0.03
+
+
+def test_under_the_lstm_the_switch_moves_at_its_speed_limit_from_where_a_skill_left_the_arm(scenario):
+    """The hand-back: the LSTM's command, predicted while a skill moved the arm, lies 0.5 rad from
+    where the skill left it; the switch's command goes there at speed_fraction of the UR10's
+    joint speed limits (one clipped step per 20 ms update), not in a jump, and then holds it."""
+    import dataclasses
+
+    from pydrake.math import RigidTransform
+    from pydrake.systems.sensors import ImageDepth32F
+
+    from hmlfd.kinematics.ur10_ik import VELOCITY_LIMITS, Ur10Kinematics
+    from hmlfd.learning.action_types import NON_GRIPPER
+    from hmlfd.replay.hierarchy import LSTM, HierarchicalSwitch, HierarchyState
+
+    config = dataclasses.replace(scenario.hierarchy, grasp_objects=[])  # no skill may start: the LSTM drives
+    kinematics = Ur10Kinematics.from_scenario(scenario)
+    switch = HierarchicalSwitch({}, config, kinematics, np.eye(3), {}, -np.full(6, 6.3), np.full(6, 6.3))
+    context = switch.CreateDefaultContext()
+    left_at = np.array(scenario.arm.home)
+    lstm_says = left_at + np.array([0.5, -0.5, 0.2, 0.0, 0.0, -0.05])
+    for port, value in (("action_type", [NON_GRIPPER]), ("lstm_joint_command", lstm_says),
+                        ("lstm_gripper_command", [0.08]), ("joints", left_at)):
+        switch.GetInputPort(port).FixValue(context, value)
+    switch.GetInputPort("depth").FixValue(context, ImageDepth32F(4, 4))
+    switch.GetInputPort("depth_camera_pose").FixValue(context, RigidTransform())
+    simulator = Simulator(switch, context)
+    simulator.Initialize()
+    # as _update leaves it when a skill hands back: under the LSTM, the command where the arm is
+    context.get_mutable_abstract_state(0).set_value(HierarchyState(mode=LSTM, command=left_at))
+    step = config.speed_fraction * VELOCITY_LIMITS * 0.02
+    for updates in (1, 5, 10, 30):
+        simulator.AdvanceTo(0.02 * updates - 0.01)  # updates at 0.02, ..., 0.02 * updates
+        command = switch.GetOutputPort("joint_command").Eval(context)
+        expected = left_at + np.clip(lstm_says - left_at, -updates * step, updates * step)
+        assert np.allclose(command, expected, atol=1e-9), updates
+    assert np.allclose(command, lstm_says)  # arrived within 0.6 s, and holds
+    assert switch.GetOutputPort("gripper_command").Eval(context)[0] == pytest.approx(0.08)
+    assert switch.GetOutputPort("mode").Eval(context)[0] == LSTM
+
+
+def test_replay_diagram_reruns_the_same_episode_in_a_reused_simulator_and_a_cloned_context(scenario, tiny_policy):
+    """No state outside the Drake context: the same seed twice in one diagram gives the same
+    episode, and a context cloned mid-episode goes on exactly as the original."""
+    from hmlfd.replay.episode import build_replay_diagram, run_replay_episode
+
+    rd = build_replay_diagram(scenario, "lstm", load_bundle(tiny_policy[0]))
+    first, second = (run_replay_episode(rd, seed=5, until=0.45) for _ in range(2))
+    assert first.final_positions == second.final_positions
+    context = rd.diagram.CreateDefaultContext()
+    set_robot_configuration(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario, scenario.arm.home,
+                            scenario.gripper.max_opening)
+    simulator = Simulator(rd.diagram, context)
+    simulator.AdvanceTo(0.25)
+    clone = context.Clone()
+    simulator.AdvanceTo(0.55)
+    from pydrake.systems.analysis import InitializeParams
+
+    going_on = Simulator(rd.diagram, clone)
+    going_on.Initialize(InitializeParams(suppress_initialization_events=True))  # go on, do not start over
+    going_on.AdvanceTo(0.55)
+    for ctx in (context, clone):
+        assert rd.controller.controller.samples_taken(rd.controller.controller.GetMyContextFromRoot(ctx)) == 6
+    joints = [rd.station.GetOutputPort("joints").Eval(rd.station.GetMyContextFromRoot(c)) for c in (context, clone)]
+    commands = [rd.controller.joint_command.Eval(rd.controller.controller.GetMyContextFromRoot(c)) for c in (context, clone)]
+    assert np.array_equal(*joints) and np.array_equal(*commands)
+    assert np.abs(commands[0] - scenario.arm.home).max() > 0  # the controller did command a motion

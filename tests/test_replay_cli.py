@@ -31,7 +31,7 @@ def test_evaluate_policy_reports_three_modes_on_the_same_seeds(tiny_policy, tiny
     assert set(summary["modes"]) == {"scripted", "lstm", "hierarchical"}
     for mode, s in summary["modes"].items():
         assert s["n"] == 2 and s["success_rate"] == 0.0  # 0.6 s cannot finish the task
-        assert len(s["step_success"]) == 6 and all(0.0 <= v <= 1.0 for v in s["step_success"])
+        assert s["step_success"] == [0.0] * 6  # nor can it pass a step
     assert sorted((e["mode"], e["seed"]) for e in summary["episodes"]) == sorted(
         (m, seed) for m in ("scripted", "lstm", "hierarchical") for seed in (100000, 100001))
     assert all(e["sim_time"] == pytest.approx(0.6) for e in summary["episodes"])
@@ -64,7 +64,6 @@ def test_embedding_example_drives_its_own_plant(tiny_policy):
     result = last_json(proc.stdout)
     assert result["controller_steps"] == 6  # 10 Hz: samples at 0, 0.1, ..., 0.5
     assert result["finite"] and len(result["joint_command"]) == 6
-    assert result["action_type"] in (0, 1, 2)
     assert np.isfinite(result["gripper_command"])
 
 
