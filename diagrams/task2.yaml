@@ -92,3 +92,6 @@ hierarchy:
   lift_height: 0.20
   speed_fraction: 0.4
   stall_time: 20.0
+  # the joint limits the skills' IK solves within: both of the teacher's wrist branches
+  joint_lower: [-3.1416, -3.1416, -3.1416, -6.2832, -3.1416, -6.2832]
+  joint_upper: [3.1416, 0.0, 3.1416, 6.2832, 3.1416, 6.2832]

@@ -174,6 +174,12 @@ def test_generate_piles_command(tmp_path):
     assert (tmp_path / "skills" / "nut" / "metrics.json").is_file()
     cfg, stage1, stage2, meta = load_gpn(tmp_path / "skills" / "nut", "nut")
     assert meta["object"] == "nut" and cfg.preset == "default"
+    # the skill keeps the opening its grasps were labelled with (the hierarchy opens as far; it
+    # reads no pile scenario of its own)
+    from hmlfd.world.models import load_grasp_points
+
+    fingers = load_pile_scenario(scenario).fingers
+    assert meta["opening"] == pytest.approx(fingers.opening(load_grasp_points("nut").pairs()))
     proc = run_script("train_gpn.py", "--data", tmp_path / "labels.png", "--out", tmp_path / "skills" / "x")
     assert proc.returncode == 2 and "not a readable HDF5 pile dataset" in proc.stderr and "Traceback" not in proc.stderr
 

@@ -48,5 +48,8 @@ def test_bad_values_are_reported(tmp_path):
     bad.write_text(DEFAULT_SCENARIO.read_text().replace("recorder:\n", "  cup_shift: -0.01\nrecorder:\n"))
     with pytest.raises(HmlfdError, match="demonstrator.cup_shift must be >= 0"):
         load_scenario(bad)
+    bad.write_text(DEFAULT_SCENARIO.read_text().replace("joint_upper: [3.1416, 0.0,", "joint_upper: [3.1416, -4.0,"))
+    with pytest.raises(HmlfdError, match="hierarchy.joint_lower and joint_upper"):
+        load_scenario(bad)
     with pytest.raises(HmlfdError, match="not found"):
         load_scenario(tmp_path / "missing.yaml")

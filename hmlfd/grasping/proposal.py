@@ -50,7 +50,7 @@ class GraspProposal:
 
     def __init__(self, cfg, stage1, stage2, meta):
         self.cfg, self.stage1, self.stage2, self.meta = cfg, stage1, stage2, meta
-        for key in ("bin_pose", "bin_inner_half_size", "camera_X_WC", "camera_K", "floor_distance"):
+        for key in ("bin_pose", "bin_inner_half_size", "camera_X_WC", "camera_K", "floor_distance", "opening"):
             if key not in meta:
                 raise HmlfdError(f"grasp skill for {meta.get('object')!r} lacks {key!r}; retrain it with train_gpn.py")
         # The camera is fixed to the bin: wherever the bin stands, it sits where it did in training.

@@ -84,6 +84,19 @@ def augment_with_mirrors(part: dict, flips: dict) -> dict:
     return {**part, **{key: torch.cat(values) for key, values in out.items()}}
 
 
+def pile_opening(attrs) -> float:
+    """m: the opening the fingers of a pile file's scenario take for its object's grasp pairs."""
+    from pydrake.common.yaml import yaml_load_typed
+
+    from hmlfd.grasping.piles import PileScenario
+
+    try:
+        fingers = yaml_load_typed(schema=PileScenario, data=str(attrs["scenario"])).fingers
+    except Exception as e:  # Drake's yaml errors are RuntimeErrors of several lines
+        raise HmlfdError(f"the pile file's scenario does not load ({' '.join(str(e).split())[:200]})") from None
+    return fingers.opening(np.asarray(attrs["grasp_pairs"], dtype=float))
+
+
 def load_training_data(paths, cfg):
     """Stage-1 and stage-2 arrays from pile files, split into train and validation piles."""
     split = {"train": {"x1": [], "y1": [], "x2": [], "y2": [], "h2": [], "truth": []},
@@ -99,6 +112,8 @@ def load_training_data(paths, cfg):
         object_name = attrs["object"]
         header = header or {key: np.asarray(attrs[key]).tolist() for key in
                             ("bin_pose", "bin_inner_half_size", "camera_K", "floor_distance", "camera_X_WC")}
+        # how far the fingers opened for the object when its grasps were labelled: the skill opens as far
+        header.setdefault("opening", pile_opening(attrs))
         if not info["piles"]:
             raise HmlfdError(f"{path} holds no piles")
         pixels = cell_pixels(attrs)

@@ -23,7 +23,6 @@ import numpy as np
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, EventStatus
 
-from hmlfd import DIAGRAMS_DIR
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.bundle import PolicyBundle
 from hmlfd.recording.demonstrator import sample_episode
@@ -78,17 +77,15 @@ class ReplayResult:
 def add_hierarchy(builder: DiagramBuilder, station, scenario: Scenario, ports: LearnedControllerPorts, skills: Path):
     """Adds the HierarchicalSwitch between the learned controller and the station's commands,
     with the grasp skills of `scenario.hierarchy.grasp_objects` from the skill library `skills`."""
-    from hmlfd.grasping.piles import load_pile_scenario
     from hmlfd.grasping.proposal import GraspProposal, load_skill
     from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
     from hmlfd.replay.hierarchy import HierarchicalSwitch
-    from hmlfd.world.models import load_grasp_points
 
     cfg = scenario.hierarchy
     objects = sorted(set(cfg.grasp_objects))
     proposals = {o: GraspProposal(*load_skill(skills, o)) for o in objects}
-    fingers = load_pile_scenario(DIAGRAMS_DIR / "piles.yaml").fingers  # the opening the skills' labels assumed
-    openings = {o: min(fingers.opening(load_grasp_points(o).pairs()), scenario.gripper.max_opening) for o in objects}
+    # each skill opens the fingers as far as they were open when its grasps were labelled
+    openings = {o: min(float(proposals[o].meta["opening"]), scenario.gripper.max_opening) for o in objects}
     cameras = [c for c in scenario.cameras if c.depth_port == WRIST_DEPTH_PORT]
     if not cameras:
         raise HmlfdError(f"the hierarchy needs the wrist depth camera (port {WRIST_DEPTH_PORT!r}) in the scenario")
@@ -96,11 +93,9 @@ def add_hierarchy(builder: DiagramBuilder, station, scenario: Scenario, ports: L
     K = np.array(camera.MakeCameras()[1].core().intrinsics().intrinsic_matrix())
     h = station_handles(station, scenario)
     kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper, scenario.gripper.tcp_frame)
-    sets = scenario.demonstrator.joint_limit_sets
-    lower = np.min([s.lower for s in sets], axis=0)
-    upper = np.max([s.upper for s in sets], axis=0)
     switch = builder.AddNamedSystem("hierarchical_switch", HierarchicalSwitch(
-        proposals, cfg, kin, K, openings, lower, upper, DrakeIk(h.plant, h.arm, h.gripper, scenario.gripper.tcp_frame)))
+        proposals, cfg, kin, K, openings, np.asarray(cfg.joint_lower), np.asarray(cfg.joint_upper),
+        DrakeIk(h.plant, h.arm, h.gripper, scenario.gripper.tcp_frame)))
     builder.Connect(ports.action_type, switch.GetInputPort("action_type"))
     builder.Connect(ports.joint_command, switch.GetInputPort("lstm_joint_command"))
     builder.Connect(ports.gripper_command, switch.GetInputPort("lstm_gripper_command"))

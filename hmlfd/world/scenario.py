@@ -129,6 +129,9 @@ class HierarchyConfig:
     speed_fraction: float = 0.4  # of the UR10 joint speed limits
     min_tcp_height: float = 0.012  # m above the support: the fingertips reach 10 mm below the tcp
     stall_time: float = 20.0  # s: an episode with no new step passed for this long has failed
+    # the joint limits the skills' IK solves within (rad; the teacher's two wrist branches together)
+    joint_lower: list[float] = field(default_factory=lambda: [-3.1416, -3.1416, -3.1416, -6.2832, -3.1416, -6.2832])
+    joint_upper: list[float] = field(default_factory=lambda: [3.1416, 0.0, 3.1416, 6.2832, 3.1416, 6.2832])
 
 
 @dataclass
@@ -208,6 +211,9 @@ def check_scenario(s: Scenario, where: str) -> None:
             f"(at most {room:.4f} m)")
     if s.recorder.rate_hz <= 0:
         bad("recorder.rate_hz must be positive")
+    h = s.hierarchy
+    if len(h.joint_lower) != 6 or len(h.joint_upper) != 6 or any(lo >= hi for lo, hi in zip(h.joint_lower, h.joint_upper)):
+        bad("hierarchy.joint_lower and joint_upper need 6 values each, lower < upper")
     ports = [p for c in s.cameras for p in (c.rgb_port, c.depth_port, c.label_port) if p]
     if len(ports) != len(set(ports)):
         bad("two cameras export the same port name")
