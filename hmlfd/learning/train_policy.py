@@ -37,6 +37,7 @@ from hmlfd.learning.recurrent import (
     ACTION_DIM, ANCHORS, IGNORED_ACTION_TYPE, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyEnsemble, PolicyNormalization, RecurrentConfig,
     RecurrentPolicy, action_targets, chunk_labels, robot_state, sequence_loss)
 from hmlfd.recording.dataset import recorded_scenario
+from hmlfd.recording.views import load_views
 from hmlfd.training import fit
 
 
@@ -302,11 +303,12 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
                  comparison: bool = True, ensemble_decay: float = PolicyConfig.ensemble_decay,
                  max_demos: int | None = None, encoder_options: dict | None = None,
                  rollout_frames: str = "all", rollout_weight: float = 1.0,
-                 rollout_action_types: bool = True) -> dict:
+                 rollout_action_types: bool = True, views=()) -> dict:
     """DAgger rollouts (a diagnostic of what each part does): `rollout_frames`, which of their
     frames teach the actions ("all"; "teacher": where the teacher drove; "learner": where the
     learner did); `rollout_weight`, their action loss beside a demonstration frame's;
-    `rollout_action_types`, whether they teach the action-type head."""
+    `rollout_action_types`, whether they teach the action-type head. `views`: files of rendered
+    views (recording/views.py) that the encoder also trains on (never the LSTM)."""
     if rollout_frames not in ROLLOUT_FRAMES:
         raise HmlfdError(f"rollout_frames must be one of {', '.join(ROLLOUT_FRAMES)}, got {rollout_frames!r}")
     if preset not in ENCODER_PRESETS:
@@ -342,8 +344,15 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
         recurrent = replace(recurrent, located=encoder_cfg.locate_objects,
                             camera=tuple(camera[0].GetAsMatrix4().ravel()))
     recurrent.check_sources()
+    view_frames = []
+    if views:
+        if encoder is None or encoder_dir is not None or not schedule.encoder_epochs:
+            raise HmlfdError("views train a new encoder: not with the privileged diagnostic, --encoder or "
+                             "--encoder-epochs 0")
+        view_frames = [load_views(p, encoder_cfg.image_size) for p in views]
+        print(f"+ {sum(len(v) for v in view_frames)} rendered views for the encoder")
     if encoder is not None and schedule.encoder_epochs:
-        encoder_losses = train_encoder(encoder, train, schedule, seed, camera)
+        encoder_losses = train_encoder(encoder, train + view_frames, schedule, seed, camera)
     timings["encoder"] = time.perf_counter() - t
     # 2. features, 3. action types, robot state
     t = time.perf_counter()
@@ -396,7 +405,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     metrics.update({
         "preset": preset, "seed": seed, "data": [str(p) for p in paths],
         "rollout_frames": rollout_frames, "rollout_weight": rollout_weight, "rollout_action_types": rollout_action_types,
-        "demos": {"train": len(train), "valid": len(valid)},
+        "demos": {"train": len(train), "valid": len(valid)}, "views": sum(len(v) for v in view_frames),
         "frames": {"train": sum(len(d) for d in train), "valid": sum(len(d) for d in valid)},
         "valid_demos": [d.source for d in valid],
         "encoder": {"epochs": schedule.encoder_epochs, "from": str(encoder_dir) if encoder_dir else None,
@@ -523,6 +532,9 @@ def main(argv=None) -> int:
                    "frame (trained from the recorded true poses, which replay never gives the policy)")
     p.add_argument("--random-shift", type=non_negative_int, default=0, metavar="PIXELS",
                    help="random-shift augmentation of a new encoder's training images (default 0: none; robomimic uses 4)")
+    p.add_argument("--views", type=Path, action="append", default=[], metavar="FILE",
+                   help="rendered views (render_views.py) the new encoder also trains on, depth and object locations; "
+                   "the LSTM never sees them (repeatable)")
     p.add_argument("--max-demos", type=positive_int, help="use only the first N demonstrations of each file "
                    "(every tenth held out, as recorded; a learning curve over the same file)")
     p.add_argument("--no-comparison", action="store_true",
@@ -561,7 +573,7 @@ def main(argv=None) -> int:
                            encoder_options={"locate_objects": 2 if args.locate_objects else 0,
                                             "random_shift": args.random_shift},
                            rollout_frames=args.rollout_frames, rollout_weight=args.rollout_weight,
-                           rollout_action_types=not args.no_rollout_action_types)
+                           rollout_action_types=not args.no_rollout_action_types, views=args.views)
     print(f"policy ({args.preset}) trained on {metrics['demos']['train']} demonstrations in {metrics['train_s']:.0f} s "
           f"-> {args.out}")
     for line in summary_lines(metrics):
