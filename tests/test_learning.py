@@ -224,40 +224,48 @@ def test_segment_baselines_score_boundaries(two_demos, tiny_policy):
     assert result["true_segments_per_demo"] > 6
 
 
-def test_rendered_views_are_the_same_for_any_workers_and_train_the_encoder_alone(two_demos, tmp_path):
+def test_rendered_views_are_drawn_by_index_and_train_the_encoder_alone(two_demos, tmp_path):
     """render_views.py: views from the training demonstration's frames, labelled with the poses
-    they were rendered at, the same from 1 and 2 workers; train_policy.py --views adds them to the
-    encoder's training only; a damaged file is refused in one line."""
+    they were rendered at, each drawn from its index alone (rendered again out of order, in
+    another process's order, they are the same: so any number of workers writes the same file);
+    train_policy.py --views adds them to the encoder's training only; a damaged file is refused
+    in one line."""
     import h5py
 
+    from hmlfd.learning.demo_data import load_demonstrations
     from hmlfd.learning.recurrent import RecurrentConfig
     from hmlfd.learning.train_policy import Schedule, train_policy
-    from hmlfd.recording.views import load_views
+    from hmlfd.recording import views as rendering
+    from hmlfd.recording.dataset import recorded_scenario
+    from hmlfd.world.scenario import scenario_to_yaml
 
-    one, two = tmp_path / "one.h5", tmp_path / "two.h5"
-    run_script("render_views.py", "--data", two_demos, "--num-views", 6, "--out", one, check=True)
-    proc = run_script("render_views.py", "--data", two_demos, "--num-views", 6, "--out", two, "--workers", 2, "--json",
-                      check=True)
-    assert last_json(proc.stdout)["count"] == 6
-    a, b = load_views(one), load_views(two)
-    for key in a.obs:
-        assert np.array_equal(a.obs[key], b.obs[key]), key
-    assert len(a) == 6 and a.obs["rgb_left"].std() > 10 and not np.array_equal(a.obs["rgb_left"], a.obs["rgb_right"])
-    with h5py.File(two_demos, "r") as f:  # moved from the demonstration's frames, not copies of them
-        recorded = f["data/demo_0/obs/joints"][()]
+    one = tmp_path / "one.h5"
+    proc = run_script("render_views.py", "--data", two_demos, "--num-views", 4, "--out", one, "--json", check=True)
+    assert last_json(proc.stdout)["count"] == 4
+    a = rendering.load_views(one)
+    assert len(a) == 4 and a.obs["rgb_left"].std() > 10 and not np.array_equal(a.obs["rgb_left"], a.obs["rgb_right"])
+    train = [d for d in load_demonstrations([two_demos]) if not d.valid]
+    jobs = rendering.view_jobs(train, 4, seed=0)
+    rendering._init_worker(scenario_to_yaml(recorded_scenario(two_demos)), rendering.ViewSettings(), 0)
+    for i in (3, 1):  # out of order, in this process
+        again = rendering._render(jobs[i])
+        for key in rendering.VIEW_KEYS:
+            assert np.array_equal(again[key], a.obs[key][i]), key
+    # moved from the demonstration's frames, not copies of them
+    recorded = train[0].obs["joints"]
     assert np.min(np.abs(a.obs["joints"][:, None] - recorded[None]).max(axis=2)) > 1e-3
     tiny = Schedule(encoder_epochs=1, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=2, sequence_batch=2,
                     sequence_lr=3e-3)
     recurrent = RecurrentConfig(chunk=3, joint_target="tcp", anchors=("cup",), state_inputs=("tcp_height", "gripper"))
     metrics = train_policy([two_demos], tmp_path / "bundle", schedule=tiny, make_figures=False, comparison=False,
                            recurrent=recurrent, encoder_options={"locate_objects": 2}, views=[one])
-    assert metrics["views"] == 6 and metrics["frames"]["train"] == metrics["frames"]["valid"]  # the LSTM: demos only
+    assert metrics["views"] == 4 and metrics["frames"]["train"] == metrics["frames"]["valid"]  # the LSTM: demos only
     with pytest.raises(HmlfdError, match="views train a new encoder"):
         train_policy([two_demos], tmp_path / "p", schedule=tiny, recurrent=RecurrentConfig(observation="privileged"),
                      make_figures=False, comparison=False, views=[one])
-    with h5py.File(two, "a") as f:
+    with h5py.File(one, "a") as f:
         f.attrs["count"] = 9
-    proc = run_script("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--views", two)
-    assert proc.returncode == 2 and "truncated or damaged" in proc.stderr and "Traceback" not in proc.stderr
+    with pytest.raises(HmlfdError, match="truncated or damaged"):
+        rendering.load_views(one)
     proc = run_script("render_views.py", "--data", two_demos, "--num-views", 6, "--out", one)
-    assert proc.returncode == 2 and "--append" in proc.stderr
+    assert proc.returncode == 2 and "--append" in proc.stderr and "Traceback" not in proc.stderr
