@@ -564,6 +564,10 @@ def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos
                            recurrent=recurrent, encoder_options={"locate_objects": 2, "random_shift": 4})
     located = metrics["encoder"]["held_out_locations"]
     assert set(located["position_error_cm"]) == {"cup", "nut"}
+    assert set(located["near_position_error_cm"]) == set(located["near_episode_bias_cm"]) == {"cup", "nut"}
+    for name in ("cup", "nut"):  # one held-out episode: its mean error is never longer than its errors' mean
+        near, bias = located["near_position_error_cm"][name], located["near_episode_bias_cm"][name]
+        assert (near is None) == (bias is None) and (near is None or 0 < bias <= near + 1e-9)
     assert all(v is None or (np.isfinite(v) and v > 0) for v in located["position_error_cm"].values())
     assert 0.0 <= located["in_view_accuracy"] <= 1.0
     bundle = load_bundle(tmp_path / "bundle")

@@ -112,13 +112,21 @@ def train_encoder(encoder: StereoDepthEncoder, demos, schedule: Schedule, seed: 
                schedule.encoder_lr, "encoder", seed)
 
 
+NEAR_RANGE_M = 0.3  # an object this close to the camera is one the arm is about to grasp or set down
+
+
 @torch.no_grad()
 def location_errors(encoder: StereoDepthEncoder, demos, camera, batch: int = 128) -> dict:
     """On `demos` (held out): each object's mean position error (cm) over the frames it is in
-    view, and how often the in-view head is right."""
+    view; the same over the frames it is within NEAR_RANGE_M of the camera; its per-episode bias
+    there (cm: the length of each demonstration's mean error vector, averaged over the
+    demonstrations; the part of the error that time does not average away, which the privileged
+    diagnostic tolerates least: evaluate_policy.py --pose-bias); and how often the in-view head is
+    right."""
     encoder.eval()
     names = ("cup", "nut")[:encoder.cfg.locate_objects]
-    errors, correct, frames = {n: [] for n in names}, 0, 0
+    errors, near, bias = ({n: [] for n in names} for _ in range(3))
+    correct, frames = 0, 0
     for d in demos:
         target = location_targets(d, encoder.cfg, camera).reshape(len(d), -1, 4)
         out = []
@@ -129,10 +137,19 @@ def location_errors(encoder: StereoDepthEncoder, demos, camera, batch: int = 128
         predicted = np.concatenate(out)
         for k, name in enumerate(names):
             seen = target[:, k, 3] > 0.5
-            errors[name] += list(100 * np.linalg.norm(predicted[seen, k, :3] - target[seen, k, :3], axis=1))
+            error = predicted[:, k, :3] - target[:, k, :3]
+            errors[name] += list(100 * np.linalg.norm(error[seen], axis=1))
+            close = seen & (np.linalg.norm(target[:, k, :3], axis=1) < NEAR_RANGE_M)
+            near[name] += list(100 * np.linalg.norm(error[close], axis=1))
+            if close.any():
+                bias[name].append(100 * float(np.linalg.norm(error[close].mean(axis=0))))
         correct += int(np.sum((predicted[..., 3] > 0) == (target[..., 3] > 0.5)))
         frames += target[..., 3].size
-    return {"position_error_cm": {n: float(np.mean(e)) if e else None for n, e in errors.items()},
+
+    def mean(values: dict) -> dict:
+        return {n: float(np.mean(e)) if e else None for n, e in values.items()}
+
+    return {"position_error_cm": mean(errors), "near_position_error_cm": mean(near), "near_episode_bias_cm": mean(bias),
             "in_view_accuracy": correct / max(frames, 1)}
 
 
@@ -470,6 +487,9 @@ def summary_lines(m: dict) -> list[str]:
         *([("object position error on held-out frames in view: "
             + ", ".join(f"{n} {v:.1f} cm" if v is not None else f"{n} -" for n, v in located["position_error_cm"].items())
             + f"; in view right in {100 * located['in_view_accuracy']:.0f} %")] if located else []),
+        *([("within 30 cm of the camera: " + ", ".join(
+            f"{n} {v:.1f} cm (per-episode bias {located['near_episode_bias_cm'][n]:.1f} cm)" if v is not None else f"{n} -"
+            for n, v in located["near_position_error_cm"].items()))] if located and "near_position_error_cm" in located else []),
         "action types (" + ", ".join(ACTION_TYPE_NAMES) + "): macro-F1 "
         + ", ".join(f"{n} {v:.3f}" for n, v in m["action_type_macro_f1_by_model"].items())
         + "; timing error " + ", ".join(f"{n} {v:.1f}" if v is not None else f"{n} -"
