@@ -57,9 +57,9 @@ def training_cameras(scenario, ports=("rgb_left", "rgb_right")) -> tuple:
     for port in ports:
         X_TcpCamera, _ = camera_in_tcp(scenario, port)
         config = next(c.config for c in scenario.cameras if c.rgb_port == port)
-        intrinsics = config.MakeCameras()[0].core().intrinsics()
+        core = config.MakeCameras()[0].core()
+        intrinsics, clipping = core.intrinsics(), core.clipping()
         fov_y = float(np.degrees(2.0 * np.arctan(0.5 * intrinsics.height() / intrinsics.focal_y())))
-        clipping = config.MakeCameras()[0].core().clipping()
         specs.append(CameraSpec(port, intrinsics.width(), intrinsics.height(), fov_y, clipping.near(), clipping.far(),
                                 tuple(X_TcpCamera.GetAsMatrix4().ravel())))
     return tuple(specs)

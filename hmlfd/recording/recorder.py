@@ -21,6 +21,14 @@ RGB_INPUTS = ("rgb_left", "rgb_right")
 DEPTH_INPUTS = ("depth",)
 
 
+def clipped_depth(image, max_depth: float) -> np.ndarray:
+    """A depth image (ImageDepth32F) as recorded: float32 metres, out of range or beyond
+    `max_depth` stored as max_depth."""
+    depth = np.array(image.data, dtype=np.float32)
+    depth[~np.isfinite(depth) | (depth > max_depth)] = max_depth
+    return depth
+
+
 class EpisodeLog:
     """Samples as lists of arrays; one per context (a fresh context starts empty)."""
 
@@ -72,7 +80,5 @@ class DemonstrationRecorder(LeafSystem):
         for name in RGB_INPUTS:
             sample[name] = np.array(self.GetInputPort(name).Eval(context).data[:, :, :3], dtype=np.uint8)
         for name in DEPTH_INPUTS:
-            depth = np.array(self.GetInputPort(name).Eval(context).data, dtype=np.float32)
-            depth[~np.isfinite(depth) | (depth > self._max_depth)] = self._max_depth
-            sample[name] = depth
+            sample[name] = clipped_depth(self.GetInputPort(name).Eval(context), self._max_depth)
         self.log(context).append(sample)

@@ -120,12 +120,13 @@ def _init_worker(scenario_yaml: str, settings: ViewSettings, seed: int) -> None:
     h = station_handles(station, scenario)
     plant_context = h.plant.GetMyMutableContextFromRoot(context)
     _WORKER.update(scenario=scenario, station=station, context=context, plant=h.plant, plant_context=plant_context,
-                   handles=h, kinematics=Ur10Kinematics.from_scenario(scenario), settings=settings, seed=seed,
+                   kinematics=Ur10Kinematics.from_scenario(scenario), settings=settings, seed=seed,
                    X_WBox=h.plant.EvalBodyPoseInWorld(plant_context, h.plant.GetBodyByName(scenario.task.box_model)))
 
 
 def _render(job) -> dict:
     """One view: job = (index, joints (6), gripper (1), ee_pose (7), object_poses (14))."""
+    from hmlfd.recording.recorder import clipped_depth
     from hmlfd.world.station import set_robot_configuration
 
     index, q, gripper, ee_pose, object_poses = job
@@ -139,8 +140,7 @@ def _render(job) -> dict:
     out = {}
     for key in ("rgb_left", "rgb_right"):
         out[key] = np.array(station.GetOutputPort(key).Eval(context).data[:, :, :3], dtype=np.uint8)
-    depth = np.array(station.GetOutputPort("depth").Eval(context).data, dtype=np.float32)
-    depth[~np.isfinite(depth) | (depth > scenario.recorder.max_depth)] = scenario.recorder.max_depth
+    depth = clipped_depth(station.GetOutputPort("depth").Eval(context), scenario.recorder.max_depth)
     out["depth"] = depth.astype(np.float16)
     for key in ("ee_pose", "object_poses", "joints", "gripper"):
         out[key] = np.array(station.GetOutputPort(key).Eval(context), dtype=np.float64)
@@ -257,14 +257,16 @@ def load_views(path: Path, image_size: int = 128) -> ViewFrames:
     """A views file as the encoder's training reads it, every array checked."""
     import h5py
 
+    from hmlfd.recording.dataset import IMAGE_KEYS, OBS_KEYS
+
     count, _ = read_views_info(path)
     with h5py.File(path, "r") as f:
         obs = {key: f["views"][key][()] for key in VIEW_KEYS}
     obs["depth"] = obs["depth"].astype(np.float32)
-    shapes = {"rgb_left": (image_size, image_size, 3), "rgb_right": (image_size, image_size, 3),
-              "depth": (image_size, image_size, 1), "ee_pose": (7,), "object_poses": (14,), "joints": (6,),
-              "gripper": (1,)}
-    for key, shape in shapes.items():
+    for key in VIEW_KEYS:  # the shapes a demonstration's obs have
+        shape = OBS_KEYS[key][0]
+        if key in IMAGE_KEYS:
+            shape = (image_size, image_size, shape[2])
         if obs[key].shape != (count, *shape):
             raise HmlfdError(f"{path}: views/{key} has shape {obs[key].shape}, expected {(count, *shape)}")
         if obs[key].dtype.kind == "f" and not np.all(np.isfinite(obs[key])):

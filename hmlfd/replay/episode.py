@@ -122,7 +122,8 @@ def add_policy(builder: DiagramBuilder, station, scenario: Scenario, mode: str, 
     """Adds the learned controller of `mode` (lstm, hierarchical or privileged), its observation
     inputs wired from `station`, and returns its command outputs for the caller to connect.
     `pose_error` (privileged only) moves the true poses by a perception stage's error first."""
-    if pose_error is not None and pose_error.any and mode != "privileged":
+    pose_error = pose_error if pose_error is not None and pose_error.any else None
+    if pose_error is not None and mode != "privileged":
         raise HmlfdError(f"a pose error is for the privileged diagnostic, not mode {mode!r}")
     if bundle is None:
         raise HmlfdError(f"mode {mode!r} needs a policy bundle")
@@ -138,7 +139,7 @@ def add_policy(builder: DiagramBuilder, station, scenario: Scenario, mode: str, 
         if getattr(ports, name) is None:
             continue
         source = station.GetOutputPort(name)
-        if name == "object_poses" and pose_error is not None and pose_error.any:
+        if name == "object_poses" and pose_error is not None:
             error_system = builder.AddNamedSystem("object_pose_error", ObjectPoseErrorSystem(
                 source.size() // POSE_SIZE, pose_error, scenario.recorder.rate_hz))
             builder.Connect(source, error_system.get_input_port())
