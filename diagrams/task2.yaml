@@ -66,6 +66,11 @@ task:
   cup_region: {low: [0.50, -0.15], high: [0.80, 0.15]}    # 30 cm x 30 cm, random yaw
   nut_region: {low: [0.45, 0.30], high: [0.65, 0.50]}     # 20 cm x 20 cm, random yaw
   place_region: {low: [0.35, -0.05], high: [0.55, 0.15]}  # 20 cm x 20 cm, final cup target
+  # the predicates' thresholds (hmlfd/world/predicates.py): picked is held within held_distance
+  # of the tcp and lifted_height above the support; resting is within resting_tolerance of it
+  lifted_height: 0.05
+  held_distance: 0.08
+  resting_tolerance: 0.012
 demonstrator:
   # Algorithm 1's "joint limits retrieved randomly from a set of predefined valid joint values":
   # each episode draws one set, which decides the wrist branch of every IK solution.
@@ -92,6 +97,10 @@ hierarchy:
   lift_height: 0.20
   speed_fraction: 0.4
   stall_time: 20.0
+  # the support is the most populated support_bin of the seen points' heights; points nearer
+  # the camera than self_margin beyond the tcp are the gripper itself
+  support_bin: 0.01
+  self_margin: 0.015
   # the joint limits the skills' IK solves within: both of the teacher's wrist branches
   joint_lower: [-3.1416, -3.1416, -3.1416, -6.2832, -3.1416, -6.2832]
   joint_upper: [3.1416, 0.0, 3.1416, 6.2832, 3.1416, 6.2832]

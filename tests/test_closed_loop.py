@@ -24,7 +24,6 @@ from hmlfd.recording.demonstrator import CONTACT_ARRIVAL_TOLERANCE, DONE, sample
 from hmlfd.recording.episode import build_record_diagram, initial_object_poses
 from hmlfd.replay.controller import temporal_ensemble
 from hmlfd.world.models import located_at
-from hmlfd.world.predicates import LIFTED_HEIGHT
 from hmlfd.world.station import set_robot_configuration, station_handles
 
 from conftest import SCRIPTS
@@ -114,7 +113,7 @@ def test_expert_goes_on_with_a_cup_pinched_by_its_wall(scenario):
     h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName("cup"),
                             RigidTransform(X_WTcp.translation() + [0.0, 0.034, -0.02]))
     h.plant.SetPositions(plant_context, h.gripper, np.full(2, 0.005 / 2))
-    assert X_WTcp.translation()[2] - 0.02 > LIFTED_HEIGHT  # lifted off the table
+    assert X_WTcp.translation()[2] - 0.02 > scenario.task.lifted_height  # lifted off the table
     new, _ = demo._expert_check(demo_context, plan, context.get_time())
     assert new.message == "the cup is in the gripper already"
     assert new.phase == 2 and new.segment.g1 == 0.0  # the close is done; the gripper stays shut
@@ -548,10 +547,11 @@ def test_dagger_run_killed_mid_round_keeps_its_rollouts_and_last_policy(two_demo
     assert '"round": 0' in summary and '"labelled_steps"' in summary
 
 
-def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos, tmp_path, scenario):
-    """An encoder with the object-locating heads, trained with random shifts: training reports the
-    held-out position error from the recorded true poses, and the replay diagram of its bundle
-    reads images only."""
+@pytest.mark.parametrize("locator", ["linear", "keypoints"])
+def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos, tmp_path, scenario, locator):
+    """An encoder with the object-locating heads (either locator), trained with random shifts:
+    training reports the held-out position error from the recorded true poses, and the replay
+    diagram of its bundle reads images only."""
     from hmlfd.learning.recurrent import RecurrentConfig
     from hmlfd.learning.train_policy import Schedule, train_policy
     from hmlfd.replay.episode import build_replay_diagram
@@ -561,7 +561,9 @@ def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos
     recurrent = RecurrentConfig(chunk=3, joint_target="tcp", anchors=("cup", "nut", "box"),
                                 state_inputs=("box_in_tcp", "tcp_height", "gripper"))
     metrics = train_policy([two_demos], tmp_path / "bundle", schedule=tiny, make_figures=False, comparison=False,
-                           recurrent=recurrent, encoder_options={"locate_objects": 2, "random_shift": 4})
+                           recurrent=recurrent,
+                           encoder_options={"locate_objects": 2, "random_shift": 4, "locator": locator})
+    assert metrics["encoder"]["locator"] == locator
     located = metrics["encoder"]["held_out_locations"]
     assert set(located["position_error_cm"]) == {"cup", "nut"}
     assert set(located["near_position_error_cm"]) == set(located["near_episode_bias_cm"]) == {"cup", "nut"}
@@ -572,6 +574,8 @@ def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos
     assert 0.0 <= located["in_view_accuracy"] <= 1.0
     bundle = load_bundle(tmp_path / "bundle")
     assert bundle.config.encoder.locate_objects == 2 and bundle.encoder.locator is not None
+    assert bundle.config.encoder.locator == locator and len(bundle.config.encoder.stereo) == (
+        20 if locator == "keypoints" else 0)
     rc = bundle.config.recurrent  # the LSTM aims with what the head locates, seen from the tcp
     assert rc.located == 2 and len(rc.camera) == 16 and rc.feature_dim == 256 + 8
     rd = build_replay_diagram(scenario, "lstm", bundle)

@@ -129,6 +129,13 @@ def test_predicates_reject_wrong_worlds(scenario):
     on_table_in_box_area = TaskPoses(cup=RigidTransform([0.6, -0.5, 0.0]), nut=nut_in, box=box, tcp=tcp)
     assert not step_passed(5, on_table_in_box_area, task)
     assert not step_passed(0, ok, task)  # the cup is not in the gripper
+    # the thresholds are the scenario's: a cup held 6 cm from the tcp is picked under the default
+    # held_distance (8 cm), not under 5 cm; one 4 cm up is not lifted, unless lifted_height is 3 cm
+    held_cup = TaskPoses(cup=RigidTransform([0.3, 0.0, 0.10]), nut=nut_in, box=box, tcp=RigidTransform([0.3, 0.0, 0.16]))
+    assert step_passed(0, held_cup, task)
+    assert not step_passed(0, held_cup, dataclasses.replace(task, held_distance=0.05))
+    low_cup = TaskPoses(cup=RigidTransform([0.3, 0.0, 0.04]), nut=nut_in, box=box, tcp=RigidTransform([0.3, 0.0, 0.09]))
+    assert not step_passed(0, low_cup, task) and step_passed(0, low_cup, dataclasses.replace(task, lifted_height=0.03))
 
 
 def test_command_noise_drives_the_arm_off_plan_and_records_the_plan(record_diagram, scenario):

@@ -14,7 +14,9 @@ from hmlfd.learning.action_types import (
     GRASP, NON_GRIPPER, RELEASE, ActionTypeConfig, action_types, segments, transitions)
 from hmlfd.learning.bundle import PolicyConfig, load_bundle, load_encoder
 from hmlfd.learning.demo_data import load_demonstrations
-from hmlfd.learning.encoder import ENCODER_PRESETS, FEATURES, StereoDepthEncoder, depth_targets, rmse_loss
+from hmlfd.learning.encoder import (
+    ENCODER_PRESETS, FEATURES, EncoderConfig, StereoDepthEncoder, depth_targets, project, random_shift, rmse_loss,
+    triangulate)
 from hmlfd.learning.metrics import boundary_scores, macro_f1
 from hmlfd.learning.recurrent import RecurrentConfig, RecurrentPolicy, sequence_loss
 
@@ -70,6 +72,51 @@ def test_encoder_shapes(preset, channels):
         assert sum(p.numel() for p in encoder.parameters()) == 42_759_680
     with pytest.raises(HmlfdError, match="expects RGB images"):
         encoder.features(stereo[:, 0, :64], stereo[:, 1, :64])
+
+
+def test_keypoint_locator_triangulates_what_it_sees(scenario):
+    """The stereo pair's geometry from the scenario: a point projected into both wrist images
+    and triangulated back is the point (to 0.1 mm within a metre); the keypoint encoder's last 8
+    features are its keypoints, and what it locates is their triangulation."""
+    from dataclasses import replace
+
+    from hmlfd.learning.privileged import stereo_geometry
+
+    stereo = stereo_geometry(scenario)
+    fx, fy, cx, cy = stereo[:4]
+    assert fx == pytest.approx(64 / np.tan(np.radians(37.5))) and (cx, cy) == (63.5, 63.5)
+    # the right camera sits 10 cm from the left, along the left camera's y axis (task2.yaml)
+    assert np.allclose(np.reshape(stereo[4:], (4, 4))[:3, 3], [0.0, -0.1, 0.0])
+    points = torch.tensor([[0.02, -0.03, 0.12], [0.1, 0.05, 0.6], [-0.2, 0.15, 0.95]])
+    keypoints, depth = project(points, stereo)
+    # vertical stereo: the same column in both images, a disparity of f b / z in the rows
+    assert torch.allclose(keypoints[:, 0], keypoints[:, 2])
+    assert torch.allclose((keypoints[:, 3] - keypoints[:, 1]) * fy, fy * 0.1 / points[:, 2], rtol=1e-4)
+    assert torch.allclose(depth, points[:, 2:].repeat(1, 2))
+    assert torch.allclose(triangulate(keypoints, stereo), points, atol=1e-4)
+    cfg = replace(ENCODER_PRESETS["default"], locate_objects=2, locator="keypoints", stereo=stereo)
+    encoder = StereoDepthEncoder(cfg).eval()
+    stereo_pair = torch.randint(0, 256, (3, 2, 128, 128, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        features = encoder.features(stereo_pair[:, 0], stereo_pair[:, 1])
+        located = encoder.locate(features)
+    assert features.shape == (3, FEATURES) and located.shape == (3, 2, 4)
+    keypoints = features[:, -8:].reshape(3, 2, 4)
+    assert torch.equal(encoder.keypoints_of(features), keypoints)
+    assert torch.all(keypoints.abs() <= 64 / fx)  # a spatial-softmax mean lies in the image
+    assert torch.allclose(located[..., :3], triangulate(keypoints, stereo))
+    # random shifts say how far each image's content moved, which its keypoint target moves by
+    dot = torch.zeros(4, 2, 16, 16, 3, dtype=torch.uint8)
+    dot[:, :, 5, 7] = 255
+    shifted, moved = random_shift(dot, 3, torch.Generator().manual_seed(0), with_shifts=True)
+    for b in range(4):
+        for k in range(2):
+            row, column = (shifted[b, k, :, :, 0] == 255).nonzero()[0].tolist()
+            assert moved[b, k].tolist() == [column - 7, row - 5]
+    with pytest.raises(HmlfdError, match="stereo pair's geometry"):
+        EncoderConfig("default", locate_objects=2, locator="keypoints")
+    with pytest.raises(HmlfdError, match="locator must be one of"):
+        EncoderConfig("default", locator="ransac")
 
 
 @pytest.mark.parametrize("mode,heads", [("segmentation", {"action_type": 3}), ("controller", {"action": 7}),

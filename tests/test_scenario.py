@@ -51,5 +51,10 @@ def test_bad_values_are_reported(tmp_path):
     bad.write_text(DEFAULT_SCENARIO.read_text().replace("joint_upper: [3.1416, 0.0,", "joint_upper: [3.1416, -4.0,"))
     with pytest.raises(HmlfdError, match="hierarchy.joint_lower and joint_upper"):
         load_scenario(bad)
+    for old, new, message in (("held_distance: 0.08", "held_distance: 0.0", "task.held_distance must be positive"),
+                              ("self_margin: 0.015", "self_margin: -0.01", "hierarchy.self_margin must be positive")):
+        bad.write_text(DEFAULT_SCENARIO.read_text().replace(old, new))
+        with pytest.raises(HmlfdError, match=message):
+            load_scenario(bad)
     with pytest.raises(HmlfdError, match="not found"):
         load_scenario(tmp_path / "missing.yaml")

@@ -147,6 +147,26 @@ def camera_in_tcp(scenario, rgb_port: str):
     return X_TcpBase @ config.X_PB.GetDeterministicValue(), float(tan_half)
 
 
+def stereo_geometry(scenario, ports=("rgb_left", "rgb_right")) -> tuple:
+    """The stereo pair's geometry as the keypoint locator triangulates with it (EncoderConfig.stereo):
+    fx, fy, cx, cy (pixels; both cameras alike) and the right camera's pose in the left camera's
+    frame (4 x 4, row-major)."""
+    configs = []
+    for port in ports:
+        matches = [c.config for c in scenario.cameras if c.rgb_port == port]
+        if not matches:
+            raise HmlfdError(f"the scenario has no camera exporting {port!r} (the policy's images come from it)")
+        configs.append(matches[0].MakeCameras()[0].core().intrinsics())
+    left, right = configs
+    values = [(i.width(), i.height(), i.focal_x(), i.focal_y(), i.center_x(), i.center_y()) for i in configs]
+    if not np.allclose(values[0], values[1]):
+        raise HmlfdError(f"the keypoint locator needs a stereo pair with equal intrinsics; {ports[0]} has "
+                         f"{values[0]}, {ports[1]} {values[1]}")
+    X_TcpLeft, X_TcpRight = (camera_in_tcp(scenario, port)[0] for port in ports)
+    X_LeftRight = X_TcpLeft.inverse() @ X_TcpRight
+    return (left.focal_x(), left.focal_y(), left.center_x(), left.center_y(), *X_LeftRight.GetAsMatrix4().ravel())
+
+
 def object_locations(ee_pose: np.ndarray, object_poses: np.ndarray, X_TcpCamera, tan_half_fov: float,
                      max_range: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """(T, objects, 3) each object's position (its located_at, as the privileged features read

@@ -29,9 +29,10 @@ from hmlfd.learning.action_types import ACTION_TYPE_NAMES, ActionTypeConfig, act
 from hmlfd.learning.bundle import PolicyBundle, PolicyConfig, load_encoder, save_bundle, training_cameras
 from hmlfd.learning.demo_data import load_demonstrations
 from hmlfd.learning.encoder import (
-    ENCODER_PRESETS, LOCATION_SCALE, StereoDepthEncoder, depth_targets, encode_frames, located_features, random_shift,
-    rmse_loss)
-from hmlfd.learning.privileged import box_position, left_camera_in_tcp, object_locations, object_symmetries, privileged_features
+    ENCODER_PRESETS, LOCATION_SCALE, LOCATORS, EncoderConfig, StereoDepthEncoder, depth_targets, encode_frames,
+    located_features, project, random_shift, rmse_loss)
+from hmlfd.learning.privileged import (
+    box_position, left_camera_in_tcp, object_locations, object_symmetries, privileged_features, stereo_geometry)
 from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
 from hmlfd.learning.recurrent import (
     ACTION_DIM, ANCHORS, IGNORED_ACTION_TYPE, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyEnsemble, PolicyNormalization, RecurrentConfig,
@@ -69,10 +70,18 @@ class EncoderObjective(torch.nn.Module):
         self.encoder = encoder
 
     def forward(self, stereo):
+        shifts = torch.zeros(len(stereo), 2, 2)
         if self.training:
-            stereo = random_shift(stereo, self.encoder.cfg.random_shift)
+            stereo, shifts = random_shift(stereo, self.encoder.cfg.random_shift, with_shifts=True)
         features = self.encoder.features(stereo[:, 0], stereo[:, 1])
-        locations = self.encoder.locate(features).flatten(1) if self.encoder.locator is not None else None
+        locations = None
+        if self.encoder.locator is not None:
+            located = self.encoder.locate(features)
+            if self.encoder.keypoints:  # the loss reads the keypoints, less the shift the image was given
+                fx, fy = self.encoder.cfg.stereo[:2]
+                moved = (shifts / torch.tensor([fx, fy])).flatten(1)[:, None]  # (B, 1, 4): left x, y, right x, y
+                located = torch.cat([located, self.encoder.keypoints_of(features) - moved], dim=-1)
+            locations = located.flatten(1)
         return self.encoder.decoder(features), locations
 
 
@@ -82,12 +91,31 @@ def location_targets(demo, encoder_cfg, camera) -> np.ndarray:
     return np.concatenate([positions, in_view[..., None]], axis=-1).reshape(len(demo), -1)[:, :4 * encoder_cfg.locate_objects]
 
 
-def location_loss(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Position RMSE (in LOCATION_SCALE units) over the objects in view, plus the in-view cross-entropy."""
-    p, t = predicted.reshape(len(predicted), -1, 4), target.reshape(len(target), -1, 4)
+KEYPOINT_SCALE_PX = 32.0  # a keypoint error of this many pixels weighs as much as a position error of LOCATION_SCALE
+
+
+def location_loss(predicted: torch.Tensor, target: torch.Tensor, encoder_cfg: EncoderConfig) -> torch.Tensor:
+    """The linear locator: position RMSE (in LOCATION_SCALE units) over the objects in view. The
+    keypoint locator: the mean pixel distance of each image's keypoint from the true point's
+    projection, over the images it lies in. Both plus the in-view cross-entropy."""
+    t = target.reshape(len(target), -1, 4)
     seen = t[..., 3]
-    squared = ((p[..., :3] - t[..., :3]) ** 2).sum(-1) / LOCATION_SCALE ** 2
-    position = torch.sqrt((squared * seen).sum() / seen.sum().clamp(min=1.0) + 1e-12)
+    if encoder_cfg.locator == "keypoints":
+        p = predicted.reshape(len(predicted), -1, 8)
+        truth, depth = project(t[..., :3], encoder_cfg.stereo)
+        fx, fy = encoder_cfg.stereo[:2]
+        scale = torch.tensor([fx, fy, fx, fy], dtype=p.dtype)
+        pixels = (p[..., 4:] - truth) * scale  # (B, n, 4)
+        half = 0.5 * encoder_cfg.image_size
+        inside = [((depth[..., i] > 0.02) & (truth[..., 2 * i:2 * i + 2] * scale[:2]).abs().lt(half).all(-1)).float()
+                  for i in range(2)]
+        distance = [torch.sqrt((pixels[..., 2 * i:2 * i + 2] ** 2).sum(-1) + 1e-6) for i in range(2)]
+        mask = torch.stack(inside, -1) * seen[..., None]  # in the left view (the in-view label) and in this image
+        position = (torch.stack(distance, -1) * mask).sum() / mask.sum().clamp(min=1.0) / KEYPOINT_SCALE_PX
+    else:
+        p = predicted.reshape(len(predicted), -1, 4)
+        squared = ((p[..., :3] - t[..., :3]) ** 2).sum(-1) / LOCATION_SCALE ** 2
+        position = torch.sqrt((squared * seen).sum() / seen.sum().clamp(min=1.0) + 1e-12)
     return position + 0.1 * nn.functional.binary_cross_entropy_with_logits(p[..., 3], seen)
 
 
@@ -105,7 +133,7 @@ def train_encoder(encoder: StereoDepthEncoder, demos, schedule: Schedule, seed: 
         reconstruction, locations = outputs
         total = rmse_loss(reconstruction, packed[:, :depth_size].reshape(-1, *shape))
         if locations is not None:
-            total = total + location_loss(locations, packed[:, depth_size:])
+            total = total + location_loss(locations, packed[:, depth_size:], encoder.cfg)
         return total
 
     return fit(EncoderObjective(encoder), stereo, targets, loss, schedule.encoder_epochs, schedule.encoder_batch,
@@ -346,12 +374,15 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
         _require_object_poses(demos, "the privileged diagnostic")
     elif encoder_dir is not None:
         encoder_cfg, encoder = load_encoder(encoder_dir, preset)
-    else:
-        encoder_cfg = replace(encoder_cfg, **(encoder_options or {}))
+    scenario = recorded_scenario(paths[0])
+    if not privileged and encoder_dir is None:
+        options = dict(encoder_options or {})
+        if options.get("locator") == "keypoints" and options.get("locate_objects"):
+            options["stereo"] = stereo_geometry(scenario)  # what the keypoints are triangulated with
+        encoder_cfg = replace(encoder_cfg, **options)
         encoder = StereoDepthEncoder(encoder_cfg)
     t = time.perf_counter()
     camera = None
-    scenario = recorded_scenario(paths[0])
     if encoder is not None and encoder.locator is not None:
         _require_object_poses(demos, "locating objects")
         camera = left_camera_in_tcp(scenario)
@@ -430,6 +461,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
                     "train_rmse_m": reconstruction_rmse_m(encoder, train[:4]) if encoder else None,
                     "valid_rmse_m": reconstruction_rmse_m(encoder, valid) if encoder else None,
                     "locate_objects": encoder_cfg.locate_objects, "random_shift": encoder_cfg.random_shift,
+                    "locator": encoder_cfg.locator,
                     "held_out_locations": location_errors(encoder, valid, camera) if camera else None},
         "final_loss": final_losses, "action_types": vars(action_config),
         "state_inputs": list(recurrent.state_inputs), "joint_target": recurrent.joint_target,
@@ -550,6 +582,9 @@ def main(argv=None) -> int:
     p.add_argument("--locate-objects", action="store_true",
                    help="give a new encoder the auxiliary head that locates the cup and the nut in the left camera's "
                    "frame (trained from the recorded true poses, which replay never gives the policy)")
+    p.add_argument("--locator", choices=LOCATORS, default="linear",
+                   help="with --locate-objects: how the head locates (linear: a regression from the 256 features; "
+                   "keypoints: a spatial-softmax keypoint in each image, triangulated; default %(default)s)")
     p.add_argument("--random-shift", type=non_negative_int, default=0, metavar="PIXELS",
                    help="random-shift augmentation of a new encoder's training images (default 0: none; robomimic uses 4)")
     p.add_argument("--views", type=Path, action="append", default=[], metavar="FILE",
@@ -591,7 +626,7 @@ def main(argv=None) -> int:
                            make_figures=not args.no_figures, recurrent=recurrent, comparison=not args.no_comparison,
                            ensemble_decay=args.ensemble_decay, max_demos=args.max_demos,
                            encoder_options={"locate_objects": 2 if args.locate_objects else 0,
-                                            "random_shift": args.random_shift},
+                                            "random_shift": args.random_shift, "locator": args.locator},
                            rollout_frames=args.rollout_frames, rollout_weight=args.rollout_weight,
                            rollout_action_types=not args.no_rollout_action_types, views=args.views)
     print(f"policy ({args.preset}) trained on {metrics['demos']['train']} demonstrations in {metrics['train_s']:.0f} s "

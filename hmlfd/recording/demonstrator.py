@@ -30,7 +30,7 @@ from hmlfd.motion import primitives as motion
 from hmlfd.motion.primitives import GRIP_MARGIN
 from hmlfd.world.models import load_grasp_points, located_at
 from hmlfd.world.predicates import (
-    HELD_DISTANCE, LIFTED_HEIGHT, NUM_STEPS, STEP_NAMES, TaskPoses, cup_in_box, is_upright, nut_in_cup, step_passed)
+    NUM_STEPS, STEP_NAMES, TaskPoses, cup_in_box, is_upright, nut_in_cup, step_passed)
 from hmlfd.world.scenario import Scenario
 
 SETTLE_TIME = 0.6  # s held still at the very end, before the last step is scored
@@ -327,7 +327,7 @@ class ScriptedDemonstrator(LeafSystem):
             # from how the object hangs, so it goes on from there)
             closed_on_it = g < self._opening(target) - GRIP_MARGIN
             if name in ("above", "descend") and self._holds(poses, tcp, target) and closed_on_it \
-                    and poses[self._body[target]].translation()[2] > self._support(st.step, poses) + LIFTED_HEIGHT / 2:
+                    and poses[self._body[target]].translation()[2] > self._support(st.step, poses) + self._scenario.task.lifted_height / 2:
                 return st.step, PICK_PHASES.index("close"), {"X_grasp": tcp, "opening": self._opening(target)}, \
                     f"the {target} is in the gripper already"
             X_planned = st.memory.get("X_WO")
@@ -362,7 +362,7 @@ class ScriptedDemonstrator(LeafSystem):
         return min(self._scenario.gripper.max_opening, width + GRIP_MARGIN)
 
     def _holds(self, poses, tcp, name) -> bool:
-        return float(np.linalg.norm(poses[self._body[name]].translation() - tcp.translation())) < HELD_DISTANCE
+        return float(np.linalg.norm(poses[self._body[name]].translation() - tcp.translation())) < self._scenario.task.held_distance
 
     def _nut_over_cup(self, context, st: DemoState) -> bool:
         """Carrying the nut to the cup or lowering it (step 4), and it is where it drops into the cup

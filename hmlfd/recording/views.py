@@ -81,7 +81,7 @@ def view_poses(rng, q, ee_pose, object_poses, kinematics, task, X_WBox, settings
     X_tcp, X_tcp_view = _pose(ee_pose), kinematics.tcp_pose(q_view)
     cup, nut = _pose(object_poses[:7]), _pose(object_poses[7:])
     moved = {}
-    cup_held = held(cup, X_tcp, min_height=0.01)
+    cup_held = held(cup, X_tcp, 0.01, task)
     if cup_held:
         moved["cup"] = X_tcp_view @ X_tcp.inverse() @ cup
     else:
@@ -95,7 +95,7 @@ def view_poses(rng, q, ee_pose, object_poses, kinematics, task, X_WBox, settings
     p_nut_in_cup = cup.inverse() @ nut.translation()
     if np.hypot(p_nut_in_cup[0], p_nut_in_cup[1]) < NUT_IN_CUP_RADIUS and p_nut_in_cup[2] > -0.005:
         moved["nut"] = moved["cup"] @ cup.inverse() @ nut  # in the cup: with the cup
-    elif held(nut, X_tcp, min_height=0.01):
+    elif held(nut, X_tcp, 0.01, task):
         moved["nut"] = X_tcp_view @ X_tcp.inverse() @ nut
     else:
         shift = np.append(rng.uniform(-settings.object_shift, settings.object_shift, 2), 0.0)

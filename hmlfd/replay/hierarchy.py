@@ -37,15 +37,13 @@ from hmlfd.world.scenario import HierarchyConfig
 
 LSTM, SKILL = 0, 1
 SKILL_PHASES = ("search", "view", "approach", "descend", "close", "lift")
-SUPPORT_BIN = 0.01  # m: the support is the most populated height bin of the seen points
-SELF_MARGIN = 0.015  # m beyond the tcp along the camera axis: nearer points are the gripper itself
 
 
-def support_height(points_W: np.ndarray) -> float:
-    """Height of the surface the objects stand on: the mode of the seen points' heights (1 cm
-    bins). A low percentile is fooled near the table's edge, where the camera sees its sides."""
+def support_height(points_W: np.ndarray, bin_size: float = HierarchyConfig.support_bin) -> float:
+    """Height of the surface the objects stand on: the mode of the seen points' heights (bins of
+    `bin_size`). A low percentile is fooled near the table's edge, where the camera sees its sides."""
     z = points_W[:, 2]
-    edges = np.arange(z.min(), z.max() + 2 * SUPPORT_BIN, SUPPORT_BIN)
+    edges = np.arange(z.min(), z.max() + 2 * bin_size, bin_size)
     counts, edges = np.histogram(z, edges)
     k = int(np.argmax(counts))
     return float(np.median(z[(z >= edges[k]) & (z <= edges[k + 1])]))
@@ -166,7 +164,7 @@ class HierarchicalSwitch(LeafSystem):
         X_WC = self.get_input_port(5).Eval(context)
         q = self.get_input_port(3).Eval(context)
         tcp_depth = (X_WC.inverse() @ self._kin.tcp_pose(q).translation())[2]
-        keep = np.isfinite(depth.ravel()) & (depth.ravel() > tcp_depth + SELF_MARGIN) & (depth.ravel() < 1.5)
+        keep = np.isfinite(depth.ravel()) & (depth.ravel() > tcp_depth + self._cfg.self_margin) & (depth.ravel() < 1.5)
         return depth_points(np.where(np.isfinite(depth), depth, 0.0), X_WC.GetAsMatrix4(), self._K)[keep]
 
     def _look_from(self, q0, xy, height, yaw=None):
@@ -185,7 +183,7 @@ class HierarchicalSwitch(LeafSystem):
         p = self._kin.tcp_pose(q0).translation()
         # With no support below the tcp in sight (the camera looks up or sideways), search above
         # the surface the robot itself stands on.
-        floor_z = support_height(points) if len(points) else p[2]
+        floor_z = support_height(points, self._cfg.support_bin) if len(points) else p[2]
         if floor_z >= p[2]:
             floor_z = float(self._kin.X_WBase.translation()[2])
         q_search, X = self._look_from(q0, p[:2], floor_z + self._cfg.search_height)
@@ -199,7 +197,7 @@ class HierarchicalSwitch(LeafSystem):
     def _look(self, context, st: HierarchyState):
         """(points, floor_z) the wrist depth camera sees now."""
         points = self._seen_points(context)
-        floor_z = support_height(points) if len(points) else st.floor_z
+        floor_z = support_height(points, self._cfg.support_bin) if len(points) else st.floor_z
         return points, floor_z
 
     def _next_phase(self, context, st: HierarchyState, t: float) -> HierarchyState:

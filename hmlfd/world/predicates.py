@@ -20,9 +20,6 @@ STEP_NAMES = (
     "place_cup_on_table",
 )
 NUM_STEPS = len(STEP_NAMES)
-LIFTED_HEIGHT = 0.05  # m the object's base must be above its support to count as picked
-HELD_DISTANCE = 0.08  # m between the object's origin and the tcp for "in the gripper"
-RESTING_TOLERANCE = 0.012  # m between an object's base and the surface it rests on
 
 
 @dataclass
@@ -45,15 +42,15 @@ def is_upright(X_WO: RigidTransform, tolerance_deg: float) -> bool:
     return float(z[2]) >= np.cos(np.radians(tolerance_deg))
 
 
-def held(X_WO: RigidTransform, X_WTcp: RigidTransform, min_height: float) -> bool:
-    near = np.linalg.norm(X_WO.translation() - X_WTcp.translation()) < HELD_DISTANCE
+def held(X_WO: RigidTransform, X_WTcp: RigidTransform, min_height: float, task: TaskConfig) -> bool:
+    near = np.linalg.norm(X_WO.translation() - X_WTcp.translation()) < task.held_distance
     return near and X_WO.translation()[2] > min_height
 
 
 def cup_in_box(p: TaskPoses, task: TaskConfig) -> bool:
     p_B = p.box.inverse() @ p.cup.translation()
     inside = np.all(np.abs(p_B[:2]) < cup_room_in_box(task, clearance=-0.005))  # 5 mm of slack for contact
-    on_floor = abs(p_B[2] - task.box_floor_height) < RESTING_TOLERANCE
+    on_floor = abs(p_B[2] - task.box_floor_height) < task.resting_tolerance
     return bool(inside and on_floor and is_upright(p.cup, task.upright_tolerance_deg))
 
 
@@ -66,22 +63,22 @@ def nut_in_cup(p: TaskPoses, task: TaskConfig) -> bool:
 def cup_on_table_outside_box(p: TaskPoses, task: TaskConfig) -> bool:
     p_B = p.box.inverse() @ p.cup.translation()
     outside = np.any(np.abs(p_B[:2]) > task.box_outer_half_size + task.cup_outer_radius)
-    on_table = abs(p.cup.translation()[2]) < RESTING_TOLERANCE
+    on_table = abs(p.cup.translation()[2]) < task.resting_tolerance
     return bool(outside and on_table and is_upright(p.cup, task.upright_tolerance_deg))
 
 
 def step_passed(step: int, p: TaskPoses, task: TaskConfig) -> bool:
     """Whether step `step` (0-based, see STEP_NAMES) holds in the world `p`."""
     if step == 0:
-        return held(p.cup, p.tcp, LIFTED_HEIGHT)
+        return held(p.cup, p.tcp, task.lifted_height, task)
     if step == 1:
         return cup_in_box(p, task)
     if step == 2:
-        return held(p.nut, p.tcp, LIFTED_HEIGHT)
+        return held(p.nut, p.tcp, task.lifted_height, task)
     if step == 3:
         return nut_in_cup(p, task)
     if step == 4:
-        lifted = held(p.cup, p.tcp, p.box.translation()[2] + task.box_floor_height + LIFTED_HEIGHT)
+        lifted = held(p.cup, p.tcp, p.box.translation()[2] + task.box_floor_height + task.lifted_height, task)
         return lifted and nut_in_cup(p, task)
     if step == 5:
         return cup_on_table_outside_box(p, task) and nut_in_cup(p, task)

@@ -72,6 +72,10 @@ class TaskConfig:
     box_outer_half_size: float = 0.11
     box_floor_height: float = 0.01
     upright_tolerance_deg: float = 15.0
+    # The predicates' thresholds (hmlfd/world/predicates.py).
+    lifted_height: float = 0.05  # m the object's base must be above its support to count as picked
+    held_distance: float = 0.08  # m between the object's origin and the tcp for "in the gripper"
+    resting_tolerance: float = 0.012  # m between an object's base and the surface it rests on
 
 
 def cup_room_in_box(task: TaskConfig, clearance: float = 0.005) -> float:
@@ -129,6 +133,8 @@ class HierarchyConfig:
     speed_fraction: float = 0.4  # of the UR10 joint speed limits
     min_tcp_height: float = 0.012  # m above the support: the fingertips reach 10 mm below the tcp
     stall_time: float = 20.0  # s: an episode with no new step passed for this long has failed
+    support_bin: float = 0.01  # m: the support is the most populated height bin of the seen points
+    self_margin: float = 0.015  # m beyond the tcp along the camera axis: nearer points are the gripper itself
     # the joint limits the skills' IK solves within (rad; the teacher's two wrist branches together)
     joint_lower: list[float] = field(default_factory=lambda: [-3.1416, -3.1416, -3.1416, -6.2832, -3.1416, -6.2832])
     joint_upper: list[float] = field(default_factory=lambda: [3.1416, 0.0, 3.1416, 6.2832, 3.1416, 6.2832])
@@ -211,7 +217,13 @@ def check_scenario(s: Scenario, where: str) -> None:
             f"(at most {room:.4f} m)")
     if s.recorder.rate_hz <= 0:
         bad("recorder.rate_hz must be positive")
+    for key in ("lifted_height", "held_distance", "resting_tolerance"):
+        if getattr(s.task, key) <= 0:
+            bad(f"task.{key} must be positive")
     h = s.hierarchy
+    for key in ("support_bin", "self_margin"):
+        if getattr(h, key) <= 0:
+            bad(f"hierarchy.{key} must be positive")
     if len(h.joint_lower) != 6 or len(h.joint_upper) != 6 or any(lo >= hi for lo, hi in zip(h.joint_lower, h.joint_upper)):
         bad("hierarchy.joint_lower and joint_upper need 6 values each, lower < upper")
     ports = [p for c in s.cameras for p in (c.rgb_port, c.depth_port, c.label_port) if p]
