@@ -119,6 +119,57 @@ def test_short_hierarchical_episode(scenario, tiny_policy, tiny_nut_skill):
     assert list(result.step_success) == [-1] * 6 and not result.success  # a second reaches no step
 
 
+def test_hierarchical_controller_is_the_replay_hierarchy_as_one_system(scenario, tiny_policy, tiny_nut_skill):
+    """HierarchicalController, wired to the station as a diagram of your own would wire it, gives
+    the same commands as the replay diagram's hierarchical mode from the same state, and reports
+    who drives (mode)."""
+    import dataclasses
+
+    from hmlfd.errors import HmlfdError
+    from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
+    from hmlfd.replay.episode import WRIST_DEPTH_PORT, build_replay_diagram
+    from hmlfd.replay.hierarchy import HIERARCHICAL_INPUTS, HIERARCHICAL_OUTPUTS, HierarchicalController
+    from hmlfd.world.station import station_handles
+
+    library, _ = tiny_nut_skill
+    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
+    bundle = load_bundle(tiny_policy[0])
+    depth_camera = next(c.config for c in s.cameras if c.depth_port == WRIST_DEPTH_PORT)
+    builder = DiagramBuilder()
+    station = builder.AddSystem(build_station(s))
+    h = station_handles(station, s)
+    kinematics = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper, s.gripper.tcp_frame)
+    controller = builder.AddSystem(HierarchicalController(
+        bundle, library, s.hierarchy, kinematics, depth_camera, s.gripper.max_opening,
+        DrakeIk(h.plant, h.arm, h.gripper, s.gripper.tcp_frame)))
+    assert [controller.get_input_port(i).get_name() for i in range(controller.num_input_ports())] == list(HIERARCHICAL_INPUTS)
+    assert [controller.get_output_port(i).get_name() for i in range(controller.num_output_ports())] == list(HIERARCHICAL_OUTPUTS)
+    sources = {"depth": WRIST_DEPTH_PORT, "depth_camera_pose": f"{depth_camera.name}_pose"}
+    for port in HIERARCHICAL_INPUTS:
+        builder.Connect(station.GetOutputPort(sources.get(port, port)), controller.GetInputPort(port))
+    for port in ("joint_command", "gripper_command"):
+        builder.Connect(controller.GetOutputPort(port), station.GetInputPort(port))
+    diagram = builder.Build()
+    replay = build_replay_diagram(s, "hierarchical", bundle, library)
+    commands = []
+    for d, st in ((diagram, station), (replay.diagram, replay.station)):
+        context = d.CreateDefaultContext()
+        set_robot_configuration(st, st.GetMyMutableContextFromRoot(context), s, s.arm.home, s.gripper.max_opening)
+        Simulator(d, context).AdvanceTo(0.35)
+        station_context = st.GetMyContextFromRoot(context)
+        commands.append(np.concatenate([st.GetInputPort(p).Eval(station_context) for p in ("joint_command", "gripper_command")]))
+        if d is diagram:
+            mode = controller.GetOutputPort("mode").Eval(controller.GetMyContextFromRoot(context))
+            assert mode[0] == controller.switch.state(controller.switch.GetMyContextFromRoot(context)).mode
+            assert controller.samples_taken(context) == 4  # ticks at 0, 0.1, 0.2, 0.3 s
+    assert np.all(np.isfinite(commands[0])) and np.allclose(commands[0], commands[1], atol=1e-9)
+    assert controller.cameras == bundle.config.cameras and len(controller.cameras) == 2
+    privileged = dataclasses.replace(bundle, config=dataclasses.replace(
+        bundle.config, recurrent=dataclasses.replace(bundle.config.recurrent, observation="privileged")))
+    with pytest.raises(HmlfdError, match="drives a vision bundle"):
+        HierarchicalController(privileged, library, s.hierarchy, kinematics, depth_camera, s.gripper.max_opening)
+
+
 def test_replay_modes_need_their_inputs(scenario, tiny_policy, tmp_path):
     from hmlfd.errors import HmlfdError
     from hmlfd.replay.episode import build_replay_diagram

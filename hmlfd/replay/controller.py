@@ -257,24 +257,13 @@ LEARNED_INPUTS = ("rgb_left", "rgb_right", "object_poses", "ee_pose", "joints", 
 LEARNED_OUTPUTS = ("joint_command", "gripper_command", "action_type")
 
 
-class LearnedController(Diagram):
-    """The learned controller of a bundle as one Drake system (see the module's docstring for
-    its ports). `cameras` are the CameraSpecs it was trained with; `add_cameras` places them on
-    the gripper of a plant of your own."""
+class TrainingCameras:
+    """What a controller Diagram built from a vision bundle offers beside its ports: the
+    CameraSpecs it was trained with (`cameras`), `add_cameras` to place them on a gripper of your
+    own, and `samples_taken`. Set `cameras` and `_lstm` (the CombinedLstmControllerSystem)."""
 
-    def __init__(self, bundle: PolicyBundle, filter_window: int | None = None, name: str = "learned_controller"):
-        super().__init__()
-        builder = DiagramBuilder()
-        ports = add_learned_controller(builder, bundle, filter_window=filter_window)
-        for port in LEARNED_INPUTS:
-            if getattr(ports, port) is not None:
-                builder.ExportInput(getattr(ports, port), port)
-        for port in LEARNED_OUTPUTS:
-            builder.ExportOutput(getattr(ports, port), port)
-        builder.BuildInto(self)
-        self.set_name(name)
-        self.cameras = bundle.config.cameras
-        self._lstm = ports.controller
+    cameras: tuple = ()
+    _lstm: "CombinedLstmControllerSystem" = None
 
     def samples_taken(self, root_context) -> int:
         """How many 10 Hz steps the LSTM has taken (`root_context`: the context of the diagram
@@ -305,3 +294,23 @@ class LearnedController(Diagram):
             builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
             images[spec.port] = sensor.color_image_output_port()
         return images
+
+
+class LearnedController(Diagram, TrainingCameras):
+    """The learned controller of a bundle as one Drake system (see the module's docstring for
+    its ports). `cameras` are the CameraSpecs it was trained with; `add_cameras` places them on
+    the gripper of a plant of your own."""
+
+    def __init__(self, bundle: PolicyBundle, filter_window: int | None = None, name: str = "learned_controller"):
+        Diagram.__init__(self)
+        builder = DiagramBuilder()
+        ports = add_learned_controller(builder, bundle, filter_window=filter_window)
+        for port in LEARNED_INPUTS:
+            if getattr(ports, port) is not None:
+                builder.ExportInput(getattr(ports, port), port)
+        for port in LEARNED_OUTPUTS:
+            builder.ExportOutput(getattr(ports, port), port)
+        builder.BuildInto(self)
+        self.set_name(name)
+        self.cameras = bundle.config.cameras
+        self._lstm = ports.controller

@@ -77,24 +77,17 @@ class ReplayResult:
 def add_hierarchy(builder: DiagramBuilder, station, scenario: Scenario, ports: LearnedControllerPorts, skills: Path):
     """Adds the HierarchicalSwitch between the learned controller and the station's commands,
     with the grasp skills of `scenario.hierarchy.grasp_objects` from the skill library `skills`."""
-    from hmlfd.grasping.proposal import GraspProposal, load_skill
     from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
-    from hmlfd.replay.hierarchy import HierarchicalSwitch
+    from hmlfd.replay.hierarchy import grasp_switch
 
-    cfg = scenario.hierarchy
-    objects = sorted(set(cfg.grasp_objects))
-    proposals = {o: GraspProposal(*load_skill(skills, o)) for o in objects}
-    # each skill opens the fingers as far as they were open when its grasps were labelled
-    openings = {o: min(float(proposals[o].meta["opening"]), scenario.gripper.max_opening) for o in objects}
     cameras = [c for c in scenario.cameras if c.depth_port == WRIST_DEPTH_PORT]
     if not cameras:
         raise HmlfdError(f"the hierarchy needs the wrist depth camera (port {WRIST_DEPTH_PORT!r}) in the scenario")
     camera = cameras[0].config
-    K = np.array(camera.MakeCameras()[1].core().intrinsics().intrinsic_matrix())
     h = station_handles(station, scenario)
     kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper, scenario.gripper.tcp_frame)
-    switch = builder.AddNamedSystem("hierarchical_switch", HierarchicalSwitch(
-        proposals, cfg, kin, K, openings, np.asarray(cfg.joint_lower), np.asarray(cfg.joint_upper),
+    switch = builder.AddNamedSystem("hierarchical_switch", grasp_switch(
+        skills, scenario.hierarchy, kin, camera, scenario.gripper.max_opening,
         DrakeIk(h.plant, h.arm, h.gripper, scenario.gripper.tcp_frame)))
     builder.Connect(ports.action_type, switch.GetInputPort("action_type"))
     builder.Connect(ports.joint_command, switch.GetInputPort("lstm_joint_command"))

@@ -16,23 +16,32 @@ the UR10 limits), which also makes each hand-back smooth: the LSTM's command, pr
 the skill moved the arm, can lie far from where the skill left it, and a jump there flings a
 held cup out of the fingers (measured).
 
-`HierarchicalSwitch` is that logic as a LeafSystem; its plan lives in abstract state.
+`HierarchicalSwitch` is that logic as a LeafSystem; its plan lives in abstract state;
+`grasp_switch` makes one from a skill library. `HierarchicalController` is the vision LSTM of a
+bundle and its switch as one Drake Diagram, for a diagram of your own: inputs rgb_left,
+rgb_right, ee_pose, joints, gripper (as `LearnedController`), depth (the wrist depth image) and
+depth_camera_pose; outputs joint_command, gripper_command, action_type and mode.
 """
 
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
-from pydrake.systems.framework import EventStatus, LeafSystem
-from pydrake.systems.sensors import ImageDepth32F
+from pydrake.systems.framework import Diagram, DiagramBuilder, EventStatus, LeafSystem
+from pydrake.systems.primitives import PassThrough
+from pydrake.systems.sensors import CameraConfig, ImageDepth32F
 
 from hmlfd.grasping.labels import depth_points
-from hmlfd.grasping.proposal import GraspProposal
+from hmlfd.errors import HmlfdError
+from hmlfd.grasping.proposal import GraspProposal, load_skill
 from hmlfd.kinematics.motion import Segment
 from hmlfd.motion import primitives as motion
 from hmlfd.kinematics.ur10_ik import VELOCITY_LIMITS, Ur10Kinematics
 from hmlfd.learning.action_types import GRASP, RELEASE
+from hmlfd.learning.bundle import PolicyBundle
+from hmlfd.replay.controller import TrainingCameras, add_learned_controller
 from hmlfd.world.scenario import HierarchyConfig
 
 LSTM, SKILL = 0, 1
@@ -244,3 +253,65 @@ class HierarchicalSwitch(LeafSystem):
         if q_lift is None:
             return self._fail(st, t, "lift pose unreachable")
         return replace(st, phase=phase, segment=motion.contact_move(seg, q_lift, t, cfg.speed_fraction))
+
+
+def grasp_switch(skills: Path, config: HierarchyConfig, kinematics: Ur10Kinematics, depth_camera: CameraConfig,
+                 max_opening: float, drake_ik=None) -> HierarchicalSwitch:
+    """The HierarchicalSwitch with the grasp skills of `config.grasp_objects` from the skill
+    library `skills`, seeing through the depth camera `depth_camera` (its intrinsics). Each
+    skill opens the fingers as far as they were open when its grasps were labelled, at most
+    `max_opening`."""
+    objects = sorted(set(config.grasp_objects))
+    proposals = {o: GraspProposal(*load_skill(Path(skills), o)) for o in objects}
+    openings = {o: min(float(proposals[o].meta["opening"]), max_opening) for o in objects}
+    K = np.array(depth_camera.MakeCameras()[1].core().intrinsics().intrinsic_matrix())
+    return HierarchicalSwitch(proposals, config, kinematics, K, openings, np.asarray(config.joint_lower),
+                              np.asarray(config.joint_upper), drake_ik)
+
+
+HIERARCHICAL_INPUTS = ("rgb_left", "rgb_right", "ee_pose", "joints", "gripper", "depth", "depth_camera_pose")
+HIERARCHICAL_OUTPUTS = ("joint_command", "gripper_command", "action_type", "mode")
+
+
+class HierarchicalController(Diagram, TrainingCameras):
+    """The hierarchy of replay as one Drake system: the vision LSTM of `bundle`, and the switch
+    that hands each grasp segment it enters to a grasp skill of the library `skills`.
+
+    Inputs: rgb_left, rgb_right, ee_pose, joints, gripper (as LearnedController's), depth
+    (ImageDepth32F, the wrist depth camera `depth_camera`) and depth_camera_pose (its
+    RigidTransform in the world). Outputs: joint_command, gripper_command (the switch's),
+    action_type (the LSTM's), mode (0: the LSTM drives, 1: a skill). `kinematics` is your arm's
+    (`Ur10Kinematics.from_plant`); `drake_ik` (DrakeIk) is the skills' fallback where the
+    closed-form IK finds no branch within `hierarchy`'s joint limits."""
+
+    def __init__(self, bundle: PolicyBundle, skills: Path, hierarchy: HierarchyConfig, kinematics: Ur10Kinematics,
+                 depth_camera: CameraConfig, max_opening: float, drake_ik=None, filter_window: int | None = None,
+                 name: str = "hierarchical_controller"):
+        Diagram.__init__(self)
+        if bundle.config.recurrent.observation != "vision":
+            raise HmlfdError("the hierarchy drives a vision bundle; this one is the privileged diagnostic")
+        builder = DiagramBuilder()
+        ports = add_learned_controller(builder, bundle, filter_window=filter_window)
+        switch = builder.AddNamedSystem("hierarchical_switch", grasp_switch(
+            skills, hierarchy, kinematics, depth_camera, max_opening, drake_ik))
+        joints = builder.AddNamedSystem("joints", PassThrough(6))  # the LSTM and the switch both read them
+        builder.Connect(joints.get_output_port(), ports.joints)
+        builder.Connect(joints.get_output_port(), switch.GetInputPort("joints"))
+        builder.Connect(ports.action_type, switch.GetInputPort("action_type"))
+        builder.Connect(ports.joint_command, switch.GetInputPort("lstm_joint_command"))
+        builder.Connect(ports.gripper_command, switch.GetInputPort("lstm_gripper_command"))
+        inputs = {"rgb_left": ports.rgb_left, "rgb_right": ports.rgb_right, "ee_pose": ports.ee_pose,
+                  "joints": joints.get_input_port(), "gripper": ports.gripper, "depth": switch.GetInputPort("depth"),
+                  "depth_camera_pose": switch.GetInputPort("depth_camera_pose")}
+        for port in HIERARCHICAL_INPUTS:
+            builder.ExportInput(inputs[port], port)
+        outputs = {"joint_command": switch.GetOutputPort("joint_command"),
+                   "gripper_command": switch.GetOutputPort("gripper_command"), "action_type": ports.action_type,
+                   "mode": switch.GetOutputPort("mode")}
+        for port in HIERARCHICAL_OUTPUTS:
+            builder.ExportOutput(outputs[port], port)
+        builder.BuildInto(self)
+        self.set_name(name)
+        self.cameras = bundle.config.cameras
+        self.switch = switch
+        self._lstm = ports.controller
