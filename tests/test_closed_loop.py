@@ -587,6 +587,18 @@ def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos
     Simulator(rd.diagram, context).AdvanceTo(0.25)
     encoder_context = rd.controller.encoder.GetMyContextFromRoot(context)
     assert rd.controller.encoder.GetOutputPort("features").Eval(encoder_context).shape == (264,)
+    # the judge's side scores the head against the true poses (replay/locating.py), reading
+    # object_poses for itself, never for the policy
+    assert rd.locating is not None and set(rd.locating.summary(rd.locating.GetMyContextFromRoot(context))) == {"cup", "nut"}
+    from hmlfd.replay.episode import run_replay_episode
+    from hmlfd.replay.evaluate import episode_record, summarize
+
+    result = run_replay_episode(rd, seed=100000, until=0.35)  # ticks at 0 .. 0.3 s
+    assert 0 <= result.locating["cup"]["ticks_near"] <= result.locating["cup"]["ticks_seen"] <= 4
+    record = episode_record(result)
+    assert record["locating"] == result.locating
+    located = summarize([record], ["lstm"])["lstm"]["locating"]
+    assert set(located) == {"cup", "nut"} and set(located["cup"]) == {"error_cm", "near_error_cm", "near_bias_cm"}
     assert np.all(np.isfinite(rd.controller.joint_command.Eval(rd.controller.controller.GetMyContextFromRoot(context))))
     with pytest.raises(Exception, match="locate"):  # anchors on objects no one locates
         train_policy([two_demos], tmp_path / "unlocated", schedule=tiny, make_figures=False, comparison=False,

@@ -170,6 +170,40 @@ def test_hierarchical_controller_is_the_replay_hierarchy_as_one_system(scenario,
         HierarchicalController(privileged, library, s.hierarchy, kinematics, depth_camera, s.gripper.max_opening)
 
 
+def test_locating_monitor_scores_the_head_against_the_true_poses(scenario):
+    """LocatingErrorMonitor: a head that puts the cup 1 cm to the camera's right of where it is,
+    20 cm ahead, scores 1 cm of error and 1 cm of bias at every tick; the nut, behind the camera,
+    is never scored."""
+    from pydrake.math import RigidTransform, RollPitchYaw
+
+    from hmlfd.learning.encoder import FEATURES
+    from hmlfd.learning.privileged import left_camera_in_tcp, object_locations
+    from hmlfd.replay.locating import LocatingErrorMonitor
+
+    X_TcpCamera, tan_half_fov = left_camera_in_tcp(scenario)
+    X_WTcp = RigidTransform(RollPitchYaw(np.pi, 0.0, 0.3), [0.6, 0.1, 0.5])
+    X_WCamera = X_WTcp @ X_TcpCamera
+    ee_pose = np.concatenate([X_WTcp.translation(), X_WTcp.rotation().ToQuaternion().wxyz()])
+    cup = X_WCamera @ np.array([0.0, 0.0, 0.2])
+    nut = X_WCamera @ np.array([0.0, 0.0, -0.3])
+    poses = np.concatenate([cup, [1, 0, 0, 0], nut, [1, 0, 0, 0]])
+    truth, seen = object_locations(ee_pose[None], poses[None], X_TcpCamera, tan_half_fov)
+    assert list(seen[0]) == [True, False]
+    located_camera = truth[0] + [0.01, 0.0, 0.0]
+    located_tcp = [X_TcpCamera @ p for p in located_camera]
+    features = np.concatenate([np.zeros(FEATURES), *located_tcp, [5.0, -5.0]])
+    monitor = LocatingErrorMonitor(2, X_TcpCamera.GetAsMatrix4().ravel(), tan_half_fov)
+    context = monitor.CreateDefaultContext()
+    for port, value in (("features", features), ("ee_pose", ee_pose), ("object_poses", poses)):
+        monitor.GetInputPort(port).FixValue(context, value)
+    Simulator(monitor, context).AdvanceTo(0.25)  # ticks at 0, 0.1 and 0.2 s
+    summary = monitor.summary(context)
+    assert summary["cup"] == {"ticks_seen": 3, "ticks_near": 3, "error_cm": 1.0, "near_error_cm": 1.0,
+                              "near_bias_cm": 1.0}
+    assert summary["nut"] == {"ticks_seen": 0, "ticks_near": 0, "error_cm": None, "near_error_cm": None,
+                              "near_bias_cm": None}
+
+
 def test_replay_modes_need_their_inputs(scenario, tiny_policy, tmp_path):
     from hmlfd.errors import HmlfdError
     from hmlfd.replay.episode import build_replay_diagram

@@ -35,6 +35,7 @@ from hmlfd.world.models import load_grasp_points
 
 OBJECTS = ("cup", "nut")
 POSE_SIZE = 7  # xyz + wxyz, as the station's object_poses port and the dataset hold them
+NEAR_RANGE_M = 0.3  # m: an object this close to the camera is one the arm is about to grasp or set down
 PER_OBJECT = 9
 PRIVILEGED_FEATURES = PER_OBJECT * len(OBJECTS)
 

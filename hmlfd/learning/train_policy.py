@@ -32,7 +32,7 @@ from hmlfd.learning.encoder import (
     ENCODER_PRESETS, LOCATION_SCALE, LOCATORS, EncoderConfig, StereoDepthEncoder, depth_targets, encode_frames,
     located_features, project, random_shift, rmse_loss)
 from hmlfd.learning.privileged import (
-    box_position, left_camera_in_tcp, object_locations, object_symmetries, privileged_features, stereo_geometry)
+    NEAR_RANGE_M, box_position, left_camera_in_tcp, object_locations, object_symmetries, privileged_features, stereo_geometry)
 from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
 from hmlfd.learning.recurrent import (
     ACTION_DIM, ANCHORS, IGNORED_ACTION_TYPE, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyEnsemble, PolicyNormalization, RecurrentConfig,
@@ -140,7 +140,6 @@ def train_encoder(encoder: StereoDepthEncoder, demos, schedule: Schedule, seed: 
                schedule.encoder_lr, "encoder", seed)
 
 
-NEAR_RANGE_M = 0.3  # an object this close to the camera is one the arm is about to grasp or set down
 
 
 @torch.no_grad()

@@ -57,6 +57,7 @@ class ReplayDiagram:
     mixer: object = None
     recorder: object = None
     pose_error: object = None  # ObjectPoseErrorSystem, when the privileged diagnostic sees located poses
+    locating: object = None  # LocatingErrorMonitor, for a vision policy whose encoder locates objects
 
 
 @dataclass
@@ -72,6 +73,7 @@ class ReplayResult:
     final_positions: dict = field(default_factory=dict)  # object -> xyz at the end (m), to see where it went
     data: dict | None = None  # a DAgger rollout's recorder log (observations + the teacher's labels)
     expert_message: str = ""  # a DAgger rollout: the teacher's last word (why it went back, or gave up)
+    locating: dict | None = None  # a locating vision policy: its head's closed-loop error (replay/locating.py)
 
 
 def add_hierarchy(builder: DiagramBuilder, station, scenario: Scenario, ports: LearnedControllerPorts, skills: Path):
@@ -162,10 +164,31 @@ def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | N
     builder.Connect(policy.gripper_command, station.GetInputPort("gripper_command"))
     ports, switch = policy.controller, policy.switch
     monitor = add_task_monitor(builder, station, scenario)
+    locating = add_locating_monitor(builder, station, scenario, bundle, ports)
     diagram = builder.Build()
     diagram.set_name(f"replay_{mode}")
     return ReplayDiagram(scenario, mode, diagram, station, ports, monitor, switch, meshcat=meshcat,
-                         pose_error=policy.pose_error)
+                         pose_error=policy.pose_error, locating=locating)
+
+
+def add_locating_monitor(builder: DiagramBuilder, station, scenario: Scenario, bundle: PolicyBundle,
+                         ports: LearnedControllerPorts):
+    """For a vision bundle whose encoder locates objects: the LocatingErrorMonitor that scores
+    the head against the station's true poses (the judge's side, as the TaskMonitor; it feeds
+    nothing to the policy). None for any other bundle."""
+    from hmlfd.learning.privileged import left_camera_in_tcp
+    from hmlfd.replay.locating import LocatingErrorMonitor
+
+    rc = bundle.config.recurrent
+    if rc.observation != "vision" or not rc.located:
+        return None
+    _, tan_half_fov = left_camera_in_tcp(scenario)
+    monitor = builder.AddNamedSystem("locating_monitor", LocatingErrorMonitor(
+        rc.located, rc.camera, tan_half_fov, 1.0 / scenario.recorder.rate_hz))
+    builder.Connect(ports.encoder.GetOutputPort("features"), monitor.GetInputPort("features"))
+    builder.Connect(station.GetOutputPort("ee_pose"), monitor.GetInputPort("ee_pose"))
+    builder.Connect(station.GetOutputPort("object_poses"), monitor.GetInputPort("object_poses"))
+    return monitor
 
 
 def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
@@ -232,6 +255,7 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
     if rd.recorder is not None:
         data = rd.recorder.log(rd.recorder.GetMyContextFromRoot(context)).arrays()
         expert_message = rd.expert.plan(expert_context).message
+    locating = rd.locating.summary(rd.locating.GetMyContextFromRoot(context)) if rd.locating is not None else None
     return ReplayResult(seed, rd.mode, success, step_success, t, wall, message, events,
-                        object_positions(plant, plant_context, scenario.task), data, expert_message or "")
+                        object_positions(plant, plant_context, scenario.task), data, expert_message or "", locating)
 

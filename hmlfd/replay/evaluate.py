@@ -22,6 +22,7 @@ from hmlfd import DEFAULT_SCENARIO
 from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable
+from hmlfd.learning.privileged import NEAR_RANGE_M
 from hmlfd.parallel import worker_pool
 from hmlfd.replay.episode import MODES, ReplayResult, build_replay_diagram, run_replay_episode
 from hmlfd.replay.pose_error import PoseError
@@ -139,12 +140,25 @@ def summarize(records: list[dict], modes: list[str], pose_error: PoseError = Pos
             "step_success": [float(v) for v in (steps == 1).mean(axis=0)] if n else [None] * NUM_STEPS,
             "mean_sim_time": float(np.mean([r["sim_time"] for r in mine])) if n else None,
         }
+        located = [r["locating"] for r in mine if r.get("locating")]
+        if located:  # the locating head in closed loop: means over the episodes that saw each object
+            summary[mode]["locating"] = {
+                name: {key: _mean_or_none([e[name][key] for e in located]) for key in LOCATING_KEYS}
+                for name in located[0]}
         if mode in DIAGNOSTIC_MODES:
             summary[mode]["diagnostic"] = "true object poses in place of camera features; not a vision result"
             if mode == "privileged" and pose_error.any:
                 summary[mode]["diagnostic"] = (f"object poses with a located error (bias {pose_error.bias} m, noise "
                                                f"{pose_error.noise} m per axis) in place of camera features; not a vision result")
     return summary
+
+
+LOCATING_KEYS = ("error_cm", "near_error_cm", "near_bias_cm")
+
+
+def _mean_or_none(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return round(float(np.mean(values)), 2) if values else None
 
 
 def print_table(summary: dict) -> None:
@@ -157,6 +171,16 @@ def print_table(summary: dict) -> None:
         print(f"{mode + ('*' if mode in DIAGNOSTIC_MODES else ''):<13} {s['success_rate'] * 100:>6.0f}% {steps}   (n={s['n']})")
     if any(m in DIAGNOSTIC_MODES and s["n"] for m, s in summary.items()):
         print("* a diagnostic, not a vision result: the learner fed the objects' true poses")
+    for mode, s in summary.items():
+        if s.get("locating"):
+            print(f"{mode}: locating head in closed loop, where each object was in view (within "
+                  f"{100 * NEAR_RANGE_M:.0f} cm of the camera; per-episode bias there): " + ", ".join(
+                      f"{name} {_cm(v['error_cm'])} ({_cm(v['near_error_cm'])}; {_cm(v['near_bias_cm'])})"
+                      for name, v in s["locating"].items()))
+
+
+def _cm(value) -> str:
+    return "-" if value is None else f"{value:.1f} cm"
 
 
 def save_figure(summary: dict, path: Path) -> None:
@@ -257,7 +281,8 @@ def episode_record(r: ReplayResult) -> dict:
     """One finished episode as the JSON keeps it (and summarize reads it)."""
     return {"mode": r.mode, "seed": int(r.seed), "success": bool(r.success), "step_success": r.step_success.tolist(),
             "sim_time": round(r.sim_time, 2), "wall_time": round(r.wall_time, 2), "message": r.message,
-            "events": [[round(t, 2), m] for t, m in r.events], "final_positions": r.final_positions}
+            "events": [[round(t, 2), m] for t, m in r.events], "final_positions": r.final_positions,
+            **({"locating": r.locating} if r.locating is not None else {})}
 
 
 def evaluate_episodes(scenario, modes, seed: int, episodes: int, workers: int = 1, policy: Path | None = None,
