@@ -256,6 +256,8 @@ def test_train_policy_command_line(two_demos, tiny_policy, tmp_path):
     assert bad.returncode == 2 and "state inputs must be distinct names" in bad.stderr
     bad = run_script("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--encoder", out, "--preset", "thesis")
     assert bad.returncode == 2 and "'default' encoder" in bad.stderr
+    bad = run_script("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--locator", "keypoints")
+    assert bad.returncode == 2 and "--locator keypoints chooses how --locate-objects locates" in bad.stderr
 
 
 def test_segment_baselines_score_boundaries(two_demos, tiny_policy):

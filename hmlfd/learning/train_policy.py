@@ -140,8 +140,6 @@ def train_encoder(encoder: StereoDepthEncoder, demos, schedule: Schedule, seed: 
                schedule.encoder_lr, "encoder", seed)
 
 
-
-
 @torch.no_grad()
 def location_errors(encoder: StereoDepthEncoder, demos, camera, batch: int = 128) -> dict:
     """On `demos` (held out): each object's mean position error (cm) over the frames it is in
@@ -619,6 +617,8 @@ def main(argv=None) -> int:
                                 observation=args.observation, chunk=args.chunk, horizon=args.horizon,
                                 input_noise=args.input_noise, hidden=args.hidden, input_dropout=args.input_dropout,
                                 anchors=tuple(args.anchors), members=args.members)
+    if args.locator != "linear" and not args.locate_objects:
+        raise HmlfdError(f"--locator {args.locator} chooses how --locate-objects locates: give both")
     if args.observation == "privileged" and args.encoder is not None:
         raise HmlfdError("--encoder: the privileged diagnostic has no encoder")
     metrics = train_policy(args.data, args.out, args.preset, args.encoder, args.seed, action_config, schedule,
