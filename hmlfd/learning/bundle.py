@@ -51,12 +51,12 @@ def training_cameras(scenario, ports=("rgb_left", "rgb_right")) -> tuple:
     """The CameraSpecs of the scenario's cameras that export `ports` (the stereo pair)."""
     import numpy as np
 
-    from hmlfd.learning.privileged import camera_in_tcp
+    from hmlfd.learning.privileged import camera_in_tcp, rgb_camera_config
 
     specs = []
     for port in ports:
         X_TcpCamera, _ = camera_in_tcp(scenario, port)
-        config = next(c.config for c in scenario.cameras if c.rgb_port == port)
+        config = rgb_camera_config(scenario, port)
         core = config.MakeCameras()[0].core()
         intrinsics, clipping = core.intrinsics(), core.clipping()
         fov_y = float(np.degrees(2.0 * np.arctan(0.5 * intrinsics.height() / intrinsics.focal_y())))

@@ -129,15 +129,20 @@ def left_camera_in_tcp(scenario):
     return camera_in_tcp(scenario, "rgb_left")
 
 
+def rgb_camera_config(scenario, rgb_port: str):
+    """The CameraConfig of the camera whose colour image the station exports as `rgb_port`."""
+    cameras = [c for c in scenario.cameras if c.rgb_port == rgb_port]
+    if not cameras:
+        raise HmlfdError(f"the scenario has no camera exporting {rgb_port!r} (the policy's images come from it)")
+    return cameras[0].config
+
+
 def camera_in_tcp(scenario, rgb_port: str):
     """(X_TcpCamera, tan of half the field of view) of the camera whose colour image the
     station exports as `rgb_port`: its body's pose in the gripper's tcp frame."""
     from hmlfd.world.models import scenario_plant
 
-    cameras = [c for c in scenario.cameras if c.rgb_port == rgb_port]
-    if not cameras:
-        raise HmlfdError(f"the scenario has no camera exporting {rgb_port!r} (the policy's images come from it)")
-    config = cameras[0].config
+    config = rgb_camera_config(scenario, rgb_port)
     plant, context = scenario_plant(scenario)
     model, frame = config.X_PB.base_frame.split("::")
     base = plant.GetFrameByName(frame, plant.GetModelInstanceByName(model))
@@ -152,13 +157,8 @@ def stereo_geometry(scenario, ports=("rgb_left", "rgb_right")) -> tuple:
     """The stereo pair's geometry as the keypoint locator triangulates with it (EncoderConfig.stereo):
     fx, fy, cx, cy (pixels; both cameras alike) and the right camera's pose in the left camera's
     frame (4 x 4, row-major)."""
-    configs = []
-    for port in ports:
-        matches = [c.config for c in scenario.cameras if c.rgb_port == port]
-        if not matches:
-            raise HmlfdError(f"the scenario has no camera exporting {port!r} (the policy's images come from it)")
-        configs.append(matches[0].MakeCameras()[0].core().intrinsics())
-    left, right = configs
+    configs = [rgb_camera_config(scenario, port).MakeCameras()[0].core().intrinsics() for port in ports]
+    left = configs[0]
     values = [(i.width(), i.height(), i.focal_x(), i.focal_y(), i.center_x(), i.center_y()) for i in configs]
     if not np.allclose(values[0], values[1]):
         raise HmlfdError(f"the keypoint locator needs a stereo pair with equal intrinsics; {ports[0]} has "

@@ -30,6 +30,7 @@ class LocatingErrorMonitor(LeafSystem):
         super().__init__()
         self._located = int(located)
         self._X_TcpCamera = RigidTransform(np.asarray(X_TcpCamera, dtype=float).reshape(4, 4))
+        self._X_CameraTcp = self._X_TcpCamera.inverse()
         self._tan = float(tan_half_fov)
         self.DeclareVectorInputPort("features", FEATURES + 4 * self._located)
         self.DeclareVectorInputPort("ee_pose", 7)
@@ -44,11 +45,10 @@ class LocatingErrorMonitor(LeafSystem):
         poses = np.asarray(self.get_input_port(2).Eval(context))[None]
         truth, seen = object_locations(ee, poses[:, :POSE_SIZE * self._located], self._X_TcpCamera, self._tan)
         located_tcp = np.asarray(features[FEATURES:FEATURES + 3 * self._located]).reshape(self._located, 3)
-        X_CameraTcp = self._X_TcpCamera.inverse()
         for k in range(self._located):
             if not seen[0, k]:
                 continue
-            error = X_CameraTcp @ located_tcp[k] - truth[0, k]
+            error = self._X_CameraTcp @ located_tcp[k] - truth[0, k]
             length = float(np.linalg.norm(error))
             sums[k, 0] += 1
             sums[k, 1] += length
