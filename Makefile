@@ -2,12 +2,15 @@
 #   make demo   set up .venv (first time) and run the main job on the embedded default scene
 #               (make demo QUICK=1: a small size for a first look in minutes)
 #   make test   set up .venv (first time) and run the test suite
+#               (make test TEST_WORKERS=1: in one process)
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 RUN    ?= runs/demo
 QUICK  ?=
+# test processes (pytest-xdist): most tests simulate on one core, so two share a 2-core machine
+TEST_WORKERS ?= 2
 
 .PHONY: demo test bench setup clean-runs
 
@@ -24,7 +27,7 @@ demo: $(STAMP)
 	$(BIN)/python scripts/main_job.py --out $(RUN) $(if $(QUICK),--quick)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/ik.py

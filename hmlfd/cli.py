@@ -64,6 +64,16 @@ def non_negative_float(text: str) -> float:
     return value
 
 
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value > 0 or value == float("inf"):  # also refuses nan
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
 def run(main, argv=None) -> None:
     """Runs main(argv); an HmlfdError becomes one line on stderr and exit status 2 (with --debug
     or HMLFD_DEBUG=1, after the traceback of what caused it)."""

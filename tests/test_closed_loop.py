@@ -497,9 +497,9 @@ def test_dagger_labels_with_the_teacher_who_recorded_the_demonstrations(two_demo
 
 
 def test_dagger_run_killed_mid_round_keeps_its_rollouts_and_last_policy(two_demos, privileged_policy, tmp_path):
-    """Two rounds of two rollouts; the run is stopped (SIGTERM) once round 1 has stored a rollout.
-    The aggregated file loads in training with each episode's source and round, and round 0's
-    policy loads."""
+    """Two rounds of two rollouts, each at most 8 s long (--seconds); the run is stopped (SIGTERM)
+    once round 1 has stored a rollout. The aggregated file loads in training with each episode's
+    source and round, and round 0's policy loads."""
     from hmlfd.learning.demo_data import load_demonstrations
     from hmlfd.recording.dataset import read_dataset_info
 
@@ -507,7 +507,7 @@ def test_dagger_run_killed_mid_round_keeps_its_rollouts_and_last_policy(two_demo
     proc = subprocess.Popen(
         [sys.executable, str(SCRIPTS / "dagger.py"), "--data", two_demos, "--policy", privileged_policy,
          "--modes", "privileged", "--rounds", "2", "--episodes", "2", "--eval-episodes", "1", "--sequence-epochs", "2",
-         "--seed", "300000", "--out", out], cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+         "--seconds", "8", "--seed", "300000", "--out", out], cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.time() + 900
     try:
         while time.time() < deadline and proc.poll() is None:
@@ -530,6 +530,7 @@ def test_dagger_run_killed_mid_round_keeps_its_rollouts_and_last_policy(two_demo
         a = f["data/demo_0"].attrs
         assert a["source"] == "dagger" and a["mode"] == "privileged" and a["round"] == 0 and a["beta"] == 0.5
         assert f["data/demo_0/obs/object_poses"].shape[1] == 14
+        assert all(f[f"data/{name}/actions"].shape[0] <= 81 for name in names)  # 8 s at 10 Hz
         driving = f["data/demo_0/obs/expert_driving"][()]
         assert driving.shape[1] == 1 and set(np.unique(driving)) <= {0.0, 1.0}
         # the teacher's plan ahead: where the teacher drove on, its first tick is the next label
@@ -544,7 +545,7 @@ def test_dagger_run_killed_mid_round_keeps_its_rollouts_and_last_policy(two_demo
     bundle = load_bundle(out / "round_0" / "policy")
     assert bundle.config.recurrent.observation == "privileged"
     summary = (out / "dagger.json").read_text()
-    assert '"round": 0' in summary and '"labelled_steps"' in summary
+    assert '"round": 0' in summary and '"labelled_steps"' in summary and '"seconds": 8.0' in summary
 
 
 @pytest.mark.parametrize("locator", ["linear", "keypoints"])
@@ -674,3 +675,17 @@ def test_dagger_with_dart_drives_the_teachers_windows_as_the_demonstrations_were
         labels, joints = np.asarray(data["joint_command"]), np.asarray(data["joints"])
         off_label[dart] = np.percentile(np.max(np.abs(joints - labels), axis=1), 90)  # rad, the worst joint
     assert off_label[False] < 0.006 and off_label[True] > 0.015, off_label
+
+
+def test_round_figure_draws_rounds_whose_evaluation_was_stopped(tmp_path):
+    """A run stopped while it evaluated round 1 has no success figure for it: the figure still
+    draws round 0 and leaves round 1 blank instead of failing."""
+    from PIL import Image
+
+    from hmlfd.replay.dagger import save_round_figure
+
+    rounds = [{"round": 0, "success_rate": {"lstm": 0.25}, "step_success": {"lstm": [0.5] + [0.25] * 5}},
+              {"round": 1, "success_rate": {"lstm": None}, "step_success": {"lstm": [None] * 6}}]
+    path = tmp_path / "success_by_round.png"
+    save_round_figure({"modes": ["lstm"], "rounds": rounds, "eval_episodes": 20}, path)
+    assert Image.open(path).size[0] > 300 and not list(tmp_path.glob("*.tmp.png"))

@@ -51,15 +51,6 @@ def test_dataset_schema_and_dtypes(recorded, scenario):
         assert np.all(np.isfinite(depth)) and depth.max() <= scenario.recorder.max_depth
 
 
-def test_same_command_gives_identical_joint_trajectories(recorded, tmp_path):
-    out = tmp_path / "again.h5"
-    run_script("record_demonstrations.py", "--num-demos", 1, "--seed", 3, "--out", out, check=True)
-    a = load_demo(recorded["h5"], "demo_0", ["joints", "ee_pose"])
-    b = load_demo(out, "demo_0", ["joints", "ee_pose"])
-    assert np.array_equal(a["obs"]["joints"], b["obs"]["joints"])
-    assert np.array_equal(a["actions"], b["actions"])
-
-
 def test_killed_run_keeps_finished_episodes(tmp_path):
     out = tmp_path / "killed.h5"
     proc = subprocess.Popen([sys.executable, str(SCRIPTS / "record_demonstrations.py"), "--num-demos", "5",
@@ -134,14 +125,17 @@ def test_meshcat_port_in_use(tmp_path):
 
 
 def test_workers_give_the_same_dataset(recorded, tmp_path):
+    """The fixture's command run again, with 2 workers and one more episode: episode 0 is the
+    same to the bit (a rerun is deterministic, and so is the pool), episode 1 has the next seed."""
     out = tmp_path / "pooled.h5"
     proc = run_script("record_demonstrations.py", "--num-demos", 2, "--seed", 3, "--out", out, "--workers", 2,
                       "--json", check=True)
     assert last_json(proc.stdout)["attempted"] == 2
     a = load_demo(recorded["h5"], "demo_0")
     b = load_demo(out, "demo_0")
-    for key in ("joints", "rgb_left", "depth"):
+    for key in ("joints", "ee_pose", "rgb_left", "depth"):
         assert np.array_equal(a["obs"][key], b["obs"][key]), key
+    assert np.array_equal(a["actions"], b["actions"])
     assert int(load_demo(out, "demo_1")["attrs"]["seed"]) == 4
 
 

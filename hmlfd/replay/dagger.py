@@ -165,19 +165,22 @@ class DaggerSettings:
     encoder_epochs: int | None = None
     intervene: float = INTERVENE_DEVIATION
     dart: bool = False  # the teacher drives with the demonstrations' command noise
+    seconds: float | None = None  # simulate each rollout and evaluation at most this long (None: the scenario's)
 
 
 _WORKER = {}
 
 
-def _init_rollout_worker(scenario_yaml: str, skills, intervene: float, dart: bool = False) -> None:
+def _init_rollout_worker(scenario_yaml: str, skills, intervene: float, dart: bool = False,
+                         seconds: float | None = None) -> None:
     import torch
 
     from hmlfd.world.scenario import scenario_from_yaml
 
     torch.set_num_threads(1)
     _WORKER.clear()
-    _WORKER.update(scenario=scenario_from_yaml(scenario_yaml), skills=skills, diagrams={}, intervene=intervene, dart=dart)
+    _WORKER.update(scenario=scenario_from_yaml(scenario_yaml), skills=skills, diagrams={}, intervene=intervene, dart=dart,
+                   seconds=seconds)
 
 
 def _rollout(job):
@@ -189,21 +192,22 @@ def _rollout(job):
     if key not in _WORKER["diagrams"]:
         _WORKER["diagrams"] = {key: build_dagger_diagram(_WORKER["scenario"], mode, load_bundle(policy), _WORKER["skills"],
                                                          _WORKER["intervene"], _WORKER["dart"])}
-    return run_replay_episode(_WORKER["diagrams"][key], seed, beta=beta)
+    return run_replay_episode(_WORKER["diagrams"][key], seed, until=_WORKER["seconds"], beta=beta)
 
 
 def roll_out(scenario: Scenario, jobs: list, skills, workers: int, on_result, intervene: float = INTERVENE_DEVIATION,
-             dart: bool = False) -> None:
+             dart: bool = False, seconds: float | None = None) -> None:
     """Runs (mode, policy, seed, beta) rollouts, in order, calling on_result(job, result) as each ends."""
     from hmlfd.parallel import worker_pool
     from hmlfd.world.scenario import scenario_to_yaml
 
     if workers > 1:
-        with worker_pool(workers, _init_rollout_worker, (scenario_to_yaml(scenario), skills, intervene, dart)) as pool:
+        with worker_pool(workers, _init_rollout_worker,
+                         (scenario_to_yaml(scenario), skills, intervene, dart, seconds)) as pool:
             for job, result in zip(jobs, pool.imap(_rollout, jobs)):
                 on_result(job, result)
     else:
-        _init_rollout_worker(scenario_to_yaml(scenario), skills, intervene, dart)
+        _init_rollout_worker(scenario_to_yaml(scenario), skills, intervene, dart, seconds)
         for job in jobs:
             on_result(job, _rollout(job))
 
@@ -232,7 +236,7 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
     rc = start_bundle.config.recurrent
     summary = {"data": [str(p) for p in settings.data], "start_policy": str(settings.policy), "modes": list(modes),
                "betas": beta_schedule(settings.rounds, settings.beta0), "intervene": settings.intervene,
-               "dart": settings.dart, "rounds": [],
+               "dart": settings.dart, "seconds": settings.seconds, "rounds": [],
                "demonstrations": None, "eval_seed": settings.eval_seed, "eval_episodes": settings.eval_episodes}
     policy = Path(settings.policy)
     yaml = scenario_to_yaml(scenario)
@@ -253,7 +257,8 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
             progress(f"round {r} {mode} seed {seed}: {int(np.sum(result.step_success == 1))}/6 steps, {n} labelled "
                      f"steps{'; teacher: ' + result.expert_message if result.expert_message else ''}")
 
-        roll_out(scenario, jobs, settings.skills, settings.workers, store, settings.intervene, settings.dart)
+        roll_out(scenario, jobs, settings.skills, settings.workers, store, settings.intervene, settings.dart,
+                 settings.seconds)
         rollout_s = time.perf_counter() - t0
         policy = out / f"round_{r}" / "policy"
         t1 = time.perf_counter()
@@ -263,9 +268,10 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
                                start_bundle.config.action_types, schedule, make_figures=False, recurrent=rc,
                                comparison=False, ensemble_decay=start_bundle.config.ensemble_decay)
         train_s = time.perf_counter() - t1
-        results, _ = evaluate_episodes(scenario, modes, settings.eval_seed, settings.eval_episodes, settings.workers,
-                                       policy=None if privileged else policy, skills=settings.skills,
-                                       privileged_policy=policy if privileged else None)
+        results, interrupted = evaluate_episodes(scenario, modes, settings.eval_seed, settings.eval_episodes,
+                                                 settings.workers, policy=None if privileged else policy,
+                                                 skills=settings.skills, privileged_policy=policy if privileged else None,
+                                                 seconds=settings.seconds)
         evaluation = summarize([episode_record(r) for r in results], list(modes))
         summary["demonstrations"] = metrics["demos"]
         summary["rounds"].append({
@@ -275,9 +281,12 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
             "step_success": {m: evaluation[m]["step_success"] for m in modes},
             "train_frames": metrics["frames"], "rollout_s": round(rollout_s, 1), "train_s": round(train_s, 1),
             "evaluate_s": round(time.perf_counter() - t1 - train_s, 1),
+            "evaluated_episodes": len(results),
         })
         write_text_atomically(out / "dagger.json", json.dumps(summary, indent=1) + "\n")
         save_round_figure(summary, out / "success_by_round.png")
+        if interrupted:  # stopped while evaluating: the round's policy and partial figures are kept, no next round
+            raise KeyboardInterrupt
         progress(f"round {r} (beta {beta:.2f}): " + ", ".join(
             f"{m} {100 * evaluation[m]['success_rate']:.0f} %" for m in modes) + f" over {settings.eval_episodes} held-out seeds")
     return summary
@@ -291,9 +300,12 @@ def save_round_figure(summary: dict, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(6, 3.5))
     rounds = [r["round"] for r in summary["rounds"]]
+    def percent(value):  # a round whose evaluation was stopped before any episode has no figure
+        return np.nan if value is None else 100 * value
+
     for mode in summary["modes"]:
-        ax.plot(rounds, [100 * r["success_rate"][mode] for r in summary["rounds"]], "o-", label=f"{mode}: full task")
-        ax.plot(rounds, [100 * r["step_success"][mode][0] for r in summary["rounds"]], "--", alpha=0.5,
+        ax.plot(rounds, [percent(r["success_rate"][mode]) for r in summary["rounds"]], "o-", label=f"{mode}: full task")
+        ax.plot(rounds, [percent(r["step_success"][mode][0]) for r in summary["rounds"]], "--", alpha=0.5,
                 label=f"{mode}: step 1")
     ax.set_xlabel("DAgger round")
     ax.set_ylabel(f"success over {summary['eval_episodes']} held-out seeds (%)")
@@ -309,7 +321,7 @@ def save_round_figure(summary: dict, path: Path) -> None:
 
 
 def main(argv=None) -> int:
-    from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int, print_json
+    from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_float, positive_int, print_json
     from hmlfd.recording.dataset import recorded_scenario
     from hmlfd.world.scenario import load_scenario
 
@@ -343,6 +355,8 @@ def main(argv=None) -> int:
                    "scenario's demonstrator.command_noise), as when it recorded them; its labels stay its clean plan")
     p.add_argument("--eval-episodes", type=positive_int, default=10, help="held-out episodes per mode after each round")
     p.add_argument("--eval-seed", type=non_negative_int, default=100_000, help="first held-out seed (default 100000)")
+    p.add_argument("--seconds", type=positive_float, help="simulate each rollout and held-out episode at most this "
+                   "long (default: the scenario's max_episode_time; a short cap labels the task's first steps only)")
     p.add_argument("--sequence-epochs", type=positive_int, help="override the preset's LSTM epochs when retraining")
     p.add_argument("--encoder-epochs", type=non_negative_int, help="override the preset's encoder epochs when retraining")
     p.add_argument("--scenario", type=Path,
@@ -369,7 +383,7 @@ def main(argv=None) -> int:
             raise HmlfdError(f"--data {path}: no such file")
     settings = DaggerSettings(tuple(args.data), args.policy, args.skills, args.rounds, args.episodes, args.seed,
                               args.out, modes, args.beta, args.eval_episodes, args.eval_seed, args.workers,
-                              args.sequence_epochs, args.encoder_epochs, args.intervene, args.dart)
+                              args.sequence_epochs, args.encoder_epochs, args.intervene, args.dart, args.seconds)
     scenario = load_scenario(args.scenario) if args.scenario else recorded_scenario(args.data[0])
     if args.dart and not scenario.demonstrator.command_noise > 0:
         raise HmlfdError("--dart: the scenario's demonstrator.command_noise is 0 (record the demonstrations with "

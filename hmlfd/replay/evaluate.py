@@ -19,7 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from hmlfd import DEFAULT_SCENARIO
-from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int, print_json, run
+from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_float, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable
 from hmlfd.learning.privileged import NEAR_RANGE_M
@@ -54,7 +54,7 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--modes", default=",".join(DEFAULT_MODES),
                    help=f"comma-separated subset of {','.join(MODES)} (default {','.join(DEFAULT_MODES)})")
     p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO, help="scenario YAML (default diagrams/task2.yaml)")
-    p.add_argument("--seconds", type=float, help="simulate each episode at most this long (default: the scenario's "
+    p.add_argument("--seconds", type=positive_float, help="simulate each episode at most this long (default: the scenario's "
                    "max_episode_time; a learned episode also ends after hierarchy.stall_time without progress)")
     p.add_argument("--workers", type=positive_int, default=1, help="worker processes (default 1)")
     p.add_argument("--out", type=Path, help="also write the JSON summary to this file, rewritten after every finished "
@@ -220,8 +220,6 @@ def main(argv=None) -> int:
     pose_error = PoseError(args.pose_bias, args.pose_noise)
     if pose_error.any and "privileged" not in modes:
         raise HmlfdError("--pose-bias and --pose-noise are for mode privileged (add it to --modes)")
-    if args.seconds is not None and not args.seconds > 0:
-        raise HmlfdError(f"--seconds must be positive, got {args.seconds}")
     scenario = load_scenario(args.scenario)
     for path, option in ((args.out, "--out"), (args.resume, "--resume"), (args.figure, "--figure")):
         if path:
