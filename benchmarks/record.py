@@ -15,7 +15,7 @@ from hmlfd import DEFAULT_SCENARIO
 from hmlfd.recording.demonstrator import sample_episode
 from hmlfd.recording.episode import build_record_diagram, initial_object_poses, run_episode
 from hmlfd.world.scenario import load_scenario
-from hmlfd.world.station import build_station, set_robot_configuration, station_handles
+from hmlfd.world.station import build_station, set_robot_at_home, station_handles
 
 
 def camera_ms(scenario, frames):
@@ -23,9 +23,9 @@ def camera_ms(scenario, frames):
     context = station.CreateDefaultContext()
     h = station_handles(station, scenario)
     plant_context = station.GetMutableSubsystemContext(h.plant, context)
-    q = np.array(scenario.arm.home)
+    q = np.array(scenario.station.arm.home)
     out = {}
-    for cam in scenario.cameras:
+    for cam in scenario.station.cameras:
         port = station.GetOutputPort(cam.rgb_port or cam.depth_port)
         h.plant.SetPositions(plant_context, h.arm, q)
         port.Eval(context)  # the first frame sets up the renderer
@@ -40,13 +40,13 @@ def camera_ms(scenario, frames):
 def physics_only_rtf(scenario, spec, sim_time):
     station = build_station(scenario)
     context = station.CreateDefaultContext()
-    set_robot_configuration(station, context, scenario, scenario.arm.home, scenario.gripper.max_opening)
+    set_robot_at_home(station, context, scenario)
     h = station_handles(station, scenario)
     plant_context = station.GetMutableSubsystemContext(h.plant, context)
     for name, X in initial_object_poses(spec).items():
         h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName(name), X)
-    station.GetInputPort("joint_command").FixValue(context, scenario.arm.home)
-    station.GetInputPort("gripper_command").FixValue(context, [scenario.gripper.max_opening])
+    station.GetInputPort("joint_command").FixValue(context, scenario.station.arm.home)
+    station.GetInputPort("gripper_command").FixValue(context, [scenario.station.gripper.max_opening])
     sim = Simulator(station, context)
     t0 = time.perf_counter()
     sim.AdvanceTo(sim_time)

@@ -78,11 +78,11 @@ def render_ms_per_step(rd, seed: int, repeats: int) -> float:
     station_context = rd.station.GetMyMutableContextFromRoot(context)
     rng = np.random.default_rng(seed)
     ports = [rd.station.GetOutputPort(n) for n in ("rgb_left", "rgb_right")]
-    home = np.asarray(rd.scenario.arm.home, float)
+    home = np.asarray(rd.scenario.station.arm.home, float)
     total = 0.0
     for k in range(repeats + 1):
         set_robot_configuration(rd.station, station_context, rd.scenario, home + rng.uniform(-0.05, 0.05, 6),
-                                rd.scenario.gripper.max_opening)
+                                rd.scenario.station.gripper.max_opening)
         start = time.perf_counter()
         for port in ports:
             port.Eval(station_context)
@@ -131,7 +131,7 @@ def main():
     step_ms = {"render": render_ms_per_step(rd, args.seed, args.repeats)}
     step_ms["encoder"], step_ms["lstm"] = inference_ms(bundle, args.repeats)
     step_ms["ensemble"] = ensemble_ms(chunk, args.repeats)
-    step_ms["tcp_ik"] = tcp_ms(bundle, scenario.arm.home, args.repeats)
+    step_ms["tcp_ik"] = tcp_ms(bundle, scenario.station.arm.home, args.repeats)
     # the station alone, holding still with the objects in place, no camera read
     step_ms["physics"] = 100.0 / physics_only_rtf(scenario, sample_episode(scenario, args.seed), args.seconds)
     total = 1e3 * result.wall_time / (result.sim_time * 10)

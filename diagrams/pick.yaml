@@ -47,11 +47,6 @@ station:
     home: [0.0, -1.9, 1.9, -1.571, -1.571, 0.0]
   gripper:
     model_instance: rg2
-  demonstrator:
-    joint_limit_sets:
-    - name: wrist_down
-      lower: [-3.1416, -3.1416, -3.1416, -6.2832, -3.1416, -6.2832]
-      upper: [3.1416, 0.0, 3.1416, 6.2832, 0.0, 6.2832]
 pick:
   approach_height: 0.10          # m above the grasp, where the descent to the grasp starts
   lift_height: 0.20              # m lifted after closing
@@ -59,3 +54,6 @@ pick:
   success_lift: 0.10             # m an object must rise ...
   hold_time: 1.0                 # ... and stay up this long, gripper closed, to count
   max_time: 15.0                 # s of simulated time before a pick is called failed
+  # the joint limits the pick's IK solves within: the wrist-down branch
+  joint_lower: [-3.1416, -3.1416, -3.1416, -6.2832, -3.1416, -6.2832]
+  joint_upper: [3.1416, 0.0, 3.1416, 6.2832, 0.0, 6.2832]

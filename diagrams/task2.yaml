@@ -3,65 +3,68 @@
 # Loaded by hmlfd.world.scenario.load_scenario (typed: an unknown key is an error).
 # World frame: z up, origin on the table top under the UR10 base; the robot faces +x, so its
 # right is -y. Units: metres, radians unless a key says deg.
-plant_config:
-  time_step: 0.002          # point contact + SAP holds a cup at 1-2 ms (DESIGN.md)
-  contact_model: point
-  discrete_contact_approximation: sap
-directives:
-- add_model: {name: table, file: package://hmlfd/objects/table.sdf}
-- add_weld: {parent: world, child: table::table}
-- add_model: {name: ur10, file: package://hmlfd/ur10/ur10.urdf}
-- add_weld:
-    parent: table::table
-    child: ur10::base_link
-    X_PC: {rotation: !Rpy {deg: [0, 0, 180]}}   # DH base frame faces -x; turn it to face +x
-- add_model: {name: rg2, file: package://hmlfd/rg2/rg2.sdf}
-- add_weld: {parent: ur10::tool0, child: rg2::rg2_base}
-- add_model: {name: box, file: package://hmlfd/objects/box.sdf}
-- add_weld:
-    parent: table::table
-    child: box::box
-    X_PC: {translation: [0.6, -0.5, 0.0]}
-- add_model: {name: cup, file: package://hmlfd/objects/cup.sdf}
-- add_model: {name: nut, file: package://hmlfd/objects/nut.sdf}
-cameras:
-# Wrist stereo pair, one on each side of the gripper (across the finger axis), looking along
-# the approach direction; and a depth camera in the middle, just below the housing.
-- rgb_port: rgb_left
-  config:
-    name: wrist_left
-    width: 128
-    height: 128
-    focal: !FovDegrees {y: 75}
-    clipping_near: 0.01
-    X_PB: {base_frame: rg2::rg2_base, translation: [0.0, 0.05, 0.08]}
-    rgb: true
-- rgb_port: rgb_right
-  config:
-    name: wrist_right
-    width: 128
-    height: 128
-    focal: !FovDegrees {y: 75}
-    clipping_near: 0.01
-    X_PB: {base_frame: rg2::rg2_base, translation: [0.0, -0.05, 0.08]}
-    rgb: true
-- depth_port: depth
-  config:
-    name: wrist_depth
-    width: 128
-    height: 128
-    focal: !FovDegrees {y: 75}
-    clipping_near: 0.01
-    z_near: 0.02
-    z_far: 2.0
-    X_PB: {base_frame: rg2::rg2_base, translation: [0.0, 0.0, 0.112]}
-    rgb: false
-    depth: true
-arm:
-  model_instance: ur10
-  home: [0.0, -1.9, 1.9, -1.571, -1.571, 0.0]
-gripper:
-  model_instance: rg2
+# The station: what a Drake hardware-station scenario holds (plant, models, cameras, drivers).
+station:
+  plant_config:
+    time_step: 0.002          # point contact + SAP holds a cup at 1-2 ms (DESIGN.md)
+    contact_model: point
+    discrete_contact_approximation: sap
+  directives:
+  - add_model: {name: table, file: package://hmlfd/objects/table.sdf}
+  - add_weld: {parent: world, child: table::table}
+  - add_model: {name: ur10, file: package://hmlfd/ur10/ur10.urdf}
+  - add_weld:
+      parent: table::table
+      child: ur10::base_link
+      X_PC: {rotation: !Rpy {deg: [0, 0, 180]}}   # DH base frame faces -x; turn it to face +x
+  - add_model: {name: rg2, file: package://hmlfd/rg2/rg2.sdf}
+  - add_weld: {parent: ur10::tool0, child: rg2::rg2_base}
+  - add_model: {name: box, file: package://hmlfd/objects/box.sdf}
+  - add_weld:
+      parent: table::table
+      child: box::box
+      X_PC: {translation: [0.6, -0.5, 0.0]}
+  - add_model: {name: cup, file: package://hmlfd/objects/cup.sdf}
+  - add_model: {name: nut, file: package://hmlfd/objects/nut.sdf}
+  cameras:
+  # Wrist stereo pair, one on each side of the gripper (across the finger axis), looking along
+  # the approach direction; and a depth camera in the middle, just below the housing.
+  - rgb_port: rgb_left
+    config:
+      name: wrist_left
+      width: 128
+      height: 128
+      focal: !FovDegrees {y: 75}
+      clipping_near: 0.01
+      X_PB: {base_frame: rg2::rg2_base, translation: [0.0, 0.05, 0.08]}
+      rgb: true
+  - rgb_port: rgb_right
+    config:
+      name: wrist_right
+      width: 128
+      height: 128
+      focal: !FovDegrees {y: 75}
+      clipping_near: 0.01
+      X_PB: {base_frame: rg2::rg2_base, translation: [0.0, -0.05, 0.08]}
+      rgb: true
+  - depth_port: depth
+    config:
+      name: wrist_depth
+      width: 128
+      height: 128
+      focal: !FovDegrees {y: 75}
+      clipping_near: 0.01
+      z_near: 0.02
+      z_far: 2.0
+      X_PB: {base_frame: rg2::rg2_base, translation: [0.0, 0.0, 0.112]}
+      rgb: false
+      depth: true
+  arm:
+    model_instance: ur10
+    home: [0.0, -1.9, 1.9, -1.571, -1.571, 0.0]
+  gripper:
+    model_instance: rg2
+# The task, the teacher, the recorder and the replay hierarchy, apart from the station.
 task:
   cup_region: {low: [0.50, -0.15], high: [0.80, 0.15]}    # 30 cm x 30 cm, random yaw
   nut_region: {low: [0.45, 0.30], high: [0.65, 0.50]}     # 20 cm x 20 cm, random yaw

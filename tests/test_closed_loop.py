@@ -24,7 +24,7 @@ from hmlfd.recording.demonstrator import CONTACT_ARRIVAL_TOLERANCE, DONE, sample
 from hmlfd.recording.episode import build_record_diagram, initial_object_poses
 from hmlfd.replay.controller import temporal_ensemble
 from hmlfd.world.models import located_at
-from hmlfd.world.station import set_robot_configuration, station_handles
+from hmlfd.world.station import set_robot_at_home, station_handles
 
 from conftest import SCRIPTS
 
@@ -32,8 +32,7 @@ from conftest import SCRIPTS
 def _expert_episode(scenario, seed):
     rd = build_record_diagram(scenario, expert=True)
     context = rd.diagram.CreateDefaultContext()
-    set_robot_configuration(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario, scenario.arm.home,
-                            scenario.gripper.max_opening)
+    set_robot_at_home(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario)
     h = station_handles(rd.station, scenario)
     plant_context = h.plant.GetMyMutableContextFromRoot(context)
     spec = sample_episode(scenario, seed)
@@ -109,7 +108,7 @@ def test_expert_goes_on_with_a_cup_pinched_by_its_wall(scenario):
     demo_context = demo.GetMyContextFromRoot(context)
     plan = demo.plan(demo_context)
     assert (plan.step, plan.phase) == (0, 1)  # descending onto the cup
-    X_WTcp = h.plant.GetFrameByName(scenario.gripper.tcp_frame, h.gripper).CalcPoseInWorld(plant_context)
+    X_WTcp = h.plant.GetFrameByName(scenario.station.gripper.tcp_frame, h.gripper).CalcPoseInWorld(plant_context)
     h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName("cup"),
                             RigidTransform(X_WTcp.translation() + [0.0, 0.034, -0.02]))
     h.plant.SetPositions(plant_context, h.gripper, np.full(2, 0.005 / 2))
@@ -197,7 +196,7 @@ def test_tcp_action_targets_solve_back_to_the_commanded_joints(scenario):
     kinematics = Ur10Kinematics.from_scenario(scenario)
     assert Ur10Kinematics.from_vector(kinematics.to_vector()).to_vector() == kinematics.to_vector()
     ramp = np.linspace(0.0, 0.2, 5)[:, None] * np.array([1.0, -0.5, 0.5, 0.3, 0.2, -0.4])
-    joints = np.asarray(scenario.arm.home) + ramp
+    joints = np.asarray(scenario.station.arm.home) + ramp
     actions = np.concatenate([joints + 0.03, np.full((5, 1), 0.05)], axis=1)
     y = action_targets({"joints": joints}, actions, "tcp", chunk=2, kinematics=kinematics).reshape(5, 2, 7)
     q, solved = kinematics.solve_relative(joints, y[:, 0, :6])
@@ -431,8 +430,7 @@ def test_tcp_frame_bundle_keeps_its_kinematics_and_commands_joints_near_the_arm(
     assert len(bundle.config.kinematics) == 32
     rd = build_replay_diagram(scenario, "privileged", bundle)
     context = rd.diagram.CreateDefaultContext()
-    set_robot_configuration(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario, scenario.arm.home,
-                            scenario.gripper.max_opening)
+    set_robot_at_home(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario)
     Simulator(rd.diagram, context).AdvanceTo(0.45)
     command = rd.controller.joint_command.Eval(rd.controller.controller.GetMyContextFromRoot(context))
     joints = rd.station.GetOutputPort("joints").Eval(rd.station.GetMyContextFromRoot(context))
@@ -583,8 +581,7 @@ def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos
     fed = _sources_of(rd.diagram, rd.controller.encoder) | _sources_of(rd.diagram, rd.controller.controller)
     assert not {port for _, port in fed} & {"object_poses", "body_poses"}
     context = rd.diagram.CreateDefaultContext()
-    set_robot_configuration(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario, scenario.arm.home,
-                            scenario.gripper.max_opening)
+    set_robot_at_home(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario)
     Simulator(rd.diagram, context).AdvanceTo(0.25)
     encoder_context = rd.controller.encoder.GetMyContextFromRoot(context)
     assert rd.controller.encoder.GetOutputPort("features").Eval(encoder_context).shape == (264,)

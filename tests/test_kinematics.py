@@ -53,9 +53,9 @@ def test_ik_round_trip_on_random_reachable_poses(arm):
 
 def test_branch_choice_respects_joint_limit_sets(arm, scenario):
     _, _, kin = arm
-    X = kin.tcp_pose(np.array(scenario.arm.home))
+    X = kin.tcp_pose(np.array(scenario.station.arm.home))
     for limits in scenario.demonstrator.joint_limit_sets:
-        result = kin.solve(X, scenario.arm.home, limits.lower, limits.upper)
+        result = kin.solve(X, scenario.station.arm.home, limits.lower, limits.upper)
         assert result.q is not None, limits.name
         assert np.all(result.q >= np.array(limits.lower) - 1e-9) and np.all(result.q <= np.array(limits.upper) + 1e-9)
 
@@ -63,14 +63,14 @@ def test_branch_choice_respects_joint_limit_sets(arm, scenario):
 def test_unreachable_pose_reports_no_solution(arm, scenario):
     h, _, kin = arm
     far = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [3.0, 0.0, 0.5])
-    result = kin.solve(far, scenario.arm.home, drake_fallback=DrakeIk(h.plant, h.arm, h.gripper))
+    result = kin.solve(far, scenario.station.arm.home, drake_fallback=DrakeIk(h.plant, h.arm, h.gripper))
     assert result.q is None and result.method == "none" and "no IK solution" in result.reason
 
 
 def test_drake_fallback_solves_what_the_closed_form_is_not_asked(arm, scenario):
     h, _, kin = arm
-    X = kin.tcp_pose(np.array(scenario.arm.home) + 0.1)
-    q = DrakeIk(h.plant, h.arm, h.gripper).solve(X, scenario.arm.home)
+    X = kin.tcp_pose(np.array(scenario.station.arm.home) + 0.1)
+    q = DrakeIk(h.plant, h.arm, h.gripper).solve(X, scenario.station.arm.home)
     assert q is not None
     assert np.linalg.norm(kin.tcp_pose(q).translation() - X.translation()) < 2e-4
 
@@ -79,9 +79,9 @@ def test_motion_primitives_time_every_pick_alike(arm, scenario):
     from hmlfd.motion import primitives as motion
 
     _, _, kin = arm
-    start = motion.here(scenario.arm.home, 0.1, 2.0)
+    start = motion.here(scenario.station.arm.home, 0.1, 2.0)
     assert start.T == 0.0 and start.g1 == 0.1
-    q_near = np.asarray(scenario.arm.home) + 0.01
+    q_near = np.asarray(scenario.station.arm.home) + 0.01
     # a short move still takes its least time; into contact, the longer one
     assert motion.free_move(start, q_near, 2.0, 0.5).T == motion.MIN_SEGMENT_TIME
     descent = motion.contact_move(start, q_near, 2.0, 0.5)
@@ -92,12 +92,12 @@ def test_motion_primitives_time_every_pick_alike(arm, scenario):
     opening = motion.release(closing, 0.08, 5.0)
     assert opening.T == motion.OPEN_TIME and opening.at(5.0 + motion.OPEN_RAMP * motion.OPEN_TIME)[1] == 0.08
     # a grasp from above: the pre-grasp straight over it, the nearer of the two 180-degree turns
-    X = kin.tcp_pose(scenario.arm.home)
+    X = kin.tcp_pose(scenario.station.arm.home)
     X_grasp = RigidTransform(RotationMatrix.MakeXRotation(np.pi), X.translation() - [0.0, 0.0, 0.2])
-    q_pre, q_grasp = motion.top_down_joints(lambda X, q: kin.solve(X, q).q, X_grasp, scenario.arm.home, 0.1)
+    q_pre, q_grasp = motion.top_down_joints(lambda X, q: kin.solve(X, q).q, X_grasp, scenario.station.arm.home, 0.1)
     assert np.allclose(kin.tcp_pose(q_pre).translation(), X_grasp.translation() + [0.0, 0.0, 0.1], atol=1e-6)
     assert np.allclose(kin.tcp_pose(q_grasp).translation(), X_grasp.translation(), atol=1e-6)
     turned = motion.top_down_joints(lambda X, q: kin.solve(X, q).q,
                                     RigidTransform(X_grasp.rotation() @ RotationMatrix.MakeZRotation(np.pi),
-                                                   X_grasp.translation()), scenario.arm.home, 0.1)
+                                                   X_grasp.translation()), scenario.station.arm.home, 0.1)
     assert np.allclose(turned[0], q_pre, atol=1e-6)  # the same grasp either way round

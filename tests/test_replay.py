@@ -7,7 +7,7 @@ from pydrake.systems.framework import DiagramBuilder
 
 from hmlfd.learning.bundle import load_bundle
 from hmlfd.replay.controller import add_learned_controller
-from hmlfd.world.station import build_station, set_robot_configuration
+from hmlfd.world.station import build_station, set_robot_at_home, set_robot_configuration
 
 
 def test_controller_system_steps_inside_a_diagram(scenario, tiny_policy):
@@ -21,13 +21,12 @@ def test_controller_system_steps_inside_a_diagram(scenario, tiny_policy):
     builder.Connect(ports.gripper_command, station.GetInputPort("gripper_command"))
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
-    set_robot_configuration(station, station.GetMyMutableContextFromRoot(context), scenario, scenario.arm.home,
-                            scenario.gripper.max_opening)
+    set_robot_at_home(station, station.GetMyMutableContextFromRoot(context), scenario)
     simulator = Simulator(diagram, context)
     simulator.Initialize()
     controller_context = ports.controller.GetMyContextFromRoot(context)
     # initialization holds the robot where it is
-    assert np.allclose(ports.joint_command.Eval(controller_context), scenario.arm.home)
+    assert np.allclose(ports.joint_command.Eval(controller_context), scenario.station.arm.home)
     lstm_before = controller_context.get_discrete_state(0).get_value().copy()
     simulator.AdvanceTo(0.55)  # samples at 0, 0.1, ..., 0.5
     assert ports.controller.samples_taken(controller_context) == 6
@@ -69,12 +68,13 @@ def test_hierarchy_hands_a_grasp_segment_to_the_skill_and_back(scenario, tiny_nu
     builder = DiagramBuilder()
     station = builder.AddSystem(build_station(s))
     h = station_handles(station, s)
-    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper, s.gripper.tcp_frame)
+    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
+                                    s.station.gripper.tcp_frame)
     nut_xy = [0.55, 0.40]
     X_hover = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [*nut_xy, 0.30])
-    q_hover = kin.solve(X_hover, s.arm.home).q
+    q_hover = kin.solve(X_hover, s.station.arm.home).q
     sources = {name: builder.AddSystem(ConstantVectorSource(value)) for name, value in
-               (("action_type", [GRASP]), ("joints", q_hover), ("gripper", [s.gripper.max_opening]))}
+               (("action_type", [GRASP]), ("joints", q_hover), ("gripper", [s.station.gripper.max_opening]))}
     ports = LearnedControllerPorts(None, None, None, None, None, sources["joints"].get_output_port(),
                                    sources["gripper"].get_output_port(), sources["action_type"].get_output_port(),
                                    None, None)
@@ -83,7 +83,8 @@ def test_hierarchy_hands_a_grasp_segment_to_the_skill_and_back(scenario, tiny_nu
     builder.Connect(switch.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
-    set_robot_configuration(station, station.GetMyMutableContextFromRoot(context), s, q_hover, s.gripper.max_opening)
+    set_robot_configuration(station, station.GetMyMutableContextFromRoot(context), s, q_hover,
+                            s.station.gripper.max_opening)
     plant_context = h.plant.GetMyMutableContextFromRoot(context)
     h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName("nut"), RigidTransform([*nut_xy, 0.0]))
     h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName("cup"), RigidTransform([0.65, -0.1, 0.0]))
@@ -134,14 +135,15 @@ def test_hierarchical_controller_is_the_replay_hierarchy_as_one_system(scenario,
     library, _ = tiny_nut_skill
     s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
     bundle = load_bundle(tiny_policy[0])
-    depth_camera = next(c.config for c in s.cameras if c.depth_port == WRIST_DEPTH_PORT)
+    depth_camera = next(c.config for c in s.station.cameras if c.depth_port == WRIST_DEPTH_PORT)
     builder = DiagramBuilder()
     station = builder.AddSystem(build_station(s))
     h = station_handles(station, s)
-    kinematics = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper, s.gripper.tcp_frame)
+    kinematics = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
+                                           s.station.gripper.tcp_frame)
     controller = builder.AddSystem(HierarchicalController(
-        bundle, library, s.hierarchy, kinematics, depth_camera, s.gripper.max_opening,
-        DrakeIk(h.plant, h.arm, h.gripper, s.gripper.tcp_frame)))
+        bundle, library, s.hierarchy, kinematics, depth_camera, s.station.gripper.max_opening,
+        DrakeIk(h.plant, h.arm, h.gripper, s.station.gripper.tcp_frame)))
     assert [controller.get_input_port(i).get_name() for i in range(controller.num_input_ports())] == list(HIERARCHICAL_INPUTS)
     assert [controller.get_output_port(i).get_name() for i in range(controller.num_output_ports())] == list(HIERARCHICAL_OUTPUTS)
     sources = {"depth": WRIST_DEPTH_PORT, "depth_camera_pose": f"{depth_camera.name}_pose"}
@@ -154,7 +156,7 @@ def test_hierarchical_controller_is_the_replay_hierarchy_as_one_system(scenario,
     commands = []
     for d, st in ((diagram, station), (replay.diagram, replay.station)):
         context = d.CreateDefaultContext()
-        set_robot_configuration(st, st.GetMyMutableContextFromRoot(context), s, s.arm.home, s.gripper.max_opening)
+        set_robot_at_home(st, st.GetMyMutableContextFromRoot(context), s)
         Simulator(d, context).AdvanceTo(0.35)
         station_context = st.GetMyContextFromRoot(context)
         commands.append(np.concatenate([st.GetInputPort(p).Eval(station_context) for p in ("joint_command", "gripper_command")]))
@@ -167,7 +169,8 @@ def test_hierarchical_controller_is_the_replay_hierarchy_as_one_system(scenario,
     privileged = dataclasses.replace(bundle, config=dataclasses.replace(
         bundle.config, recurrent=dataclasses.replace(bundle.config.recurrent, observation="privileged")))
     with pytest.raises(HmlfdError, match="drives a vision bundle"):
-        HierarchicalController(privileged, library, s.hierarchy, kinematics, depth_camera, s.gripper.max_opening)
+        HierarchicalController(privileged, library, s.hierarchy, kinematics, depth_camera,
+                               s.station.gripper.max_opening)
 
 
 def test_locating_monitor_scores_the_head_against_the_true_poses(scenario):
@@ -231,11 +234,12 @@ def test_support_height_is_the_table_top_even_near_its_edge(scenario):
 
     station = build_station(scenario)
     h = station_handles(station, scenario)
-    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper, scenario.gripper.tcp_frame)
-    q = kin.solve(RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.5, -0.62, 0.45]), scenario.arm.home).q
+    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
+                                    scenario.station.gripper.tcp_frame)
+    q = kin.solve(RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.5, -0.62, 0.45]), scenario.station.arm.home).q
     context = station.CreateDefaultContext()
-    set_robot_configuration(station, context, scenario, q, scenario.gripper.max_opening)
-    camera = next(c.config for c in scenario.cameras if c.depth_port == WRIST_DEPTH_PORT)
+    set_robot_configuration(station, context, scenario, q, scenario.station.gripper.max_opening)
+    camera = next(c.config for c in scenario.station.cameras if c.depth_port == WRIST_DEPTH_PORT)
     K = np.array(camera.MakeCameras()[1].core().intrinsics().intrinsic_matrix())
     depth = np.asarray(station.GetOutputPort(WRIST_DEPTH_PORT).Eval(context).data, float)[..., 0]
     X_WC = station.GetOutputPort(f"{camera.name}_pose").Eval(context)
@@ -268,7 +272,7 @@ def test_the_offset_filter_averages_offsets_and_adds_the_joints_of_now(scenario,
     features = np.random.default_rng(0).normal(size=cfg.recurrent.feature_dim) * 0.1
     ee_pose, gripper = np.array([0.6, 0.0, 0.4, 0.0, 1.0, 0.0, 0.0]), np.array([0.1])
     ticks = 14
-    q = np.array(scenario.arm.home)[None] + 0.01 * np.arange(ticks)[:, None]  # the arm's joints at each tick
+    q = np.array(scenario.station.arm.home)[None] + 0.01 * np.arange(ticks)[:, None]  # the arm's joints at each tick
     velocity = np.vstack([np.zeros(6), np.full((ticks - 1, 6), 0.01 * cfg.rate_hz)])  # the first tick sees none
     for port, value in (("features", features), ("ee_pose", ee_pose), ("gripper", gripper), ("joints", q[0])):
         system.GetInputPort(port).FixValue(context, value)
@@ -310,7 +314,7 @@ def test_under_the_lstm_the_switch_moves_at_its_speed_limit_from_where_a_skill_l
     kinematics = Ur10Kinematics.from_scenario(scenario)
     switch = HierarchicalSwitch({}, config, kinematics, np.eye(3), {}, -np.full(6, 6.3), np.full(6, 6.3))
     context = switch.CreateDefaultContext()
-    left_at = np.array(scenario.arm.home)
+    left_at = np.array(scenario.station.arm.home)
     lstm_says = left_at + np.array([0.5, -0.5, 0.2, 0.0, 0.0, -0.05])
     for port, value in (("action_type", [NON_GRIPPER]), ("lstm_joint_command", lstm_says),
                         ("lstm_gripper_command", [0.08]), ("joints", left_at)):
@@ -341,8 +345,7 @@ def test_replay_diagram_reruns_the_same_episode_in_a_reused_simulator_and_a_clon
     first, second = (run_replay_episode(rd, seed=5, until=0.45) for _ in range(2))
     assert first.final_positions == second.final_positions
     context = rd.diagram.CreateDefaultContext()
-    set_robot_configuration(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario, scenario.arm.home,
-                            scenario.gripper.max_opening)
+    set_robot_at_home(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario)
     simulator = Simulator(rd.diagram, context)
     simulator.AdvanceTo(0.25)
     clone = context.Clone()
@@ -357,4 +360,4 @@ def test_replay_diagram_reruns_the_same_episode_in_a_reused_simulator_and_a_clon
     joints = [rd.station.GetOutputPort("joints").Eval(rd.station.GetMyContextFromRoot(c)) for c in (context, clone)]
     commands = [rd.controller.joint_command.Eval(rd.controller.controller.GetMyContextFromRoot(c)) for c in (context, clone)]
     assert np.array_equal(*joints) and np.array_equal(*commands)
-    assert np.abs(commands[0] - scenario.arm.home).max() > 0  # the controller did command a motion
+    assert np.abs(commands[0] - scenario.station.arm.home).max() > 0  # the controller did command a motion

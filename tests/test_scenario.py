@@ -9,10 +9,30 @@ from conftest import run_script
 
 
 def test_default_scenario_loads_and_round_trips(scenario):
-    assert len(scenario.cameras) == 3
-    assert {c.rgb_port or c.depth_port for c in scenario.cameras} == {"rgb_left", "rgb_right", "depth"}
+    assert len(scenario.station.cameras) == 3
+    assert {c.rgb_port or c.depth_port for c in scenario.station.cameras} == {"rgb_left", "rgb_right", "depth"}
     again = scenario_from_yaml(scenario_to_yaml(scenario))
     assert scenario_to_yaml(again) == scenario_to_yaml(scenario)
+
+
+def test_a_scenario_written_before_the_station_split_loads_the_same(tmp_path, scenario):
+    """Files and datasets from before the split hold the station's keys at the top level: they
+    load into the same scenario, and stay typed (a misspelt key there is still an error)."""
+    from hmlfd import DEFAULT_SCENARIO
+
+    lines = DEFAULT_SCENARIO.read_text().splitlines(keepends=True)
+    start = lines.index("station:\n")
+    end = next(i for i in range(start + 1, len(lines)) if lines[i][:1] not in (" ", "\n"))
+    flat = "".join(lines[:start] + [line[2:] if line.startswith("  ") else line for line in lines[start + 1:end]]
+                   + lines[end:])
+    assert "\nplant_config:" in flat and "\nstation:" not in flat
+    old = tmp_path / "unsplit.yaml"
+    old.write_text(flat)
+    assert scenario_to_yaml(load_scenario(old)) == scenario_to_yaml(scenario)
+    assert scenario_to_yaml(scenario_from_yaml(flat)) == scenario_to_yaml(scenario)
+    old.write_text(flat.replace("gripper:\n", "gripper:\n  grip_typo: 1\n", 1))
+    with pytest.raises(HmlfdError, match="grip_typo"):
+        load_scenario(old)
 
 
 def test_unknown_key_is_a_one_line_error(tmp_path):

@@ -23,8 +23,8 @@ def test_ports_are_named_as_in_the_design(station):
 
 def test_arm_tracks_command_and_gripper_opens_and_closes(station, scenario):
     context = station.CreateDefaultContext()
-    set_robot_configuration(station, context, scenario, scenario.arm.home, 0.1)
-    target = np.array(scenario.arm.home) + np.array([0.2, -0.1, 0.1, 0.0, 0.1, 0.3])
+    set_robot_configuration(station, context, scenario, scenario.station.arm.home, 0.1)
+    target = np.array(scenario.station.arm.home) + np.array([0.2, -0.1, 0.1, 0.0, 0.1, 0.3])
     station.GetInputPort("joint_command").FixValue(context, target)
     station.GetInputPort("gripper_command").FixValue(context, [0.02])
     Simulator(station, context).AdvanceTo(1.5)
@@ -36,7 +36,7 @@ def test_arm_tracks_command_and_gripper_opens_and_closes(station, scenario):
 
 def test_wrist_cameras_render_the_scene(station, scenario):
     context = station.CreateDefaultContext()
-    set_robot_configuration(station, context, scenario, scenario.arm.home, 0.1)
+    set_robot_configuration(station, context, scenario, scenario.station.arm.home, 0.1)
     h = station_handles(station, scenario)
     plant_context = station.GetMutableSubsystemContext(h.plant, context)
     h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName("cup"), RigidTransform([0.49, 0.16, 0.0]))
@@ -59,10 +59,10 @@ def test_render_scene_shows_what_the_plant_scene_graph_would(scenario):
     station = build_station(scenario)
     h = station_handles(station, scenario)
     h.scene_graph.AddRenderer("direct", MakeRenderEngineVtk(RenderEngineVtkParams()))
-    config = next(c.config for c in scenario.cameras if c.rgb_port == "rgb_left")
+    config = next(c.config for c in scenario.station.cameras if c.rgb_port == "rgb_left")
     frame = h.plant.GetFrameByName("rg2_base", h.gripper)
     context = station.CreateDefaultContext()
-    q = np.array(scenario.arm.home) + [0.3, 0.2, -0.2, 0.1, 0.2, 0.5]
+    q = np.array(scenario.station.arm.home) + [0.3, 0.2, -0.2, 0.1, 0.2, 0.5]
     set_robot_configuration(station, context, scenario, q, 0.05)
     plant_context = h.plant.GetMyMutableContextFromRoot(context)
     h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName("cup"), RigidTransform([0.55, 0.05, 0.0]))
@@ -104,7 +104,7 @@ def test_a_camera_on_a_frame_the_plant_lacks_says_which(scenario, frame, says):
     from hmlfd.errors import HmlfdError
 
     bad = copy.deepcopy(scenario)
-    bad.cameras[0].config.X_PB.base_frame = frame
+    bad.station.cameras[0].config.X_PB.base_frame = frame
     with pytest.raises(HmlfdError) as e:
         build_station(bad)
     assert str(e.value) == says

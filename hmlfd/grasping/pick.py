@@ -28,7 +28,7 @@ from hmlfd.kinematics.motion import Segment
 from hmlfd.motion import primitives as motion
 from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
 from hmlfd.world.models import load_grasp_points
-from hmlfd.world.scenario import Scenario, load_typed_yaml
+from hmlfd.world.scenario import Scenario, StationConfig, load_typed_yaml
 from hmlfd.world.station import build_station, set_robot_configuration, station_handles
 
 DEFAULT_PICK_SCENARIO = DIAGRAMS_DIR / "pick.yaml"
@@ -53,12 +53,15 @@ class PickConfig:
     # is raised to it, so the fingertips never dig into the floor.
     min_tcp_height: float = 0.012
     update_period: float = 0.02  # s between the controller's plan checks
+    # the joint limits the pick's IK solves within (rad): the wrist-down branch
+    joint_lower: list[float] = field(default_factory=lambda: [-3.1416, -3.1416, -3.1416, -6.2832, -3.1416, -6.2832])
+    joint_upper: list[float] = field(default_factory=lambda: [3.1416, 0.0, 3.1416, 6.2832, 0.0, 6.2832])
 
 
 @dataclass
 class PickScenario:
     pile_scenario: str = "piles.yaml"  # relative to the pick scenario file
-    station: Scenario = field(default_factory=Scenario)
+    station: StationConfig = field(default_factory=StationConfig)
     pick: PickConfig = field(default_factory=PickConfig)
     bin_model: str = "bin"
 
@@ -183,6 +186,7 @@ class PickDiagram:
     scenario: PickScenario
     pile_scenario: PileScenario
     object_name: str
+    station_scenario: Scenario  # the station alone (no task), the pile's objects added: what the station helpers take
     diagram: object
     station: object
     controller: PickController
@@ -199,34 +203,34 @@ def build_pick_diagram(scenario: PickScenario, pile_scenario: PileScenario, obje
     if object_name not in pile_scenario.pile.counts:
         known = ", ".join(sorted(pile_scenario.pile.counts))
         raise HmlfdError(f"unknown object {object_name!r} (the pile scenario knows: {known})")
-    station_scenario = replace(scenario.station, directives=list(scenario.station.directives) + [
+    station_scenario = Scenario(station=replace(scenario.station, directives=list(scenario.station.directives) + [
         ModelDirective(add_model=AddModel(name=f"{object_name}_{k}", file=f"package://hmlfd/objects/{object_name}.sdf"))
         for k in range(pile_scenario.pile.counts[object_name])
-    ])
+    ]))
+    hardware = station_scenario.station
     builder = DiagramBuilder()
     station = builder.AddNamedSystem("station", build_station(station_scenario, meshcat))
     h = station_handles(station, station_scenario)
     plant = h.plant
     kin = Ur10Kinematics.from_plant(plant, plant.CreateDefaultContext(), h.arm, h.gripper,
-                                    station_scenario.gripper.tcp_frame)
+                                    hardware.gripper.tcp_frame)
     # The fingers open as wide as the pile's labels assumed when they checked the fingers' way down.
     opening = pile_scenario.fingers.opening(load_grasp_points(object_name).pairs())
-    if opening > station_scenario.gripper.max_opening + 1e-9:
+    if opening > hardware.gripper.max_opening + 1e-9:
         raise HmlfdError(f"the pile labels assume the fingers open {opening * 1000:.0f} mm, more than the station's "
-                         f"gripper ({station_scenario.gripper.max_opening * 1000:.0f} mm): fix fingers.max_opening")
-    limits = station_scenario.demonstrator.joint_limit_sets[0]
+                         f"gripper ({hardware.gripper.max_opening * 1000:.0f} mm): fix fingers.max_opening")
     X_WBin = plant.EvalBodyPoseInWorld(plant.CreateDefaultContext(), plant.GetBodyByName(scenario.bin_model))
     floor_z = X_WBin.translation()[2] + pile_scenario.bin_floor_height
     controller = builder.AddNamedSystem("pick_controller", PickController(
-        kin, scenario.pick, opening, station_scenario.arm.home, limits.lower, limits.upper, floor_z,
-        DrakeIk(plant, h.arm, h.gripper, station_scenario.gripper.tcp_frame)))
+        kin, scenario.pick, opening, hardware.arm.home, scenario.pick.joint_lower, scenario.pick.joint_upper, floor_z,
+        DrakeIk(plant, h.arm, h.gripper, hardware.gripper.tcp_frame)))
     builder.Connect(station.GetOutputPort("joints"), controller.GetInputPort("joints"))
     builder.Connect(controller.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
     builder.Connect(controller.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
     if skill is not None:
         from hmlfd.grasping.proposal import GraspProposalSystem
 
-        camera = station_scenario.cameras[0]
+        camera = hardware.cameras[0]
         gpn = builder.AddNamedSystem("grasp_proposal", GraspProposalSystem(skill, object_name))
         builder.Connect(station.GetOutputPort(camera.depth_port), gpn.GetInputPort("depth"))
         builder.Connect(station.GetOutputPort(f"{camera.config.name}_pose"), gpn.GetInputPort("camera_pose"))
@@ -243,8 +247,8 @@ def build_pick_diagram(scenario: PickScenario, pile_scenario: PileScenario, obje
     diagram.set_name("pick_from_pile")
     objects = [plant.GetBodyByName(object_name, plant.GetModelInstanceByName(f"{object_name}_{k}"))
                for k in range(pile_scenario.pile.counts[object_name])]
-    return PickDiagram(scenario, pile_scenario, object_name, diagram, station, controller, objects, X_WBin,
-                       skill is not None, meshcat)
+    return PickDiagram(scenario, pile_scenario, object_name, station_scenario, diagram, station, controller, objects,
+                       X_WBin, skill is not None, meshcat)
 
 
 def pile_in_pick_world(pd: PickDiagram, poses7: np.ndarray, X_WBin_pile: RigidTransform) -> list[RigidTransform]:
@@ -274,11 +278,11 @@ def run_pick(pd: PickDiagram, object_poses: list[RigidTransform], grasp: RigidTr
     wall0 = time.perf_counter()
     context = pd.diagram.CreateDefaultContext()
     station_context = pd.station.GetMyMutableContextFromRoot(context)
-    h = station_handles(pd.station, pd.scenario.station)
+    h = station_handles(pd.station, pd.station_scenario)
     plant_context = h.plant.GetMyMutableContextFromRoot(context)
     for body, X in zip(pd.objects, object_poses):
         h.plant.SetFreeBodyPose(plant_context, body, X)
-    set_robot_configuration(pd.station, station_context, pd.scenario.station, pd.scenario.station.arm.home,
+    set_robot_configuration(pd.station, station_context, pd.station_scenario, pd.scenario.station.arm.home,
                             pd.controller.opening)
     if grasp is not None:
         pd.diagram.GetInputPort("grasp_pose").FixValue(context, grasp)
@@ -331,7 +335,7 @@ def _proposed_grasp(pd: PickDiagram, context) -> RigidTransform:
 
 
 def _lock_far_objects(pd: PickDiagram, context, object_poses, p_grasp, radius) -> None:
-    h = station_handles(pd.station, pd.scenario.station)
+    h = station_handles(pd.station, pd.station_scenario)
     plant_context = h.plant.GetMyMutableContextFromRoot(context)
     far = [b for b, X in zip(pd.objects, object_poses)
            if np.linalg.norm((X @ b.default_com())[:2] - p_grasp[:2]) > radius]

@@ -69,8 +69,9 @@ class Ur10Kinematics:
         from hmlfd.world.models import scenario_plant
 
         plant, context = scenario_plant(scenario)
-        return cls.from_plant(plant, context, plant.GetModelInstanceByName(scenario.arm.model_instance),
-                              plant.GetModelInstanceByName(scenario.gripper.model_instance), scenario.gripper.tcp_frame)
+        arm, gripper = scenario.station.arm, scenario.station.gripper
+        return cls.from_plant(plant, context, plant.GetModelInstanceByName(arm.model_instance),
+                              plant.GetModelInstanceByName(gripper.model_instance), gripper.tcp_frame)
 
     def to_vector(self) -> tuple:
         """The two fixed frames as 32 numbers (X_WBase, X_FlangeTcp, row-major 4 x 4): what a

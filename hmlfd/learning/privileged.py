@@ -131,7 +131,7 @@ def left_camera_in_tcp(scenario):
 
 def rgb_camera_config(scenario, rgb_port: str):
     """The CameraConfig of the camera whose colour image the station exports as `rgb_port`."""
-    cameras = [c for c in scenario.cameras if c.rgb_port == rgb_port]
+    cameras = [c for c in scenario.station.cameras if c.rgb_port == rgb_port]
     if not cameras:
         raise HmlfdError(f"the scenario has no camera exporting {rgb_port!r} (the policy's images come from it)")
     return cameras[0].config
@@ -146,7 +146,8 @@ def camera_in_tcp(scenario, rgb_port: str):
     plant, context = scenario_plant(scenario)
     model, frame = config.X_PB.base_frame.split("::")
     base = plant.GetFrameByName(frame, plant.GetModelInstanceByName(model))
-    tcp = plant.GetFrameByName(scenario.gripper.tcp_frame, plant.GetModelInstanceByName(scenario.gripper.model_instance))
+    gripper = scenario.station.gripper
+    tcp = plant.GetFrameByName(gripper.tcp_frame, plant.GetModelInstanceByName(gripper.model_instance))
     X_TcpBase = base.CalcPose(context, tcp)
     intrinsics = config.MakeCameras()[0].core().intrinsics()
     tan_half = 0.5 * min(intrinsics.width() / intrinsics.focal_x(), intrinsics.height() / intrinsics.focal_y())

@@ -167,13 +167,13 @@ class ScriptedDemonstrator(LeafSystem):
             "nut": int(plant.GetBodyByName(task.nut_model).index()),
             "box": int(plant.GetBodyByName(task.box_model).index()),
         }
-        gripper = plant.GetModelInstanceByName(scenario.gripper.model_instance)
-        tcp = plant.GetFrameByName(scenario.gripper.tcp_frame, gripper)
+        gripper = plant.GetModelInstanceByName(scenario.station.gripper.model_instance)
+        tcp = plant.GetFrameByName(scenario.station.gripper.tcp_frame, gripper)
         self._tcp_body = int(tcp.body().index())
         self._X_BTcp = tcp.GetFixedPoseInBodyFrame()
         self._grasps = {"cup": load_grasp_points(task.cup_model).pairs(),
                         "nut": load_grasp_points(task.nut_model).pairs()}
-        self._home = np.asarray(scenario.arm.home, float)
+        self._home = np.asarray(scenario.station.arm.home, float)
 
         self.DeclareVectorInputPort("joints", 6)
         self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
@@ -207,7 +207,7 @@ class ScriptedDemonstrator(LeafSystem):
     def _command(self, context):
         st = self.plan(context)
         if st.segment is None:
-            return self._home, self._scenario.gripper.max_opening
+            return self._home, self._scenario.station.gripper.max_opening
         return st.segment.at(context.get_time())
 
     def _calc_joints(self, context, output):
@@ -359,7 +359,7 @@ class ScriptedDemonstrator(LeafSystem):
 
     def _opening(self, name) -> float:
         width = min(float(np.linalg.norm(b - a)) for a, b in self._grasps[name])
-        return min(self._scenario.gripper.max_opening, width + GRIP_MARGIN)
+        return min(self._scenario.station.gripper.max_opening, width + GRIP_MARGIN)
 
     def _holds(self, poses, tcp, name) -> bool:
         return float(np.linalg.norm(poses[self._body[name]].translation() - tcp.translation())) < self._scenario.task.held_distance
@@ -408,7 +408,7 @@ class ScriptedDemonstrator(LeafSystem):
 
     def _next(self, context, st: DemoState, spec: EpisodeSpec, t: float) -> DemoState:
         if st.segment is None:  # first call: start from home, gripper open
-            q, g = np.asarray(self.get_input_port(0).Eval(context), float), self._scenario.gripper.max_opening
+            q, g = np.asarray(self.get_input_port(0).Eval(context), float), self._scenario.station.gripper.max_opening
             st = replace(st, segment=motion.here(q, g, t))
         step, phase = st.step, st.phase + 1
         if step >= NUM_STEPS:  # the final settle has elapsed
@@ -489,7 +489,7 @@ class _PhasePlanner:
         _, X_grasp, q_grasp, width = candidates[int(self.rng.integers(min(self.cfg.grasp_choices, len(candidates))))]
         X_pre = self.approached_from(X_grasp, self.spec.approach_height)
         q_pre = self.ik(X_pre, q_grasp, "pre-grasp")
-        opening = min(self.d._scenario.gripper.max_opening, width + GRIP_MARGIN)
+        opening = min(self.d._scenario.station.gripper.max_opening, width + GRIP_MARGIN)
         self.memory.update(X_grasp=X_grasp, q_grasp=q_grasp, opening=opening, X_WO=X_WO)
         return self.free_move(q_pre, opening), self.memory
 

@@ -14,7 +14,7 @@ from hmlfd.recording.demonstrator import DONE, FAILED, PLACE_PHASES, STEPS, Epis
 from hmlfd.recording.recorder import DEPTH_INPUTS, RGB_INPUTS, VECTOR_INPUTS, DemonstrationRecorder
 from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES, TaskMonitor, object_positions
 from hmlfd.world.scenario import Scenario, cup_room_in_box
-from hmlfd.world.station import build_station, set_robot_configuration, station_handles
+from hmlfd.world.station import build_station, set_robot_at_home, station_handles
 
 
 # (step, phase) at whose start a demonstration's cup_shift is applied: step 4's retreat, the nut
@@ -39,9 +39,9 @@ def add_teacher(builder: DiagramBuilder, station, scenario: Scenario, name: str 
     station's joints, gripper and body poses; its commands are left for the caller to connect."""
     h = station_handles(station, scenario)
     kinematics = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
-                                           scenario.gripper.tcp_frame)
-    teacher = builder.AddNamedSystem(name, ScriptedDemonstrator(
-        h.plant, scenario, kinematics, DrakeIk(h.plant, h.arm, h.gripper, scenario.gripper.tcp_frame), expert=expert))
+                                           scenario.station.gripper.tcp_frame)
+    ik = DrakeIk(h.plant, h.arm, h.gripper, scenario.station.gripper.tcp_frame)
+    teacher = builder.AddNamedSystem(name, ScriptedDemonstrator(h.plant, scenario, kinematics, ik, expert=expert))
     for port in ("joints", "body_poses", "gripper"):
         builder.Connect(station.GetOutputPort(port), teacher.GetInputPort(port))
     return teacher
@@ -64,7 +64,7 @@ def add_recorder(builder: DiagramBuilder, station, teacher: ScriptedDemonstrator
 def add_task_monitor(builder: DiagramBuilder, station, scenario: Scenario) -> TaskMonitor:
     """Adds the TaskMonitor, reading the station's body poses (its step_index is left unconnected)."""
     h = station_handles(station, scenario)
-    tcp = h.plant.GetFrameByName(scenario.gripper.tcp_frame, h.gripper)
+    tcp = h.plant.GetFrameByName(scenario.station.gripper.tcp_frame, h.gripper)
     monitor = builder.AddNamedSystem(
         "task_monitor", TaskMonitor(h.plant, scenario.task, tcp.body().index(), tcp.GetFixedPoseInBodyFrame()))
     builder.Connect(station.GetOutputPort("body_poses"), monitor.GetInputPort("body_poses"))
@@ -151,7 +151,7 @@ def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = Fal
     scenario = rd.scenario
     context = rd.diagram.CreateDefaultContext()
     station_context = rd.station.GetMyMutableContextFromRoot(context)
-    set_robot_configuration(rd.station, station_context, scenario, scenario.arm.home, scenario.gripper.max_opening)
+    set_robot_at_home(rd.station, station_context, scenario)
     plant = station_handles(rd.station, scenario).plant
     plant_context = plant.GetMyMutableContextFromRoot(context)
     for name, X in initial_object_poses(spec).items():

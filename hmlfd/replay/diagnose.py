@@ -22,12 +22,11 @@ def first_grasp(rd, seed: int, until: float = 15.0) -> dict:
 
     from hmlfd.recording.demonstrator import sample_episode
     from hmlfd.recording.episode import initial_object_poses
-    from hmlfd.world.station import set_robot_configuration, station_handles
+    from hmlfd.world.station import set_robot_at_home, station_handles
 
     scenario = rd.scenario
     context = rd.diagram.CreateDefaultContext()
-    set_robot_configuration(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario, scenario.arm.home,
-                            scenario.gripper.max_opening)
+    set_robot_at_home(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario)
     plant = station_handles(rd.station, scenario).plant
     plant_context = plant.GetMyMutableContextFromRoot(context)
     spec = sample_episode(scenario, seed)

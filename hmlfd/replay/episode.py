@@ -33,7 +33,7 @@ from hmlfd.replay.controller import LearnedControllerPorts, add_learned_controll
 from hmlfd.replay.pose_error import ObjectPoseErrorSystem, PoseError
 from hmlfd.world.predicates import NUM_STEPS, TaskMonitor, object_positions
 from hmlfd.world.scenario import Scenario
-from hmlfd.world.station import build_station, set_robot_configuration, station_handles
+from hmlfd.world.station import build_station, set_robot_at_home, station_handles
 
 MODES = ("scripted", "lstm", "hierarchical", "privileged")
 LEARNED_MODES = ("lstm", "hierarchical", "privileged")
@@ -82,15 +82,16 @@ def add_hierarchy(builder: DiagramBuilder, station, scenario: Scenario, ports: L
     from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
     from hmlfd.replay.hierarchy import grasp_switch
 
-    cameras = [c for c in scenario.cameras if c.depth_port == WRIST_DEPTH_PORT]
+    cameras = [c for c in scenario.station.cameras if c.depth_port == WRIST_DEPTH_PORT]
     if not cameras:
         raise HmlfdError(f"the hierarchy needs the wrist depth camera (port {WRIST_DEPTH_PORT!r}) in the scenario")
     camera = cameras[0].config
     h = station_handles(station, scenario)
-    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper, scenario.gripper.tcp_frame)
+    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
+                                    scenario.station.gripper.tcp_frame)
     switch = builder.AddNamedSystem("hierarchical_switch", grasp_switch(
-        skills, scenario.hierarchy, kin, camera, scenario.gripper.max_opening,
-        DrakeIk(h.plant, h.arm, h.gripper, scenario.gripper.tcp_frame)))
+        skills, scenario.hierarchy, kin, camera, scenario.station.gripper.max_opening,
+        DrakeIk(h.plant, h.arm, h.gripper, scenario.station.gripper.tcp_frame)))
     builder.Connect(ports.action_type, switch.GetInputPort("action_type"))
     builder.Connect(ports.joint_command, switch.GetInputPort("lstm_joint_command"))
     builder.Connect(ports.gripper_command, switch.GetInputPort("lstm_gripper_command"))
@@ -203,8 +204,7 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
         return ReplayResult(seed, rd.mode, r.success, r.step_success, r.sim_time, r.wall_time,
                             "" if r.success else r.message, final_positions=r.final_positions)
     context = rd.diagram.CreateDefaultContext()
-    set_robot_configuration(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario,
-                            scenario.arm.home, scenario.gripper.max_opening)
+    set_robot_at_home(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario)
     plant = station_handles(rd.station, scenario).plant
     plant_context = plant.GetMyMutableContextFromRoot(context)
     for name, X in initial_object_poses(spec).items():

@@ -54,7 +54,7 @@ def scenario_plant(scenario):
     from pydrake.multibody.plant import MultibodyPlant
 
     plant = MultibodyPlant(0.0)
-    ProcessModelDirectives(ModelDirectives(directives=scenario.directives), make_parser(plant))
+    ProcessModelDirectives(ModelDirectives(directives=scenario.station.directives), make_parser(plant))
     plant.Finalize()
     return plant, plant.CreateDefaultContext()
 

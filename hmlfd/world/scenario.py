@@ -1,8 +1,14 @@
 """A scenario is data: a YAML file in diagrams/ loaded into these typed dataclasses.
 
+It is split by concern. `station` is the hardware, what a Drake hardware-station scenario holds
+(plant config, model directives, cameras, the arm's and gripper's drivers); apart from it come
+the task (regions, object geometry, predicate thresholds), the teacher (`demonstrator`), the
+recorder and the replay hierarchy.
+
 Loading goes through Drake's `yaml_load_typed`, so an unknown key or a wrong type is an error,
 never silently ignored. Drake's own schema types are used where they exist
-(`MultibodyPlantConfig`, `ModelDirective`, `CameraConfig`).
+(`MultibodyPlantConfig`, `ModelDirective`, `CameraConfig`). Scenarios written before the split
+(the station's keys at the top level, as datasets recorded then embed them) still load.
 """
 
 
@@ -147,12 +153,19 @@ class RecorderConfig:
 
 
 @dataclass
-class Scenario:
+class StationConfig:
+    """The hardware: plant, the models it holds, cameras, and the arm's and gripper's drivers."""
+
     plant_config: MultibodyPlantConfig = field(default_factory=MultibodyPlantConfig)
     directives: list[ModelDirective] = field(default_factory=list)
     cameras: list[StationCamera] = field(default_factory=list)
     arm: ArmConfig = field(default_factory=ArmConfig)
     gripper: GripperConfig = field(default_factory=GripperConfig)
+
+
+@dataclass
+class Scenario:
+    station: StationConfig = field(default_factory=StationConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
     demonstrator: DemonstratorConfig = field(default_factory=DemonstratorConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
@@ -175,7 +188,10 @@ def load_typed_yaml(path: str | Path, schema, what: str):
 
 def load_scenario(path: str | Path) -> Scenario:
     """Loads a scenario YAML file; any problem becomes a one-line HmlfdError."""
-    scenario = load_typed_yaml(path, Scenario, "scenario")
+    path = Path(path)
+    unsplit = path.is_file() and _is_unsplit(path.read_text())
+    scenario = load_typed_yaml(path, _UnsplitScenario if unsplit else Scenario, "scenario")
+    scenario = scenario.split() if unsplit else scenario
     check_scenario(scenario, str(path))
     return scenario
 
@@ -184,7 +200,36 @@ def scenario_to_yaml(scenario: Scenario) -> str:
     return yaml_dump_typed(scenario)
 
 
+@dataclass
+class _UnsplitScenario:
+    """A scenario as written before the station was split off (datasets recorded then embed it)."""
+
+    plant_config: MultibodyPlantConfig = field(default_factory=MultibodyPlantConfig)
+    directives: list[ModelDirective] = field(default_factory=list)
+    cameras: list[StationCamera] = field(default_factory=list)
+    arm: ArmConfig = field(default_factory=ArmConfig)
+    gripper: GripperConfig = field(default_factory=GripperConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    demonstrator: DemonstratorConfig = field(default_factory=DemonstratorConfig)
+    recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    hierarchy: HierarchyConfig = field(default_factory=HierarchyConfig)
+    max_episode_time: float = 90.0
+
+    def split(self) -> Scenario:
+        station = StationConfig(self.plant_config, self.directives, self.cameras, self.arm, self.gripper)
+        return Scenario(station, self.task, self.demonstrator, self.recorder, self.hierarchy, self.max_episode_time)
+
+
+_STATION_KEYS = tuple(f for f in _UnsplitScenario.__dataclass_fields__ if f in StationConfig.__dataclass_fields__)
+
+
+def _is_unsplit(text: str) -> bool:
+    return any(line.split(":", 1)[0] in _STATION_KEYS for line in text.splitlines() if line[:1].isalpha())
+
+
 def scenario_from_yaml(text: str) -> Scenario:
+    if _is_unsplit(text):
+        return yaml_load_typed(schema=_UnsplitScenario, data=text).split()
     return yaml_load_typed(schema=Scenario, data=text)
 
 
@@ -193,8 +238,8 @@ def check_scenario(s: Scenario, where: str) -> None:
     def bad(msg):
         raise HmlfdError(f"scenario {where}: {msg}")
 
-    if len(s.arm.kp) != 6 or len(s.arm.kd) != 6 or len(s.arm.home) != 6:
-        bad("arm.kp, arm.kd and arm.home need 6 values each")
+    if len(s.station.arm.kp) != 6 or len(s.station.arm.kd) != 6 or len(s.station.arm.home) != 6:
+        bad("station.arm.kp, kd and home need 6 values each")
     for name in ("cup_region", "nut_region", "place_region"):
         r = getattr(s.task, name)
         if len(r.low) != 2 or len(r.high) != 2 or any(h < lo for lo, h in zip(r.low, r.high)):
@@ -226,6 +271,6 @@ def check_scenario(s: Scenario, where: str) -> None:
             bad(f"hierarchy.{key} must be positive")
     if len(h.joint_lower) != 6 or len(h.joint_upper) != 6 or any(lo >= hi for lo, hi in zip(h.joint_lower, h.joint_upper)):
         bad("hierarchy.joint_lower and joint_upper need 6 values each, lower < upper")
-    ports = [p for c in s.cameras for p in (c.rgb_port, c.depth_port, c.label_port) if p]
+    ports = [p for c in s.station.cameras for p in (c.rgb_port, c.depth_port, c.label_port) if p]
     if len(ports) != len(set(ports)):
         bad("two cameras export the same port name")

@@ -115,25 +115,25 @@ class StationHandles:
 def build_station(scenario: Scenario, meshcat=None, visualizer_period: float = 1 / 32) -> Diagram:
     """Builds the station Diagram. Get the plant with `station.GetSubsystemByName("plant")`."""
     builder = DiagramBuilder()
-    plant, scene_graph = AddMultibodyPlant(scenario.plant_config, builder)
+    plant, scene_graph = AddMultibodyPlant(scenario.station.plant_config, builder)
     parser = make_parser(plant)
     try:
-        ProcessModelDirectives(ModelDirectives(directives=scenario.directives), parser)
+        ProcessModelDirectives(ModelDirectives(directives=scenario.station.directives), parser)
     except Exception as e:
         raise HmlfdError(f"model directives: {' '.join(str(e).split())}") from None
-    arm = _model_instance(plant, scenario.arm.model_instance)
-    gripper = _model_instance(plant, scenario.gripper.model_instance)
+    arm = _model_instance(plant, scenario.station.arm.model_instance)
+    gripper = _model_instance(plant, scenario.station.gripper.model_instance)
 
     arm_actuators = _actuators(plant, arm)
     if len(arm_actuators) != ARM_DOF:
-        raise HmlfdError(f"arm {scenario.arm.model_instance!r} has {len(arm_actuators)} actuators, need 6")
-    for actuator, kp, kd in zip(arm_actuators, scenario.arm.kp, scenario.arm.kd):
+        raise HmlfdError(f"arm {scenario.station.arm.model_instance!r} has {len(arm_actuators)} actuators, need 6")
+    for actuator, kp, kd in zip(arm_actuators, scenario.station.arm.kp, scenario.station.arm.kd):
         actuator.set_controller_gains(PdControllerGains(p=kp, d=kd))
     finger_actuators = _actuators(plant, gripper)
     if len(finger_actuators) != 2:
-        raise HmlfdError(f"gripper {scenario.gripper.model_instance!r} needs 2 finger actuators")
+        raise HmlfdError(f"gripper {scenario.station.gripper.model_instance!r} needs 2 finger actuators")
     for actuator in finger_actuators:
-        actuator.set_controller_gains(PdControllerGains(p=scenario.gripper.kp, d=scenario.gripper.kd))
+        actuator.set_controller_gains(PdControllerGains(p=scenario.station.gripper.kp, d=scenario.station.gripper.kd))
     # Couple the fingers (equal strokes) or they close unevenly and shove the object aside.
     left, right = (a.joint() for a in finger_actuators)
     plant.AddCouplerConstraint(joint0=left, joint1=right, gear_ratio=1.0, offset=0.0)
@@ -149,7 +149,7 @@ def build_station(scenario: Scenario, meshcat=None, visualizer_period: float = 1
     # plant's implicit PD, plus gravity compensation as feed-forward torque.
     interpolator = builder.AddNamedSystem(
         "joint_command_interpolator",
-        StateInterpolatorWithDiscreteDerivative(ARM_DOF, scenario.plant_config.time_step, True),
+        StateInterpolatorWithDiscreteDerivative(ARM_DOF, scenario.station.plant_config.time_step, True),
     )
     builder.Connect(interpolator.get_output_port(), plant.get_desired_state_input_port(arm))
     builder.ExportInput(interpolator.get_input_port(), "joint_command")
@@ -172,7 +172,7 @@ def build_station(scenario: Scenario, meshcat=None, visualizer_period: float = 1
     builder.ExportOutput(joints, "joints")
     builder.ExportOutput(joint_velocities, "joint_velocities")
     builder.ExportOutput(add_gripper_opening(builder, plant, gripper), "gripper")
-    tcp = plant.GetFrameByName(scenario.gripper.tcp_frame, gripper)
+    tcp = plant.GetFrameByName(scenario.station.gripper.tcp_frame, gripper)
     builder.ExportOutput(add_frame_pose(builder, plant, tcp, "ee_pose"), "ee_pose")
     builder.ExportOutput(plant.get_body_poses_output_port(), "body_poses")
     task_objects = [scenario.task.cup_model, scenario.task.nut_model]
@@ -186,9 +186,9 @@ def build_station(scenario: Scenario, meshcat=None, visualizer_period: float = 1
     builder.ExportOutput(plant.get_state_output_port(), "plant_state")
     builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
 
-    if scenario.cameras:
+    if scenario.station.cameras:
         render_scene = add_render_scene(builder, plant, scene_graph)
-        for camera in scenario.cameras:
+        for camera in scenario.station.cameras:
             add_camera(builder, plant, render_scene, camera)
 
     if meshcat is not None:
@@ -205,8 +205,8 @@ def station_handles(station: Diagram, scenario: Scenario) -> StationHandles:
     return StationHandles(
         plant=plant,
         scene_graph=station.GetSubsystemByName("scene_graph"),
-        arm=plant.GetModelInstanceByName(scenario.arm.model_instance),
-        gripper=plant.GetModelInstanceByName(scenario.gripper.model_instance),
+        arm=plant.GetModelInstanceByName(scenario.station.arm.model_instance),
+        gripper=plant.GetModelInstanceByName(scenario.station.gripper.model_instance),
         interpolator=station.GetSubsystemByName("joint_command_interpolator"),
     )
 
@@ -222,6 +222,12 @@ def set_robot_configuration(station, station_context, scenario, q_arm, opening) 
     h.interpolator.set_initial_position(
         station.GetMutableSubsystemContext(h.interpolator, station_context), np.asarray(q_arm, float)
     )
+
+
+def set_robot_at_home(station, station_context, scenario) -> None:
+    """set_robot_configuration at the station's home joints, the gripper fully open."""
+    hardware = scenario.station
+    set_robot_configuration(station, station_context, scenario, hardware.arm.home, hardware.gripper.max_opening)
 
 
 def _model_instance(plant, name):
