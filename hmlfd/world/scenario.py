@@ -12,7 +12,7 @@ never silently ignored. Drake's own schema types are used where they exist
 """
 
 
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields, make_dataclass
 from pathlib import Path
 
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
@@ -191,7 +191,7 @@ def load_scenario(path: str | Path) -> Scenario:
     path = Path(path)
     unsplit = path.is_file() and _is_unsplit(path.read_text())
     scenario = load_typed_yaml(path, _UnsplitScenario if unsplit else Scenario, "scenario")
-    scenario = scenario.split() if unsplit else scenario
+    scenario = _split(scenario) if unsplit else scenario
     check_scenario(scenario, str(path))
     return scenario
 
@@ -200,27 +200,24 @@ def scenario_to_yaml(scenario: Scenario) -> str:
     return yaml_dump_typed(scenario)
 
 
-@dataclass
-class _UnsplitScenario:
-    """A scenario as written before the station was split off (datasets recorded then embed it)."""
+def _unsplit_schema():
+    """The scenario as written before the station was split off (datasets recorded then embed
+    it): the station's fields at the top level, then the others."""
+    def copy(f):
+        default = {"default_factory": f.default_factory} if f.default is MISSING else {"default": f.default}
+        return f.name, f.type, field(**default)
 
-    plant_config: MultibodyPlantConfig = field(default_factory=MultibodyPlantConfig)
-    directives: list[ModelDirective] = field(default_factory=list)
-    cameras: list[StationCamera] = field(default_factory=list)
-    arm: ArmConfig = field(default_factory=ArmConfig)
-    gripper: GripperConfig = field(default_factory=GripperConfig)
-    task: TaskConfig = field(default_factory=TaskConfig)
-    demonstrator: DemonstratorConfig = field(default_factory=DemonstratorConfig)
-    recorder: RecorderConfig = field(default_factory=RecorderConfig)
-    hierarchy: HierarchyConfig = field(default_factory=HierarchyConfig)
-    max_episode_time: float = 90.0
-
-    def split(self) -> Scenario:
-        station = StationConfig(self.plant_config, self.directives, self.cameras, self.arm, self.gripper)
-        return Scenario(station, self.task, self.demonstrator, self.recorder, self.hierarchy, self.max_episode_time)
+    others = [f for f in fields(Scenario) if f.name != "station"]
+    return make_dataclass("UnsplitScenario", [copy(f) for f in (*fields(StationConfig), *others)])
 
 
-_STATION_KEYS = tuple(f for f in _UnsplitScenario.__dataclass_fields__ if f in StationConfig.__dataclass_fields__)
+_UnsplitScenario = _unsplit_schema()
+_STATION_KEYS = tuple(f.name for f in fields(StationConfig))
+
+
+def _split(old) -> Scenario:
+    station = StationConfig(**{k: getattr(old, k) for k in _STATION_KEYS})
+    return Scenario(station=station, **{f.name: getattr(old, f.name) for f in fields(Scenario) if f.name != "station"})
 
 
 def _is_unsplit(text: str) -> bool:
@@ -229,7 +226,7 @@ def _is_unsplit(text: str) -> bool:
 
 def scenario_from_yaml(text: str) -> Scenario:
     if _is_unsplit(text):
-        return yaml_load_typed(schema=_UnsplitScenario, data=text).split()
+        return _split(yaml_load_typed(schema=_UnsplitScenario, data=text))
     return yaml_load_typed(schema=Scenario, data=text)
 
 
