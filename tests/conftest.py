@@ -57,6 +57,26 @@ def without_wall_times(document: dict, records: str) -> dict:
     return {**clean(document), records: [clean(r) for r in document[records]]}
 
 
+def made_once(tmp_path_factory, name: str, make):
+    """(folder, make(folder)) with `make` run once per test run however many pytest-xdist
+    processes ask: the first makes it under a lock, the others wait for it and read its result
+    (JSON). A make that failed leaves no result, so the next asker tries again."""
+    import fcntl
+    import shutil
+
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the base the workers' temporary folders share
+    folder, result = root / f"shared-{name}", root / f"shared-{name}.json"
+    with open(root / f"shared-{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not result.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            result.write_text(json.dumps(make(folder)))
+        return folder, json.loads(result.read_text())
+
+
 @pytest.fixture(scope="session")
 def scenario():
     return load_scenario(DEFAULT_SCENARIO)
@@ -65,10 +85,13 @@ def scenario():
 @pytest.fixture(scope="session")
 def recorded(tmp_path_factory):
     """One demonstration recorded by scripts/record_demonstrations.py, with its HTML."""
-    out = tmp_path_factory.mktemp("recorded")
-    proc = run_script("record_demonstrations.py", "--num-demos", 1, "--seed", 3, "--out", out / "demos.h5",
-                      "--html", out / "demo.html", "--json", check=True)
-    return {"dir": out, "h5": out / "demos.h5", "html": out / "demo.html", "summary": last_json(proc.stdout)}
+    def record(out):
+        proc = run_script("record_demonstrations.py", "--num-demos", 1, "--seed", 3, "--out", out / "demos.h5",
+                          "--html", out / "demo.html", "--json", check=True)
+        return last_json(proc.stdout)
+
+    out, summary = made_once(tmp_path_factory, "recorded", record)
+    return {"dir": out, "h5": out / "demos.h5", "html": out / "demo.html", "summary": summary}
 
 
 @pytest.fixture(scope="session")
@@ -86,18 +109,19 @@ def small_nut_piles():
 
 @pytest.fixture(scope="session")
 def tiny_nut_skill(tmp_path_factory, small_nut_piles):
-    """A real (if barely trained) grasp skill: 3 small nut piles, two epochs."""
+    """A real (if barely trained) grasp skill: 3 small nut piles, two epochs (the library and
+    the piles it was trained on)."""
     from hmlfd.grasping.generate import pile_header, pile_record
     from hmlfd.grasping.pile_dataset import append_piles
     from hmlfd.grasping.train import train_gpn
 
-    pd = small_nut_piles
-    root = tmp_path_factory.mktemp("skill")
-    records = [pile_record(pd, seed) for seed in (30, 31, 32)]
-    header = pile_header(pd, records[0])
-    append_piles(root / "piles.h5", records, header)
-    train_gpn([root / "piles.h5"], root / "library" / "nut", epochs=2)
-    return root / "library", records
+    def make(root):
+        records = [pile_record(small_nut_piles, seed) for seed in (30, 31, 32)]
+        append_piles(root / "piles.h5", records, pile_header(small_nut_piles, records[0]))
+        train_gpn([root / "piles.h5"], root / "library" / "nut", epochs=2)
+
+    root, _ = made_once(tmp_path_factory, "nut_skill", make)
+    return root / "library", root / "piles.h5"
 
 
 @pytest.fixture(scope="session")
@@ -108,14 +132,16 @@ def two_demos(recorded, tmp_path_factory):
     import h5py
     import numpy as np
 
-    path = tmp_path_factory.mktemp("learning") / "two.h5"
-    shutil.copyfile(recorded["h5"], path)
-    with h5py.File(path, "a") as f:
-        f.copy(f["data/demo_0"], f["data"], "demo_1")
-        del f["mask"]
-        f.create_dataset("mask/train", data=np.array([b"demo_0"]))
-        f.create_dataset("mask/valid", data=np.array([b"demo_1"]))
-    return path
+    def make(root):
+        shutil.copyfile(recorded["h5"], root / "two.h5")
+        with h5py.File(root / "two.h5", "a") as f:
+            f.copy(f["data/demo_0"], f["data"], "demo_1")
+            del f["mask"]
+            f.create_dataset("mask/train", data=np.array([b"demo_0"]))
+            f.create_dataset("mask/valid", data=np.array([b"demo_1"]))
+
+    root, _ = made_once(tmp_path_factory, "two_demos", make)
+    return root / "two.h5"
 
 
 @pytest.fixture(scope="session")
@@ -125,9 +151,9 @@ def tiny_policy(two_demos, tmp_path_factory):
 
     tiny = Schedule(encoder_epochs=1, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=3, sequence_batch=2,
                     sequence_lr=3e-3)
-    out = tmp_path_factory.mktemp("policy") / "bundle"
-    metrics = train_policy([two_demos], out, schedule=tiny)
-    return out, metrics
+    root, metrics = made_once(tmp_path_factory, "policy", lambda root: train_policy([two_demos], root / "bundle",
+                                                                                     schedule=tiny))
+    return root / "bundle", metrics
 
 
 def in_ci() -> bool:

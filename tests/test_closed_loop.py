@@ -26,7 +26,7 @@ from hmlfd.replay.controller import temporal_ensemble
 from hmlfd.world.models import located_at
 from hmlfd.world.station import set_robot_at_home, station_handles
 
-from conftest import SCRIPTS
+from conftest import SCRIPTS, made_once
 
 
 def _expert_episode(scenario, seed):
@@ -353,10 +353,10 @@ def privileged_policy(two_demos, tmp_path_factory):
 
     tiny = Schedule(encoder_epochs=0, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=3, sequence_batch=2,
                     sequence_lr=3e-3)
-    out = tmp_path_factory.mktemp("privileged") / "bundle"
-    train_policy([two_demos], out, schedule=tiny, recurrent=RecurrentConfig(observation="privileged", chunk=4),
-                 make_figures=False, comparison=False)
-    return out
+    root, _ = made_once(tmp_path_factory, "privileged_policy", lambda root: train_policy(
+        [two_demos], root / "bundle", schedule=tiny, recurrent=RecurrentConfig(observation="privileged", chunk=4),
+        make_figures=False, comparison=False))
+    return root / "bundle"
 
 
 def test_an_ensemble_policy_is_its_members_mean_and_runs_in_replay(scenario, two_demos, tmp_path):

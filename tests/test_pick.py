@@ -87,7 +87,7 @@ def test_evaluate_grasping_command(tmp_path, tiny_nut_skill):
 
 
 def test_evaluate_grasping_bad_input(tmp_path, tiny_nut_skill):
-    library, records = tiny_nut_skill
+    library, _ = tiny_nut_skill
 
     def fails(*args, expect):
         proc = run_script("evaluate_grasping.py", *map(str, args))
