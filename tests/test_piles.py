@@ -80,7 +80,7 @@ def test_open_fingers_need_a_clear_way_down(small_nut_piles):
         images, cameras = image_pile(pd, context)
         poses = np.array([np.concatenate([X.translation(), X.rotation().ToQuaternion().wxyz()])
                           for X in (pd.plant.EvalBodyPoseInWorld(plant_context, b) for b in pd.objects)])
-        camera = cameras[pd.scenario.station.cameras[0].config.name]
+        camera = cameras[pd.scenario.cameras[0].config.name]
         _, ok, _ = label_pile(poses, free, images["depth"], camera["X_WC"], camera["K"], pd.grasp_points.pairs(),
                               pd.bin_pose, pd.scenario.bin_inner_half_size, pd.scenario.fingers)
         return free, ok
