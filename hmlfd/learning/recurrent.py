@@ -79,12 +79,17 @@ class RecurrentConfig:
     # (PolicyEnsemble). Single runs on one data set finished 5-40 % of the same held-out episodes,
     # the mean of three 40-50 %: no single run's quirks decide it
     members: int = 1
+    # vision with located objects: the world-frame memory that carries them while out of view
+    # (object_memory.ObjectMemory.to_vector: its prior and the camera's half field of view); ()
+    # when the LSTM reads the head's sightings as they are
+    memory: tuple = ()
 
     def __post_init__(self):
         object.__setattr__(self, "state_inputs", tuple(self.state_inputs))  # a saved config holds a list
         object.__setattr__(self, "box", tuple(float(v) for v in self.box))  # training fills it from the scenario
         object.__setattr__(self, "anchors", tuple(self.anchors))
         object.__setattr__(self, "camera", tuple(float(v) for v in self.camera))
+        object.__setattr__(self, "memory", tuple(float(v) for v in self.memory))
         if self.mode not in MODES:
             raise HmlfdError(f"unknown recurrent mode {self.mode!r} (choose from {', '.join(MODES)})")
         unknown = [k for k in self.state_inputs if k not in STATE_SIZES]
@@ -111,6 +116,9 @@ class RecurrentConfig:
         the scenario has filled in the box and the camera."""
         if self.located and (self.observation != "vision" or len(self.camera) != 16):
             raise HmlfdError("located objects need the vision observation and the camera's pose in the tcp frame (16 numbers)")
+        if self.memory and (not self.located or len(self.memory) != 4 * self.located + 1):
+            raise HmlfdError(f"an object memory carries the located objects: {4 * self.located + 1} numbers for "
+                             f"{self.located} located, got {len(self.memory)}")
         if "box" in self.anchors and "box_in_tcp" not in self.state_inputs:
             raise HmlfdError("the box anchor needs the box_in_tcp state input")
         needed = max([ANCHORS.index(a) + 1 for a in self.anchors if a != "box"], default=0)

@@ -31,8 +31,9 @@ from hmlfd.learning.demo_data import load_demonstrations
 from hmlfd.learning.encoder import (
     ENCODER_PRESETS, LOCATION_SCALE, LOCATORS, EncoderConfig, StereoDepthEncoder, depth_targets, encode_frames,
     located_features, project, random_shift, rmse_loss)
+from hmlfd.learning.object_memory import ObjectMemory
 from hmlfd.learning.privileged import (
-    NEAR_RANGE_M, box_position, left_camera_in_tcp, object_locations, object_symmetries, privileged_features, stereo_geometry)
+    NEAR_RANGE_M, OBJECTS, box_position, left_camera_in_tcp, object_locations, object_symmetries, privileged_features, stereo_geometry)
 from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
 from hmlfd.learning.recurrent import (
     ACTION_DIM, ANCHORS, IGNORED_ACTION_TYPE, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyEnsemble, PolicyNormalization, RecurrentConfig,
@@ -309,7 +310,10 @@ def policy_inputs(recurrent: RecurrentConfig, encoder, obs: dict, rate_hz: float
     else:
         features = encode_frames(encoder, obs["rgb_left"], obs["rgb_right"])
         if recurrent.located:
-            features = np.concatenate([features, located_features(encoder, features, recurrent.camera)], axis=1)
+            located = located_features(encoder, features, recurrent.camera)
+            if recurrent.memory:
+                located = ObjectMemory.from_vector(recurrent.memory, recurrent.camera).remember(located, obs["ee_pose"])
+            features = np.concatenate([features, located], axis=1)
     return np.concatenate([features, robot_state(obs, rate_hz, recurrent.state_inputs, recurrent.box)], axis=1)
 
 
@@ -345,12 +349,14 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
                  comparison: bool = True, ensemble_decay: float = PolicyConfig.ensemble_decay,
                  max_demos: int | None = None, encoder_options: dict | None = None,
                  rollout_frames: str = "all", rollout_weight: float = 1.0,
-                 rollout_action_types: bool = True, views=()) -> dict:
+                 rollout_action_types: bool = True, views=(), object_memory: bool = False) -> dict:
     """DAgger rollouts (a diagnostic of what each part does): `rollout_frames`, which of their
     frames teach the actions ("all"; "teacher": where the teacher drove; "learner": where the
     learner did); `rollout_weight`, their action loss beside a demonstration frame's;
     `rollout_action_types`, whether they teach the action-type head. `views`: files of rendered
-    views (recording/views.py) that the encoder also trains on (never the LSTM)."""
+    views (recording/views.py) that the encoder also trains on (never the LSTM). `object_memory`:
+    the LSTM reads the located objects through a world-frame memory (object_memory.py) whose
+    prior is fitted to the training demonstrations' first frames."""
     if rollout_frames not in ROLLOUT_FRAMES:
         raise HmlfdError(f"rollout_frames must be one of {', '.join(ROLLOUT_FRAMES)}, got {rollout_frames!r}")
     if preset not in ENCODER_PRESETS:
@@ -388,6 +394,16 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
     if camera is not None:  # the LSTM reads what the locating head finds, in the tcp frame
         recurrent = replace(recurrent, located=encoder_cfg.locate_objects,
                             camera=tuple(camera[0].GetAsMatrix4().ravel()))
+    if object_memory:
+        if camera is None:
+            raise HmlfdError("an object memory carries located objects: a vision policy whose encoder locates them "
+                             "(--locate-objects, or --encoder with a locating head)")
+        memory = ObjectMemory.fit(np.stack([d.obs["object_poses"][0] for d in train]), recurrent.located,
+                                  recurrent.camera, camera[1])
+        recurrent = replace(recurrent, memory=memory.to_vector())
+        print("object memory: prior " + ", ".join(
+            f"{name} at {np.round(m, 2).tolist()} +- {100 * s:.0f} cm"
+            for name, m, s in zip(OBJECTS, memory.prior_mean, memory.prior_std)))
     recurrent.check_sources()
     view_frames = []
     if views:
@@ -582,6 +598,10 @@ def main(argv=None) -> int:
     p.add_argument("--locator", choices=LOCATORS, default="linear",
                    help="with --locate-objects: how the head locates (linear: a regression from the 256 features; "
                    "keypoints: a spatial-softmax keypoint in each image, triangulated; default %(default)s)")
+    p.add_argument("--object-memory", action="store_true",
+                   help="vision with located objects: the LSTM reads them through a world-frame memory that "
+                   "holds each one where it was last seen while the cameras look elsewhere (a Kalman filter per "
+                   "object, its prior fitted to where the training demonstrations' objects start)")
     p.add_argument("--random-shift", type=non_negative_int, default=0, metavar="PIXELS",
                    help="random-shift augmentation of a new encoder's training images (default 0: none; robomimic uses 4)")
     p.add_argument("--views", type=Path, action="append", default=[], metavar="FILE",
@@ -627,7 +647,8 @@ def main(argv=None) -> int:
                            encoder_options={"locate_objects": 2 if args.locate_objects else 0,
                                             "random_shift": args.random_shift, "locator": args.locator},
                            rollout_frames=args.rollout_frames, rollout_weight=args.rollout_weight,
-                           rollout_action_types=not args.no_rollout_action_types, views=args.views)
+                           rollout_action_types=not args.no_rollout_action_types, views=args.views,
+                           object_memory=args.object_memory)
     print(f"policy ({args.preset}) trained on {metrics['demos']['train']} demonstrations in {metrics['train_s']:.0f} s "
           f"-> {args.out}")
     for line in summary_lines(metrics):

@@ -18,7 +18,8 @@
     mean turned into joints by the closed-form IK (the nearest branch; no solution: hold still).
 - `add_learned_controller(builder, bundle)`: adds both (or, for the privileged diagnostic,
   `PrivilegedFeatureSystem` in place of the encoder), wired to each other, and returns the ports
-  a caller connects.
+  a caller connects. A bundle trained with an object memory gets `ObjectMemorySystem`
+  (learning/object_memory.py) between the encoder and the LSTM.
 - `LearnedController(bundle)`: the same as one Diagram with named ports, for a diagram of your
   own: inputs rgb_left, rgb_right (vision; object_poses for the diagnostic), ee_pose, joints,
   gripper; outputs joint_command, gripper_command, action_type. It carries the cameras it was
@@ -42,6 +43,7 @@ from hmlfd.kinematics.ur10_ik import Ur10Kinematics
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.bundle import PolicyBundle
 from hmlfd.learning.encoder import FEATURES, StereoDepthEncoder, located_features
+from hmlfd.learning.object_memory import ObjectMemory, ObjectMemorySystem
 from hmlfd.learning.privileged import PrivilegedFeatureSystem
 from hmlfd.learning.recurrent import ACTION_DIM, LOCATED_SIZE, state_vector
 
@@ -241,11 +243,21 @@ def add_learned_controller(builder: DiagramBuilder, bundle: PolicyBundle, name: 
         inputs = {"rgb_left": None, "rgb_right": None, "object_poses": encoder.GetInputPort("object_poses"),
                   "ee_pose": ee_pose.get_input_port()}
     else:
-        encoder = builder.AddNamedSystem(f"{name}_encoder", StereoDepthEncoderSystem(
-            bundle.encoder, bundle.config.recurrent.located, bundle.config.recurrent.camera))
+        rc = bundle.config.recurrent
+        encoder = builder.AddNamedSystem(f"{name}_encoder", StereoDepthEncoderSystem(bundle.encoder, rc.located, rc.camera))
         inputs = {"rgb_left": encoder.GetInputPort("rgb_left"), "rgb_right": encoder.GetInputPort("rgb_right"),
                   "object_poses": None, "ee_pose": controller.GetInputPort("ee_pose")}
-    builder.Connect(encoder.GetOutputPort("features"), controller.GetInputPort("features"))
+    features = encoder.GetOutputPort("features")
+    if bundle.config.recurrent.memory:  # the located objects, carried while out of view
+        rc = bundle.config.recurrent
+        memory = builder.AddNamedSystem(f"{name}_object_memory", ObjectMemorySystem(
+            ObjectMemory.from_vector(rc.memory, rc.camera), 1.0 / bundle.config.rate_hz))
+        ee_pose = builder.AddNamedSystem(f"{name}_ee_pose", PassThrough(7))
+        builder.Connect(ee_pose.get_output_port(), controller.GetInputPort("ee_pose"))
+        builder.Connect(ee_pose.get_output_port(), memory.GetInputPort("ee_pose"))
+        builder.Connect(features, memory.GetInputPort("features"))
+        inputs["ee_pose"], features = ee_pose.get_input_port(), memory.GetOutputPort("features")
+    builder.Connect(features, controller.GetInputPort("features"))
     return LearnedControllerPorts(
         **inputs, joints=controller.GetInputPort("joints"), gripper=controller.GetInputPort("gripper"),
         joint_command=controller.GetOutputPort("joint_command"),

@@ -1,0 +1,142 @@
+"""Where the located objects are while the wrist cameras do not see them: a world-frame memory.
+
+In task 2 the wrist cameras see the nut in the first second (from 0.6 m) and then not again for
+about 8 s, until the arm is well on its way to it (50 knocked-cup demonstrations); the cup leaves
+the view once it is in the box. A policy that aims at what the locating head sees now has no nut
+to aim at when it must set off towards it, and the head, asked about an object out of view,
+answers with anything (in closed loop it gave in-view logits of 25-38 for a nut 80 cm out of the
+picture).
+
+`ObjectMemory` carries each located object's world position from tick to tick, a Kalman filter
+per object with an isotropic variance:
+- it starts from a prior, the mean and spread of where the training demonstrations' objects
+  stood at their first frame (the scenario's regions, as the data shows them);
+- at each 10 Hz tick the variance grows by PROCESS_STD_M squared (the cup, carried, moves about
+  a centimetre a tick);
+- a sighting (in-view logit over MIN_LOGIT, its point inside FOV_MARGIN of the frustum) is a
+  measurement of the world position (tcp pose @ head's tcp-frame point) whose noise grows with
+  the distance: NOISE_AT_40CM_M x (d / 0.4 m) ** NOISE_POWER, at least NOISE_FLOOR_M. Measured
+  with the keypoint head on held-out demonstration frames: 0.2 cm within 30 cm, 2.1-2.7 cm at
+  30-50 cm, 12-14 cm at 50-80 cm.
+Its output has the layout of `encoder.located_features` (the objects' tcp-frame positions, then
+the head's in-view logits), the remembered positions in place of the sighted ones, so anchors and
+normalization read it unchanged. Training runs it over each recording (`remember`) and replay
+runs the same step in `ObjectMemorySystem`: the policy reads the same function of its images in
+both.
+"""
+
+import numpy as np
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from hmlfd.errors import HmlfdError
+from hmlfd.kinematics.poses import quaternion_matrices
+from hmlfd.learning.encoder import FEATURES
+from hmlfd.learning.privileged import OBJECTS, object_frames, object_symmetries
+from hmlfd.learning.recurrent import LOCATED_SIZE
+
+PROCESS_STD_M = 0.01
+MIN_LOGIT = 3.0
+FOV_MARGIN = 0.9
+NOISE_AT_40CM_M = 0.024
+NOISE_POWER = 4
+NOISE_FLOOR_M = 0.002
+
+
+class ObjectMemory:
+    """The filter for `n` objects. `prior_mean` (n, 3) world (m), `prior_std` (n,) m,
+    `X_TcpCamera` the left camera in the tcp frame (4 x 4), `tan_half_fov` its half field of view."""
+
+    def __init__(self, prior_mean, prior_std, X_TcpCamera, tan_half_fov: float):
+        self.prior_mean = np.asarray(prior_mean, dtype=np.float64).reshape(-1, 3)
+        self.n = len(self.prior_mean)
+        self.prior_std = np.asarray(prior_std, dtype=np.float64).reshape(self.n)
+        X = np.asarray(X_TcpCamera, dtype=np.float64).reshape(4, 4)
+        self._R_TC, self._p_TC = X[:3, :3], X[:3, 3]
+        self.tan_half_fov = float(tan_half_fov)
+        if not (np.all(np.isfinite(self.prior_mean)) and np.all(self.prior_std > 0) and self.tan_half_fov > 0):
+            raise HmlfdError("an object memory needs a finite prior, a positive spread and field of view")
+
+    # the bundle keeps it as plain numbers: prior means (3 n), spreads (n), tan of the half fov
+    def to_vector(self) -> tuple:
+        return (*self.prior_mean.ravel(), *self.prior_std, self.tan_half_fov)
+
+    @classmethod
+    def from_vector(cls, vector, X_TcpCamera) -> "ObjectMemory":
+        v = np.asarray(vector, dtype=np.float64)
+        n = (len(v) - 1) // 4
+        if n < 1 or len(v) != 4 * n + 1:
+            raise HmlfdError(f"an object memory is 4 n + 1 numbers, got {len(v)}")
+        return cls(v[:3 * n], v[3 * n:4 * n], X_TcpCamera, v[-1])
+
+    @classmethod
+    def fit(cls, object_poses_at_start: np.ndarray, n: int, X_TcpCamera, tan_half_fov: float) -> "ObjectMemory":
+        """The prior from (episodes, 7 x objects) first-frame poses: each object's mean located_at
+        point and the spread of its x and y (at least 1 cm)."""
+        starts = np.asarray(object_poses_at_start, dtype=np.float64)
+        if starts.ndim != 2 or len(starts) < 2:
+            raise HmlfdError(f"an object memory's prior needs the first poses of 2 or more episodes, got {len(starts)}")
+        points, _ = object_frames(starts[:, :7 * n], object_symmetries(OBJECTS[:n]))  # (episodes, n, 3)
+        spread = np.sqrt(points[..., :2].var(axis=0).mean(axis=1))
+        return cls(points.mean(axis=0), np.maximum(spread, 0.01), X_TcpCamera, tan_half_fov)
+
+    def initial(self) -> np.ndarray:
+        """The filter's state: each object's mean (3 n), then its variance (n)."""
+        return np.concatenate([self.prior_mean.ravel(), self.prior_std ** 2])
+
+    def step(self, state: np.ndarray, located: np.ndarray, ee_pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One tick: (the state after it, the located row with remembered positions), from the
+        state before, the head's located row (4 n) and the tcp pose (7)."""
+        n = self.n
+        mean, var = state[:3 * n].reshape(n, 3).copy(), state[3 * n:] + PROCESS_STD_M ** 2
+        located = np.asarray(located, dtype=np.float64)
+        R_WT = quaternion_matrices(np.asarray(ee_pose[3:], dtype=np.float64)[None])[0]
+        p_WT = np.asarray(ee_pose[:3], dtype=np.float64)
+        for k in range(n):
+            p_T = located[3 * k:3 * k + 3]
+            p_C = self._R_TC.T @ (p_T - self._p_TC)
+            reach = FOV_MARGIN * self.tan_half_fov * p_C[2]
+            if not (located[3 * n + k] > MIN_LOGIT and p_C[2] > 0.02 and abs(p_C[0]) < reach and abs(p_C[1]) < reach):
+                continue
+            noise = max(NOISE_AT_40CM_M * (np.linalg.norm(p_C) / 0.4) ** NOISE_POWER, NOISE_FLOOR_M) ** 2
+            gain = var[k] / (var[k] + noise)
+            mean[k] += gain * (R_WT @ p_T + p_WT - mean[k])
+            var[k] *= 1.0 - gain
+        remembered = (mean - p_WT) @ R_WT  # R_WT^T (p_WO - p_WT), row by row
+        return np.concatenate([mean.ravel(), var]), np.concatenate([remembered.ravel(), located[3 * n:]])
+
+    def remember(self, located: np.ndarray, ee_pose: np.ndarray) -> np.ndarray:
+        """(T, 4 n) a recording's located rows -> (T, 4 n) the same with remembered positions."""
+        state, out = self.initial(), np.empty((len(located), LOCATED_SIZE * self.n))
+        for t in range(len(located)):
+            state, out[t] = self.step(state, located[t], ee_pose[t])
+        return out
+
+
+class ObjectMemorySystem(LeafSystem):
+    """features (the encoder's: 256 visual, then the located rows), ee_pose (7) -> features, the
+    located rows' positions remembered (ObjectMemory.step). The filter's state is discrete state,
+    stored at each tick (`period`); the output is the step from the stored state and the inputs
+    now, so a controller that samples at the same ticks reads what training computed."""
+
+    def __init__(self, memory: ObjectMemory, period: float = 0.1):
+        super().__init__()
+        self._memory = memory
+        size = FEATURES + LOCATED_SIZE * memory.n
+        self.DeclareVectorInputPort("features", size)
+        self.DeclareVectorInputPort("ee_pose", 7)
+        self._state = self.DeclareDiscreteState(BasicVector(memory.initial()))
+        self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
+        self.DeclareVectorOutputPort("features", size, self._calc)
+
+    def _step(self, context):
+        features = self.get_input_port(0).Eval(context)
+        state = context.get_discrete_state(self._state).get_value()
+        return features, self._memory.step(state, features[FEATURES:], self.get_input_port(1).Eval(context))
+
+    def _update(self, context, discrete_state):
+        _, (state, _) = self._step(context)
+        discrete_state.get_mutable_vector(self._state).SetFromVector(state)
+
+    def _calc(self, context, output):
+        features, (_, located) = self._step(context)
+        output.SetFromVector(np.concatenate([features[:FEATURES], located]))
