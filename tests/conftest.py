@@ -26,6 +26,42 @@ def run_script(name, *args, timeout=600, check=False):
     return proc
 
 
+def run_in_process(name, *args) -> subprocess.CompletedProcess:
+    """Runs scripts/<name>'s command in this process, as `hmlfd.cli.run` runs it (its exit
+    status, its one-line error), and returns what run_script would. For the commands that refuse
+    bad input before any work: a test saves the 4-7 s of a new interpreter importing Drake and
+    torch. Everything the command changes of the process (argv, SIGTERM's handler, the debug
+    variable) is put back."""
+    import contextlib
+    import importlib
+    import io
+    import re
+
+    from hmlfd import cli
+
+    module = re.search(r"^from (\S+) import cli$", (SCRIPTS / name).read_text(), re.M).group(1)
+    main = importlib.import_module(module).main
+    argv = [str(a) for a in args]
+    saved = sys.argv, signal.getsignal(signal.SIGTERM), os.environ.get(cli.DEBUG_ENV)
+    out, err = io.StringIO(), io.StringIO()
+    try:
+        sys.argv = [name, *argv]
+        with contextlib.chdir(REPO_ROOT), contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                cli.run(main, argv)
+                code = 0
+            except SystemExit as e:
+                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        sys.argv = saved[0]
+        signal.signal(signal.SIGTERM, saved[1])
+        if saved[2] is None:
+            os.environ.pop(cli.DEBUG_ENV, None)
+        else:
+            os.environ[cli.DEBUG_ENV] = saved[2]
+    return subprocess.CompletedProcess([name, *argv], code, out.getvalue(), err.getvalue())
+
+
 def last_json(stdout: str) -> dict:
     return json.loads(stdout.strip().splitlines()[-1])
 

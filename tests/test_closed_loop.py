@@ -550,7 +550,8 @@ def test_dagger_run_killed_mid_round_keeps_its_rollouts_and_last_policy(two_demo
 def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos, tmp_path, scenario, locator):
     """An encoder with the object-locating heads (either locator), trained with random shifts:
     training reports the held-out position error from the recorded true poses, and the replay
-    diagram of its bundle reads images only."""
+    diagram of its bundle reads images only. The keypoint policy reads them through the object
+    memory, whose prior comes from the demonstrations and which is scored at every tick."""
     from hmlfd.learning.recurrent import RecurrentConfig
     from hmlfd.learning.train_policy import Schedule, train_policy
     from hmlfd.replay.episode import build_replay_diagram
@@ -561,7 +562,8 @@ def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos
                                 state_inputs=("box_in_tcp", "tcp_height", "gripper"))
     metrics = train_policy([two_demos], tmp_path / "bundle", schedule=tiny, make_figures=False, comparison=False,
                            recurrent=recurrent,
-                           encoder_options={"locate_objects": 2, "random_shift": 4, "locator": locator})
+                           encoder_options={"locate_objects": 2, "random_shift": 4, "locator": locator},
+                           object_memory=locator == "keypoints")
     assert metrics["encoder"]["locator"] == locator
     located = metrics["encoder"]["held_out_locations"]
     assert set(located["position_error_cm"]) == {"cup", "nut"}
@@ -577,8 +579,13 @@ def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos
         20 if locator == "keypoints" else 0)
     rc = bundle.config.recurrent  # the LSTM aims with what the head locates, seen from the tcp
     assert rc.located == 2 and len(rc.camera) == 16 and rc.feature_dim == 256 + 8
+    remembers = locator == "keypoints"
+    assert len(rc.memory) == (9 if remembers else 0)
     rd = build_replay_diagram(scenario, "lstm", bundle)
+    assert (rd.controller.memory is not None) == remembers == (rd.remembering is not None)
     fed = _sources_of(rd.diagram, rd.controller.encoder) | _sources_of(rd.diagram, rd.controller.controller)
+    if remembers:
+        fed |= _sources_of(rd.diagram, rd.controller.memory)
     assert not {port for _, port in fed} & {"object_poses", "body_poses"}
     context = rd.diagram.CreateDefaultContext()
     set_robot_at_home(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario)
@@ -593,10 +600,13 @@ def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos
 
     result = run_replay_episode(rd, seed=100000, until=0.35)  # ticks at 0 .. 0.3 s
     assert 0 <= result.locating["cup"]["ticks_near"] <= result.locating["cup"]["ticks_seen"] <= 4
+    if remembers:  # every tick counts for the memory, seen or not
+        assert result.locating["cup_remembered"]["ticks_seen"] == result.locating["nut_remembered"]["ticks_seen"] == 4
     record = episode_record(result)
     assert record["locating"] == result.locating
     located = summarize([record], ["lstm"])["lstm"]["locating"]
-    assert set(located) == {"cup", "nut"} and set(located["cup"]) == {"error_cm", "near_error_cm", "near_bias_cm"}
+    assert set(located) == ({"cup", "nut", "cup_remembered", "nut_remembered"} if remembers else {"cup", "nut"})
+    assert set(located["cup"]) == {"error_cm", "near_error_cm", "near_bias_cm"}
     assert np.all(np.isfinite(rd.controller.joint_command.Eval(rd.controller.controller.GetMyContextFromRoot(context))))
     with pytest.raises(Exception, match="locate"):  # anchors on objects no one locates
         train_policy([two_demos], tmp_path / "unlocated", schedule=tiny, make_figures=False, comparison=False,
@@ -604,14 +614,14 @@ def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos
 
 
 def test_diagnose_grasps_reports_each_seed(privileged_policy):
-    from conftest import last_json, run_script
+    from conftest import last_json, run_in_process, run_script
 
     proc = run_script("diagnose_grasps.py", "--policy", privileged_policy, "--mode", "privileged", "--episodes", 1,
                       "--seconds", 2, "--json", check=True)
     out = last_json(proc.stdout)
     assert len(out["episodes"]) == 1 and out["episodes"][0]["seed"] == 100000
     assert out["closed"] in (0, 1)
-    bad = run_script("diagnose_grasps.py", "--policy", privileged_policy, "--mode", "lstm")
+    bad = run_in_process("diagnose_grasps.py", "--policy", privileged_policy, "--mode", "lstm")
     assert bad.returncode == 2 and "vision bundle" in bad.stderr
 
 

@@ -161,13 +161,13 @@ def test_command_noise_drives_the_arm_off_plan_and_records_the_plan(record_diagr
 
 
 def test_record_teacher_flags(tmp_path):
-    from conftest import run_script
+    from conftest import run_in_process
 
-    proc = run_script("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path / "d.h5",
+    proc = run_in_process("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path / "d.h5",
                       "--joint-limit-set", "sideways")
     assert proc.returncode == 2 and "sideways" in proc.stderr and "wrist_down" in proc.stderr
-    proc = run_script("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path / "d.h5", "--box-jitter", "0.08")
+    proc = run_in_process("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path / "d.h5", "--box-jitter", "0.08")
     assert proc.returncode == 2 and "box_target_jitter 0.08 m puts the cup into the box's wall" in proc.stderr
     assert not (tmp_path / "d.h5").exists()
-    proc = run_script("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path / "d.h5", "--command-noise", "nan")
+    proc = run_in_process("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path / "d.h5", "--command-noise", "nan")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import last_json, run_script
+from conftest import last_json, run_in_process, run_script
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.action_types import (
     GRASP, NON_GRIPPER, RELEASE, ActionTypeConfig, action_types, segments, transitions)
@@ -250,13 +250,13 @@ def test_train_policy_command_line(two_demos, tiny_policy, tmp_path):
     # the encoder came over unchanged: same features as the bundle it was taken from
     a, b = load_bundle(out).encoder, load_bundle(tmp_path / "p").encoder
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
-    bad = run_script("train_policy.py", "--data", tmp_path / "missing.h5", "--out", tmp_path / "q")
+    bad = run_in_process("train_policy.py", "--data", tmp_path / "missing.h5", "--out", tmp_path / "q")
     assert bad.returncode == 2 and "no such file" in bad.stderr and "Traceback" not in bad.stderr
-    bad = run_script("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--state-inputs", "ee_pose", "cup_pose")
+    bad = run_in_process("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--state-inputs", "ee_pose", "cup_pose")
     assert bad.returncode == 2 and "state inputs must be distinct names" in bad.stderr
-    bad = run_script("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--encoder", out, "--preset", "thesis")
+    bad = run_in_process("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--encoder", out, "--preset", "thesis")
     assert bad.returncode == 2 and "'default' encoder" in bad.stderr
-    bad = run_script("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--locator", "keypoints")
+    bad = run_in_process("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--locator", "keypoints")
     assert bad.returncode == 2 and "--locator keypoints chooses how --locate-objects locates" in bad.stderr
 
 

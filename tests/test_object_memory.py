@@ -58,6 +58,25 @@ def test_doubtful_and_impossible_sightings_are_ignored(memory):
     np.testing.assert_allclose(state[:6], memory.initial()[:6])
 
 
+def test_a_sighting_where_the_object_cannot_be_is_ignored_and_a_carried_one_is_followed(memory):
+    """The gate: the head placing the nut on the cup in the box, 80 cm from where the nut lies,
+    leaves the nut where it was; the cup carried 5 cm a tick under the gripper stays tracked."""
+    ee = np.array([0.55, 0.4, 0.15, *DOWN])
+    nut = [0.57, 0.42, 0.0]
+    state, _ = memory.step(memory.initial(), sighting(memory, ee, [[0.65, 0.0, 0.0], nut], [-9.0, 9.0]), ee)
+    np.testing.assert_allclose(state[3:6], nut, atol=0.002)
+    over_the_box = np.array([0.62, -0.45, 0.15, *DOWN])
+    state, _ = memory.step(state, sighting(memory, over_the_box, [[0.65, 0.0, 0.0], [0.63, -0.45, 0.01]],
+                                           [-9.0, 9.0]), over_the_box)
+    np.testing.assert_allclose(state[3:6], nut, atol=0.002)  # not pulled to the box
+    state = memory.initial()
+    for t in range(12):  # the cup lifted and carried, seen 8 cm below the tcp at every tick
+        ee = np.array([0.62 - 0.05 * t, 0.05 - 0.02 * t, 0.1, *DOWN])
+        cup = ee[:3] - [0.0, 0.0, 0.08]
+        state, out = memory.step(state, sighting(memory, ee, [cup, nut], [9.0, -9.0]), ee)
+        np.testing.assert_allclose(state[:3], cup, atol=0.005, err_msg=f"tick {t}")
+
+
 def test_a_far_sighting_moves_it_part_of_the_way(memory):
     ee = np.array([0.3, 0.2, 0.4, *DOWN])  # the nut 0.54 m from the camera
     nut = [0.45, 0.3, 0.0]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from matplotlib import image
 
-from conftest import in_ci, run_script
+from conftest import in_ci, run_in_process, run_script
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
@@ -67,14 +67,14 @@ def test_plots_of_the_dataset(recorded, tmp_path):
 
 
 def test_plot_bad_input(tmp_path):
-    proc = run_script("plot_demonstrations.py", "--data", tmp_path / "none.h5")
+    proc = run_in_process("plot_demonstrations.py", "--data", tmp_path / "none.h5")
     assert proc.returncode == 2 and "no such file" in proc.stderr
     bad = tmp_path / "bad.h5"
     bad.write_text("not hdf5")
-    proc = run_script("plot_demonstrations.py", "--data", bad)
+    proc = run_in_process("plot_demonstrations.py", "--data", bad)
     assert proc.returncode == 2 and "not a readable HDF5" in proc.stderr and "Traceback" not in proc.stderr
     # --debug: the same line, last, after the traceback of what caused it (h5py's own error)
-    proc = run_script("plot_demonstrations.py", "--data", bad, "--debug")
+    proc = run_in_process("plot_demonstrations.py", "--data", bad, "--debug")
     assert proc.returncode == 2 and "Traceback" in proc.stderr and "h5py" in proc.stderr
     assert proc.stderr.strip().splitlines()[-1].startswith("plot_demonstrations.py: error: ") and "not a readable HDF5" in proc.stderr.strip().splitlines()[-1]
 

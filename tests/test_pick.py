@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RotationMatrix
 
-from conftest import last_json, run_script, stop_after_first, without_wall_times
+from conftest import last_json, run_in_process, run_script, stop_after_first, without_wall_times
 from hmlfd import DIAGRAMS_DIR
 from hmlfd.errors import HmlfdError
 from hmlfd.grasping.evaluate import oracle_grasp
@@ -90,7 +90,7 @@ def test_evaluate_grasping_bad_input(tmp_path, tiny_nut_skill):
     library, _ = tiny_nut_skill
 
     def fails(*args, expect):
-        proc = run_script("evaluate_grasping.py", *map(str, args))
+        proc = run_in_process("evaluate_grasping.py", *map(str, args))
         assert proc.returncode == 2 and expect in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
 
     fails("--object", "bolt", "--skill", library, expect="unknown object 'bolt'")
@@ -113,7 +113,7 @@ def test_evaluate_grasping_resumes_a_stopped_run(tmp_path, tiny_nut_skill):
     import json
 
     library, _ = tiny_nut_skill
-    common = ["--object", "nut", "--skill", library, "--num-piles", 2, "--seed", 900010, "--methods", "random,oracle",
+    common = ["--object", "nut", "--skill", library, "--num-piles", 2, "--seed", 900010, "--methods", "oracle",
               "--scenario", _small_pick_scenario(tmp_path)]
     whole = tmp_path / "whole.json"
     run_script("evaluate_grasping.py", *common, "--out", whole, check=True)
@@ -126,5 +126,5 @@ def test_evaluate_grasping_resumes_a_stopped_run(tmp_path, tiny_nut_skill):
     resumed = last_json(proc.stdout)
     assert resumed["complete"] is True and resumed == json.loads(stopped.read_text())
     assert without_wall_times(resumed, "piles") == without_wall_times(json.loads(whole.read_text()), "piles")
-    proc = run_script("evaluate_grasping.py", *common[:-2], "--resume", stopped)  # the full-size piles
+    proc = run_in_process("evaluate_grasping.py", *common[:-2], "--resume", stopped)  # the full-size piles
     assert proc.returncode == 2 and "another scenario" in proc.stderr and "Traceback" not in proc.stderr

@@ -134,7 +134,7 @@ def _small_scenario(tmp_path):
 def test_generate_piles_command(tmp_path):
     import h5py
 
-    from conftest import last_json, run_script
+    from conftest import last_json, run_in_process, run_script
     from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
 
     scenario = _small_scenario(tmp_path)
@@ -180,7 +180,7 @@ def test_generate_piles_command(tmp_path):
 
     fingers = load_pile_scenario(scenario).fingers
     assert meta["opening"] == pytest.approx(fingers.opening(load_grasp_points("nut").pairs()))
-    proc = run_script("train_gpn.py", "--data", tmp_path / "labels.png", "--out", tmp_path / "skills" / "x")
+    proc = run_in_process("train_gpn.py", "--data", tmp_path / "labels.png", "--out", tmp_path / "skills" / "x")
     assert proc.returncode == 2 and "not a readable HDF5 pile dataset" in proc.stderr and "Traceback" not in proc.stderr
 
 
@@ -191,7 +191,7 @@ def test_relabel_restores_the_labels_of_older_rules(tmp_path):
 
     import h5py
 
-    from conftest import last_json, run_script
+    from conftest import last_json, run_in_process, run_script
     from hmlfd.grasping.pile_dataset import LABEL_VERSION, load_pile, read_pile_file
 
     fresh, old = tmp_path / "fresh.h5", tmp_path / "old.h5"
@@ -203,7 +203,7 @@ def test_relabel_restores_the_labels_of_older_rules(tmp_path):
         for name in f["piles"]:
             f[f"piles/{name}/usable"][...] = True
             f[f"piles/{name}/grid"][...] = 0
-    proc = run_script("train_gpn.py", "--data", old, "--out", tmp_path / "skill")
+    proc = run_in_process("train_gpn.py", "--data", old, "--out", tmp_path / "skill")
     assert proc.returncode == 2 and "relabel_piles.py --data" in proc.stderr and "Traceback" not in proc.stderr
     summary = last_json(run_script("relabel_piles.py", "--data", old, "--json", check=True).stdout)
     assert summary["label_version"] == LABEL_VERSION and summary["files"][0]["num_piles"] == 2
@@ -212,20 +212,20 @@ def test_relabel_restores_the_labels_of_older_rules(tmp_path):
         a, b = load_pile(fresh, name), load_pile(old, name)
         for key in ("usable", "grid", "cells", "classes", "grasp_of_cell"):
             assert np.array_equal(a[key], b[key]), key
-    proc = run_script("relabel_piles.py", "--data", tmp_path / "missing.h5")
+    proc = run_in_process("relabel_piles.py", "--data", tmp_path / "missing.h5")
     assert proc.returncode == 2 and "not found" in proc.stderr
 
 
 def test_generate_piles_bad_input(tmp_path):
-    from conftest import run_script
+    from conftest import run_in_process
 
-    proc = run_script("generate_piles.py", "--object", "bolt", "--num-piles", 1, "--out", tmp_path / "x.h5")
+    proc = run_in_process("generate_piles.py", "--object", "bolt", "--num-piles", 1, "--out", tmp_path / "x.h5")
     assert proc.returncode == 2 and "unknown object 'bolt'" in proc.stderr and "Traceback" not in proc.stderr
     existing = tmp_path / "existing.h5"
     existing.write_bytes(b"keep me")
-    proc = run_script("generate_piles.py", "--object", "nut", "--num-piles", 1, "--out", existing)
+    proc = run_in_process("generate_piles.py", "--object", "nut", "--num-piles", 1, "--out", existing)
     assert proc.returncode == 2 and "already exists" in proc.stderr and existing.read_bytes() == b"keep me"
-    proc = run_script("generate_piles.py", "--object", "nut", "--num-piles", "-2", "--out", tmp_path / "y.h5")
+    proc = run_in_process("generate_piles.py", "--object", "nut", "--num-piles", "-2", "--out", tmp_path / "y.h5")
     assert proc.returncode == 2 and "--num-piles" in proc.stderr
 
 

@@ -14,7 +14,7 @@ import pytest
 from hmlfd.recording.dataset import OBS_KEYS, ROLLOUT_ONLY_OBS_KEYS, load_demo, read_dataset_info
 from hmlfd.world.predicates import STEP_NAMES
 
-from conftest import SCRIPTS, last_json, run_script
+from conftest import SCRIPTS, last_json, run_in_process, run_script
 
 
 def test_summary_json(recorded):
@@ -83,17 +83,17 @@ def _one_line_error(proc):
 @pytest.mark.parametrize("value", ["-3", "0", "many"])
 def test_bad_num_demos(tmp_path, value):
     out = tmp_path / "demos.h5"
-    line = _one_line_error(run_script("record_demonstrations.py", "--num-demos", value, "--out", out))
+    line = _one_line_error(run_in_process("record_demonstrations.py", "--num-demos", value, "--out", out))
     assert "--num-demos" in line
     assert not out.exists()
 
 
 def test_unwritable_out(tmp_path):
-    line = _one_line_error(run_script("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path / "no" / "x.h5"))
+    line = _one_line_error(run_in_process("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path / "no" / "x.h5"))
     assert "does not exist" in line
-    line = _one_line_error(run_script("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path))
+    line = _one_line_error(run_in_process("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path))
     assert "directory" in line
-    line = _one_line_error(run_script("record_demonstrations.py", "--num-demos", 1, "--out", "/proc/hmlfd.h5"))
+    line = _one_line_error(run_in_process("record_demonstrations.py", "--num-demos", 1, "--out", "/proc/hmlfd.h5"))
     assert "cannot write" in line
 
 
@@ -101,13 +101,13 @@ def test_corrupt_or_existing_out_is_left_untouched(tmp_path, recorded):
     corrupt = tmp_path / "corrupt.h5"
     corrupt.write_bytes(b"\x89HDF\r\n\x1a\n" + os.urandom(4000))
     before = corrupt.read_bytes()
-    line = _one_line_error(run_script("record_demonstrations.py", "--num-demos", 1, "--out", corrupt, "--append"))
+    line = _one_line_error(run_in_process("record_demonstrations.py", "--num-demos", 1, "--out", corrupt, "--append"))
     assert "not a readable HDF5" in line
-    line = _one_line_error(run_script("record_demonstrations.py", "--num-demos", 1, "--out", corrupt))
+    line = _one_line_error(run_in_process("record_demonstrations.py", "--num-demos", 1, "--out", corrupt))
     assert "already exists" in line
     assert corrupt.read_bytes() == before
     existing = recorded["h5"].read_bytes()
-    _one_line_error(run_script("record_demonstrations.py", "--num-demos", -1, "--out", recorded["h5"]))
+    _one_line_error(run_in_process("record_demonstrations.py", "--num-demos", -1, "--out", recorded["h5"]))
     assert recorded["h5"].read_bytes() == existing
 
 

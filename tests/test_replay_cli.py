@@ -7,7 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
-from conftest import last_json, run_script, stop_after_first, without_wall_times
+from conftest import last_json, run_in_process, run_script, stop_after_first, without_wall_times
 from hmlfd.world.scenario import scenario_to_yaml
 
 
@@ -40,22 +40,22 @@ def test_evaluate_policy_reports_three_modes_on_the_same_seeds(tiny_policy, tiny
 
 
 def test_evaluate_policy_bad_inputs(tiny_policy, tmp_path):
-    proc = run_script("evaluate_policy.py", "--policy", tmp_path / "nothing", "--modes", "lstm")
+    proc = run_in_process("evaluate_policy.py", "--policy", tmp_path / "nothing", "--modes", "lstm")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and "nothing" in proc.stderr
     junk = tmp_path / "junk"
     junk.mkdir()
     (junk / "policy.pt").write_bytes(b"not a checkpoint")
-    proc = run_script("evaluate_policy.py", "--policy", junk, "--modes", "lstm")
+    proc = run_in_process("evaluate_policy.py", "--policy", junk, "--modes", "lstm")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and "policy.pt" in proc.stderr
-    proc = run_script("evaluate_policy.py", "--policy", tiny_policy[0], "--modes", "hierarchical")
+    proc = run_in_process("evaluate_policy.py", "--policy", tiny_policy[0], "--modes", "hierarchical")
     assert proc.returncode == 2 and "--skills" in proc.stderr
-    proc = run_script("evaluate_policy.py", "--policy", tiny_policy[0], "--skills", tmp_path, "--modes", "hierarchical")
+    proc = run_in_process("evaluate_policy.py", "--policy", tiny_policy[0], "--skills", tmp_path, "--modes", "hierarchical")
     assert proc.returncode == 2 and "no grasp skill for 'cup'" in proc.stderr
-    proc = run_script("evaluate_policy.py", "--modes", "lstm,flying")
+    proc = run_in_process("evaluate_policy.py", "--modes", "lstm,flying")
     assert proc.returncode == 2 and "flying" in proc.stderr
-    proc = run_script("evaluate_policy.py", "--policy", tiny_policy[0], "--modes", "lstm", "--pose-noise", "0.01")
+    proc = run_in_process("evaluate_policy.py", "--policy", tiny_policy[0], "--modes", "lstm", "--pose-noise", "0.01")
     assert proc.returncode == 2 and "for mode privileged" in proc.stderr
-    proc = run_script("evaluate_policy.py", "--modes", "scripted", "--pose-bias", "-0.01")
+    proc = run_in_process("evaluate_policy.py", "--modes", "scripted", "--pose-bias", "-0.01")
     assert proc.returncode == 2 and "--pose-bias" in proc.stderr
 
 
@@ -87,14 +87,14 @@ def test_evaluate_policy_resumes_a_stopped_run(tiny_policy, tmp_path):
         json.loads(whole.read_text()), "episodes")
     # another seed, or another policy, is refused in one line and leaves the file as it was
     before = stopped.read_text()
-    proc = run_script("evaluate_policy.py", *common[:-4], "--seed", 7, "--seconds", 1.5, "--resume", stopped)
+    proc = run_in_process("evaluate_policy.py", *common[:-4], "--seed", 7, "--seconds", 1.5, "--resume", stopped)
     assert proc.returncode == 2 and "another seed" in proc.stderr and "Traceback" not in proc.stderr
     other = tmp_path / "other_policy"
     shutil.copytree(tiny_policy[0], other)
     (other / "metrics.json").write_text((other / "metrics.json").read_text() + " ")
-    proc = run_script("evaluate_policy.py", "--policy", other, *common[2:], "--resume", stopped)
+    proc = run_in_process("evaluate_policy.py", "--policy", other, *common[2:], "--resume", stopped)
     assert proc.returncode == 2 and "another policy" in proc.stderr
-    proc = run_script("evaluate_policy.py", *common, "--resume", tmp_path / "nowhere.json")
+    proc = run_in_process("evaluate_policy.py", *common, "--resume", tmp_path / "nowhere.json")
     assert proc.returncode == 2 and "no such file" in proc.stderr
     assert stopped.read_text() == before
 

@@ -5,7 +5,7 @@ import pytest
 from hmlfd.errors import HmlfdError
 from hmlfd.world.scenario import load_scenario, scenario_from_yaml, scenario_to_yaml
 
-from conftest import run_script
+from conftest import run_in_process
 
 
 def test_default_scenario_loads_and_round_trips(scenario):
@@ -51,7 +51,7 @@ def test_scenario_with_unknown_key_fails_the_command_cleanly(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text(DEFAULT_SCENARIO.read_text() + "cameras_typo: []\n")
     out = tmp_path / "demos.h5"
-    proc = run_script("record_demonstrations.py", "--num-demos", 1, "--out", out, "--scenario", bad)
+    proc = run_in_process("record_demonstrations.py", "--num-demos", 1, "--out", out, "--scenario", bad)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "cameras_typo" in lines[0] and "Traceback" not in proc.stderr

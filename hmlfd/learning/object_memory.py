@@ -11,13 +11,19 @@ picture).
 per object with an isotropic variance:
 - it starts from a prior, the mean and spread of where the training demonstrations' objects
   stood at their first frame (the scenario's regions, as the data shows them);
-- at each 10 Hz tick the variance grows by PROCESS_STD_M squared (the cup, carried, moves about
-  a centimetre a tick);
+- at each 10 Hz tick the variance grows by PROCESS_STD_M squared, and for an object within
+  CARRY_RADIUS_M of the tcp by the square of how far the tcp moved since the last tick too:
+  nothing moves the objects but the gripper, and one it carries moves as far as it does;
 - a sighting (in-view logit over MIN_LOGIT, its point inside FOV_MARGIN of the frustum) is a
   measurement of the world position (tcp pose @ head's tcp-frame point) whose noise grows with
   the distance: NOISE_AT_40CM_M x (d / 0.4 m) ** NOISE_POWER, at least NOISE_FLOOR_M. Measured
   with the keypoint head on held-out demonstration frames: 0.2 cm within 30 cm, 2.1-2.7 cm at
-  30-50 cm, 12-14 cm at 50-80 cm.
+  30-50 cm, 12-14 cm at 50-80 cm;
+- a sighting further from the remembered position than GATE standard deviations (of the
+  memory and the sighting together) is another object taken for this one, and is ignored (a
+  tracker's validation gate): in closed loop, with the cup just put in the box, the head placed
+  the nut on the cup with a logit of 5, 80 cm from where it lay, and the learner went back for
+  the cup.
 Its output has the layout of `encoder.located_features` (the objects' tcp-frame positions, then
 the head's in-view logits), the remembered positions in place of the sighted ones, so anchors and
 normalization read it unchanged. Training runs it over each recording (`remember`) and replay
@@ -40,6 +46,9 @@ FOV_MARGIN = 0.9
 NOISE_AT_40CM_M = 0.024
 NOISE_POWER = 4
 NOISE_FLOOR_M = 0.002
+GATE = 4.0
+CARRY_RADIUS_M = 0.15
+MIN_PRIOR_STD_M = 0.05
 
 
 class ObjectMemory:
@@ -71,26 +80,33 @@ class ObjectMemory:
     @classmethod
     def fit(cls, object_poses_at_start: np.ndarray, n: int, X_TcpCamera, tan_half_fov: float) -> "ObjectMemory":
         """The prior from (episodes, 7 x objects) first-frame poses: each object's mean located_at
-        point and the spread of its x and y (at least 1 cm)."""
+        point and the spread of its x and y (at least MIN_PRIOR_STD_M: a few demonstrations do not
+        say more)."""
         starts = np.asarray(object_poses_at_start, dtype=np.float64)
-        if starts.ndim != 2 or len(starts) < 2:
-            raise HmlfdError(f"an object memory's prior needs the first poses of 2 or more episodes, got {len(starts)}")
+        if starts.ndim != 2 or len(starts) < 1 or starts.shape[1] < 7 * n:
+            raise HmlfdError(f"an object memory's prior needs the first poses (7 x {n}) of 1 or more episodes, "
+                             f"got shape {starts.shape}")
         points, _ = object_frames(starts[:, :7 * n], object_symmetries(OBJECTS[:n]))  # (episodes, n, 3)
         spread = np.sqrt(points[..., :2].var(axis=0).mean(axis=1))
-        return cls(points.mean(axis=0), np.maximum(spread, 0.01), X_TcpCamera, tan_half_fov)
+        return cls(points.mean(axis=0), np.maximum(spread, MIN_PRIOR_STD_M), X_TcpCamera, tan_half_fov)
 
     def initial(self) -> np.ndarray:
-        """The filter's state: each object's mean (3 n), then its variance (n)."""
-        return np.concatenate([self.prior_mean.ravel(), self.prior_std ** 2])
+        """The filter's state: each object's mean (3 n), its variance (n), and the tcp's position
+        at the last tick (3; NaN before the first)."""
+        return np.concatenate([self.prior_mean.ravel(), self.prior_std ** 2, np.full(3, np.nan)])
 
     def step(self, state: np.ndarray, located: np.ndarray, ee_pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One tick: (the state after it, the located row with remembered positions), from the
         state before, the head's located row (4 n) and the tcp pose (7)."""
         n = self.n
-        mean, var = state[:3 * n].reshape(n, 3).copy(), state[3 * n:] + PROCESS_STD_M ** 2
         located = np.asarray(located, dtype=np.float64)
         R_WT = quaternion_matrices(np.asarray(ee_pose[3:], dtype=np.float64)[None])[0]
         p_WT = np.asarray(ee_pose[:3], dtype=np.float64)
+        last = state[4 * n:4 * n + 3]
+        mean, var = state[:3 * n].reshape(n, 3).copy(), state[3 * n:4 * n] + PROCESS_STD_M ** 2
+        if np.all(np.isfinite(last)):  # not the first tick
+            carried = np.linalg.norm(mean - last, axis=1) < CARRY_RADIUS_M
+            var[carried] += float(np.sum((p_WT - last) ** 2))
         for k in range(n):
             p_T = located[3 * k:3 * k + 3]
             p_C = self._R_TC.T @ (p_T - self._p_TC)
@@ -98,11 +114,14 @@ class ObjectMemory:
             if not (located[3 * n + k] > MIN_LOGIT and p_C[2] > 0.02 and abs(p_C[0]) < reach and abs(p_C[1]) < reach):
                 continue
             noise = max(NOISE_AT_40CM_M * (np.linalg.norm(p_C) / 0.4) ** NOISE_POWER, NOISE_FLOOR_M) ** 2
+            innovation = R_WT @ p_T + p_WT - mean[k]
+            if innovation @ innovation > GATE ** 2 * (var[k] + noise):
+                continue  # where the object cannot be: the head took something else for it
             gain = var[k] / (var[k] + noise)
-            mean[k] += gain * (R_WT @ p_T + p_WT - mean[k])
+            mean[k] += gain * innovation
             var[k] *= 1.0 - gain
         remembered = (mean - p_WT) @ R_WT  # R_WT^T (p_WO - p_WT), row by row
-        return np.concatenate([mean.ravel(), var]), np.concatenate([remembered.ravel(), located[3 * n:]])
+        return np.concatenate([mean.ravel(), var, p_WT]), np.concatenate([remembered.ravel(), located[3 * n:]])
 
     def remember(self, located: np.ndarray, ee_pose: np.ndarray) -> np.ndarray:
         """(T, 4 n) a recording's located rows -> (T, 4 n) the same with remembered positions."""

@@ -226,6 +226,7 @@ class LearnedControllerPorts:
     encoder: LeafSystem  # StereoDepthEncoderSystem, or PrivilegedFeatureSystem for the diagnostic
     controller: CombinedLstmControllerSystem
     object_poses: object = None
+    memory: LeafSystem = None  # ObjectMemorySystem, for a bundle trained with an object memory
 
 
 def add_learned_controller(builder: DiagramBuilder, bundle: PolicyBundle, name: str = "learned",
@@ -256,7 +257,8 @@ def add_learned_controller(builder: DiagramBuilder, bundle: PolicyBundle, name: 
         builder.Connect(ee_pose.get_output_port(), controller.GetInputPort("ee_pose"))
         builder.Connect(ee_pose.get_output_port(), memory.GetInputPort("ee_pose"))
         builder.Connect(features, memory.GetInputPort("features"))
-        inputs["ee_pose"], features = ee_pose.get_input_port(), memory.GetOutputPort("features")
+        inputs.update(ee_pose=ee_pose.get_input_port(), memory=memory)
+        features = memory.GetOutputPort("features")
     builder.Connect(features, controller.GetInputPort("features"))
     return LearnedControllerPorts(
         **inputs, joints=controller.GetInputPort("joints"), gripper=controller.GetInputPort("gripper"),

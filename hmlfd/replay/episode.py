@@ -58,6 +58,7 @@ class ReplayDiagram:
     recorder: object = None
     pose_error: object = None  # ObjectPoseErrorSystem, when the privileged diagnostic sees located poses
     locating: object = None  # LocatingErrorMonitor, for a vision policy whose encoder locates objects
+    remembering: object = None  # the same over every tick, of the object memory's output (if the policy has one)
 
 
 @dataclass
@@ -165,31 +166,38 @@ def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | N
     builder.Connect(policy.gripper_command, station.GetInputPort("gripper_command"))
     ports, switch = policy.controller, policy.switch
     monitor = add_task_monitor(builder, station, scenario)
-    locating = add_locating_monitor(builder, station, scenario, bundle, ports)
+    locating, remembering = add_locating_monitors(builder, station, scenario, bundle, ports)
     diagram = builder.Build()
     diagram.set_name(f"replay_{mode}")
     return ReplayDiagram(scenario, mode, diagram, station, ports, monitor, switch, meshcat=meshcat,
-                         pose_error=policy.pose_error, locating=locating)
+                         pose_error=policy.pose_error, locating=locating, remembering=remembering)
 
 
-def add_locating_monitor(builder: DiagramBuilder, station, scenario: Scenario, bundle: PolicyBundle,
-                         ports: LearnedControllerPorts):
+def add_locating_monitors(builder: DiagramBuilder, station, scenario: Scenario, bundle: PolicyBundle,
+                          ports: LearnedControllerPorts):
     """For a vision bundle whose encoder locates objects: the LocatingErrorMonitor that scores
     the head against the station's true poses (the judge's side, as the TaskMonitor; it feeds
-    nothing to the policy). None for any other bundle."""
+    nothing to the policy), and for one with an object memory a second that scores what the
+    memory gives the LSTM at every tick. None where there is nothing to score."""
     from hmlfd.learning.privileged import left_camera_in_tcp
     from hmlfd.replay.locating import LocatingErrorMonitor
 
     rc = bundle.config.recurrent
     if rc.observation != "vision" or not rc.located:
-        return None
+        return None, None
     _, tan_half_fov = left_camera_in_tcp(scenario)
-    monitor = builder.AddNamedSystem("locating_monitor", LocatingErrorMonitor(
-        rc.located, rc.camera, tan_half_fov, 1.0 / scenario.recorder.rate_hz))
-    builder.Connect(ports.encoder.GetOutputPort("features"), monitor.GetInputPort("features"))
-    builder.Connect(station.GetOutputPort("ee_pose"), monitor.GetInputPort("ee_pose"))
-    builder.Connect(station.GetOutputPort("object_poses"), monitor.GetInputPort("object_poses"))
-    return monitor
+    monitors = []
+    sources = [("locating_monitor", ports.encoder.GetOutputPort("features"), False)]
+    if rc.memory:
+        sources.append(("remembering_monitor", ports.memory.GetOutputPort("features"), True))
+    for name, features, every_tick in sources:
+        monitor = builder.AddNamedSystem(name, LocatingErrorMonitor(
+            rc.located, rc.camera, tan_half_fov, 1.0 / scenario.recorder.rate_hz, every_tick))
+        builder.Connect(features, monitor.GetInputPort("features"))
+        builder.Connect(station.GetOutputPort("ee_pose"), monitor.GetInputPort("ee_pose"))
+        builder.Connect(station.GetOutputPort("object_poses"), monitor.GetInputPort("object_poses"))
+        monitors.append(monitor)
+    return monitors[0], monitors[1] if len(monitors) > 1 else None
 
 
 def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
@@ -256,6 +264,9 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
         data = rd.recorder.log(rd.recorder.GetMyContextFromRoot(context)).arrays()
         expert_message = rd.expert.plan(expert_context).message
     locating = rd.locating.summary(rd.locating.GetMyContextFromRoot(context)) if rd.locating is not None else None
+    if rd.remembering is not None:  # the memory, every tick: "cup_remembered", ...
+        locating.update({f"{name}_remembered": v for name, v in
+                         rd.remembering.summary(rd.remembering.GetMyContextFromRoot(context)).items()})
     return ReplayResult(seed, rd.mode, success, step_success, t, wall, message, events,
                         object_positions(plant, plant_context, scenario.task), data, expert_message or "", locating)
 

@@ -9,6 +9,9 @@ station's true poses, which it reads for scoring only and feeds to nothing), ove
 object lies in the left camera's field of view. `summary` gives, per object, the mean error
 over those ticks, the same within NEAR_RANGE_M of the camera, and the length of the mean error
 vector there (the episode's bias, the part the privileged diagnostic tolerates least).
+
+With `every_tick`, it scores every tick, in view or not: the object memory's output
+(learning/object_memory.py), which must say where an object is while no camera sees it.
 """
 
 import numpy as np
@@ -26,9 +29,9 @@ class LocatingErrorMonitor(LeafSystem):
     tcp-frame xyz and their in-view logits), ee_pose (7), object_poses (7 per object, true).
     The running sums live in discrete state; `summary(context)` reads them."""
 
-    def __init__(self, located: int, X_TcpCamera, tan_half_fov: float, period: float = 0.1):
+    def __init__(self, located: int, X_TcpCamera, tan_half_fov: float, period: float = 0.1, every_tick: bool = False):
         super().__init__()
-        self._located = int(located)
+        self._located, self._every_tick = int(located), bool(every_tick)
         self._X_TcpCamera = RigidTransform(np.asarray(X_TcpCamera, dtype=float).reshape(4, 4))
         self._X_CameraTcp = self._X_TcpCamera.inverse()
         self._tan = float(tan_half_fov)
@@ -46,7 +49,7 @@ class LocatingErrorMonitor(LeafSystem):
         truth, seen = object_locations(ee, poses[:, :POSE_SIZE * self._located], self._X_TcpCamera, self._tan)
         located_tcp = np.asarray(features[FEATURES:FEATURES + 3 * self._located]).reshape(self._located, 3)
         for k in range(self._located):
-            if not seen[0, k]:
+            if not (seen[0, k] or self._every_tick):
                 continue
             error = self._X_CameraTcp @ located_tcp[k] - truth[0, k]
             length = float(np.linalg.norm(error))
