@@ -235,8 +235,9 @@ def add_learned_controller(builder: DiagramBuilder, bundle: PolicyBundle, name: 
     combined-LSTM controller to `builder`, wires features between them, and returns the input
     and output ports left for the caller to connect."""
     controller = builder.AddNamedSystem(f"{name}_controller", CombinedLstmControllerSystem(bundle, filter_window))
-    if bundle.config.recurrent.observation == "privileged":
-        encoder = builder.AddNamedSystem(f"{name}_privileged_features", PrivilegedFeatureSystem(bundle.config.recurrent.box))
+    rc = bundle.config.recurrent
+    if rc.observation == "privileged":
+        encoder = builder.AddNamedSystem(f"{name}_privileged_features", PrivilegedFeatureSystem(rc.box))
         # the gripper's own pose, to see the objects from: the caller feeds ee_pose once, to both
         ee_pose = builder.AddNamedSystem(f"{name}_ee_pose", PassThrough(7))
         builder.Connect(ee_pose.get_output_port(), controller.GetInputPort("ee_pose"))
@@ -244,13 +245,11 @@ def add_learned_controller(builder: DiagramBuilder, bundle: PolicyBundle, name: 
         inputs = {"rgb_left": None, "rgb_right": None, "object_poses": encoder.GetInputPort("object_poses"),
                   "ee_pose": ee_pose.get_input_port()}
     else:
-        rc = bundle.config.recurrent
         encoder = builder.AddNamedSystem(f"{name}_encoder", StereoDepthEncoderSystem(bundle.encoder, rc.located, rc.camera))
         inputs = {"rgb_left": encoder.GetInputPort("rgb_left"), "rgb_right": encoder.GetInputPort("rgb_right"),
                   "object_poses": None, "ee_pose": controller.GetInputPort("ee_pose")}
     features = encoder.GetOutputPort("features")
-    if bundle.config.recurrent.memory:  # the located objects, carried while out of view
-        rc = bundle.config.recurrent
+    if rc.memory:  # the located objects, carried while out of view
         memory = builder.AddNamedSystem(f"{name}_object_memory", ObjectMemorySystem(
             ObjectMemory.from_vector(rc.memory, rc.camera), 1.0 / bundle.config.rate_hz))
         ee_pose = builder.AddNamedSystem(f"{name}_ee_pose", PassThrough(7))

@@ -186,18 +186,17 @@ def add_locating_monitors(builder: DiagramBuilder, station, scenario: Scenario, 
     if rc.observation != "vision" or not rc.located:
         return None, None
     _, tan_half_fov = left_camera_in_tcp(scenario)
-    monitors = []
-    sources = [("locating_monitor", ports.encoder.GetOutputPort("features"), False)]
-    if rc.memory:
-        sources.append(("remembering_monitor", ports.memory.GetOutputPort("features"), True))
-    for name, features, every_tick in sources:
+
+    def add(name, features, every_tick):
         monitor = builder.AddNamedSystem(name, LocatingErrorMonitor(
             rc.located, rc.camera, tan_half_fov, 1.0 / scenario.recorder.rate_hz, every_tick))
         builder.Connect(features, monitor.GetInputPort("features"))
         builder.Connect(station.GetOutputPort("ee_pose"), monitor.GetInputPort("ee_pose"))
         builder.Connect(station.GetOutputPort("object_poses"), monitor.GetInputPort("object_poses"))
-        monitors.append(monitor)
-    return monitors[0], monitors[1] if len(monitors) > 1 else None
+        return monitor
+
+    return (add("locating_monitor", ports.encoder.GetOutputPort("features"), False),
+            add("remembering_monitor", ports.memory.GetOutputPort("features"), True) if rc.memory else None)
 
 
 def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
