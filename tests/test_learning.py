@@ -2,6 +2,7 @@
 (scripts/train_policy.py) and the policy bundle, on a real recorded demonstration."""
 
 import shutil
+from dataclasses import replace
 
 import h5py
 import numpy as np
@@ -135,6 +136,25 @@ def test_recurrent_shapes_and_state(mode, heads):
         assert torch.allclose(torch.cat(steps, dim=1), out[next(iter(heads))], atol=1e-5)
     with pytest.raises(HmlfdError, match="expects"):
         model(torch.randn(2, 9, 5))
+
+
+def test_recurrent_without_visual_features_reads_the_located_objects_alone():
+    located = RecurrentConfig(located=2, camera=tuple(np.eye(4).ravel()), state_inputs=("gripper",))
+    x = torch.randn(1, 6, located.input_dim)
+    changed = x.clone()
+    changed[..., :FEATURES] += 3.0  # other visual features, the located rows and the state the same
+    moved = x.clone()
+    moved[..., FEATURES] += 3.0  # the cup located elsewhere
+    for visual, differs in ((True, True), (False, False)):
+        torch.manual_seed(0)
+        model = RecurrentPolicy(replace(located, visual_features=visual)).eval()
+        with torch.no_grad():
+            out, _ = model(x)
+            assert (not torch.allclose(model(changed)[0]["action"], out["action"])) == differs
+            assert not torch.allclose(model(moved)[0]["action"], out["action"])
+    for cfg in (RecurrentConfig(visual_features=False), RecurrentConfig(observation="privileged", visual_features=False)):
+        with pytest.raises(HmlfdError, match="without the visual features"):
+            cfg.check_sources()
 
 
 def _steps_lower_loss(model, loss_fn, steps=15):

@@ -83,6 +83,9 @@ class RecurrentConfig:
     # (object_memory.ObjectMemory.to_vector: its prior and the camera's half field of view); ()
     # when the LSTM reads the head's sightings as they are
     memory: tuple = ()
+    # vision with located objects: False, the LSTM reads them and the robot state alone, its 256
+    # visual-feature inputs held at zero (the encoder still runs, for the locating head)
+    visual_features: bool = True
 
     def __post_init__(self):
         object.__setattr__(self, "state_inputs", tuple(self.state_inputs))  # a saved config holds a list
@@ -119,6 +122,9 @@ class RecurrentConfig:
         if self.memory and (not self.located or len(self.memory) != 4 * self.located + 1):
             raise HmlfdError(f"an object memory carries the located objects: {4 * self.located + 1} numbers for "
                              f"{self.located} located, got {len(self.memory)}")
+        if not self.visual_features and (self.observation != "vision" or not self.located):
+            raise HmlfdError("an LSTM without the visual features reads the located objects alone: a vision policy "
+                             "whose encoder locates them (--locate-objects, or --encoder with a locating head)")
         if "box" in self.anchors and "box_in_tcp" not in self.state_inputs:
             raise HmlfdError("the box anchor needs the box_in_tcp state input")
         needed = max([ANCHORS.index(a) + 1 for a in self.anchors if a != "box"], default=0)
@@ -177,6 +183,8 @@ class RecurrentPolicy(nn.Module):
         """(B, T, input_dim) -> ({'action_type': (B, T, 3) logits, 'action': (B, T, 7 * chunk)}, (h, c))."""
         if inputs.ndim != 3 or inputs.shape[-1] != self.cfg.input_dim:
             raise HmlfdError(f"the recurrent model expects (B, T, {self.cfg.input_dim}) inputs, got {tuple(inputs.shape)}")
+        if not self.cfg.visual_features:  # the normalized visual features at zero: no weight sees them
+            inputs = torch.cat([torch.zeros_like(inputs[..., :FEATURES]), inputs[..., FEATURES:]], dim=-1)
         clean = inputs
         if self.training and self.cfg.input_noise > 0:
             inputs = inputs + self.cfg.input_noise * torch.randn_like(inputs)

@@ -602,6 +602,9 @@ def main(argv=None) -> int:
                    help="vision with located objects: the LSTM reads them through a world-frame memory that "
                    "holds each one where it was last seen while the cameras look elsewhere (a Kalman filter per "
                    "object, its prior fitted to where the training demonstrations' objects start)")
+    p.add_argument("--no-visual-features", action="store_true",
+                   help="vision with located objects: the LSTM reads the located cup and nut (remembered, with "
+                   "--object-memory) and the robot state, not the encoder's 256 visual features")
     p.add_argument("--random-shift", type=non_negative_int, default=0, metavar="PIXELS",
                    help="random-shift augmentation of a new encoder's training images (default 0: none; robomimic uses 4)")
     p.add_argument("--views", type=Path, action="append", default=[], metavar="FILE",
@@ -636,7 +639,8 @@ def main(argv=None) -> int:
     recurrent = RecurrentConfig(state_inputs=tuple(args.state_inputs), joint_target=args.joint_target,
                                 observation=args.observation, chunk=args.chunk, horizon=args.horizon,
                                 input_noise=args.input_noise, hidden=args.hidden, input_dropout=args.input_dropout,
-                                anchors=tuple(args.anchors), members=args.members)
+                                anchors=tuple(args.anchors), members=args.members,
+                                visual_features=not args.no_visual_features)
     if args.locator != "linear" and not args.locate_objects:
         raise HmlfdError(f"--locator {args.locator} chooses how --locate-objects locates: give both")
     if args.observation == "privileged" and args.encoder is not None:
