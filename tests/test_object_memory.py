@@ -10,7 +10,7 @@ from pydrake.trajectories import PiecewisePolynomial
 
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.encoder import FEATURES
-from hmlfd.learning.object_memory import MIN_LOGIT, ObjectMemory, ObjectMemorySystem
+from hmlfd.learning.object_memory import MIN_LOGIT, PROCESS_STD_M, ObjectMemory, ObjectMemorySystem
 from hmlfd.learning.privileged import left_camera_in_tcp
 from hmlfd.learning.recurrent import RecurrentConfig
 
@@ -120,7 +120,23 @@ def test_the_system_reads_at_each_tick_what_training_computes(memory):
 
 
 def test_a_memory_of_the_wrong_size_is_refused():
-    with pytest.raises(HmlfdError, match="9 numbers for 2 located"):
+    with pytest.raises(HmlfdError, match="10 numbers for 2 located"):
         RecurrentConfig(observation="vision", located=2, camera=tuple(np.eye(4).ravel()), memory=(0.0,) * 5).check_sources()
-    with pytest.raises(HmlfdError, match="4 n \\+ 1 numbers"):
-        ObjectMemory.from_vector((0.0,) * 6, np.eye(4))
+    with pytest.raises(HmlfdError, match="4 n \\+ 2 numbers"):
+        ObjectMemory.from_vector((0.0,) * 7, np.eye(4))
+
+
+def test_the_process_std_travels_in_the_bundle_and_sets_the_drift(memory):
+    X = np.concatenate([memory._R_TC, memory._p_TC[:, None]], axis=1)
+    X = np.vstack([X, [0, 0, 0, 1]])
+    slow = ObjectMemory.from_vector((*memory.to_vector()[:-1], 0.002), X)
+    assert slow.process_std == 0.002 and ObjectMemory.from_vector(slow.to_vector(), X).to_vector() == slow.to_vector()
+    older = ObjectMemory.from_vector(memory.to_vector()[:-1], X)  # a bundle from before the process std
+    assert older.process_std == PROCESS_STD_M == memory.process_std
+    ee = np.array([0.3, -0.3, 0.5, *DOWN])
+    blind = sighting(memory, ee, [[0.65, 0.0, 0.0], [0.55, 0.4, 0.0]], [-12.0, -12.0])
+    for m in (memory, slow):  # ten ticks unseen, far from the tcp: the variance grows by 10 std^2
+        state = m.initial()
+        for _ in range(10):
+            state, _ = m.step(state, blind, ee)
+        np.testing.assert_allclose(state[6:8], m.prior_std ** 2 + 10 * m.process_std ** 2)

@@ -11,7 +11,8 @@ picture).
 per object with an isotropic variance:
 - it starts from a prior, the mean and spread of where the training demonstrations' objects
   stood at their first frame (the scenario's regions, as the data shows them);
-- at each 10 Hz tick the variance grows by PROCESS_STD_M squared, and for an object within
+- at each 10 Hz tick the variance grows by the process std squared (PROCESS_STD_M unless the
+  bundle says otherwise), and for an object within
   CARRY_RADIUS_M of the tcp by the square of how far the tcp moved since the last tick too:
   nothing moves the objects but the gripper, and one it carries moves as far as it does;
 - a sighting (in-view logit over MIN_LOGIT, its point inside FOV_MARGIN of the frustum) is a
@@ -53,32 +54,37 @@ MIN_PRIOR_STD_M = 0.05
 
 class ObjectMemory:
     """The filter for `n` objects. `prior_mean` (n, 3) world (m), `prior_std` (n,) m,
-    `X_TcpCamera` the left camera in the tcp frame (4 x 4), `tan_half_fov` its half field of view."""
+    `X_TcpCamera` the left camera in the tcp frame (4 x 4), `tan_half_fov` its half field of view,
+    `process_std` how far (m, 1 std) an object may have moved unseen per tick."""
 
-    def __init__(self, prior_mean, prior_std, X_TcpCamera, tan_half_fov: float):
+    def __init__(self, prior_mean, prior_std, X_TcpCamera, tan_half_fov: float, process_std: float = PROCESS_STD_M):
         self.prior_mean = np.asarray(prior_mean, dtype=np.float64).reshape(-1, 3)
         self.n = len(self.prior_mean)
         self.prior_std = np.asarray(prior_std, dtype=np.float64).reshape(self.n)
         X = np.asarray(X_TcpCamera, dtype=np.float64).reshape(4, 4)
         self._R_TC, self._p_TC = X[:3, :3], X[:3, 3]
         self.tan_half_fov = float(tan_half_fov)
-        if not (np.all(np.isfinite(self.prior_mean)) and np.all(self.prior_std > 0) and self.tan_half_fov > 0):
-            raise HmlfdError("an object memory needs a finite prior, a positive spread and field of view")
+        self.process_std = float(process_std)
+        if not (np.all(np.isfinite(self.prior_mean)) and np.all(self.prior_std > 0) and self.tan_half_fov > 0
+                and self.process_std > 0):
+            raise HmlfdError("an object memory needs a finite prior, a positive spread, field of view and process std")
 
-    # the bundle keeps it as plain numbers: prior means (3 n), spreads (n), tan of the half fov
+    # the bundle keeps it as plain numbers: prior means (3 n), spreads (n), tan of the half fov,
+    # the process std; a bundle of 4 n + 1 numbers is older and was trained with PROCESS_STD_M
     def to_vector(self) -> tuple:
-        return (*self.prior_mean.ravel(), *self.prior_std, self.tan_half_fov)
+        return (*self.prior_mean.ravel(), *self.prior_std, self.tan_half_fov, self.process_std)
 
     @classmethod
     def from_vector(cls, vector, X_TcpCamera) -> "ObjectMemory":
         v = np.asarray(vector, dtype=np.float64)
         n = (len(v) - 1) // 4
-        if n < 1 or len(v) != 4 * n + 1:
-            raise HmlfdError(f"an object memory is 4 n + 1 numbers, got {len(v)}")
-        return cls(v[:3 * n], v[3 * n:4 * n], X_TcpCamera, v[-1])
+        if n < 1 or len(v) not in (4 * n + 1, 4 * n + 2):
+            raise HmlfdError(f"an object memory is 4 n + 2 numbers (4 n + 1 before its process std), got {len(v)}")
+        return cls(v[:3 * n], v[3 * n:4 * n], X_TcpCamera, v[4 * n], v[4 * n + 1] if len(v) == 4 * n + 2 else PROCESS_STD_M)
 
     @classmethod
-    def fit(cls, object_poses_at_start: np.ndarray, n: int, X_TcpCamera, tan_half_fov: float) -> "ObjectMemory":
+    def fit(cls, object_poses_at_start: np.ndarray, n: int, X_TcpCamera, tan_half_fov: float,
+            process_std: float = PROCESS_STD_M) -> "ObjectMemory":
         """The prior from (episodes, 7 x objects) first-frame poses: each object's mean located_at
         point and the spread of its x and y (at least MIN_PRIOR_STD_M: a few demonstrations do not
         say more)."""
@@ -88,7 +94,7 @@ class ObjectMemory:
                              f"got shape {starts.shape}")
         points, _ = object_frames(starts[:, :7 * n], object_symmetries(OBJECTS[:n]))  # (episodes, n, 3)
         spread = np.sqrt(points[..., :2].var(axis=0).mean(axis=1))
-        return cls(points.mean(axis=0), np.maximum(spread, MIN_PRIOR_STD_M), X_TcpCamera, tan_half_fov)
+        return cls(points.mean(axis=0), np.maximum(spread, MIN_PRIOR_STD_M), X_TcpCamera, tan_half_fov, process_std)
 
     def initial(self) -> np.ndarray:
         """The filter's state: each object's mean (3 n), its variance (n), and the tcp's position
@@ -103,7 +109,7 @@ class ObjectMemory:
         R_WT = quaternion_matrices(np.asarray(ee_pose[3:], dtype=np.float64)[None])[0]
         p_WT = np.asarray(ee_pose[:3], dtype=np.float64)
         last = state[4 * n:4 * n + 3]
-        mean, var = state[:3 * n].reshape(n, 3).copy(), state[3 * n:4 * n] + PROCESS_STD_M ** 2
+        mean, var = state[:3 * n].reshape(n, 3).copy(), state[3 * n:4 * n] + self.process_std ** 2
         if np.all(np.isfinite(last)):  # not the first tick
             carried = np.linalg.norm(mean - last, axis=1) < CARRY_RADIUS_M
             var[carried] += float(np.sum((p_WT - last) ** 2))

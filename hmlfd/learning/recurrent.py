@@ -80,7 +80,8 @@ class RecurrentConfig:
     # the mean of three 40-50 %: no single run's quirks decide it
     members: int = 1
     # vision with located objects: the world-frame memory that carries them while out of view
-    # (object_memory.ObjectMemory.to_vector: its prior and the camera's half field of view); ()
+    # (object_memory.ObjectMemory.to_vector: its prior, the camera's half field of view and its
+    # process std); ()
     # when the LSTM reads the head's sightings as they are
     memory: tuple = ()
     # vision with located objects: False, the LSTM reads them and the robot state alone, its 256
@@ -119,8 +120,8 @@ class RecurrentConfig:
         the scenario has filled in the box and the camera."""
         if self.located and (self.observation != "vision" or len(self.camera) != 16):
             raise HmlfdError("located objects need the vision observation and the camera's pose in the tcp frame (16 numbers)")
-        if self.memory and (not self.located or len(self.memory) != 4 * self.located + 1):
-            raise HmlfdError(f"an object memory carries the located objects: {4 * self.located + 1} numbers for "
+        if self.memory and (not self.located or len(self.memory) not in (4 * self.located + 1, 4 * self.located + 2)):
+            raise HmlfdError(f"an object memory carries the located objects: {4 * self.located + 2} numbers for "
                              f"{self.located} located, got {len(self.memory)}")
         if not self.visual_features and (self.observation != "vision" or not self.located):
             raise HmlfdError("an LSTM without the visual features reads the located objects alone: a vision policy "

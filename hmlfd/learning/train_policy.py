@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int, print_json, run
+from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_float, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import write_text_atomically
 from hmlfd.kinematics.ur10_ik import Ur10Kinematics
@@ -31,7 +31,7 @@ from hmlfd.learning.demo_data import load_demonstrations
 from hmlfd.learning.encoder import (
     ENCODER_PRESETS, LOCATION_SCALE, LOCATORS, EncoderConfig, StereoDepthEncoder, depth_targets, encode_frames,
     located_features, project, random_shift, rmse_loss)
-from hmlfd.learning.object_memory import ObjectMemory
+from hmlfd.learning.object_memory import PROCESS_STD_M, ObjectMemory
 from hmlfd.learning.privileged import (
     NEAR_RANGE_M, OBJECTS, box_position, left_camera_in_tcp, object_locations, object_symmetries, privileged_features, stereo_geometry)
 from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
@@ -349,14 +349,16 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
                  comparison: bool = True, ensemble_decay: float = PolicyConfig.ensemble_decay,
                  max_demos: int | None = None, encoder_options: dict | None = None,
                  rollout_frames: str = "all", rollout_weight: float = 1.0,
-                 rollout_action_types: bool = True, views=(), object_memory: bool = False) -> dict:
+                 rollout_action_types: bool = True, views=(), object_memory: bool = False,
+                 memory_process_std: float = PROCESS_STD_M) -> dict:
     """DAgger rollouts (a diagnostic of what each part does): `rollout_frames`, which of their
     frames teach the actions ("all"; "teacher": where the teacher drove; "learner": where the
     learner did); `rollout_weight`, their action loss beside a demonstration frame's;
     `rollout_action_types`, whether they teach the action-type head. `views`: files of rendered
     views (recording/views.py) that the encoder also trains on (never the LSTM). `object_memory`:
     the LSTM reads the located objects through a world-frame memory (object_memory.py) whose
-    prior is fitted to the training demonstrations' first frames."""
+    prior is fitted to the training demonstrations' first frames, `memory_process_std` how far
+    (m per tick) it lets an unseen object drift."""
     if rollout_frames not in ROLLOUT_FRAMES:
         raise HmlfdError(f"rollout_frames must be one of {', '.join(ROLLOUT_FRAMES)}, got {rollout_frames!r}")
     if preset not in ENCODER_PRESETS:
@@ -399,7 +401,7 @@ def train_policy(paths, out_dir, preset: str = "default", encoder_dir=None, seed
             raise HmlfdError("an object memory carries located objects: a vision policy whose encoder locates them "
                              "(--locate-objects, or --encoder with a locating head)")
         memory = ObjectMemory.fit(np.stack([d.obs["object_poses"][0] for d in train]), recurrent.located,
-                                  recurrent.camera, camera[1])
+                                  recurrent.camera, camera[1], memory_process_std)
         recurrent = replace(recurrent, memory=memory.to_vector())
         print("object memory: prior " + ", ".join(
             f"{name} at {np.round(m, 2).tolist()} +- {100 * s:.0f} cm"
@@ -602,6 +604,9 @@ def main(argv=None) -> int:
                    help="vision with located objects: the LSTM reads them through a world-frame memory that "
                    "holds each one where it was last seen while the cameras look elsewhere (a Kalman filter per "
                    "object, its prior fitted to where the training demonstrations' objects start)")
+    p.add_argument("--memory-process-std", type=positive_float, metavar="M",
+                   help="with --object-memory: how far (m, one std) an object may move unseen per 10 Hz tick, "
+                   f"beside what the gripper carries (default {PROCESS_STD_M})")
     p.add_argument("--no-visual-features", action="store_true",
                    help="vision with located objects: the LSTM reads the located cup and nut (remembered, with "
                    "--object-memory) and the robot state, not the encoder's 256 visual features")
@@ -641,6 +646,8 @@ def main(argv=None) -> int:
                                 input_noise=args.input_noise, hidden=args.hidden, input_dropout=args.input_dropout,
                                 anchors=tuple(args.anchors), members=args.members,
                                 visual_features=not args.no_visual_features)
+    if args.memory_process_std is not None and not args.object_memory:
+        raise HmlfdError("--memory-process-std sets the object memory's drift: give --object-memory too")
     if args.locator != "linear" and not args.locate_objects:
         raise HmlfdError(f"--locator {args.locator} chooses how --locate-objects locates: give both")
     if args.observation == "privileged" and args.encoder is not None:
@@ -652,7 +659,7 @@ def main(argv=None) -> int:
                                             "random_shift": args.random_shift, "locator": args.locator},
                            rollout_frames=args.rollout_frames, rollout_weight=args.rollout_weight,
                            rollout_action_types=not args.no_rollout_action_types, views=args.views,
-                           object_memory=args.object_memory)
+                           object_memory=args.object_memory, memory_process_std=args.memory_process_std or PROCESS_STD_M)
     print(f"policy ({args.preset}) trained on {metrics['demos']['train']} demonstrations in {metrics['train_s']:.0f} s "
           f"-> {args.out}")
     for line in summary_lines(metrics):
