@@ -580,7 +580,7 @@ def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos
     rc = bundle.config.recurrent  # the LSTM aims with what the head locates, seen from the tcp
     assert rc.located == 2 and len(rc.camera) == 16 and rc.feature_dim == 256 + 8
     remembers = locator == "keypoints"
-    assert len(rc.memory) == (9 if remembers else 0)
+    assert len(rc.memory) == (10 if remembers else 0)  # prior (3 n + n), fov, process std
     rd = build_replay_diagram(scenario, "lstm", bundle)
     assert (rd.controller.memory is not None) == remembers == (rd.remembering is not None)
     fed = _sources_of(rd.diagram, rd.controller.encoder) | _sources_of(rd.diagram, rd.controller.controller)
