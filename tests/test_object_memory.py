@@ -126,9 +126,8 @@ def test_a_memory_of_the_wrong_size_is_refused():
         ObjectMemory.from_vector((0.0,) * 7, np.eye(4))
 
 
-def test_the_process_std_travels_in_the_bundle_and_sets_the_drift(memory):
-    X = np.concatenate([memory._R_TC, memory._p_TC[:, None]], axis=1)
-    X = np.vstack([X, [0, 0, 0, 1]])
+def test_the_process_std_travels_in_the_bundle_and_sets_the_drift(memory, scenario):
+    X = left_camera_in_tcp(scenario)[0].GetAsMatrix4()
     slow = ObjectMemory.from_vector((*memory.to_vector()[:-1], 0.002), X)
     assert slow.process_std == 0.002 and ObjectMemory.from_vector(slow.to_vector(), X).to_vector() == slow.to_vector()
     older = ObjectMemory.from_vector(memory.to_vector()[:-1], X)  # a bundle from before the process std
