@@ -50,6 +50,24 @@ def updated_hdf5(path, start_new: bool = False):
             yield f, extends
 
 
+@contextmanager
+def read_hdf5(path, what: str):
+    """Opens `path` read-only. A missing file, or one h5py cannot read (truncated, not HDF5), is a
+    one-line HmlfdError naming `what`; an HmlfdError raised in the block passes through as it is."""
+    import h5py
+
+    path = Path(path)
+    if not path.is_file():
+        raise HmlfdError(f"{path}: no such file (a {what} was expected)")
+    try:
+        with h5py.File(path, "r") as f:
+            yield f
+    except HmlfdError:
+        raise
+    except (OSError, ValueError, KeyError) as e:
+        raise HmlfdError(f"{path} is not a readable HDF5 {what} ({' '.join(str(e).split())[:160]})") from None
+
+
 def check_writable(path: Path, option: str = "--out") -> None:
     """Fails early, before any simulation, if `path` cannot be written."""
     path = Path(path)

@@ -24,7 +24,7 @@ import numpy as np
 
 from hmlfd import __version__
 from hmlfd.errors import HmlfdError
-from hmlfd.files import updated_hdf5
+from hmlfd.files import read_hdf5, updated_hdf5
 
 # 1: fingertip cubes and tilt; 2: also the open fingers' way down (labels.fingers_clear).
 LABEL_VERSION = 2
@@ -59,23 +59,15 @@ def append_piles(path: Path, records: list, header: dict, start_new: bool = Fals
 def read_pile_file(path: Path, any_labels: bool = False) -> dict:
     """Header attrs and pile names of a pile dataset; a file that is not one, or (unless
     `any_labels`) one labelled by older rules, is a one-line error."""
-    path = Path(path)
-    if not path.is_file():
-        raise HmlfdError(f"pile dataset not found: {path}")
-    try:
-        with h5py.File(path, "r") as f:
-            if "piles" not in f or "object" not in f.attrs:
-                raise HmlfdError(f"{path} is an HDF5 file but not an hmlfd pile dataset")
-            names = sorted(f["piles"].keys(), key=lambda n: int(n.split("_")[-1]))
-            for name in names:
-                missing = [k for k in PILE_KEYS if k not in f["piles"][name]]
-                if missing:
-                    raise HmlfdError(f"{path}: {name} is incomplete (missing {missing})")
-            attrs = dict(f.attrs)
-    except HmlfdError:
-        raise
-    except (OSError, ValueError, KeyError) as e:
-        raise HmlfdError(f"{path} is not a readable HDF5 pile dataset ({' '.join(str(e).split())})") from None
+    with read_hdf5(path, "pile dataset") as f:
+        if "piles" not in f or "object" not in f.attrs:
+            raise HmlfdError(f"{path} is an HDF5 file but not an hmlfd pile dataset")
+        names = sorted(f["piles"].keys(), key=lambda n: int(n.split("_")[-1]))
+        for name in names:
+            missing = [k for k in PILE_KEYS if k not in f["piles"][name]]
+            if missing:
+                raise HmlfdError(f"{path}: {name} is incomplete (missing {missing})")
+        attrs = dict(f.attrs)
     version = int(attrs.get("label_version", 1))
     if version != LABEL_VERSION and not any_labels:
         raise HmlfdError(f"{path} has labels of version {version}, this hmlfd makes version {LABEL_VERSION}: "

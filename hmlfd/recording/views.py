@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from hmlfd.errors import HmlfdError
+from hmlfd.files import read_hdf5
 
 VIEW_KEYS = ("rgb_left", "rgb_right", "depth", "ee_pose", "object_poses", "joints", "gripper")
 NUT_IN_CUP_RADIUS = 0.03  # m: a nut this close to the cup's axis, above its base, moves with the cup
@@ -234,19 +235,11 @@ def render_views(data: Path, out: Path, num_views: int, seed: int = 0, settings:
 
 def read_views_info(path: Path) -> tuple[int, dict]:
     """(count, attributes) of a views file; a file that is not one is a one-line error."""
-    import h5py
-
-    path = Path(path)
-    if not path.is_file():
-        raise HmlfdError(f"--views {path}: no such file")
-    try:
-        with h5py.File(path, "r") as f:
-            if "views" not in f or "count" not in f.attrs:
-                raise HmlfdError(f"{path} is not a views file (render one with scripts/render_views.py)")
-            attrs = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
-            lengths = {key: len(f["views"][key]) for key in VIEW_KEYS if key in f["views"]}
-    except OSError as e:
-        raise HmlfdError(f"{path} is not a readable HDF5 views file ({' '.join(str(e).split())[:120]})") from None
+    with read_hdf5(path, "views file") as f:
+        if "views" not in f or "count" not in f.attrs:
+            raise HmlfdError(f"{path} is not a views file (render one with scripts/render_views.py)")
+        attrs = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
+        lengths = {key: len(f["views"][key]) for key in VIEW_KEYS if key in f["views"]}
     count = int(attrs["count"])
     if set(lengths) != set(VIEW_KEYS) or set(lengths.values()) != {count}:
         raise HmlfdError(f"{path} is truncated or damaged: views {lengths}, count {count}")
