@@ -213,7 +213,7 @@ def test_relabel_restores_the_labels_of_older_rules(tmp_path):
         for key in ("usable", "grid", "cells", "classes", "grasp_of_cell"):
             assert np.array_equal(a[key], b[key]), key
     proc = run_in_process("relabel_piles.py", "--data", tmp_path / "missing.h5")
-    assert proc.returncode == 2 and "not found" in proc.stderr
+    assert proc.returncode == 2 and "no such file" in proc.stderr
 
 
 def test_generate_piles_bad_input(tmp_path):
