@@ -394,6 +394,54 @@ def test_an_ensemble_policy_is_its_members_mean_and_runs_in_replay(scenario, two
     assert result.sim_time == pytest.approx(0.45) and list(result.step_success) == [-1] * 6
 
 
+def test_a_sliding_horizon_policy_answers_from_its_last_horizon_ticks_alone(two_demos, tmp_path):
+    """A policy trained on 3-step windows, replayed with a sliding horizon: two runs that saw
+    different features in their first two ticks and the same ever after command the same once
+    those ticks have left the window (and the chunks predicted from it). An older horizon bundle,
+    saved before the choice existed, keeps the resets it was replayed with."""
+    from hmlfd.learning.bundle import PolicyConfig
+    from hmlfd.learning.recurrent import RecurrentConfig
+    from hmlfd.learning.train_policy import Schedule, train_policy
+    from hmlfd.replay.controller import CombinedLstmControllerSystem
+
+    tiny = Schedule(encoder_epochs=0, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=2, sequence_batch=2,
+                    sequence_lr=3e-3)
+    horizon, chunk = 3, 2
+    train_policy([two_demos], tmp_path / "sliding", schedule=tiny, make_figures=False, comparison=False,
+                 recurrent=RecurrentConfig(observation="privileged", chunk=chunk, horizon=horizon))
+    bundle = load_bundle(tmp_path / "sliding")
+    rc = bundle.config.recurrent
+    assert (rc.horizon, rc.horizon_replay) == (horizon, "sliding")
+    rng = np.random.default_rng(0)
+    same = rng.normal(size=rc.feature_dim)
+
+    def commands(first_features, ticks):
+        system = CombinedLstmControllerSystem(bundle)
+        context = system.CreateDefaultContext()
+        for port, value in ((1, [0.5, 0.0, 0.4, 1.0, 0.0, 0.0, 0.0]), (2, np.full(6, 0.3)), (3, [0.05])):
+            system.get_input_port(port).FixValue(context, np.asarray(value, dtype=float))
+        simulator = Simulator(system, context)
+        simulator.Initialize()
+        out = []
+        for tick in range(ticks):
+            system.get_input_port(0).FixValue(context, first_features if tick < 2 else same)
+            simulator.AdvanceTo(tick / bundle.config.rate_hz + 1e-4)  # just past this tick's update
+            out.append(np.concatenate([system.GetOutputPort("gripper_command").Eval(context),
+                                       system.GetOutputPort("joint_command").Eval(context)]))
+        return np.array(out)
+
+    ticks = 2 + horizon + chunk + 2
+    a, b = commands(rng.normal(size=rc.feature_dim), ticks), commands(rng.normal(size=rc.feature_dim), ticks)
+    assert np.abs(a[:2] - b[:2]).max() > 1e-6  # the first ticks do differ
+    gone = 2 + horizon + chunk - 1  # the first tick whose window and chunks never saw them
+    np.testing.assert_allclose(a[gone:], b[gone:], atol=1e-9)
+    saved = bundle.config.to_dict()
+    del saved["recurrent"]["horizon_replay"]
+    assert PolicyConfig.from_dict(saved).recurrent.horizon_replay == "reset"
+    with pytest.raises(HmlfdError, match="horizon replay"):
+        RecurrentConfig(horizon=3, horizon_replay="forget")
+
+
 def test_privileged_bundle_runs_its_diagnostic_mode(scenario, privileged_policy):
     from hmlfd.replay.episode import build_replay_diagram, run_replay_episode
 

@@ -95,8 +95,10 @@ class PolicyConfig:
     @staticmethod
     def from_dict(d: dict) -> "PolicyConfig":
         try:
+            # a horizon bundle from before horizon_replay was replayed with resets, and still is
+            recurrent = {"horizon_replay": "reset", **d["recurrent"]} if d["recurrent"].get("horizon") else d["recurrent"]
             return PolicyConfig(
-                preset=d["preset"], encoder=EncoderConfig(**d["encoder"]), recurrent=RecurrentConfig(**d["recurrent"]),
+                preset=d["preset"], encoder=EncoderConfig(**d["encoder"]), recurrent=RecurrentConfig(**recurrent),
                 action_types=ActionTypeConfig(**d["action_types"]), rate_hz=float(d["rate_hz"]),
                 filter_window=int(d["filter_window"]), ensemble_decay=float(d.get("ensemble_decay", 0.1)),
                 kinematics=tuple(d.get("kinematics", ())), cameras=tuple(d.get("cameras", ())))

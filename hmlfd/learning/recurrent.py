@@ -47,6 +47,7 @@ ANCHORS = ("cup", "nut", "box")
 LOCATED_SIZE = 4  # per located object: xyz in the tcp frame and the in-view logit
 OBSERVATIONS = {"vision": FEATURES, "privileged": PRIVILEGED_FEATURES}
 IGNORED_ACTION_TYPE = -1  # an action-type label that teaches nothing (sequence_loss leaves it out)
+HORIZON_REPLAYS = ("sliding", "reset")  # RecurrentConfig.horizon_replay
 
 
 @dataclass(frozen=True)
@@ -63,6 +64,11 @@ class RecurrentConfig:
     # 0: train on whole demonstrations; W: on W-step windows from a zero state (robomimic's RNN
     # horizon), and replay resets the LSTM state every W steps, so no step count can be memorized
     horizon: int = 0
+    # how replay keeps a horizon policy's LSTM within what it was trained on: "sliding", every
+    # tick runs it from a zero state over the last `horizon` ticks' inputs (each prediction has
+    # the context the last step of a training window had); "reset", one state carried and zeroed
+    # every `horizon` ticks (robomimic's rollout), which jolts the policy at each reset
+    horizon_replay: str = "sliding"
     input_noise: float = 0.0  # std of Gaussian noise on the normalized inputs in training
     # the box's origin in the world (m), which box_in_tcp and the privileged features see from
     # the tcp; () when neither is used
@@ -109,6 +115,8 @@ class RecurrentConfig:
             raise HmlfdError(f"members must be a whole number >= 1, got {self.members!r}")
         if not (isinstance(self.horizon, int) and self.horizon >= 0):
             raise HmlfdError(f"horizon must be a whole number >= 0, got {self.horizon!r}")
+        if self.horizon_replay not in HORIZON_REPLAYS:
+            raise HmlfdError(f"horizon replay must be one of {', '.join(HORIZON_REPLAYS)}, got {self.horizon_replay!r}")
         if self.anchors and self.joint_target != "tcp":
             raise HmlfdError("anchors need tcp-frame actions (joint target tcp)")
         unknown = [a for a in self.anchors if a not in ANCHORS]

@@ -36,7 +36,7 @@ from hmlfd.learning.privileged import (
     NEAR_RANGE_M, OBJECTS, box_position, left_camera_in_tcp, object_locations, object_symmetries, privileged_features, stereo_geometry)
 from hmlfd.learning.metrics import macro_f1, near_transitions, rmse, transition_timing
 from hmlfd.learning.recurrent import (
-    ACTION_DIM, ANCHORS, IGNORED_ACTION_TYPE, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyEnsemble, PolicyNormalization, RecurrentConfig,
+    ACTION_DIM, ANCHORS, HORIZON_REPLAYS, IGNORED_ACTION_TYPE, JOINT_TARGETS, OBSERVATIONS, STATE_SIZES, PolicyEnsemble, PolicyNormalization, RecurrentConfig,
     RecurrentPolicy, action_targets, chunk_labels, robot_state, sequence_loss)
 from hmlfd.recording.dataset import recorded_scenario
 from hmlfd.recording.views import load_views
@@ -578,8 +578,11 @@ def main(argv=None) -> int:
                    help="actions predicted per step (ACT's action chunk, executed with temporal ensembling; 1: the next "
                    "action alone)")
     p.add_argument("--horizon", type=non_negative_int, default=RecurrentConfig.horizon, metavar="STEPS",
-                   help="train the LSTM on windows of this many steps from a zero state, and reset its state this "
-                   "often at replay (robomimic's RNN horizon; default 0: whole demonstrations, never reset)")
+                   help="train the LSTM on windows of this many steps from a zero state (robomimic's RNN horizon; "
+                   "default 0: whole demonstrations); replay then keeps it within such windows (--horizon-replay)")
+    p.add_argument("--horizon-replay", choices=HORIZON_REPLAYS,
+                   help="with --horizon: sliding, every tick runs the LSTM from a zero state over the last STEPS "
+                   f"ticks; reset, its one state is zeroed every STEPS ticks (default {RecurrentConfig.horizon_replay})")
     p.add_argument("--hidden", type=positive_int, default=RecurrentConfig.hidden, help="LSTM width (default %(default)s)")
     p.add_argument("--members", type=positive_int, default=RecurrentConfig.members, metavar="N",
                    help="train the policy's LSTM N times, from seeds --seed .. --seed + N - 1, and let replay run their "
@@ -643,9 +646,12 @@ def main(argv=None) -> int:
     action_config = ActionTypeConfig(args.window, ActionTypeConfig.threshold, args.grasp_offset, args.release_offset)
     recurrent = RecurrentConfig(state_inputs=tuple(args.state_inputs), joint_target=args.joint_target,
                                 observation=args.observation, chunk=args.chunk, horizon=args.horizon,
+                                horizon_replay=args.horizon_replay or RecurrentConfig.horizon_replay,
                                 input_noise=args.input_noise, hidden=args.hidden, input_dropout=args.input_dropout,
                                 anchors=tuple(args.anchors), members=args.members,
                                 visual_features=not args.no_visual_features)
+    if args.horizon_replay and not args.horizon:
+        raise HmlfdError(f"--horizon-replay {args.horizon_replay} says how replay keeps --horizon windows: give --horizon too")
     if args.memory_process_std is not None and not args.object_memory:
         raise HmlfdError("--memory-process-std sets the object memory's drift: give --object-memory too")
     if args.locator != "linear" and not args.locate_objects:

@@ -84,7 +84,9 @@ class CombinedLstmControllerSystem(LeafSystem):
         rc = cfg.recurrent
         self._lstm_shape = (rc.layers, 1, rc.members * rc.hidden)  # an ensemble's members side by side
         self._state_inputs, self._joint_target, self._box = rc.state_inputs, rc.joint_target, rc.box
-        self._chunk, self._decay, self._reset_every = rc.chunk, cfg.ensemble_decay, rc.horizon
+        self._chunk, self._decay = rc.chunk, cfg.ensemble_decay
+        self._reset_every = rc.horizon if rc.horizon_replay == "reset" else 0
+        self._sliding = rc.horizon if rc.horizon_replay == "sliding" else 0
         if self._chunk > 1:
             self._window = 1  # temporal ensembling smooths a chunked policy
         # a tcp-frame policy's actions become joints through the closed-form IK
@@ -106,6 +108,9 @@ class CombinedLstmControllerSystem(LeafSystem):
         self._tick_state = self.DeclareDiscreteState(1)
         # the last `chunk` chunks, newest first, as joint values + gripper (chunk x chunk x 7)
         self._chunks = self.DeclareDiscreteState(self._chunk * self._chunk * ACTION_DIM)
+        # a sliding-horizon policy: the last `horizon` ticks' normalized inputs, oldest first
+        self._inputs_window = self.DeclareDiscreteState(max(self._sliding, 1) * rc.input_dim)
+        self._input_dim = rc.input_dim
         # gripper command (1), action type (1), samples taken (1)
         self._command = self.DeclareDiscreteState(3)
         self.DeclareInitializationDiscreteUpdateEvent(self._start)
@@ -147,6 +152,7 @@ class CombinedLstmControllerSystem(LeafSystem):
         state.get_mutable_vector(self._joint_next_state).SetFromVector(joints)
         state.get_mutable_vector(self._tick_state).SetFromVector([context.get_time()])
         state.get_mutable_vector(self._chunks).SetZero()
+        state.get_mutable_vector(self._inputs_window).SetZero()
         state.get_mutable_vector(self._command).SetFromVector([self.get_input_port(3).Eval(context)[0], 0.0, 0.0])
 
     def _step(self, context, state):
@@ -163,8 +169,16 @@ class CombinedLstmControllerSystem(LeafSystem):
         if self._reset_every and int(taken) % self._reset_every == 0:  # trained on windows from a zero state
             lstm = np.zeros_like(lstm)
         hc = torch.from_numpy(lstm.astype(np.float32)).reshape(2, *self._lstm_shape)
+        sequence = x
+        if self._sliding:  # from a zero state over the last `horizon` ticks, this one last
+            window = self._state(context, self._inputs_window).reshape(self._sliding, self._input_dim)
+            window = np.concatenate([window[1:], x.astype(float)])
+            state.get_mutable_vector(self._inputs_window).SetFromVector(window.reshape(-1))
+            sequence = window[-min(int(taken) + 1, self._sliding):].astype(np.float32)
+            hc = torch.zeros_like(hc)
         with torch.no_grad():
-            out, (h, c) = self._model(torch.from_numpy(x)[None], (hc[0].contiguous(), hc[1].contiguous()))
+            out, (h, c) = self._model(torch.from_numpy(sequence)[None], (hc[0].contiguous(), hc[1].contiguous()))
+        out = {k: v[:, -1:] for k, v in out.items()}  # this tick's outputs
         chunk = self._norm.actions(out["action"][0].numpy(), joints[None], self._joint_target)[0]  # (chunk, 7)
         action_type = float(out["action_type"][0, -1].argmax())
         tcp_now = self._kinematics.tcp_matrices(joints[None])[0] if self._kinematics else None
