@@ -11,7 +11,14 @@ import time
 
 import pytest
 
-from hmlfd import DEFAULT_SCENARIO, REPO_ROOT
+# Two test processes share two cores: each one's torch (and the scripts it starts) would run one
+# intra-op thread per core and oversubscribe them. One thread each: the suite took 191 s against
+# 270 s with torch's default, one sitting after the other (6.0 against 8.5 min of CPU).
+if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+from hmlfd import DEFAULT_SCENARIO, REPO_ROOT  # noqa: E402 (after the thread count)
 from hmlfd.world.scenario import load_scenario
 
 SCRIPTS = REPO_ROOT / "scripts"
