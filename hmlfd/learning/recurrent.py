@@ -62,7 +62,7 @@ class RecurrentConfig:
     observation: str = "vision"  # or "privileged": true object poses, a diagnostic
     chunk: int = 1  # actions predicted per step (ACT's k)
     # 0: train on whole demonstrations; W: on W-step windows from a zero state (robomimic's RNN
-    # horizon), and replay resets the LSTM state every W steps, so no step count can be memorized
+    # horizon), so no step count can be memorized; replay keeps it within W ticks (horizon_replay)
     horizon: int = 0
     # how replay keeps a horizon policy's LSTM within what it was trained on: "sliding", every
     # tick runs it from a zero state over the last `horizon` ticks' inputs (each prediction has
