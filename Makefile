@@ -33,6 +33,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/ik.py
 	$(BIN)/python benchmarks/record.py
 	$(BIN)/python benchmarks/gpn.py
+	$(BIN)/python benchmarks/piles.py
 	$(BIN)/python benchmarks/train.py
 	$(BIN)/python benchmarks/replay.py
 

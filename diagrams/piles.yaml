@@ -1,4 +1,7 @@
 # Task 1 of the thesis: homogeneous piles of cups or nuts in the bin, imaged from above.
+# Dense by default (measured, 4 piles each: 15 cups stand 36 % on other cups and 75 % tilted
+# over 20 degrees; 40 nuts lie 53 % tilted against their neighbours); diagrams/piles_sparse.yaml
+# keeps the sparse piles of before (8 cups or 15 nuts, mostly one layer) for comparison.
 # Loaded by hmlfd.grasping.piles.load_pile_scenario (typed: an unknown key is an error).
 # World frame: z up, the bin's base centred on the origin.
 plant_config:
@@ -30,10 +33,15 @@ bin_inner_half_size: [0.20, 0.15]
 bin_height: 0.15
 bin_floor_height: 0.01
 pile:
-  counts: {cup: 8, nut: 15}
+  counts: {cup: 15, nut: 40}
   grid_low: [-0.15, -0.10, 0.25]
-  grid_high: [0.15, 0.10, 0.45]
-  grid_shape: [4, 3, 3]
+  grid_high: [0.15, 0.10, 0.65]   # 5 layers of drop cells, 10 cm apart: 60 cells for 40 nuts
+  grid_shape: [4, 3, 5]
+  # the first second (the drop and its first impacts) in point contact, 8x cheaper than
+  # hydroelastic; hydroelastic then settles the pile (benchmarks/piles.py measures both paths)
+  fall_time: 1.0
+  settle_measure: point_speed   # still: no point of any object faster than settle_speed ...
+  settle_speed: 0.005           # ... m/s, for settle_hold (0.2 s: 1 mm at most)
 # The open RG2 fingers (models/rg2) as they come straight down onto a grasp: a grasp is a
 # positive label only if the depth image shows nothing in their way (labels.fingers_clear).
 fingers:

@@ -7,14 +7,14 @@ from pydrake.math import RigidTransform, RotationMatrix
 from conftest import last_json, run_in_process, run_script, stop_after_first, without_wall_times
 from hmlfd import DIAGRAMS_DIR
 from hmlfd.errors import HmlfdError
-from hmlfd.grasping.evaluate import oracle_grasp
+from hmlfd.grasping.evaluate import oracle_grasp, overhead_view, random_image_grasp
 from hmlfd.grasping.generate import pile_record
 from hmlfd.grasping.pick import build_pick_diagram, load_pick_scenario, pile_in_pick_world, run_pick
 
 
 def _small_pick_scenario(tmp_path):
     """diagrams/pick.yaml, its piles made of 4 nuts or 3 cups (fast), as files in tmp_path."""
-    piles = (DIAGRAMS_DIR / "piles.yaml").read_text().replace("counts: {cup: 8, nut: 15}", "counts: {cup: 3, nut: 4}")
+    piles = (DIAGRAMS_DIR / "piles.yaml").read_text().replace("counts: {cup: 15, nut: 40}", "counts: {cup: 3, nut: 4}")
     (tmp_path / "small_piles.yaml").write_text(piles)
     pick = (DIAGRAMS_DIR / "pick.yaml").read_text().replace("pile_scenario: piles.yaml", "pile_scenario: small_piles.yaml")
     assert "small_piles.yaml" in pick
@@ -69,6 +69,45 @@ def test_unreachable_or_missing_grasp_fails_cleanly(small_pick):
         run_pick(pd, poses)
 
 
+def test_image_only_baseline_follows_the_depth_image_not_the_poses(small_pick):
+    import inspect
+
+    _, piles, pd = small_pick
+    assert not {"poses", "pile", "in_bin"} & set(inspect.signature(random_image_grasp).parameters)
+    pile = pile_record(piles, 7)
+    poses = pile_in_pick_world(pd, pile["poses"], piles.bin_pose)
+    depth, X_WC, K = overhead_view(pd, poses)
+    args = (X_WC, K, pd.X_WBin, pd.pile_scenario.bin_inner_half_size, pd.pile_scenario.bin_floor_height, 0.008)
+    kept = [X.translation() for X, inside in zip(poses, pile["in_bin"]) if inside]
+    for seed in range(5):  # on the pile: over a nut, the tcp 8 mm under the heap's surface there
+        grasp = random_image_grasp(depth, *args, seed).translation()
+        assert min(np.linalg.norm(p[:2] - grasp[:2]) for p in kept) < 0.03
+        assert pd.X_WBin.translation()[2] < grasp[2] < max(p[2] for p in kept) + 0.02
+    assert random_image_grasp(depth, *args, 3).IsExactlyEqualTo(random_image_grasp(depth, *args, 3))
+    # the same camera over the bin with every nut taken away: nothing to grasp
+    empty, _, _ = overhead_view(pd, [RigidTransform([3.0 * k, 5.0, -5.0]) for k in range(len(poses))])
+    assert random_image_grasp(empty, *args, 0) is None
+    # a heap painted into the empty bin's image, where no nut is: the grasp goes there
+    painted = empty.copy()
+    painted[60:68, 60:68] -= 0.03  # 3 cm nearer the camera than the floor
+    grasp = random_image_grasp(painted, *args, 0).translation()
+    p_C = np.linalg.inv(X_WC) @ np.append(grasp + [0.0, 0.0, 0.008], 1.0)
+    u, v = (K @ p_C[:3])[:2] / p_C[2]
+    assert 59.5 <= u <= 68.5 and 59.5 <= v <= 68.5
+
+
+def test_a_pile_of_cups_gets_a_pick_diagram(tmp_path):
+    """Several cups in the station (a pile): no single 'cup' body for the task's object poses."""
+    from hmlfd.grasping.piles import build_pile_diagram
+
+    scenario, pile_scenario = load_pick_scenario(_small_pick_scenario(tmp_path))
+    pd = build_pick_diagram(scenario, pile_scenario, "cup")
+    assert len(pd.objects) == 3 and not pd.station.HasOutputPort("object_poses")
+    piles = build_pile_diagram(pile_scenario, "cup")
+    depth, _, _ = overhead_view(pd, pile_in_pick_world(pd, pile_record(piles, 3)["poses"], piles.bin_pose))
+    assert np.isfinite(depth).all() and depth.min() < 0.70  # a cup stands out of the bin floor (0.74 m away)
+
+
 def test_evaluate_grasping_command(tmp_path, tiny_nut_skill):
     library, _ = tiny_nut_skill
     scenario = _small_pick_scenario(tmp_path)
@@ -76,8 +115,8 @@ def test_evaluate_grasping_command(tmp_path, tiny_nut_skill):
                       "--scenario", scenario, "--html", tmp_path / "pick.html", "--json", check=True)
     summary = last_json(proc.stdout)
     assert summary["n"] == 1 and summary["success_rate"] == summary["methods"]["gpn"]["successes"]  # of 1 pile
-    assert set(summary["baselines"]) == {"random", "oracle"}
-    for method in ("gpn", "random", "oracle"):
+    assert set(summary["baselines"]) == {"random_image", "random_object", "oracle"}
+    for method in ("gpn", "random_image", "random_object", "oracle"):
         s = summary["methods"][method]
         assert s["successes"] + sum(s["failures"].values()) == 1
         assert summary["baselines"].get(method, summary["success_rate"]) == s["success_rate"]
@@ -106,6 +145,8 @@ def test_evaluate_grasping_bad_input(tmp_path, tiny_nut_skill):
     corrupt.write_bytes(b"\x89HDF\r\n garbage")
     fails("--object", "nut", "--skill", library, "--piles", corrupt, expect="not a readable HDF5 pile dataset")
     fails("--object", "nut", "--skill", library, "--methods", "gpn,psychic", expect="--methods")
+    fails("--object", "nut", "--skill", library, "--methods", "random", expect="random is now called random_object")
+    fails("--object", "nut", "--methods", "gpn,oracle", expect="--skill is needed for the gpn method")
     fails("--object", "nut", "--skill", library, "--num-piles", 0, expect="--num-piles")
 
 

@@ -27,6 +27,69 @@ def test_same_seed_same_pile(small_nut_piles):
     assert not np.allclose(a.poses, c.poses)
 
 
+def test_fall_in_point_contact_then_settle_keeps_the_pile_a_pile(small_nut_piles):
+    """The default scenario drops in point contact for fall_time, then settles in hydroelastic; the
+    old path (hydroelastic all the way, per-coordinate stillness) makes the same kind of pile."""
+    import copy
+
+    assert small_nut_piles.scenario.pile.fall_time > 0 and small_nut_piles.fall is not None
+    old_scenario = copy.deepcopy(small_nut_piles.scenario)
+    old_scenario.pile.fall_time, old_scenario.pile.settle_measure, old_scenario.pile.settle_speed = 0.0, "generalized", 0.03
+    old = build_pile_diagram(old_scenario, "nut")
+    assert old.fall is None
+    for seed in (1, 2):
+        new_pile, old_pile = generate_pile(small_nut_piles, seed), generate_pile(old, seed)
+        for pile in (new_pile, old_pile):
+            assert pile.settled and pile.in_bin.all() and np.all(pile.poses[:, 2] < 0.1)
+        assert new_pile.settle_time >= small_nut_piles.scenario.pile.fall_time
+        assert not np.allclose(new_pile.poses, old_pile.poses)  # another path, another pile
+    # the object's reach, for the point-speed measure: the nut's corners, 29 mm from its origin
+    assert small_nut_piles.radius == pytest.approx(0.029, abs=0.001)
+
+
+def test_pile_throughput_benchmark_quick():
+    import subprocess
+    import sys
+
+    from conftest import REPO_ROOT, last_json
+
+    proc = subprocess.run([sys.executable, str(REPO_ROOT / "benchmarks" / "piles.py"), "--quick", "--drift", "1", "--json"],
+                          capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
+    assert proc.returncode == 0, proc.stderr
+    out = last_json(proc.stdout)
+    assert out["piles"] == 2 and out["objects_per_pile"] == 4 and out["fall_time"] > 0
+    assert out["piles_per_minute"]["1"] > 0 and out["grasps_per_minute"]["1"] > 0 and out["speedup"]["1"] > 0
+    for path in ("scenario", "baseline"):  # both paths made whole, settled piles, measured the same way
+        run = out[path]["1"]
+        assert run["piles"] == 2 and run["settled_fraction"] == 1.0 and run["in_bin_fraction"] == 1.0
+        assert run["grasps_per_minute"] == pytest.approx(60 * 4 * 3 * 2 / run["wall_s"], rel=0.01)  # 4 nuts x 3 grasps
+        assert 0 <= out[path]["drift"]["mean_mm"] <= out[path]["drift"]["max_mm"] < 10
+    assert "piles/min" in proc.stdout and "old path" in proc.stdout
+
+
+def test_default_dense_nut_pile_settles_into_a_pile():
+    """The default scene's 40 nuts settle in the bin, many leaning on their neighbours."""
+    from hmlfd.grasping.piles import pile_shape
+
+    pd = build_pile_diagram(load_pile_scenario(DIAGRAMS_DIR / "piles.yaml"), "nut")
+    assert len(pd.objects) == 40
+    pile = generate_pile(pd, 70000)
+    assert pile.settled and pile.in_bin.mean() >= 0.9
+    stacked, tilted = pile_shape(pd, pile.poses[pile.in_bin])
+    assert tilted > 0.3 and stacked > 0.0  # not one flat layer
+    assert pile.free.any()
+
+
+def test_bad_settle_settings_are_clear_errors(tmp_path):
+    text = (DIAGRAMS_DIR / "piles.yaml").read_text()
+    for old, new, expect in (("settle_measure: point_speed", "settle_measure: fastest", "settle_measure must be one of"),
+                             ("fall_time: 1.0", "fall_time: -1.0", "fall_time must be in")):
+        assert old in text
+        (tmp_path / "bad.yaml").write_text(text.replace(old, new))
+        with pytest.raises(HmlfdError, match=expect):
+            load_pile_scenario(tmp_path / "bad.yaml")
+
+
 def test_unknown_object_is_a_clear_error():
     scenario = load_pile_scenario(DIAGRAMS_DIR / "piles.yaml")
     with pytest.raises(HmlfdError, match="unknown object 'bolt'.*cup, nut"):
@@ -125,7 +188,7 @@ def test_stage_labels_of_a_known_grasp():
 
 
 def _small_scenario(tmp_path):
-    text = (DIAGRAMS_DIR / "piles.yaml").read_text().replace("counts: {cup: 8, nut: 15}", "counts: {cup: 3, nut: 4}")
+    text = (DIAGRAMS_DIR / "piles.yaml").read_text().replace("counts: {cup: 15, nut: 40}", "counts: {cup: 3, nut: 4}")
     path = tmp_path / "small_piles.yaml"
     path.write_text(text)
     return path

@@ -1,9 +1,11 @@
-"""evaluate_grasping: executed grasps, one per pile, for the GPN skill and two baselines on the
-same piles, in the same run.
+"""evaluate_grasping: executed grasps, one per pile, for the GPN skill and three baselines on
+the same piles, in the same run.
 
-  gpn     the grasp skill (GraspProposalSystem on the overhead depth image, wired in the diagram)
-  random  a random object in the bin, gripper centred on its centre of mass from above, random yaw
-  oracle  the flattest ground-truth usable grasp point (the labels the GPN learns from; see oracle_grasp)
+  gpn            the grasp skill (GraspProposalSystem on the overhead depth image, wired in the diagram)
+  random_image   what a system without the network does: a random pixel of the heap in the same
+                 depth image, a random yaw, the tcp a grasp's depth below that surface (image only)
+  random_object  privileged: a random object in the bin, tcp on its true centre of mass, random yaw
+  oracle         the flattest ground-truth usable grasp point (the labels the GPN learns from)
 
 Piles are generated from seeds (pile i: seed S + i; use seeds never used in training) or read
 from a pile dataset (--piles FILE, e.g. held-out piles from generate_piles.py).
@@ -22,17 +24,22 @@ from hmlfd.cli import ArgumentParser, non_negative_int, positive_int, print_json
 from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable, write_text_atomically
 from hmlfd.grasping.generate import pile_record
-from hmlfd.grasping.labels import grasp_geometry, usable
+from hmlfd.grasping.labels import depth_points, grasp_geometry, usable
 from hmlfd.grasping.pick import DEFAULT_PICK_SCENARIO, build_pick_diagram, load_pick_scenario, pile_in_pick_world, run_pick
 from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
-from hmlfd.grasping.piles import build_pile_diagram
+from hmlfd.grasping.piles import build_pile_diagram, model_top
 from hmlfd.grasping.proposal import load_skill
 from hmlfd.parallel import worker_pool
 from hmlfd.recording.demonstrator import top_down_grasp
 from hmlfd.resume import ResumableRun, fingerprint, text_fingerprint
 from hmlfd.viewer import add_meshcat_arguments, meshcat_from_args
+from hmlfd.world.station import set_robot_configuration, station_handles
 
-METHODS = ("gpn", "random", "oracle")
+METHODS = ("gpn", "random_image", "random_object", "oracle")
+BASELINES = METHODS[1:]
+RENAMED = {"random": "random_object"}  # the method's name before the image-only baseline came
+HEAP_HEIGHT = 0.005  # m above the bin floor: a depth pixel higher than this is on the heap ...
+HEAP_WALL_MARGIN = 0.005  # ... if it lies this far inside the walls (their inner faces are not heap)
 DEFAULT_SEED = 900_000  # far from the training seeds the docs use (0 and up)
 
 
@@ -40,13 +47,15 @@ def make_parser():
     p = ArgumentParser(
         prog="evaluate_grasping.py",
         description="Execute one grasp per pile with the UR10 + RG2 in physics, for the GPN grasp skill and, on the "
-        "same piles, the random and oracle baselines. A grasp succeeds when an object is lifted at least 10 cm "
+        "same piles, three baselines: random_image (a random heap pixel of the same depth image), random_object (a "
+        "random object's true centre) and oracle (the best labelled grasp). A grasp succeeds when an object is lifted at least 10 cm "
         "and still held after 1 s (diagrams/pick.yaml).",
         epilog="Example: evaluate_grasping.py --object nut --skill skills --num-piles 50 --seed 900000 --workers 2",
     )
     p.add_argument("--object", required=True, help="object kind, e.g. cup or nut")
-    p.add_argument("--skill", type=Path, required=True,
-                   help="grasp skill library (with <object>/gpn.pt) or one skill folder, as train_gpn.py --out writes")
+    p.add_argument("--skill", type=Path,
+                   help="grasp skill library (with <object>/gpn.pt) or one skill folder, as train_gpn.py --out writes "
+                   "(needed for the gpn method)")
     p.add_argument("--num-piles", type=positive_int, default=50, help="piles, one grasp per method each (default 50)")
     p.add_argument("--seed", type=non_negative_int, default=DEFAULT_SEED,
                    help=f"seed of the first generated pile (default {DEFAULT_SEED}); use seeds never used in training")
@@ -76,6 +85,9 @@ class PileEvaluator:
                            if "gpn" in self.methods else None)
         self.given = (build_pick_diagram(scenario, pile_scenario, object_name)
                       if set(self.methods) - {"gpn"} else None)
+        points = self.piles.grasp_points
+        # how far below an object's top its grasps are, as modelled (nut 8 mm, cup 40 mm)
+        self.grasp_depth = model_top(self.piles) - float(np.median(np.asarray(points.pairs())[..., 2]))
 
     def evaluate(self, pile: dict, X_WBin_pile: RigidTransform, record_meshcat=False) -> dict:
         """One pick per method on one pile record (generated or loaded)."""
@@ -86,12 +98,19 @@ class PileEvaluator:
             if method == "gpn":
                 result = run_pick(pd, poses, record_meshcat=record_meshcat)
             else:
-                grasp = (random_grasp(pd, poses, pile["in_bin"], int(pile["seed"])) if method == "random"
-                         else oracle_grasp(poses, pile["usable"], pile["free"], self.piles.grasp_points.pairs(),
-                                           X_WBin_pile, pile["poses"]))
+                seed = int(pile["seed"])
+                if method == "random_image":
+                    depth, X_WC, K = overhead_view(pd, poses)
+                    grasp = random_image_grasp(depth, X_WC, K, pd.X_WBin, pd.pile_scenario.bin_inner_half_size,
+                                               pd.pile_scenario.bin_floor_height, self.grasp_depth, seed)
+                elif method == "random_object":
+                    grasp = random_object_grasp(pd, poses, pile["in_bin"], seed)
+                else:
+                    grasp = oracle_grasp(poses, pile["usable"], pile["free"], self.piles.grasp_points.pairs(),
+                                         X_WBin_pile, pile["poses"])
                 if grasp is None:
-                    out[method] = {"success": False, "message": "no collision-free grasp point in the pile",
-                                   "wall_s": 0.0}
+                    why = "no heap in the depth image" if method == "random_image" else "no collision-free grasp point in the pile"
+                    out[method] = {"success": False, "message": why, "wall_s": 0.0}
                     continue
                 result = run_pick(pd, poses, grasp)
             out[method] = {"success": result.success, "message": result.message, "score": result.score,
@@ -99,8 +118,48 @@ class PileEvaluator:
         return out
 
 
-def random_grasp(pd, poses: list, in_bin: np.ndarray, seed: int) -> RigidTransform:
-    """The random baseline: a random object in the bin, tcp on its centre of mass, random yaw."""
+def overhead_view(pd, poses: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(depth (H, W), X_WC 4x4, K 3x3): the pick station's overhead depth image of the pile
+    `poses`, the arm at home, as the GPN sees it when a pick starts."""
+    context = pd.diagram.CreateDefaultContext()
+    station_context = pd.station.GetMyMutableContextFromRoot(context)
+    h = station_handles(pd.station, pd.station_scenario)
+    plant_context = h.plant.GetMyMutableContextFromRoot(context)
+    for body, X in zip(pd.objects, poses):
+        h.plant.SetFreeBodyPose(plant_context, body, X)
+    set_robot_configuration(pd.station, station_context, pd.station_scenario, pd.scenario.station.arm.home,
+                            pd.controller.opening)
+    camera = pd.station_scenario.station.cameras[0]
+    depth = np.array(pd.station.GetOutputPort(camera.depth_port).Eval(station_context).data)[..., 0]
+    X_WB = pd.station.GetOutputPort(f"{camera.config.name}_pose").Eval(station_context)
+    X_WC = (X_WB @ camera.config.X_BD.GetDeterministicValue()).GetAsMatrix4()
+    K = np.array(camera.config.MakeCameras()[1].core().intrinsics().intrinsic_matrix())
+    return depth, X_WC, K
+
+
+def random_image_grasp(depth: np.ndarray, X_WC: np.ndarray, K: np.ndarray, X_WBin: RigidTransform, inner_half_size,
+                       floor_height: float, grasp_depth: float, seed: int) -> RigidTransform | None:
+    """The image-only baseline, what a system without the network does: a random pixel of the
+    heap (a depth point HEAP_WALL_MARGIN inside the bin's walls and more than HEAP_HEIGHT above
+    its floor), a random yaw, and the tcp `grasp_depth` below that surface. It reads the image
+    and where the camera and the bin are, never an object's pose. None: the image shows no heap."""
+    rng = np.random.default_rng([seed, 4])
+    depth = np.asarray(depth, dtype=float)
+    finite = np.isfinite(depth).ravel()
+    p_W = depth_points(np.where(np.isfinite(depth), depth, 0.0), X_WC, K)
+    p_B = (p_W - X_WBin.translation()) @ X_WBin.rotation().matrix()  # in the bin's frame
+    inside = np.all(np.abs(p_B[:, :2]) < np.asarray(inner_half_size) - HEAP_WALL_MARGIN, axis=1)
+    heap = finite & inside & (p_B[:, 2] > floor_height + HEAP_HEIGHT)
+    if not heap.any():
+        return None
+    p = p_W[int(rng.choice(np.flatnonzero(heap)))] - [0.0, 0.0, grasp_depth]
+    R = RotationMatrix.MakeZRotation(rng.uniform(0, np.pi)) @ RotationMatrix.MakeXRotation(np.pi)
+    return RigidTransform(R, p)
+
+
+def random_object_grasp(pd, poses: list, in_bin: np.ndarray, seed: int) -> RigidTransform:
+    """The privileged random baseline: a random object in the bin, tcp on its true centre of
+    mass, random yaw."""
     rng = np.random.default_rng([seed, 3])
     candidates = np.flatnonzero(in_bin)
     if len(candidates) == 0:
@@ -131,7 +190,7 @@ _WORKER = None
 
 def _init_worker(scenario_path, object_name, skill, methods, pile_source):
     global _WORKER
-    _WORKER = (PileEvaluator(Path(scenario_path), object_name, Path(skill), methods), pile_source)
+    _WORKER = (PileEvaluator(Path(scenario_path), object_name, skill and Path(skill), methods), pile_source)
 
 
 def _worker_evaluate(job):
@@ -157,6 +216,8 @@ def _reason(message: str) -> str:
 def main(argv=None) -> int:
     args = make_parser().parse_args(argv)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    if renamed := sorted(set(methods) & set(RENAMED)):
+        raise HmlfdError(f"--methods: {', '.join(f'{m} is now called {RENAMED[m]}' for m in renamed)}")
     unknown = sorted(set(methods) - set(METHODS))
     if unknown or not methods:
         raise HmlfdError(f"--methods: unknown {unknown or 'empty'}; choose from {', '.join(METHODS)}")
@@ -168,6 +229,8 @@ def main(argv=None) -> int:
         known = ", ".join(sorted(pile_scenario.pile.counts))
         raise HmlfdError(f"unknown object {args.object!r} (the pile scenario knows: {known})")
     if "gpn" in methods:
+        if args.skill is None:
+            raise HmlfdError("--skill is needed for the gpn method (or leave gpn out of --methods)")
         load_skill(args.skill, args.object)  # a missing or mismatched skill fails now, not in a worker
     if args.piles is not None:
         info = read_pile_file(args.piles)
@@ -208,7 +271,7 @@ def main(argv=None) -> int:
             for k, job in enumerate(pending):
                 finished(_evaluate_job(evaluator, pile_source, job, record_meshcat=(k == 0 and meshcat is not None)))
         else:
-            initargs = (str(args.scenario), args.object, str(args.skill), methods, pile_source)
+            initargs = (str(args.scenario), args.object, args.skill and str(args.skill), methods, pile_source)
             with worker_pool(args.workers, _init_worker, initargs) as pool:
                 for result in pool.imap(_worker_evaluate, pending):
                     finished(result)
@@ -257,7 +320,7 @@ def summarize(results: list, methods, object_name: str, wall: float) -> dict:
         per_method[m] = {"successes": int(sum(ok)), "success_rate": float(np.mean(ok)) if n else 0.0,
                          "failures": reasons, "mean_wall_s": float(np.mean([r[m]["wall_s"] for r in results]))}
     summary = {"object": object_name, "n": n, "methods": per_method, "wall_s": round(wall, 1),
-               "piles": results, "baselines": {m: per_method[m]["success_rate"] for m in ("random", "oracle")
+               "piles": results, "baselines": {m: per_method[m]["success_rate"] for m in BASELINES
                                                if m in per_method}}
     if "gpn" in per_method:
         summary["success_rate"] = per_method["gpn"]["success_rate"]

@@ -176,7 +176,7 @@ def build_station(scenario: Scenario, meshcat=None, visualizer_period: float = 1
     builder.ExportOutput(add_frame_pose(builder, plant, tcp, "ee_pose"), "ee_pose")
     builder.ExportOutput(plant.get_body_poses_output_port(), "body_poses")
     task_objects = [scenario.task.cup_model, scenario.task.nut_model]
-    if all(plant.HasBodyNamed(name) for name in task_objects):
+    if all(plant.NumBodiesWithName(name) == 1 for name in task_objects):  # not a pile of them
         objects = builder.AddNamedSystem("object_poses", Multiplexer([7] * len(task_objects)))
         for i, name in enumerate(task_objects):
             pose = builder.AddNamedSystem(f"{name}_pose", FramePoseSystem(plant.GetBodyByName(name).index(), RigidTransform()))
