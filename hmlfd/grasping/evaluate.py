@@ -25,7 +25,8 @@ from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable, write_text_atomically
 from hmlfd.grasping.generate import pile_record
 from hmlfd.grasping.labels import depth_points, grasp_geometry, usable
-from hmlfd.grasping.pick import DEFAULT_PICK_SCENARIO, build_pick_diagram, load_pick_scenario, pile_in_pick_world, run_pick
+from hmlfd.grasping.pick import (DEFAULT_PICK_SCENARIO, build_pick_diagram, load_pick_scenario, pick_start_context,
+                                 pile_in_pick_world, run_pick)
 from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
 from hmlfd.grasping.piles import build_pile_diagram, model_top
 from hmlfd.grasping.proposal import load_skill
@@ -33,7 +34,6 @@ from hmlfd.parallel import worker_pool
 from hmlfd.recording.demonstrator import top_down_grasp
 from hmlfd.resume import ResumableRun, fingerprint, text_fingerprint
 from hmlfd.viewer import add_meshcat_arguments, meshcat_from_args
-from hmlfd.world.station import set_robot_configuration, station_handles
 
 METHODS = ("gpn", "random_image", "random_object", "oracle")
 BASELINES = METHODS[1:]
@@ -121,14 +121,8 @@ class PileEvaluator:
 def overhead_view(pd, poses: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(depth (H, W), X_WC 4x4, K 3x3): the pick station's overhead depth image of the pile
     `poses`, the arm at home, as the GPN sees it when a pick starts."""
-    context = pd.diagram.CreateDefaultContext()
-    station_context = pd.station.GetMyMutableContextFromRoot(context)
-    h = station_handles(pd.station, pd.station_scenario)
-    plant_context = h.plant.GetMyMutableContextFromRoot(context)
-    for body, X in zip(pd.objects, poses):
-        h.plant.SetFreeBodyPose(plant_context, body, X)
-    set_robot_configuration(pd.station, station_context, pd.station_scenario, pd.scenario.station.arm.home,
-                            pd.controller.opening)
+    context = pick_start_context(pd, poses)
+    station_context = pd.station.GetMyContextFromRoot(context)
     camera = pd.station_scenario.station.cameras[0]
     depth = np.array(pd.station.GetOutputPort(camera.depth_port).Eval(station_context).data)[..., 0]
     X_WB = pd.station.GetOutputPort(f"{camera.config.name}_pose").Eval(station_context)

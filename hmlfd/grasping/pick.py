@@ -265,6 +265,19 @@ class PickResult:
     wall_time: float
 
 
+def pick_start_context(pd: PickDiagram, object_poses: list[RigidTransform]):
+    """A fresh context of the pick diagram as a pick starts: the pile as given, the arm at home,
+    the gripper open for the object."""
+    context = pd.diagram.CreateDefaultContext()
+    h = station_handles(pd.station, pd.station_scenario)
+    plant_context = h.plant.GetMyMutableContextFromRoot(context)
+    for body, X in zip(pd.objects, object_poses):
+        h.plant.SetFreeBodyPose(plant_context, body, X)
+    set_robot_configuration(pd.station, pd.station.GetMyMutableContextFromRoot(context), pd.station_scenario,
+                            pd.scenario.station.arm.home, pd.controller.opening)
+    return context
+
+
 def run_pick(pd: PickDiagram, object_poses: list[RigidTransform], grasp: RigidTransform | None = None,
              score: float = 1.0, record_meshcat: bool = False) -> PickResult:
     """One pick from a fresh context: arm at home, gripper open, the pile as given. With the
@@ -272,14 +285,9 @@ def run_pick(pd: PickDiagram, object_poses: list[RigidTransform], grasp: RigidTr
     if pd.uses_skill != (grasp is None):
         raise HmlfdError("run_pick: give a grasp exactly when the diagram has no grasp skill")
     wall0 = time.perf_counter()
-    context = pd.diagram.CreateDefaultContext()
-    station_context = pd.station.GetMyMutableContextFromRoot(context)
+    context = pick_start_context(pd, object_poses)
     h = station_handles(pd.station, pd.station_scenario)
     plant_context = h.plant.GetMyMutableContextFromRoot(context)
-    for body, X in zip(pd.objects, object_poses):
-        h.plant.SetFreeBodyPose(plant_context, body, X)
-    set_robot_configuration(pd.station, station_context, pd.station_scenario, pd.scenario.station.arm.home,
-                            pd.controller.opening)
     if grasp is not None:
         pd.diagram.GetInputPort("grasp_pose").FixValue(context, grasp)
         pd.diagram.GetInputPort("grasp_score").FixValue(context, [score])
