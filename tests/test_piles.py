@@ -243,6 +243,12 @@ def test_generate_piles_command(tmp_path):
 
     fingers = load_pile_scenario(scenario).fingers
     assert meta["opening"] == pytest.approx(fingers.opening(load_grasp_points("nut").pairs()))
+    # a learning curve's point: the first 2 piles of the file only
+    proc = run_in_process("train_gpn.py", "--data", one, "--out", tmp_path / "skills" / "two", "--epochs", 1,
+                          "--max-piles", 2, "--json")
+    assert proc.returncode == 0, proc.stderr
+    metrics = last_json(proc.stdout)
+    assert metrics["train_piles"] == 1 and metrics["valid_piles"] == 1
     proc = run_in_process("train_gpn.py", "--data", tmp_path / "labels.png", "--out", tmp_path / "skills" / "x")
     assert proc.returncode == 2 and "not a readable HDF5 pile dataset" in proc.stderr and "Traceback" not in proc.stderr
 

@@ -97,13 +97,15 @@ def pile_opening(attrs) -> float:
     return fingers.opening(np.asarray(attrs["grasp_pairs"], dtype=float))
 
 
-def load_training_data(paths, cfg):
-    """Stage-1 and stage-2 arrays from pile files, split into train and validation piles."""
+def load_training_data(paths, cfg, max_piles: int | None = None):
+    """Stage-1 and stage-2 arrays from pile files (their first `max_piles` piles, in file order,
+    when given), split into train and validation piles."""
     split = {"train": {"x1": [], "y1": [], "x2": [], "y2": [], "h2": [], "truth": []},
              "valid": {"x1": [], "y1": [], "x2": [], "y2": [], "h2": [], "truth": []}}
     object_name, header = None, None
     infos = [(path, read_pile_file(path)) for path in paths]
     total = sum(len(info["piles"]) for _, info in infos)
+    total = total if max_piles is None else min(total, max_piles)
     count = 0
     for path, info in infos:
         attrs = info["attrs"]
@@ -121,6 +123,8 @@ def load_training_data(paths, cfg):
         header.setdefault("cell_pixels", pixels)
         half = attrs["bin_inner_half_size"]
         for name in info["piles"]:
+            if count == total:
+                break
             pile = load_pile(path, name)
             if pile["depth"].shape[:2] != (cfg.image_size, cfg.image_size):
                 raise HmlfdError(f"{path}:{name}: depth image is {pile['depth'].shape[:2]}, "
@@ -187,12 +191,13 @@ def evaluate(stage1, stage2, part, cfg, half) -> dict:
     return out
 
 
-def train_gpn(paths, out_dir, preset="default", epochs=40, batch=32, lr=1e-3, seed=0, augment=True) -> dict:
+def train_gpn(paths, out_dir, preset="default", epochs=40, batch=32, lr=1e-3, seed=0, augment=True,
+              max_piles: int | None = None) -> dict:
     if preset not in PRESETS:
         raise HmlfdError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
     cfg = PRESETS[preset]
     start = time.perf_counter()
-    object_name, split, half, header = load_training_data(paths, cfg)
+    object_name, split, half, header = load_training_data(paths, cfg, max_piles)
     train, valid = split["train"], split["valid"]
     if len(train["x2"]) == 0:
         raise HmlfdError("the training piles have no free grasp at all: nothing for stage 2 to learn")
@@ -236,6 +241,8 @@ def main(argv=None) -> int:
     p.add_argument("--epochs", type=positive_int, default=40)
     p.add_argument("--batch", type=positive_int, default=32)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-piles", type=positive_int, metavar="N",
+                   help="train and validate on the first N piles of the files only (a learning curve from one file)")
     p.add_argument("--no-augment", action="store_true",
                    help="train on the piles as they are (default: also on the bin's three mirror images)")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
@@ -243,7 +250,7 @@ def main(argv=None) -> int:
     if args.out.exists() and not args.out.is_dir():
         raise HmlfdError(f"--out {args.out} exists and is not a folder")
     metrics = train_gpn(args.data, args.out, args.preset, args.epochs, args.batch, seed=args.seed,
-                        augment=not args.no_augment)
+                        augment=not args.no_augment, max_piles=args.max_piles)
     v = metrics["valid"]
     print(f"{metrics['object']} GPN ({args.preset}) on {metrics['train_piles']} piles in {metrics['train_s']:.0f} s -> "
           f"{args.out}; validation: " + ", ".join(f"{k} {val:.3g}" for k, val in v.items()))
