@@ -4,10 +4,10 @@ scenario as given against the old settling path in the same run, with 1 and 2 wo
 
 The old path is the same scenario with `pile.fall_time: 0` (hydroelastic from the drop on),
 `pile.settle_measure: generalized` and `settle_speed: 0.03` (still = every velocity coordinate
-under 0.03 m/s or rad/s), as piles were made before. Both make the same piles' worth of statistics, printed beside the
-speed, so that a faster path that changed what a pile is shows here: objects kept in the bin,
-settled fraction, usable grasps and positive cells per pile, how high the pile stands, how many
-objects rest on others and how many lean.
+under 0.03 m/s or rad/s), as piles were made before. Both paths' piles are described beside
+their speed, so that a faster path that changed what a pile is shows here: objects kept in the
+bin, settled fraction, usable grasps and positive cells per pile, how high the pile stands, how
+many objects rest on others and how many lean.
 
 Example: benchmarks/piles.py --object nut --piles 6 --workers 1 2 --json
 """
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from pydrake.common.yaml import yaml_dump_typed
 
-from hmlfd.grasping.generate import DEFAULT_PILE_SCENARIO, _records
+from hmlfd.grasping.generate import DEFAULT_PILE_SCENARIO, pile_records
 from hmlfd.grasping.piles import build_pile_diagram, load_pile_scenario, pile_shape, settle_pile, settled_drift
 
 QUICK_COUNT = 4  # objects per pile with --quick
@@ -32,7 +32,7 @@ OLD_PATH = {"fall_time": 0.0, "settle_measure": "generalized", "settle_speed": 0
 def measure(scenario, path: Path, object_name: str, seeds: list, workers: int) -> dict:
     pd = build_pile_diagram(scenario, object_name)
     start = time.perf_counter()
-    records = list(_records(path, object_name, seeds, workers, pd))
+    records = list(pile_records(path, object_name, seeds, workers, pd))
     wall = time.perf_counter() - start
     labelled = sum(int(r["in_bin"].sum()) * r["free"].shape[1] for r in records)  # every grasp of every kept object
     usable = sum(int(r["usable"].sum()) for r in records)

@@ -207,6 +207,8 @@ def test_generate_piles_command(tmp_path):
                       check=True)
     summary = last_json(proc.stdout)
     assert summary["num_piles"] == 3 and summary["settled_fraction"] == 1.0 and summary["piles_per_minute"] > 0
+    kept = round(summary["in_bin_fraction"] * 3 * 4)  # nuts in the bin over 3 piles of 4, 3 grasps each
+    assert summary["labelled_grasps"] == 3 * kept and summary["grasps_per_minute"] > summary["piles_per_minute"]
     assert (tmp_path / "labels.png").stat().st_size > 10_000
     run_script("generate_piles.py", "--object", "nut", "--num-piles", 3, "--seed", 5, "--out", two,
                "--scenario", scenario, "--workers", 2, check=True)

@@ -71,7 +71,9 @@ def _worker_pile(seed: int) -> dict:
     return pile_record(_WORKER, seed)
 
 
-def _records(scenario_path, object_name, seeds, workers, pd):
+def pile_records(scenario_path, object_name, seeds, workers, pd):
+    """The pile records of `seeds`, in seed order: in this process (`pd`) with one worker, else
+    from `workers` processes that each load `scenario_path`."""
     if workers == 1:
         for seed in seeds:
             yield pile_record(pd, seed)
@@ -107,11 +109,11 @@ def main(argv=None) -> int:
     header = None
     seeds = list(range(args.seed, args.seed + args.num_piles))
     start = time.perf_counter()
-    batch, stats = [], {"cells": [], "usable": [], "settled": [], "in_bin": []}
+    batch, stats = [], {"cells": [], "usable": [], "settled": [], "in_bin": [], "labelled": []}
     start_new = args.overwrite
     figure = None
     bar = tqdm(total=args.num_piles, desc=f"{args.object} piles", unit="pile", dynamic_ncols=True)
-    records = _records(args.scenario, args.object, seeds, args.workers, pd)
+    records = pile_records(args.scenario, args.object, seeds, args.workers, pd)
     try:
         for record in records:
             if args.figure and figure is None:
@@ -125,6 +127,7 @@ def main(argv=None) -> int:
             stats["usable"].append(record["usable"].mean())
             stats["settled"].append(record["settled"])
             stats["in_bin"].append(record["in_bin"].mean())
+            stats["labelled"].append(int(record["in_bin"].sum()) * record["free"].shape[1])  # every kept object's grasps
             batch.append(record)
             bar.update(1)
             bar.set_postfix(seed=record["seed"], cells=len(record["cells"]), settle_s=round(record["settle_time"], 2))
@@ -141,6 +144,7 @@ def main(argv=None) -> int:
     summary = {
         "object": args.object, "num_piles": len(info["piles"]), "out": str(args.out), "wall_s": round(wall, 2),
         "piles_per_minute": round(60.0 * args.num_piles / wall, 2),
+        "labelled_grasps": int(sum(stats["labelled"])), "grasps_per_minute": round(60.0 * sum(stats["labelled"]) / wall, 1),
         "mean_positive_cells": float(np.mean(stats["cells"])), "usable_grasp_fraction": float(np.mean(stats["usable"])),
         "settled_fraction": float(np.mean(stats["settled"])), "in_bin_fraction": float(np.mean(stats["in_bin"])),
         "figure": str(figure) if figure else None,
