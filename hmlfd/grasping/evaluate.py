@@ -139,11 +139,11 @@ def random_image_grasp(depth: np.ndarray, X_WC: np.ndarray, K: np.ndarray, X_WBi
     and where the camera and the bin are, never an object's pose. None: the image shows no heap."""
     rng = np.random.default_rng([seed, 4])
     depth = np.asarray(depth, dtype=float)
-    finite = np.isfinite(depth).ravel()
-    p_W = depth_points(np.where(np.isfinite(depth), depth, 0.0), X_WC, K)
+    finite = np.isfinite(depth)
+    p_W = depth_points(np.where(finite, depth, 0.0), X_WC, K)
     p_B = (p_W - X_WBin.translation()) @ X_WBin.rotation().matrix()  # in the bin's frame
     inside = np.all(np.abs(p_B[:, :2]) < np.asarray(inner_half_size) - HEAP_WALL_MARGIN, axis=1)
-    heap = finite & inside & (p_B[:, 2] > floor_height + HEAP_HEIGHT)
+    heap = finite.ravel() & inside & (p_B[:, 2] > floor_height + HEAP_HEIGHT)
     if not heap.any():
         return None
     p = p_W[int(rng.choice(np.flatnonzero(heap)))] - [0.0, 0.0, grasp_depth]

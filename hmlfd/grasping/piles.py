@@ -111,7 +111,8 @@ class PileDiagram:
 
 
 def _add_objects(builder, scenario: PileScenario, object_name: str, plant_config: MultibodyPlantConfig, probes: bool):
-    """A plant of the bin and counts[object_name] objects: (plant, scene_graph, bodies, probe ids)."""
+    """A plant of the bin and counts[object_name] objects: (plant, scene_graph, bodies, probe ids,
+    the object's grasp points)."""
     plant, scene_graph = AddMultibodyPlant(plant_config, builder)
     parser = make_parser(plant)
     ProcessModelDirectives(ModelDirectives(directives=scenario.directives), parser)
@@ -131,7 +132,7 @@ def _add_objects(builder, scenario: PileScenario, object_name: str, plant_config
                                for side, tip in (("a", grasp.fingertip_a), ("b", grasp.fingertip_b))]
                               for g, grasp in enumerate(points.grasps)])
     plant.Finalize()
-    return plant, scene_graph, objects, probe_ids
+    return plant, scene_graph, objects, probe_ids, points
 
 
 def _shape_corners(shape) -> np.ndarray:
@@ -168,7 +169,8 @@ def build_pile_diagram(scenario: PileScenario, object_name: str) -> PileDiagram:
         known = ", ".join(sorted(scenario.pile.counts))
         raise HmlfdError(f"unknown object {object_name!r} (the pile scenario knows: {known})")
     builder = DiagramBuilder()
-    plant, scene_graph, objects, probes = _add_objects(builder, scenario, object_name, scenario.plant_config, probes=True)
+    plant, scene_graph, objects, probes, points = _add_objects(builder, scenario, object_name, scenario.plant_config,
+                                                               probes=True)
     probe_set = GeometrySet([i for per_object in probes for pair in per_object for i in pair])
     everything = GeometrySet(scene_graph.model_inspector().GetAllGeometryIds(Role.kProximity))
     scene_graph.collision_filter_manager().Apply(CollisionFilterDeclaration().ExcludeBetween(probe_set, everything))
@@ -184,10 +186,10 @@ def build_pile_diagram(scenario: PileScenario, object_name: str) -> PileDiagram:
         fall_builder = DiagramBuilder()
         point = copy.copy(scenario.plant_config)
         point.contact_model = "point"
-        fall_plant, _, fall_objects, _ = _add_objects(fall_builder, scenario, object_name, point, probes=False)
+        fall_plant, _, fall_objects, _, _ = _add_objects(fall_builder, scenario, object_name, point, probes=False)
         fall = (fall_builder.Build(), fall_plant, fall_objects)
     return PileDiagram(scenario, object_name, diagram, plant, objects, bin_pose, scene_graph, np.array(probes, dtype=object),
-                       load_grasp_points(object_name), corners, fall)
+                       points, corners, fall)
 
 
 @dataclass
@@ -220,7 +222,8 @@ def object_speed(pd: PileDiagram, plant_context) -> float:
     "generalized", m/s and rad/s, every object's (as before 2026-12-18)."""
     if pd.scenario.pile.settle_measure == "generalized":
         return float(np.abs(pd.plant.GetVelocities(plant_context)).max(initial=0.0))
-    speeds = [np.linalg.norm(V.translational()) + pd.radius * np.linalg.norm(V.rotational())
+    radius = pd.radius
+    speeds = [np.linalg.norm(V.translational()) + radius * np.linalg.norm(V.rotational())
               for V in (pd.plant.EvalBodySpatialVelocityInWorld(plant_context, b) for b in pd.objects
                         if not _fallen_out(pd, pd.plant.EvalBodyPoseInWorld(plant_context, b)))]
     return float(max(speeds, default=0.0))
