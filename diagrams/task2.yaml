@@ -109,3 +109,16 @@ hierarchy:
   # the camera than self_margin beyond the tcp are the gripper itself
   support_bin: 0.01
   self_margin: 0.015
+  # after each grasp, the place skill of that release carries the object and lets it go
+  # (places.json of the skill library, from learn_places.py); "lstm": the LSTM carries and
+  # its release segment lets go, as in the thesis
+  places: skills
+  # an object is found in the wrist depth image as a circle fitted to the points that rise
+  # locate_rise above the support within locate_reach of where it should be
+  locate_rise: {cup: 0.06, nut: 0.01}
+  locate_reach: {cup: 0.07, nut: 0.035}
+  # the grasp goes onto the axis of the object found there (every user-defined grasp of the
+  # cup and the nut is a diameter); after a place skill, the LSTM has next_grasp_wait seconds
+  # to enter its next grasp segment before the hierarchy starts it
+  centre_grasps: true
+  next_grasp_wait: 8.0

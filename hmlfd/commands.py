@@ -18,6 +18,7 @@ COMMANDS = {
     "train-gpn": ("hmlfd.grasping.train", "train the grasp proposal network (a grasp skill)"),
     "evaluate-grasping": ("hmlfd.grasping.evaluate", "pick from held-out piles with the skill and the baselines"),
     "train-policy": ("hmlfd.learning.train_policy", "train the encoder and the combined LSTM (a policy bundle)"),
+    "learn-places": ("hmlfd.learning.places", "learn the hierarchy's place skills from the demonstrations' releases"),
     "segment-baselines": ("hmlfd.learning.segment_baselines", "statistical segmentation baselines for the action types"),
     "replay": ("hmlfd.replay.replay_episode", "one closed-loop episode of a policy, with a MeshCat replay"),
     "evaluate": ("hmlfd.replay.evaluate", "closed-loop evaluation of the modes on held-out seeds"),

@@ -6,6 +6,7 @@ folder (default runs/demo/).
   nut_piles  generate nut piles (Algorithm 2) and their grasp labels
   cup_piles  the same for cups
   skills     train the two grasp skills (GPN) into the skill library
+  places     learn the hierarchy's place skills from the demonstrations into the same library
   policy     train the encoder and the combined LSTM (Algorithm 3), with the closed-loop levers of
              RECIPE: action chunks of tcp poses aimed at the located cup, nut and box, the
              encoder's object-locating heads, random-shift augmentation
@@ -101,6 +102,7 @@ def stage_commands(out: Path, size: Size, workers: int) -> list[tuple[str, list[
                         str(out / "plots" / "cup_pile_labels.png"), *w, "--json"]]),
         ("skills", [["train_gpn.py", "--data", str(out / "piles" / f"{o}.h5"), "--out", str(skills / o),
                      "--epochs", str(size.gpn_epochs), "--json"] for o in ("nut", "cup")]),
+        ("places", [["learn_places.py", "--data", str(demos), "--out", str(skills), "--json"]]),
         ("policy", [["train_policy.py", "--data", str(demos), "--out", str(policy), *RECIPE, *policy_size, "--json"]]),
         ("privileged", [["train_policy.py", "--data", str(demos), "--out", str(privileged), "--observation",
                          "privileged", *CONTROL, *PRIVILEGED_MEMBERS, "--no-comparison", "--no-figures",
@@ -180,6 +182,7 @@ def summarize(out: Path, size_name: str, stages: dict) -> dict:
         "demonstrations": pick("demos", ("succeeded", "attempted", "wall_s")),
         "piles": {o: pick(f"{o}_piles", ("num_piles", "settled_fraction", "mean_positive_cells")) for o in ("nut", "cup")},
         "skills": {o: pick("skills", ("train_piles", "train_s", "valid"), i) for i, o in enumerate(("nut", "cup"))},
+        "places": [{key: p[key] for key in ("object", "frame", "offset")} for p in pick("places", ("places",))["places"]],
         "policy": {**pick("policy", ("action_type_macro_f1", "joint_rmse", "gripper_rmse_mm", "train_s", "chunk")),
                    "held_out_locations": (policy.get("encoder") or {}).get("held_out_locations")},
         "privileged_policy": pick("privileged", ("joint_rmse", "train_s", "chunk")),

@@ -408,7 +408,7 @@ def test_no_replay_diagram_but_the_privileged_diagnostic_gives_the_policy_an_obj
                                                                                       tiny_nut_skill):
     from hmlfd.replay.episode import build_replay_diagram
 
-    nut_only = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
+    nut_only = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm"))
     bundle = load_bundle(tiny_policy[0])
     for mode in ("lstm", "hierarchical"):
         rd = build_replay_diagram(nut_only, mode, bundle, tiny_nut_skill[0])

@@ -22,6 +22,8 @@ def test_a_summary_missing_a_figure_names_it(tmp_path):
         "nut_piles": [{"num_piles": 6, "settled_fraction": 1.0, "mean_positive_cells": 4.0}],
         "cup_piles": [{"num_piles": 4, "settled_fraction": 1.0, "mean_positive_cells": 3.0}],
         "skills": [{"train_piles": 5, "train_s": 1.0, "valid": {}}, {"train_piles": 3, "train_s": 1.0, "valid": {}}],
+        "places": [{"places": [{"object": "cup", "frame": "world", "offset": [0.6, -0.5, 0.02], "spread": [0.01] * 3}],
+                    "demos": 3}],
         "policy": [{"action_type_macro_f1": 0.9, "joint_rmse": {}, "gripper_rmse_mm": {}, "train_s": 1.0, "chunk": 10}],
         "privileged": [{"joint_rmse": {}, "train_s": 1.0, "chunk": 10}],
         "evaluate": [{"modes": {"scripted": {"success_rate": 1.0}}, "num_episodes": 2, "seed": 100000}],

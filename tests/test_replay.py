@@ -64,7 +64,7 @@ def test_hierarchy_hands_a_grasp_segment_to_the_skill_and_back(scenario, tiny_nu
     from hmlfd.world.station import station_handles
 
     library, _ = tiny_nut_skill
-    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
+    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm"))
     builder = DiagramBuilder()
     station = builder.AddSystem(build_station(s))
     h = station_handles(station, s)
@@ -113,7 +113,7 @@ def test_short_hierarchical_episode(scenario, tiny_policy, tiny_nut_skill):
     from hmlfd.replay.episode import build_replay_diagram, run_replay_episode
 
     library, _ = tiny_nut_skill
-    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
+    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm"))
     rd = build_replay_diagram(s, "hierarchical", load_bundle(tiny_policy[0]), library)
     result = run_replay_episode(rd, seed=5, until=1.0)
     assert result.mode == "hierarchical" and result.sim_time == pytest.approx(1.0)
@@ -133,7 +133,7 @@ def test_hierarchical_controller_is_the_replay_hierarchy_as_one_system(scenario,
     from hmlfd.world.station import station_handles
 
     library, _ = tiny_nut_skill
-    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
+    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm"))
     bundle = load_bundle(tiny_policy[0])
     depth_camera = next(c.config for c in s.station.cameras if c.depth_port == WRIST_DEPTH_PORT)
     builder = DiagramBuilder()

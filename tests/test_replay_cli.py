@@ -14,7 +14,7 @@ from hmlfd.world.scenario import scenario_to_yaml
 @pytest.fixture(scope="module")
 def nut_only_scenario(scenario, tmp_path_factory):
     """task2.yaml with one grasp segment handed to a skill: the nut (the tests' tiny skill)."""
-    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
+    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm"))
     path = tmp_path_factory.mktemp("scenario") / "task2_nut.yaml"
     path.write_text(scenario_to_yaml(s))
     return path

@@ -165,6 +165,22 @@ class HierarchyConfig:
     stall_time: float = 20.0  # s: an episode with no new step passed for this long has failed
     support_bin: float = 0.01  # m: the support is the most populated height bin of the seen points
     self_margin: float = 0.015  # m beyond the tcp along the camera axis: nearer points are the gripper itself
+    # "skills": after each grasp the place skill of that release (the library's places.json,
+    # learn_places.py) carries the object and lets it go; "lstm": the LSTM carries, and its
+    # release segment lets go (the thesis' hierarchy)
+    places: str = "skills"
+    # how an object is found in the wrist depth image (a circle fitted to the points that rise
+    # above the support by locate_rise, within locate_reach of where it should be)
+    locate_rise: dict[str, float] = field(default_factory=lambda: {"cup": 0.06, "nut": 0.01})
+    locate_reach: dict[str, float] = field(default_factory=lambda: {"cup": 0.07, "nut": 0.035})
+    # the grasp skill's proposal is moved onto the object's axis as located in its close look,
+    # for objects whose user-defined grasps are all diameters (cup and nut): the GPN's proposal
+    # is a few cm off, and a cup pinched by its wall swings and is set down tilted
+    centre_grasps: bool = True
+    # with place skills: after one hands back, the LSTM has this long to enter its next grasp
+    # segment before the hierarchy starts it (the demonstrations went from a release to the
+    # next grasp segment in 3-5 s)
+    next_grasp_wait: float = 8.0
 
 
 @dataclass
@@ -316,11 +332,17 @@ def check_scenario(s: Scenario, where: str) -> None:
         if getattr(s.task, key) <= 0:
             bad(f"task.{key} must be positive")
     h = s.hierarchy
-    for key in ("support_bin", "self_margin"):
+    for key in ("support_bin", "self_margin", "next_grasp_wait"):
         if getattr(h, key) <= 0:
             bad(f"hierarchy.{key} must be positive")
     if problem := grasp_motion_problem(h.motion, "hierarchy.motion"):
         bad(problem)
+    if h.places not in ("skills", "lstm"):
+        bad(f"hierarchy.places must be skills or lstm, not {h.places!r}")
+    for key in ("locate_rise", "locate_reach"):
+        values = getattr(h, key)
+        if any(o not in values for o in h.grasp_objects) or any(not v > 0 for v in values.values()):
+            bad(f"hierarchy.{key} needs a positive value for each of {sorted(set(h.grasp_objects))}")
     ports = [p for c in s.station.cameras for p in (c.rgb_port, c.depth_port, c.label_port) if p]
     if len(ports) != len(set(ports)):
         bad("two cameras export the same port name")

@@ -1,0 +1,173 @@
+"""The hierarchy's place skills: learned from real recorded demonstrations, the wrist depth
+camera's view of a cup and a nut located, and the place skill moving the simulated arm."""
+
+import dataclasses
+import shutil
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
+
+from conftest import last_json, made_once, run_script
+from hmlfd.errors import HmlfdError
+from hmlfd.learning.places import Place, PlaceSkills, learn_places, load_place_skills
+from hmlfd.world.station import build_station, set_robot_configuration, station_handles
+
+
+@pytest.fixture(scope="module")
+def three_demos(tmp_path_factory):
+    """Three demonstrations recorded by the real teacher (frames need more than one to compare)."""
+    def record(out):
+        run_script("record_demonstrations.py", "--num-demos", 3, "--seed", 40, "--out", out / "demos.h5",
+                   "--workers", 2, "--json", check=True)
+
+    out, _ = made_once(tmp_path_factory, "three_demos", record)
+    return out / "demos.h5"
+
+
+def test_place_skills_are_learned_from_the_demonstrations_release_segments(three_demos, scenario, tmp_path):
+    proc = run_script("learn_places.py", "--data", three_demos, "--out", tmp_path / "library", "--json", check=True)
+    summary = last_json(proc.stdout)
+    places = load_place_skills(tmp_path / "library").places
+    assert summary["demos"] == 3 and [p["object"] for p in summary["places"]] == ["cup", "nut", "cup"]
+    assert [(p.object, p.frame) for p in places] == [("cup", "world"), ("nut", "cup"), ("cup", "world")]
+    task = scenario.task
+    box_xy = np.array([0.6, -0.5])  # where task2.yaml welds the box
+    assert np.all(np.abs(np.array(places[0].offset[:2]) - box_xy) < task.box_inner_half_size)
+    assert places[0].offset[2] < 0.05  # let go just above the box's floor
+    # the nut over the cup's axis, above its rim
+    assert np.hypot(*places[1].offset[:2]) < 0.01
+    assert task.cup_height < places[1].offset[2] < task.cup_height + 0.06
+    assert places[1].spreads["cup"] < places[1].spreads["world"]
+
+
+def test_place_skills_refuse_what_cannot_teach_them(recorded, tmp_path):
+    with pytest.raises(HmlfdError, match="at least 2"):
+        learn_places([recorded["h5"]])
+    not_a_dataset = tmp_path / "bad.h5"
+    not_a_dataset.write_bytes(b"not hdf5")
+    proc = run_script("learn_places.py", "--data", not_a_dataset, "--out", tmp_path / "library")
+    assert proc.returncode == 2 and "not a readable HDF5 dataset" in proc.stderr
+    with pytest.raises(HmlfdError, match="no place skills"):
+        load_place_skills(tmp_path / "library")
+    (tmp_path / "library").mkdir()
+    (tmp_path / "library" / "places.json").write_text('{"format": 1, "places": [{"object": "cup"}]}')
+    with pytest.raises(HmlfdError, match="not a place skills file"):
+        load_place_skills(tmp_path / "library")
+
+
+def _station_with_arm_over(scenario, X_tcp, objects: dict):
+    from hmlfd.kinematics.ur10_ik import Ur10Kinematics
+
+    builder = DiagramBuilder()
+    station = builder.AddSystem(build_station(scenario))
+    diagram = builder.Build()
+    h = station_handles(station, scenario)
+    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
+                                    scenario.station.gripper.tcp_frame)
+    q = kin.solve(X_tcp, scenario.station.arm.home).q
+    context = diagram.CreateDefaultContext()
+    station_context = station.GetMyMutableContextFromRoot(context)
+    set_robot_configuration(station, station_context, scenario, q, scenario.station.gripper.max_opening)
+    plant_context = h.plant.GetMyMutableContextFromRoot(context)
+    for name, X in objects.items():
+        h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName(name), X)
+    return station, station_context, kin, q
+
+
+@pytest.mark.parametrize("name, where, tcp_offset", [("cup", [0.62, -0.47, 0.01], [0.03, 0.02]),
+                                                     ("nut", [0.55, 0.40, 0.0], [-0.02, 0.01])])
+def test_a_round_object_is_located_in_the_wrist_depth_image(scenario, name, where, tcp_offset):
+    """The rendered wrist depth image of a cup in the box, and of a nut on the table, seen from
+    view_height with the camera a few cm off the object's axis: the fitted circle's centre is
+    within 5 mm of the object's true axis."""
+    from hmlfd.replay.episode import WRIST_DEPTH_PORT
+    from hmlfd.replay.hierarchy import locate_round, support_height, wrist_points
+
+    cfg = scenario.hierarchy
+    X_tcp = RigidTransform(RotationMatrix.MakeXRotation(np.pi),
+                           [where[0] + tcp_offset[0], where[1] + tcp_offset[1], where[2] + cfg.view_height])
+    others = {"cup": RigidTransform([0.7, 0.1, 0.0]), "nut": RigidTransform([0.5, 0.45, 0.0])}
+    others[name] = RigidTransform(RotationMatrix.MakeZRotation(0.4), where)
+    station, station_context, _, _ = _station_with_arm_over(scenario, X_tcp, others)
+    camera = next(c.config for c in scenario.station.cameras if c.depth_port == WRIST_DEPTH_PORT)
+    K = np.array(camera.MakeCameras()[1].core().intrinsics().intrinsic_matrix())
+    points = wrist_points(station.GetOutputPort(WRIST_DEPTH_PORT).Eval(station_context),
+                          station.GetOutputPort(f"{camera.name}_pose").Eval(station_context), K, X_tcp, cfg.self_margin)
+    floor = support_height(points, cfg.support_bin)
+    guess = np.array(where[:2]) + [0.025, -0.02]  # where the hierarchy last let it go: a few cm off
+    found = locate_round(points, guess, cfg.locate_reach[name], floor + cfg.locate_rise[name])
+    assert found is not None
+    assert np.linalg.norm(found[0] - where[:2]) < 0.005, found
+    assert locate_round(points, [0.2, 0.6], cfg.locate_reach[name], floor + cfg.locate_rise[name]) is None  # bare table
+
+
+def test_a_place_skill_carries_to_its_target_lets_go_and_hands_back(scenario, tiny_nut_skill, tmp_path):
+    """The switch in a diagram of its own, just after a grasp skill lifted (its state set so):
+    the library's place skill for the nut moves the arm to above the world-frame target, lowers
+    the tcp to where the held nut's origin would be at it, opens, retreats, and hands control back
+    to the LSTM, remembering where it let go."""
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    from hmlfd.learning.action_types import NON_GRIPPER
+    from hmlfd.motion import primitives as motion
+    from hmlfd.replay.controller import LearnedControllerPorts
+    from hmlfd.replay.episode import add_hierarchy
+    from hmlfd.replay.hierarchy import LSTM, PLACE_PHASES, SKILL, SKILL_PHASES
+
+    library = tmp_path / "library"
+    shutil.copytree(tiny_nut_skill[0], library)
+    target = [0.45, 0.15, 0.02]
+    PlaceSkills([Place("nut", "world", target, [0.0] * 3)], {"nut": 0.0, "cup": 0.0}, demos=2).save(library)
+    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
+    builder = DiagramBuilder()
+    station = builder.AddSystem(build_station(s))
+    h = station_handles(station, s)
+    from hmlfd.kinematics.ur10_ik import Ur10Kinematics
+
+    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
+                                    s.station.gripper.tcp_frame)
+    X_lifted = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.55, 0.40, 0.22])
+    q_lifted = kin.solve(X_lifted, s.station.arm.home).q
+    sources = {name: builder.AddSystem(ConstantVectorSource(value)) for name, value in
+               (("action_type", [NON_GRIPPER]), ("joints", q_lifted), ("gripper", [0.0]))}
+    ports = LearnedControllerPorts(None, None, None, None, None, sources["joints"].get_output_port(),
+                                   sources["gripper"].get_output_port(), sources["action_type"].get_output_port(),
+                                   None, None)
+    switch = add_hierarchy(builder, station, s, ports, library)
+    builder.Connect(switch.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
+    builder.Connect(switch.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    set_robot_configuration(station, station.GetMyMutableContextFromRoot(context), s, q_lifted, 0.0)
+    simulator = Simulator(diagram, context)
+    simulator.Initialize()
+    switch_context = switch.GetMyMutableContextFromRoot(context)
+    hang = 0.03
+    lifted = dataclasses.replace(switch.state(switch_context), mode=SKILL, phase=len(SKILL_PHASES) - 1,
+                                 segment=motion.here(q_lifted, 0.0, 0.0), grasps_started=1, holding=False,
+                                 X_grasp=X_lifted, hang=hang, held_offset=(0.0, 0.0))
+    switch_context.get_mutable_abstract_state(0).set_value(lifted)
+    phases, retreat_openings = set(), []
+    for _ in range(150):
+        simulator.AdvanceTo(context.get_time() + 0.1)
+        phases.add(int(switch.GetOutputPort("place_phase").Eval(switch_context)[0]))
+        if PLACE_PHASES[max(phases)] == "retreat" and switch.state(switch_context).mode == SKILL:
+            retreat_openings.append(station.GetOutputPort("gripper").Eval(station.GetMyContextFromRoot(context))[0])
+        if switch.state(switch_context).mode == LSTM:
+            break
+    st = switch.state(switch_context)
+    assert st.mode == LSTM and not st.placing and not st.holding
+    names = {PLACE_PHASES[p] for p in phases if p >= 0}
+    assert names == {"transit", "lower", "open", "retreat"}, names  # a world-frame place has nothing to look at
+    assert st.events[-1][1] == "place 1 (nut, world frame): skill takes over"
+    np.testing.assert_allclose(st.X_release.translation(), [target[0], target[1], target[2] + hang], atol=1e-9)
+    assert st.placed == (("nut", pytest.approx(tuple(target), abs=1e-9)),)
+    # the arm let go there: its tcp ended straight above the target, the fingers opened
+    station_context = station.GetMyContextFromRoot(context)
+    q_now = station.GetOutputPort("joints").Eval(station_context)
+    p_now = kin.tcp_pose(q_now).translation()
+    assert np.linalg.norm(p_now[:2] - target[:2]) < 0.01
+    assert retreat_openings and min(retreat_openings) > 0.02  # (then the LSTM's gripper command holds: here, closed)
