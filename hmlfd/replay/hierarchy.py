@@ -1,12 +1,16 @@
 """The hierarchy of replay (thesis §5.4): the LSTM drives the arm, and each grasp segment it
 enters is handed to the grasp skill of that segment's object.
 
-    LSTM action_type == grasp  ->  search: the tcp goes straight up to search_height above the
-                                   support, gripper opened for the object; the skill's GPN
-                                   searches the wrist depth image, re-rendered as its overhead
-                                   camera would see it, over views +-search_reach around the tcp
+    LSTM action_type == grasp  ->  search: the tcp goes to search_height above the support,
+    (or, after a place skill,      gripper opened for the object, over where the hierarchy let
+    next_grasp_wait without one)   go of it last, or where the demonstrations grasped it, or
+                                   where it is; the skill's GPN searches the wrist depth image,
+                                   re-rendered as its overhead camera would see it, over views
+                                   +-search_reach around there
                                ->  view: the tcp goes to view_height above the best grasp found;
-                                   the GPN proposes again on this closer image
+                                   the GPN proposes again on this closer image, and with
+                                   centre_grasps the grasp moves onto the axis of the object
+                                   located there (its grasps are diameters)
                                ->  approach, descend, close, lift (IK, minimum-jerk)
                                ->  with hierarchy.places "skills": the place skill of this
                                    release (places.json, learned from the demonstrations'
@@ -275,14 +279,19 @@ class HierarchicalSwitch(LeafSystem):
         return replace(st, segment=search, floor_z=floor_z,
                        events=st.events + ((t, f"grasp {st.grasps_started} ({obj}): skill takes over{why}"),))
 
+    def _remembered(self, st: HierarchyState, obj: str):
+        """Where the hierarchy last let go of the object (x, y), or None."""
+        placed = [p for o, p in st.placed if o == obj]
+        return np.asarray(placed[-1][:2]) if placed else None
+
     def _search_centre(self, st: HierarchyState, obj: str, tcp_xy):
         """(xy, support z or None) where the first look of a grasp is centred: where the hierarchy
         let go of this object last; else, with place skills, where the demonstrations' grasp took
         it; else under the tcp (the support there is what the camera sees)."""
         rest = self._places.rest_height.get(obj, 0.0) if self._places is not None else 0.0
-        placed = [p for o, p in st.placed if o == obj]
-        if placed:
-            return np.asarray(placed[-1][:2]), None  # let go of in the air: the support is seen on the way
+        remembered = self._remembered(st, obj)
+        if remembered is not None:
+            return remembered, None  # let go of in the air: the support is seen on the way
         if self._places is not None and st.grasps_started <= len(self._places.places):
             grasped_at = self._places.places[st.grasps_started - 1].grasped_at
             if grasped_at is not None:
@@ -292,7 +301,7 @@ class HierarchicalSwitch(LeafSystem):
     def _search_reach(self, st: HierarchyState, obj: str) -> float:
         """How far around the search's centre the GPN may look: near where the hierarchy let go of
         the object, if it did (another object's edge nearby must not outscore it), else search_reach."""
-        if any(o == obj for o, _ in st.placed):
+        if self._remembered(st, obj) is not None:
             return min(self._cfg.search_reach, 2 * self._cfg.locate_reach[obj])
         return self._cfg.search_reach
 
@@ -318,13 +327,16 @@ class HierarchicalSwitch(LeafSystem):
                                           self._search_reach(st, obj))
             if X_found is None:
                 return self._fail(st, t, "the skill found no grasp")
-            xy = X_found.translation()[:2]
+            xy = found_xy = X_found.translation()[:2]
+            remembered, where = self._remembered(st, obj), ""
+            if remembered is not None:  # the GPN never saw a cup in a box: where the hierarchy let go of it is surer
+                xy, where = remembered, f"; looking again where it was let go, {np.round(remembered, 3).tolist()}"
             q_view, X = self._look_from(seg.q1, xy, floor_z + cfg.view_height)
             if q_view is None:
                 return self._fail(st, t, f"view pose {np.round(X.translation(), 3).tolist()} unreachable")
             return replace(st, phase=phase, segment=motion.free_move(seg, q_view, t, cfg.motion.speed_fraction), floor_z=floor_z,
                            X_grasp=X_found, events=st.events + ((t, f"grasp {st.grasps_started} ({obj}): found, score "
-                                                                  f"{score:.2f} at {np.round(xy, 3).tolist()}"),))
+                                                                  f"{score:.2f} at {np.round(found_xy, 3).tolist()}{where}"),))
         if name == "approach":
             points, floor_z = self._look(context, st)
             image, X_WV = skill.virtual_view(points, self._kin.tcp_pose(seg.q1).translation()[:2], floor_z)
@@ -335,7 +347,9 @@ class HierarchicalSwitch(LeafSystem):
             centred = ""
             if cfg.centre_grasps and self._axial[obj] is not None:
                 reach = cfg.locate_reach[obj]
-                found = locate_round(points, p[:2], reach, floor_z + cfg.locate_rise[obj])
+                remembered = self._remembered(st, obj)
+                found = locate_round(points, p[:2] if remembered is None else remembered, reach,
+                                     floor_z + cfg.locate_rise[obj])
                 if found is not None:  # onto the axis, at the grasp points' height above the support around it
                     ring = np.linalg.norm(points[:, :2] - found[0], axis=1)
                     ring = points[(ring > reach) & (ring < 1.5 * reach)]
