@@ -200,7 +200,7 @@ def save_figure(summary: dict, path: Path) -> None:
                   rotation=20, ha="right")
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate")
-    ax.legend()
+    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(modes), fontsize=8, frameon=False)  # above the bars
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
