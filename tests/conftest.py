@@ -201,3 +201,39 @@ def tiny_policy(two_demos, tmp_path_factory):
 
 def in_ci() -> bool:
     return os.environ.get("CI", "").lower() in ("1", "true", "yes")
+
+
+def switch_in_a_diagram(scenario, library, X_tcp, action_type: int, gripper: float):
+    """The station and the hierarchy's switch in a diagram of their own, the 'LSTM' a constant
+    action type (joints and gripper commands held where the arm starts), the arm at the tcp pose
+    X_tcp and its fingers at `gripper`. A namespace: diagram, context, station, switch, handles,
+    kinematics, q (the start joints)."""
+    from types import SimpleNamespace
+
+    from pydrake.systems.framework import DiagramBuilder
+    from pydrake.systems.primitives import ConstantVectorSource
+
+    from hmlfd.kinematics.ur10_ik import Ur10Kinematics
+    from hmlfd.replay.controller import LearnedControllerPorts
+    from hmlfd.replay.episode import add_hierarchy
+    from hmlfd.world.station import build_station, set_robot_configuration, station_handles
+
+    builder = DiagramBuilder()
+    station = builder.AddSystem(build_station(scenario))
+    h = station_handles(station, scenario)
+    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
+                                    scenario.station.gripper.tcp_frame)
+    q = kin.solve(X_tcp, scenario.station.arm.home).q
+    sources = {name: builder.AddSystem(ConstantVectorSource(value)) for name, value in
+               (("action_type", [action_type]), ("joints", q), ("gripper", [gripper]))}
+    ports = LearnedControllerPorts(None, None, None, None, None, sources["joints"].get_output_port(),
+                                   sources["gripper"].get_output_port(), sources["action_type"].get_output_port(),
+                                   None, None)
+    switch = add_hierarchy(builder, station, scenario, ports, library)
+    builder.Connect(switch.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
+    builder.Connect(switch.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    set_robot_configuration(station, station.GetMyMutableContextFromRoot(context), scenario, q, gripper)
+    return SimpleNamespace(diagram=diagram, context=context, station=station, switch=switch, handles=h,
+                           kinematics=kin, q=q)

@@ -10,7 +10,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
-from conftest import last_json, made_once, run_script
+from conftest import last_json, made_once, run_script, switch_in_a_diagram
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.places import Place, PlaceSkills, learn_places, load_place_skills
 from hmlfd.world.station import build_station, set_robot_configuration, station_handles
@@ -109,12 +109,8 @@ def test_a_place_skill_carries_to_its_target_lets_go_and_hands_back(scenario, ti
     the library's place skill for the nut moves the arm to above the world-frame target, lowers
     the tcp to where the held nut's origin would be at it, opens, retreats, and hands control back
     to the LSTM, remembering where it let go."""
-    from pydrake.systems.primitives import ConstantVectorSource
-
     from hmlfd.learning.action_types import NON_GRIPPER
     from hmlfd.motion import primitives as motion
-    from hmlfd.replay.controller import LearnedControllerPorts
-    from hmlfd.replay.episode import add_hierarchy
     from hmlfd.replay.hierarchy import LSTM, PLACE_PHASES, SKILL, SKILL_PHASES
 
     library = tmp_path / "library"
@@ -122,26 +118,10 @@ def test_a_place_skill_carries_to_its_target_lets_go_and_hands_back(scenario, ti
     target = [0.45, 0.15, 0.02]
     PlaceSkills([Place("nut", "world", target, [0.0] * 3)], {"nut": 0.0, "cup": 0.0}, demos=2).save(library)
     s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
-    builder = DiagramBuilder()
-    station = builder.AddSystem(build_station(s))
-    h = station_handles(station, s)
-    from hmlfd.kinematics.ur10_ik import Ur10Kinematics
-
-    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
-                                    s.station.gripper.tcp_frame)
     X_lifted = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.55, 0.40, 0.22])
-    q_lifted = kin.solve(X_lifted, s.station.arm.home).q
-    sources = {name: builder.AddSystem(ConstantVectorSource(value)) for name, value in
-               (("action_type", [NON_GRIPPER]), ("joints", q_lifted), ("gripper", [0.0]))}
-    ports = LearnedControllerPorts(None, None, None, None, None, sources["joints"].get_output_port(),
-                                   sources["gripper"].get_output_port(), sources["action_type"].get_output_port(),
-                                   None, None)
-    switch = add_hierarchy(builder, station, s, ports, library)
-    builder.Connect(switch.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
-    builder.Connect(switch.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
-    diagram = builder.Build()
-    context = diagram.CreateDefaultContext()
-    set_robot_configuration(station, station.GetMyMutableContextFromRoot(context), s, q_lifted, 0.0)
+    rig = switch_in_a_diagram(s, library, X_lifted, NON_GRIPPER, 0.0)
+    diagram, context, station, switch, kin, q_lifted = rig.diagram, rig.context, rig.station, rig.switch, \
+        rig.kinematics, rig.q
     simulator = Simulator(diagram, context)
     simulator.Initialize()
     switch_context = switch.GetMyMutableContextFromRoot(context)

@@ -54,37 +54,17 @@ def test_hierarchy_hands_a_grasp_segment_to_the_skill_and_back(scenario, tiny_nu
     import dataclasses
 
     from pydrake.math import RigidTransform, RotationMatrix
-    from pydrake.systems.primitives import ConstantVectorSource
 
-    from hmlfd.kinematics.ur10_ik import Ur10Kinematics
+    from conftest import switch_in_a_diagram
     from hmlfd.learning.action_types import GRASP
-    from hmlfd.replay.controller import LearnedControllerPorts
-    from hmlfd.replay.episode import add_hierarchy
     from hmlfd.replay.hierarchy import LSTM, SKILL
-    from hmlfd.world.station import station_handles
 
     library, _ = tiny_nut_skill
     s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm"))
-    builder = DiagramBuilder()
-    station = builder.AddSystem(build_station(s))
-    h = station_handles(station, s)
-    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
-                                    s.station.gripper.tcp_frame)
     nut_xy = [0.55, 0.40]
     X_hover = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [*nut_xy, 0.30])
-    q_hover = kin.solve(X_hover, s.station.arm.home).q
-    sources = {name: builder.AddSystem(ConstantVectorSource(value)) for name, value in
-               (("action_type", [GRASP]), ("joints", q_hover), ("gripper", [s.station.gripper.max_opening]))}
-    ports = LearnedControllerPorts(None, None, None, None, None, sources["joints"].get_output_port(),
-                                   sources["gripper"].get_output_port(), sources["action_type"].get_output_port(),
-                                   None, None)
-    switch = add_hierarchy(builder, station, s, ports, library)
-    builder.Connect(switch.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
-    builder.Connect(switch.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
-    diagram = builder.Build()
-    context = diagram.CreateDefaultContext()
-    set_robot_configuration(station, station.GetMyMutableContextFromRoot(context), s, q_hover,
-                            s.station.gripper.max_opening)
+    rig = switch_in_a_diagram(s, library, X_hover, GRASP, s.station.gripper.max_opening)
+    diagram, context, switch, h = rig.diagram, rig.context, rig.switch, rig.handles
     plant_context = h.plant.GetMyMutableContextFromRoot(context)
     h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName("nut"), RigidTransform([*nut_xy, 0.0]))
     h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName("cup"), RigidTransform([0.65, -0.1, 0.0]))
