@@ -22,7 +22,7 @@ def main(argv=None):
     p.add_argument("--out-dir", type=Path, default=DIAGRAMS_DIR)
     p.add_argument("--depth", type=int, default=1, help="how many levels of subdiagrams to open (default 1)")
     p.add_argument("--policy", type=Path, help="policy bundle: also draw the replay diagram")
-    p.add_argument("--skills", type=Path, help="grasp skill library: draw the hierarchical replay diagram")
+    p.add_argument("--skills", type=Path, help="skill library (grasp skills, places.json): draw the hierarchical replay diagram")
     p.add_argument("--dot-optional", action="store_true",
                    help="without Graphviz, write the .dot files, warn, and succeed (the main job does this)")
     args = p.parse_args(argv)

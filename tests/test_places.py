@@ -151,3 +151,17 @@ def test_a_place_skill_carries_to_its_target_lets_go_and_hands_back(scenario, ti
     p_now = kin.tcp_pose(q_now).translation()
     assert np.linalg.norm(p_now[:2] - target[:2]) < 0.01
     assert retreat_openings and min(retreat_openings) > 0.02  # (then the LSTM's gripper command holds: here, closed)
+
+
+def test_a_hierarchy_with_place_skills_needs_them_in_its_library(scenario, tiny_policy, tiny_nut_skill, tmp_path):
+    from hmlfd.learning.bundle import load_bundle
+    from hmlfd.replay.episode import build_replay_diagram
+
+    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
+    with pytest.raises(HmlfdError, match="no place skills in this library; learn them with learn_places.py"):
+        build_replay_diagram(s, "hierarchical", load_bundle(tiny_policy[0]), tiny_nut_skill[0])
+    library = tmp_path / "library"
+    shutil.copytree(tiny_nut_skill[0], library)
+    PlaceSkills([Place("cup", "world", [0.6, -0.5, 0.02], [0.0] * 3)], {"cup": 0.0, "nut": 0.0}, demos=2).save(library)
+    with pytest.raises(HmlfdError, match=r"let go of \['cup'\], but the hierarchy grasps \['nut'\]"):
+        build_replay_diagram(s, "hierarchical", load_bundle(tiny_policy[0]), library)

@@ -339,7 +339,7 @@ def main(argv=None) -> int:
     p.add_argument("--data", type=Path, action="append", required=True, help="demonstration file (repeatable)")
     p.add_argument("--policy", type=Path, required=True, help="the bundle to start from (train_policy.py --out); a "
                    "privileged bundle (the diagnostic) goes with --modes privileged")
-    p.add_argument("--skills", type=Path, help="grasp skill library; needed for the hierarchical mode")
+    p.add_argument("--skills", type=Path, help="skill library (grasp skills, and places.json from learn_places.py); needed for the hierarchical mode")
     p.add_argument("--rounds", type=positive_int, default=3, help="DAgger rounds (default 3)")
     p.add_argument("--episodes", type=positive_int, default=10, help="rollouts per round and mode (default 10)")
     p.add_argument("--seed", type=non_negative_int, default=200_000, help="seed of the first rollout (default 200000)")

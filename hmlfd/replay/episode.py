@@ -2,7 +2,8 @@
 closed-loop episode, in one of the evaluation's modes:
 
 - `lstm`: the combined LSTM alone drives the arm and the gripper;
-- `hierarchical`: the LSTM, with each grasp segment handed to a grasp skill (hierarchy.py);
+- `hierarchical`: the LSTM, with each grasp segment handed to a grasp skill and each carry
+  and release to a place skill (hierarchy.py);
 - `scripted`: the demonstrator that recorded the training data (the upper bound), run on the
   record diagram;
 - `privileged`: a diagnostic, not a vision result: the same LSTM and action head fed the

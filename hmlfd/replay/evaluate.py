@@ -3,7 +3,8 @@ modes measured in the same run on the same seeds:
 
   scripted      the demonstrator that taught the policy (the upper bound)
   lstm          the combined LSTM alone, on camera images and the robot's own state
-  hierarchical  the LSTM, with each grasp segment handed to the grasp skill of its object
+  hierarchical  the LSTM, with each grasp segment handed to the grasp skill of its object, and
+                each carry and release to the place skill learned for it
   privileged    a diagnostic: the same learner fed the objects' true poses (--privileged-policy),
                 the learner's upper bound; never a vision result
 
@@ -47,7 +48,8 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--policy", type=Path, help="policy bundle folder (train_policy.py --out); needed by lstm, hierarchical")
     p.add_argument("--privileged-policy", type=Path, help="bundle trained with --observation privileged; needed by "
                    "privileged (the diagnostic)")
-    p.add_argument("--skills", type=Path, help="grasp skill library (<library>/<object>/gpn.pt); needed by hierarchical")
+    p.add_argument("--skills", type=Path, help="skill library (<library>/<object>/gpn.pt, and places.json from learn_places.py); "
+                   "needed by hierarchical")
     p.add_argument("--episodes", type=positive_int, default=50, help="episodes per mode (default 50)")
     p.add_argument("--seed", type=non_negative_int, default=DEFAULT_SEED,
                    help=f"seed of the first episode (default {DEFAULT_SEED}); use seeds no demonstration used")

@@ -23,7 +23,7 @@ def make_parser() -> ArgumentParser:
         epilog="Example: replay.py --policy runs/demo/policy --skills runs/demo/skills --seed 100000 --html replay.html",
     )
     p.add_argument("--policy", type=Path, help="policy bundle folder (train_policy.py --out)")
-    p.add_argument("--skills", type=Path, help="grasp skill library; with it the default mode is hierarchical")
+    p.add_argument("--skills", type=Path, help="skill library (grasp skills, and places.json from learn_places.py); with it the default mode is hierarchical")
     p.add_argument("--seed", type=non_negative_int, default=100_000, help="initial state's seed (default 100000)")
     p.add_argument("--mode", choices=MODES, help="default: hierarchical with --skills, else lstm")
     p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO, help="scenario YAML (default diagrams/task2.yaml)")
