@@ -7,7 +7,7 @@ head included), temporal ensembling of the chunks, a tcp-frame policy's poses an
 (tcp_ik), and physics (the station alone, same command
 rate, no cameras), each measured on its own in the same run.
 
-With --skills the hierarchical mode (grasp skills on the wrist depth image) is timed too, on
+With --skills the hierarchical mode (grasp and place skills on the wrist depth image) is timed too, on
 the same seed and length.
 
 Without --policy the weights are random with identity normalization: speed depends only on the
@@ -111,7 +111,7 @@ def inference_ms(bundle: PolicyBundle, repeats: int) -> tuple[float, float]:
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", help="policy bundle folder (default: random weights of --preset)")
-    p.add_argument("--skills", help="grasp skill library: also time the hierarchical mode")
+    p.add_argument("--skills", help="skill library (grasp skills, places.json): also time the hierarchical mode")
     p.add_argument("--preset", default="default", choices=sorted(ENCODER_PRESETS))
     p.add_argument("--chunk", type=int, default=10, help="action chunk of the random-weight policy (default 10; "
                    "a --policy brings its own)")
