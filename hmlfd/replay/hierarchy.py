@@ -279,6 +279,24 @@ class HierarchicalSwitch(LeafSystem):
         return replace(st, segment=search, floor_z=floor_z,
                        events=st.events + ((t, f"grasp {st.grasps_started} ({obj}): skill takes over{why}"),))
 
+    def _located_grasp(self, points, obj: str, X_tcp: RigidTransform, floor_z: float, reach: float):
+        """A grasp of the object found nearest below the tcp, from straight above at its grasp
+        points' height, or None: where the GPN proposes nothing, an object whose grasps are all
+        diameters can still be taken across its located axis."""
+        cfg = self._cfg
+        rising = points[points[:, 2] > floor_z + cfg.locate_rise[obj]]
+        rising = rising[np.linalg.norm(rising[:, :2] - X_tcp.translation()[:2], axis=1) < reach]
+        if not len(rising):
+            return None
+        nearest = rising[np.argmin(np.linalg.norm(rising[:, :2] - X_tcp.translation()[:2], axis=1)), :2]
+        found = locate_round(points, nearest, cfg.locate_reach[obj], floor_z + cfg.locate_rise[obj])
+        if found is None:
+            return None
+        rest = self._places.rest_height.get(obj, 0.0) if self._places is not None else 0.0
+        yaw = float(RollPitchYaw(X_tcp.rotation()).yaw_angle())
+        return RigidTransform(RotationMatrix.MakeZRotation(yaw) @ RotationMatrix.MakeXRotation(np.pi),
+                              [found[0][0], found[0][1], floor_z + rest + self._axial[obj]])
+
     def _remembered(self, st: HierarchyState, obj: str):
         """Where the hierarchy last let go of the object (x, y), or None."""
         placed = [p for o, p in st.placed if o == obj]
@@ -323,8 +341,12 @@ class HierarchicalSwitch(LeafSystem):
         skill = self._skills[obj]
         if name == "view":
             points, floor_z = self._look(context, st)
-            X_found, score = skill.search(points, self._kin.tcp_pose(seg.q1).translation()[:2], floor_z,
-                                          self._search_reach(st, obj))
+            here = self._kin.tcp_pose(seg.q1)
+            X_found, score = skill.search(points, here.translation()[:2], floor_z, self._search_reach(st, obj))
+            fallback = ""
+            if X_found is None and cfg.centre_grasps and self._axial[obj] is not None:
+                X_found = self._located_grasp(points, obj, here, floor_z, self._search_reach(st, obj))
+                fallback = " (the GPN found none over its threshold: the object located nearest)"
             if X_found is None:
                 return self._fail(st, t, "the skill found no grasp")
             xy = found_xy = X_found.translation()[:2]
@@ -336,7 +358,8 @@ class HierarchicalSwitch(LeafSystem):
                 return self._fail(st, t, f"view pose {np.round(X.translation(), 3).tolist()} unreachable")
             return replace(st, phase=phase, segment=motion.free_move(seg, q_view, t, cfg.motion.speed_fraction), floor_z=floor_z,
                            X_grasp=X_found, events=st.events + ((t, f"grasp {st.grasps_started} ({obj}): found, score "
-                                                                  f"{score:.2f} at {np.round(found_xy, 3).tolist()}{where}"),))
+                                                                  f"{score:.2f} at {np.round(found_xy, 3).tolist()}"
+                                                                  f"{fallback}{where}"),))
         if name == "approach":
             points, floor_z = self._look(context, st)
             image, X_WV = skill.virtual_view(points, self._kin.tcp_pose(seg.q1).translation()[:2], floor_z)
