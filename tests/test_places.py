@@ -165,3 +165,28 @@ def test_a_hierarchy_with_place_skills_needs_them_in_its_library(scenario, tiny_
     PlaceSkills([Place("cup", "world", [0.6, -0.5, 0.02], [0.0] * 3)], {"cup": 0.0, "nut": 0.0}, demos=2).save(library)
     with pytest.raises(HmlfdError, match=r"let go of \['cup'\], but the hierarchy grasps \['nut'\]"):
         build_replay_diagram(s, "hierarchical", load_bundle(tiny_policy[0]), library)
+
+
+def test_where_the_gpn_proposes_nothing_the_switch_grasps_the_located_axis(scenario, tiny_nut_skill):
+    """The fallback grasp of a round object: from the rendered wrist depth image of a nut on the
+    table seen from search height, the grasp straight down across the nut's located axis at its
+    grasp points' height (12 mm), the tcp's yaw kept."""
+    from hmlfd.replay.episode import WRIST_DEPTH_PORT
+    from hmlfd.replay.hierarchy import grasp_switch, support_height, wrist_points
+
+    cfg = dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm")
+    nut = [0.56, 0.38, 0.0]
+    X_tcp = RigidTransform(RotationMatrix.MakeZRotation(0.3) @ RotationMatrix.MakeXRotation(np.pi),
+                           [nut[0] + 0.06, nut[1] - 0.05, cfg.search_height])
+    station, station_context, kin, _ = _station_with_arm_over(
+        scenario, X_tcp, {"nut": RigidTransform(nut), "cup": RigidTransform([0.75, 0.0, 0.0])})
+    camera = next(c.config for c in scenario.station.cameras if c.depth_port == WRIST_DEPTH_PORT)
+    switch = grasp_switch(tiny_nut_skill[0], cfg, kin, camera, scenario.station.gripper.max_opening)
+    K = np.array(camera.MakeCameras()[1].core().intrinsics().intrinsic_matrix())
+    points = wrist_points(station.GetOutputPort(WRIST_DEPTH_PORT).Eval(station_context),
+                          station.GetOutputPort(f"{camera.name}_pose").Eval(station_context), K, X_tcp, cfg.self_margin)
+    floor = support_height(points, cfg.support_bin)
+    X = switch._located_grasp(points, "nut", X_tcp, floor, cfg.search_reach)
+    assert X is not None
+    np.testing.assert_allclose(X.translation(), [nut[0], nut[1], 0.012], atol=0.005)
+    np.testing.assert_allclose(X.rotation().matrix(), X_tcp.rotation().matrix(), atol=1e-9)
