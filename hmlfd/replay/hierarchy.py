@@ -482,7 +482,9 @@ class HierarchicalSwitch(LeafSystem):
             return replace(st, phase=phase, segment=motion.contact_move(seg, q_release, t, cfg.motion.speed_fraction))
         if name == "open":
             return replace(st, phase=phase, segment=motion.release(seg, self._openings[place.object], t))
-        q_above = self._ik(motion.raised(st.X_release, cfg.motion.approach_height), seg.q1)
+        # up to lift_height, not approach_height: the LSTM's first moves after a hand-back sank
+        # the open fingers onto the cup the nut had just gone into, and knocked it over (traced)
+        q_above = self._ik(motion.raised(st.X_release, cfg.motion.lift_height), seg.q1)
         if q_above is None:  # let go already: stay, and hand back to the LSTM
             q_above = seg.q1
         return replace(st, phase=phase, segment=motion.contact_move(seg, q_above, t, cfg.motion.speed_fraction))
