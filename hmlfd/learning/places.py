@@ -18,7 +18,6 @@ The skill library holds the result as `places.json` beside the grasp skills' fol
 """
 
 import json
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -26,6 +25,7 @@ import h5py
 import numpy as np
 
 from hmlfd.errors import HmlfdError
+from hmlfd.files import write_text_atomically
 from hmlfd.learning.action_types import RELEASE, action_types, segments
 from hmlfd.recording.dataset import read_dataset_info
 
@@ -64,9 +64,7 @@ class PlaceSkills:
         library = Path(library)
         library.mkdir(parents=True, exist_ok=True)
         path = library / PLACES_FILE
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps({"format": PLACES_FORMAT, **asdict(self)}, indent=1))
-        os.replace(tmp, path)
+        write_text_atomically(path, json.dumps({"format": PLACES_FORMAT, **asdict(self)}, indent=1))
         return path
 
 
@@ -131,9 +129,8 @@ def learn_places(paths: list[Path], max_demos: int | None = None) -> PlaceSkills
     """The place skills of the successful demonstrations in `paths` (recorded with object poses)."""
     episodes, rest = [], {o: [] for o in OBJECTS}
     for path in paths:
-        read_dataset_info(path)  # a file that is not a dataset fails here, in one line
+        names = read_dataset_info(path)["demos"]  # in order; a file that is not a dataset fails here, in one line
         with h5py.File(path, "r") as f:
-            names = sorted(f["data"], key=lambda n: int(n.split("_")[-1]))
             names = [n for n in names if bool(f["data"][n].attrs.get("success", False))
                      and f["data"][n].attrs.get("source", "demonstration") == "demonstration"][:max_demos]
             for n in names:

@@ -285,35 +285,42 @@ class HierarchicalSwitch(LeafSystem):
         diameters can still be taken across its located axis."""
         cfg = self._cfg
         rising = points[points[:, 2] > floor_z + cfg.locate_rise[obj]]
-        rising = rising[np.linalg.norm(rising[:, :2] - X_tcp.translation()[:2], axis=1) < reach]
-        if not len(rising):
+        distance = np.linalg.norm(rising[:, :2] - X_tcp.translation()[:2], axis=1)
+        if not np.any(distance < reach):
             return None
-        nearest = rising[np.argmin(np.linalg.norm(rising[:, :2] - X_tcp.translation()[:2], axis=1)), :2]
+        nearest = rising[np.argmin(distance), :2]
         found = locate_round(points, nearest, cfg.locate_reach[obj], floor_z + cfg.locate_rise[obj])
         if found is None:
             return None
-        rest = self._places.rest_height.get(obj, 0.0) if self._places is not None else 0.0
         yaw = float(RollPitchYaw(X_tcp.rotation()).yaw_angle())
         return RigidTransform(RotationMatrix.MakeZRotation(yaw) @ RotationMatrix.MakeXRotation(np.pi),
-                              [found[0][0], found[0][1], floor_z + rest + self._axial[obj]])
+                              [found[0][0], found[0][1], floor_z + self._rest_height(obj) + self._axial[obj]])
+
+    def _rest_height(self, obj: str) -> float:
+        """m of the object's origin above the support it stands on (from the place skills)."""
+        return self._places.rest_height.get(obj, 0.0) if self._places is not None else 0.0
+
+    def _placed_at(self, st: HierarchyState, obj: str):
+        """Where the hierarchy last let go of the object's origin (xyz), or None."""
+        placed = [p for o, p in st.placed if o == obj]
+        return np.asarray(placed[-1]) if placed else None
 
     def _remembered(self, st: HierarchyState, obj: str):
         """Where the hierarchy last let go of the object (x, y), or None."""
-        placed = [p for o, p in st.placed if o == obj]
-        return np.asarray(placed[-1][:2]) if placed else None
+        placed = self._placed_at(st, obj)
+        return None if placed is None else placed[:2]
 
     def _search_centre(self, st: HierarchyState, obj: str, tcp_xy):
         """(xy, support z or None) where the first look of a grasp is centred: where the hierarchy
         let go of this object last; else, with place skills, where the demonstrations' grasp took
         it; else under the tcp (the support there is what the camera sees)."""
-        rest = self._places.rest_height.get(obj, 0.0) if self._places is not None else 0.0
         remembered = self._remembered(st, obj)
         if remembered is not None:
             return remembered, None  # let go of in the air: the support is seen on the way
         if self._places is not None and st.grasps_started <= len(self._places.places):
             grasped_at = self._places.places[st.grasps_started - 1].grasped_at
             if grasped_at is not None:
-                return np.asarray(grasped_at[:2]), float(grasped_at[2] - rest)
+                return np.asarray(grasped_at[:2]), float(grasped_at[2] - self._rest_height(obj))
         return np.asarray(tcp_xy), None
 
     def _search_reach(self, st: HierarchyState, obj: str) -> float:
@@ -341,11 +348,11 @@ class HierarchicalSwitch(LeafSystem):
         skill = self._skills[obj]
         if name == "view":
             points, floor_z = self._look(context, st)
-            here = self._kin.tcp_pose(seg.q1)
-            X_found, score = skill.search(points, here.translation()[:2], floor_z, self._search_reach(st, obj))
+            here, reach = self._kin.tcp_pose(seg.q1), self._search_reach(st, obj)
+            X_found, score = skill.search(points, here.translation()[:2], floor_z, reach)
             fallback = ""
             if X_found is None and cfg.centre_grasps and self._axial[obj] is not None:
-                X_found = self._located_grasp(points, obj, here, floor_z, self._search_reach(st, obj))
+                X_found = self._located_grasp(points, obj, here, floor_z, reach)
                 fallback = " (the GPN found none over its threshold: the object located nearest)"
             if X_found is None:
                 return self._fail(st, t, "the skill found no grasp")
@@ -377,9 +384,8 @@ class HierarchicalSwitch(LeafSystem):
                     ring = np.linalg.norm(points[:, :2] - found[0], axis=1)
                     ring = points[(ring > reach) & (ring < 1.5 * reach)]
                     floor_z = support_height(ring, cfg.support_bin) if len(ring) >= MIN_LOCATE_POINTS else floor_z
-                    rest = self._places.rest_height.get(obj, 0.0) if self._places is not None else 0.0
                     centred = f", centred {np.linalg.norm(found[0] - p[:2]) * 100:.1f} cm onto the {obj}'s axis"
-                    p = np.array([found[0][0], found[0][1], floor_z + rest + self._axial[obj]])
+                    p = np.array([found[0][0], found[0][1], floor_z + self._rest_height(obj) + self._axial[obj]])
             X_grasp = RigidTransform(X_grasp.rotation(), [p[0], p[1], max(p[2], floor_z + cfg.motion.min_tcp_height)])
             best = motion.top_down_joints(self._ik, X_grasp, seg.q1, cfg.motion.approach_height)
             if best is None:
@@ -404,8 +410,7 @@ class HierarchicalSwitch(LeafSystem):
         """(hang, held_offset) of a grasp about to be taken: how far the tcp will be above the
         object's origin, and where the object's centre lies from the tcp (x, y; zero where it is
         not found in the image)."""
-        rest = self._places.rest_height.get(obj, 0.0) if self._places is not None else 0.0
-        hang = float(X_grasp.translation()[2] - (floor_z + rest))
+        hang = float(X_grasp.translation()[2] - (floor_z + self._rest_height(obj)))
         found = locate_round(points, X_grasp.translation()[:2], self._cfg.locate_reach[obj],
                              floor_z + self._cfg.locate_rise[obj])
         offset = (0.0, 0.0) if found is None else tuple(float(v) for v in found[0] - X_grasp.translation()[:2])
@@ -434,10 +439,9 @@ class HierarchicalSwitch(LeafSystem):
             X_release = self._release_pose(st, X_tcp, place.offset)
             X_goal, what = motion.raised(X_release, cfg.motion.approach_height), "release"
         else:  # look at where the frame's object was let go, from view_height above it
-            where = [p for o, p in st.placed if o == place.frame]
-            if not where:
+            guess = self._placed_at(st, place.frame)
+            if guess is None:
                 return self._place_failed(st, t, f"its frame, the {place.frame}, was not placed by the hierarchy")
-            guess = np.asarray(where[-1])
             X_release = None
             X_goal, what = RigidTransform(X_tcp.rotation(), [guess[0], guess[1], guess[2] + cfg.view_height]), "view"
         q_goal = self._ik(X_goal, seg.q1)
@@ -460,7 +464,7 @@ class HierarchicalSwitch(LeafSystem):
             if st.X_release is not None:  # a world-frame place: nothing to look at
                 return replace(st, phase=phase, segment=motion.hold(seg, 0.0, t))
             points, floor_z = self._look(context, st)
-            guess = np.asarray([p for o, p in st.placed if o == place.frame][-1])
+            guess = self._placed_at(st, place.frame)
             below_held = X_tcp.translation()[2] - st.hang - 0.01  # the held object itself is not the frame
             found = locate_round(points, guess[:2], cfg.locate_reach[place.frame],
                                  floor_z + cfg.locate_rise[place.frame], below_held)
