@@ -3,7 +3,8 @@ folder (default runs/demo/).
 
   demos      record the demonstrations of task 2 (+ MeshCat HTML of the first)
   plots      plot them
-  nut_piles  generate nut piles (Algorithm 2) and their grasp labels
+  nut_piles  generate nut piles (Algorithm 2) and their grasp labels, on the sparse scene the
+             task shows its grasp skills (diagrams/piles_sparse.yaml)
   cup_piles  the same for cups
   skills     train the two grasp skills (GPN) into the skill library
   places     learn the hierarchy's place skills from the demonstrations into the same library
@@ -49,7 +50,7 @@ class Size:
 
 
 SIZES = {
-    "default": Size(demos=20, nut_piles=40, cup_piles=20, gpn_epochs=40, encoder_epochs=None, sequence_epochs=None,
+    "default": Size(demos=20, nut_piles=40, cup_piles=60, gpn_epochs=40, encoder_epochs=None, sequence_epochs=None,
                     episodes=10),
     "quick": Size(demos=3, nut_piles=6, cup_piles=4, gpn_epochs=8, encoder_epochs=3, sequence_epochs=30, episodes=2),
 }
@@ -60,6 +61,12 @@ SIZES = {
 TEACHER = ["--joint-limit-set", "wrist_down", "--grasp-choices", "1", "--command-noise", "0.03",
            "--approach-jitter", "0.03", "--cup-shift", "0.03"]
 EVAL_SEED = 100_000
+# The hierarchy's grasp skills learn from the scene task 2 shows them: a cup or a nut standing
+# apart on a flat floor. Trained on the dense default piles (task 1's benchmark, 20 cup piles),
+# the main job's cup skill proposed no grasp for the upright cup in 10 of 10 episodes and the
+# hierarchy finished 10-20 %; on 60 sparse cup and 40 sparse nut piles it finished 90 % of 50
+# held-out seeds (docs/closed_loop.md), and these piles take a third of the dense ones' time.
+TASK_PILES = ["--scenario", str(REPO_ROOT / "diagrams" / "piles_sparse.yaml")]
 # The learner's closed-loop levers (docs/closed_loop.md): ACT's action chunks of one
 # second with temporal ensembling, as tcp poses aimed at the cup, the nut and the box, read from
 # inputs that hold no position in the room; for vision, an encoder that also locates the cup and
@@ -95,10 +102,10 @@ def stage_commands(out: Path, size: Size, workers: int) -> list[tuple[str, list[
                     "--html", str(out / "demo.html"), "--overwrite", *TEACHER, *w, "--json"]]),
         ("plots", [["plot_demonstrations.py", "--data", str(demos), "--out", str(out / "plots")]]),
         ("nut_piles", [["generate_piles.py", "--object", "nut", "--num-piles", str(size.nut_piles), "--seed", "10000",
-                        "--out", str(out / "piles" / "nut.h5"), "--overwrite", "--figure",
+                        *TASK_PILES, "--out", str(out / "piles" / "nut.h5"), "--overwrite", "--figure",
                         str(out / "plots" / "nut_pile_labels.png"), *w, "--json"]]),
         ("cup_piles", [["generate_piles.py", "--object", "cup", "--num-piles", str(size.cup_piles), "--seed", "20000",
-                        "--out", str(out / "piles" / "cup.h5"), "--overwrite", "--figure",
+                        *TASK_PILES, "--out", str(out / "piles" / "cup.h5"), "--overwrite", "--figure",
                         str(out / "plots" / "cup_pile_labels.png"), *w, "--json"]]),
         ("skills", [["train_gpn.py", "--data", str(out / "piles" / f"{o}.h5"), "--out", str(skills / o),
                      "--epochs", str(size.gpn_epochs), "--json"] for o in ("nut", "cup")]),
