@@ -31,9 +31,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hmlfd import REPO_ROOT
-from hmlfd.cli import ArgumentParser, positive_int, print_json, run
+from hmlfd.cli import ArgumentParser, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import write_text_atomically
+from hmlfd.parallel import add_fanout_arguments
 
 SCRIPTS = REPO_ROOT / "scripts"
 
@@ -87,7 +88,7 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--quick", action="store_true", help="a small size for a first look in minutes "
                    "(3 demonstrations, a few piles, short training, 2 episodes per mode)")
     p.add_argument("--fresh", action="store_true", help="start over: redo every stage")
-    p.add_argument("--workers", type=positive_int, default=2, help="simulation worker processes (default 2)")
+    add_fanout_arguments(p, default=2, what="simulation worker processes of each stage")  # the stages inherit RAY_ADDRESS
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line at the end")
     return p
 

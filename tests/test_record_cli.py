@@ -137,6 +137,11 @@ def test_workers_give_the_same_dataset(recorded, tmp_path):
         assert np.array_equal(a["obs"][key], b["obs"][key]), key
     assert np.array_equal(a["actions"], b["actions"])
     assert int(load_demo(out, "demo_1")["attrs"]["seed"]) == 4
+    # the same command for 3 with --append goes on after seed 4: one more episode, none twice
+    proc = run_script("record_demonstrations.py", "--num-demos", 3, "--seed", 3, "--out", out, "--append", "--json",
+                      check=True)
+    assert "has 2 of these 3 demonstrations" in proc.stdout and last_json(proc.stdout)["succeeded"] == 1
+    assert read_dataset_info(out)["seeds"] == [3, 4, 5]
 
 
 def test_failed_attempts_are_reported_and_retried(tmp_path):

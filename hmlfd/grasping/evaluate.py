@@ -30,7 +30,7 @@ from hmlfd.grasping.pick import (DEFAULT_PICK_SCENARIO, build_pick_diagram, load
 from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
 from hmlfd.grasping.piles import build_pile_diagram, model_top
 from hmlfd.grasping.proposal import load_skill
-from hmlfd.parallel import worker_pool
+from hmlfd.parallel import add_fanout_arguments, worker_pool
 from hmlfd.recording.demonstrator import top_down_grasp
 from hmlfd.resume import ResumableRun, fingerprint, text_fingerprint
 from hmlfd.viewer import add_meshcat_arguments, meshcat_from_args
@@ -62,7 +62,7 @@ def make_parser():
     p.add_argument("--piles", type=Path, help="take the piles from this pile dataset instead of generating them")
     p.add_argument("--scenario", type=Path, default=DEFAULT_PICK_SCENARIO, help="pick scenario YAML")
     p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated subset of {','.join(METHODS)}")
-    p.add_argument("--workers", type=positive_int, default=1, help="worker processes (default 1)")
+    add_fanout_arguments(p)
     p.add_argument("--html", type=Path, help="save the first pile's GPN pick as a MeshCat HTML replay")
     add_meshcat_arguments(p)
     p.add_argument("--out", type=Path, help="also write the JSON summary to this file, rewritten after every finished "

@@ -16,9 +16,9 @@ from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable
 from hmlfd.grasping.figures import plot_pile_labels
 from hmlfd.grasping.labels import GRID, OFFSETS, YAW_BINS, PileLabels, label_pile
-from hmlfd.grasping.pile_dataset import append_piles, read_pile_file
+from hmlfd.grasping.pile_dataset import append_piles, pile_seeds, read_pile_file
 from hmlfd.grasping.piles import build_pile_diagram, generate_pile, load_pile_scenario
-from hmlfd.parallel import worker_pool
+from hmlfd.parallel import add_fanout_arguments, worker_pool
 
 DEFAULT_PILE_SCENARIO = DIAGRAMS_DIR / "piles.yaml"
 
@@ -28,7 +28,8 @@ def make_parser() -> ArgumentParser:
         prog="generate_piles.py",
         description="Generate random piles of cups or nuts in the bin (Algorithm 2), image them with the "
         "overhead depth and label cameras, and label the collision-free grasp points for the two-stage GPN.",
-        epilog="Pile i uses seed S + i. Piles are written in batches of --flush-every, each batch atomically. "
+        epilog="Pile i uses seed S + i. Each pile (or batch of --flush-every) is written atomically as it "
+        "finishes, so a stopped run keeps what it finished and --append goes on with it. "
         "Example: generate_piles.py --object nut --num-piles 200 --seed 0 --out nut_piles.h5 --workers 2",
     )
     p.add_argument("--object", required=True, help="object kind, e.g. cup or nut (see diagrams/piles.yaml)")
@@ -36,9 +37,15 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the first pile (default 0)")
     p.add_argument("--out", type=Path, required=True, help="HDF5 file to write")
     p.add_argument("--scenario", type=Path, default=DEFAULT_PILE_SCENARIO, help="pile scenario YAML")
-    p.add_argument("--workers", type=positive_int, default=1, help="worker processes (default 1)")
-    p.add_argument("--flush-every", type=positive_int, default=20, help="piles per atomic write (default 20)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    add_fanout_arguments(p)
+    p.add_argument("--flush-every", type=positive_int, default=1,
+                   help="piles per atomic write (default 1: a killed run loses no finished pile; more writes "
+                   "less often, for files of thousands of piles)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    mode.add_argument("--append", action="store_true",
+                      help="go on with an existing --out of the same scenario and object: its piles of seeds "
+                      "S..S+N-1 are kept, the others generated (the same command again finishes a stopped run)")
     p.add_argument("--figure", type=Path, help="draw the first pile's labels (thesis fig. 4.2) to this PNG")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
     return p
@@ -73,7 +80,7 @@ def _worker_pile(seed: int) -> dict:
 
 def pile_records(scenario_path, object_name, seeds, workers, pd):
     """The pile records of `seeds`, in seed order: in this process (`pd`) with one worker, else
-    from `workers` processes that each load `scenario_path`."""
+    from `workers` Ray actors that each load `scenario_path`."""
     if workers == 1:
         for seed in seeds:
             yield pile_record(pd, seed)
@@ -103,16 +110,25 @@ def main(argv=None) -> int:
     check_writable(args.out)
     if args.figure:
         check_writable(args.figure, "--figure")
-    if args.out.exists() and not args.overwrite:
-        raise HmlfdError(f"--out {args.out} already exists; pass --overwrite to replace it")
+    if args.out.exists() and not (args.overwrite or args.append):
+        raise HmlfdError(f"--out {args.out} already exists; pass --append to go on with it or --overwrite to replace it")
     pd = build_pile_diagram(scenario, args.object)  # also checks the object name
     header = None
     seeds = list(range(args.seed, args.seed + args.num_piles))
+    if args.append and args.out.exists():
+        attrs = read_pile_file(args.out)["attrs"]
+        if attrs["object"] != args.object or attrs["scenario"] != yaml_dump_typed(scenario):
+            raise HmlfdError(f"--append: {args.out} holds {attrs['object']} piles of another scenario or object; "
+                             "use another --out")
+        kept = set(pile_seeds(args.out))
+        seeds = [seed for seed in seeds if seed not in kept]
+        print(f"--append: {args.out} has {args.num_piles - len(seeds)} of these {args.num_piles} piles; "
+              f"generating the other {len(seeds)}", flush=True)
     start = time.perf_counter()
     batch, stats = [], {"cells": [], "usable": [], "settled": [], "in_bin": [], "labelled": []}
     start_new = args.overwrite
     figure = None
-    bar = tqdm(total=args.num_piles, desc=f"{args.object} piles", unit="pile", dynamic_ncols=True)
+    bar = tqdm(total=len(seeds), desc=f"{args.object} piles", unit="pile", dynamic_ncols=True)
     records = pile_records(args.scenario, args.object, seeds, args.workers, pd)
     try:
         for record in records:
@@ -143,15 +159,17 @@ def main(argv=None) -> int:
     info = read_pile_file(args.out)
     summary = {
         "object": args.object, "num_piles": len(info["piles"]), "out": str(args.out), "wall_s": round(wall, 2),
-        "piles_per_minute": round(60.0 * args.num_piles / wall, 2),
+        "generated": len(seeds), "piles_per_minute": round(60.0 * len(seeds) / wall, 2),
         "labelled_grasps": int(sum(stats["labelled"])), "grasps_per_minute": round(60.0 * sum(stats["labelled"]) / wall, 1),
-        "mean_positive_cells": float(np.mean(stats["cells"])), "usable_grasp_fraction": float(np.mean(stats["usable"])),
-        "settled_fraction": float(np.mean(stats["settled"])), "in_bin_fraction": float(np.mean(stats["in_bin"])),
+        **{name: float(np.mean(stats[key])) if seeds else None for name, key in (
+            ("mean_positive_cells", "cells"), ("usable_grasp_fraction", "usable"), ("settled_fraction", "settled"),
+            ("in_bin_fraction", "in_bin"))},
         "figure": str(figure) if figure else None,
     }
-    print(f"{summary['num_piles']} {args.object} piles in {wall:.0f} s ({summary['piles_per_minute']} per minute) "
-          f"-> {args.out}; {summary['mean_positive_cells']:.1f} positive cells per pile, "
-          f"{summary['settled_fraction']:.0%} settled")
+    if seeds:
+        print(f"{len(seeds)} {args.object} piles in {wall:.0f} s ({summary['piles_per_minute']} per minute) "
+              f"-> {args.out} ({summary['num_piles']} in all); {summary['mean_positive_cells']:.1f} positive cells "
+              f"per pile, {summary['settled_fraction']:.0%} settled")
     if args.json:
         print_json(summary)
     return 0

@@ -13,8 +13,8 @@
                              grasp_of_cell (K,2) int (object, grasp)
   pile attrs                 seed, settle_time, settled
 
-Piles are written in batches (every `flush_every` piles and at the end), each batch atomically
-(copy, add, rename), so an interrupted run keeps every batch it finished.
+Piles are written in batches (every `flush_every` piles, by default each one, and at the end),
+each batch atomically (copy, add, rename), so a killed run keeps every batch it finished.
 """
 
 from pathlib import Path
@@ -73,6 +73,13 @@ def read_pile_file(path: Path, any_labels: bool = False) -> dict:
         raise HmlfdError(f"{path} has labels of version {version}, this hmlfd makes version {LABEL_VERSION}: "
                          f"run scripts/relabel_piles.py --data {path}")
     return {"attrs": attrs, "piles": names}
+
+
+def pile_seeds(path: Path) -> list[int]:
+    """The seed of every pile in a pile dataset, in file order."""
+    info = read_pile_file(path, any_labels=True)
+    with h5py.File(path, "r") as f:
+        return [int(f["piles"][name].attrs["seed"]) for name in info["piles"]]
 
 
 def load_pile(path: Path, name: str) -> dict:

@@ -70,8 +70,9 @@ def episode_arrays(data: dict) -> tuple[dict, np.ndarray, np.ndarray]:
 
 
 def read_dataset_info(path: Path) -> dict:
-    """Opens an existing dataset read-only and checks its layout; returns scenario YAML and
-    demo names. A file that is not a readable hmlfd dataset raises a one-line HmlfdError."""
+    """Opens an existing dataset read-only and checks its layout; returns scenario YAML, demo
+    names and their seeds. A file that is not a readable hmlfd dataset raises a one-line
+    HmlfdError."""
     try:
         with h5py.File(path, "r") as f:
             if "data" not in f:
@@ -82,7 +83,8 @@ def read_dataset_info(path: Path) -> dict:
                 missing = [k for k in OBS_KEYS if k not in OPTIONAL_OBS_KEYS and k not in data[name].get("obs", {})]
                 if missing or "actions" not in data[name]:
                     raise HmlfdError(f"{path}: {name} is incomplete (missing {missing or ['actions']})")
-            return {"scenario": data.attrs.get("scenario", ""), "demos": names}
+            return {"scenario": data.attrs.get("scenario", ""), "demos": names,
+                    "seeds": [int(data[name].attrs.get("seed", -1)) for name in names]}
     except HmlfdError:
         raise
     except (OSError, ValueError, KeyError) as e:

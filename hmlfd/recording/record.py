@@ -4,7 +4,8 @@ Attempt k uses seed S + k. A failed attempt (an IK target out of reach, a step p
 does not hold, a timeout) is reported and the next seed is tried, up to --max-attempts
 (default 2N + 5) attempts in all.
 
-With --workers K, K episodes run at once in worker processes. Results are taken in seed order,
+With --workers K, K episodes run at once on Ray (hmlfd/parallel.py; --ray-address joins a
+cluster). The driver alone writes the file. Results are taken in seed order,
 and a seed is started only when the sequential run would start it too. So the dataset, the
 attempts and the summary are the same for any K.
 """
@@ -20,7 +21,7 @@ from hmlfd import DEFAULT_SCENARIO
 from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable, write_text_atomically
-from hmlfd.parallel import worker_pool
+from hmlfd.parallel import add_fanout_arguments, worker_pool
 from hmlfd.recording.dataset import append_episode, read_dataset_info
 from hmlfd.recording.demonstrator import sample_episode
 from hmlfd.recording.episode import build_record_diagram, run_episode
@@ -46,13 +47,14 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO, help="scenario YAML (default diagrams/task2.yaml)")
     p.add_argument("--max-attempts", type=positive_int, help="give up after this many attempts (default 2N + 5)")
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--append", action="store_true", help="add to an existing dataset of the same scenario")
+    mode.add_argument("--append", action="store_true",
+                      help="go on with an existing dataset of the same scenario: its episodes of seeds S and up "
+                      "count towards N and attempts go on after the last of them (the same command again "
+                      "finishes a stopped run; a --seed past them adds N more)")
     mode.add_argument("--overwrite", action="store_true", help="replace an existing file (at the first finished episode)")
     p.add_argument("--html", type=Path, help="save the MeshCat playback of the first demonstration as static HTML")
     add_meshcat_arguments(p, live="the demonstrations")
-    p.add_argument("--workers", type=positive_int, default=1,
-                   help="simulate this many episodes at once in worker processes (default 1); the "
-                   "dataset is the same for any number of workers")
+    add_fanout_arguments(p, what="episodes simulated at once, in worker processes")
     p.add_argument("--command-noise", type=non_negative_float, metavar="RAD",
                    help="DART-style perturbation of the executed joint commands in free-space moves (std, "
                    "rad); the dataset stores the clean plan (default: the scenario's, 0)")
@@ -114,16 +116,23 @@ def main(argv=None) -> int:
     check_writable(args.out)
     if args.html:
         check_writable(args.html, "--html")
+    first_seed, needed = args.seed, args.num_demos
+    max_attempts = args.max_attempts or 2 * args.num_demos + 5
     if args.out.exists():
         if args.append:
             info = read_dataset_info(args.out)
             if info["scenario"] != scenario_yaml:
                 raise HmlfdError(f"--append: {args.out} was recorded with another scenario")
+            kept = [seed for seed in info["seeds"] if args.seed <= seed < args.seed + max_attempts]
+            if kept:
+                first_seed, needed = max(kept) + 1, max(0, args.num_demos - len(kept))
+                print(f"--append: {args.out} has {len(kept)} of these {args.num_demos} demonstrations; "
+                      f"{needed} to go, from seed {first_seed}", flush=True)
         elif not args.overwrite:
             raise HmlfdError(f"--out {args.out} already exists; pass --append to add to it or --overwrite to replace it")
     elif args.append:
         raise HmlfdError(f"--append: {args.out} does not exist")
-    max_attempts = args.max_attempts or 2 * args.num_demos + 5
+    max_attempts -= first_seed - args.seed
 
     if args.meshcat and args.workers > 1:
         raise HmlfdError("--meshcat shows one simulation at a time; use it with --workers 1")
@@ -139,11 +148,11 @@ def main(argv=None) -> int:
     step_passes = np.zeros(NUM_STEPS, dtype=int)
     replace_existing = args.overwrite
     html_saved = None
-    bar = tqdm(total=args.num_demos, desc="demonstrations", unit="demo", dynamic_ncols=True)
+    bar = tqdm(total=needed, desc="demonstrations", unit="demo", dynamic_ncols=True)
     if args.workers > 1:
-        attempts = _pooled_attempts(scenario, args.seed, max_attempts, args.num_demos, args.workers)
+        attempts = _pooled_attempts(scenario, first_seed, max_attempts, needed, args.workers)
     else:
-        attempts = _sequential_attempts(scenario, args.seed, max_attempts, args.num_demos, rd_viewed,
+        attempts = _sequential_attempts(scenario, first_seed, max_attempts, needed, rd_viewed,
                                         watch=args.meshcat, record_html=bool(args.html))
     try:
         for seed, result in attempts:
@@ -169,13 +178,13 @@ def main(argv=None) -> int:
         bar.close()
     wall = time.perf_counter() - start
 
-    print(f"{succeeded} of {args.num_demos} demonstrations recorded in {attempted} attempts "
+    print(f"{succeeded} of {needed} demonstrations recorded in {attempted} attempts "
           f"({len(failures)} failed) in {wall:.0f} s -> {args.out}")
     for f in failures:
         print(f"  seed {f['seed']}: {f['message']}")
     if html_saved:
         print(f"MeshCat playback: {html_saved}")
-    if succeeded < args.num_demos:
+    if succeeded < needed:
         print(f"gave up after {attempted} attempts (--max-attempts {max_attempts})")
     if args.json:
         print_json({
@@ -187,7 +196,7 @@ def main(argv=None) -> int:
             "out": str(args.out),
             "html": html_saved,
         })
-    return 0 if succeeded == args.num_demos else 1
+    return 0 if succeeded == needed else 1
 
 
 def _sequential_attempts(scenario, first_seed, max_attempts, needed, rd_viewed, watch, record_html):

@@ -266,6 +266,7 @@ def load_views(path: Path, image_size: int = 128) -> ViewFrames:
 
 def make_parser():
     from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int
+    from hmlfd.parallel import add_fanout_arguments
 
     p = ArgumentParser(
         prog="render_views.py",
@@ -282,7 +283,7 @@ def make_parser():
                    help="std of the arm's move from each frame, per joint (default %(default)s)")
     p.add_argument("--object-shift", type=non_negative_float, default=ViewSettings.object_shift, metavar="M",
                    help="the most a resting object moves in x and y (default %(default)s)")
-    p.add_argument("--workers", type=positive_int, default=1, help="render in this many processes (default 1)")
+    add_fanout_arguments(p, what="rendering processes")
     p.add_argument("--append", action="store_true", help="go on with an existing file (the same seed and settings)")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
     return p

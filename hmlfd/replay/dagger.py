@@ -322,6 +322,7 @@ def save_round_figure(summary: dict, path: Path) -> None:
 
 def main(argv=None) -> int:
     from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_float, positive_int, print_json
+    from hmlfd.parallel import add_fanout_arguments
     from hmlfd.recording.dataset import recorded_scenario
     from hmlfd.world.scenario import load_scenario
 
@@ -363,7 +364,7 @@ def main(argv=None) -> int:
                    help="scenario YAML (default: the one the first --data file was recorded with, so that the "
                    "teacher who labels the rollouts is the teacher of the demonstrations: the same wrist "
                    "branch, grasp choice and approaches)")
-    p.add_argument("--workers", type=positive_int, default=1, help="simulation worker processes (default 1)")
+    add_fanout_arguments(p, what="simulation worker processes")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
     args = p.parse_args(argv)
     modes = tuple(m.strip() for m in args.modes.split(",") if m.strip())

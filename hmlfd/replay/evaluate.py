@@ -24,7 +24,7 @@ from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, posi
 from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable
 from hmlfd.learning.privileged import NEAR_RANGE_M
-from hmlfd.parallel import worker_pool
+from hmlfd.parallel import add_fanout_arguments, worker_pool
 from hmlfd.replay.episode import MODES, ReplayResult, build_replay_diagram, run_replay_episode
 from hmlfd.replay.pose_error import PoseError
 from hmlfd.resume import ResumableRun, fingerprint, text_fingerprint
@@ -58,7 +58,7 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO, help="scenario YAML (default diagrams/task2.yaml)")
     p.add_argument("--seconds", type=positive_float, help="simulate each episode at most this long (default: the scenario's "
                    "max_episode_time; a learned episode also ends after hierarchy.stall_time without progress)")
-    p.add_argument("--workers", type=positive_int, default=1, help="worker processes (default 1)")
+    add_fanout_arguments(p)
     p.add_argument("--out", type=Path, help="also write the JSON summary to this file, rewritten after every finished "
                    "episode (complete: false until the last), so that a stopped run can go on with --resume")
     p.add_argument("--pose-bias", type=non_negative_float, default=0.0, metavar="M",

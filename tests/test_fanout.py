@@ -1,0 +1,165 @@
+"""Fan-out on Ray (hmlfd/parallel.py), driven through generate_piles.py on small real piles: a
+worker killed mid-run, the driver stopped with Ctrl-C and resumed with --append, a two-node
+cluster on this machine, and no Ray process left behind by any of them."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+
+import numpy as np
+import pytest
+
+from conftest import SCRIPTS, run_script
+from hmlfd import DIAGRAMS_DIR
+from hmlfd.grasping.pile_dataset import load_pile, pile_seeds, read_pile_file
+
+TAG = "HMLFD_FANOUT_TEST_TAG"  # marks the processes of one test, so it touches no other test's
+SEED, PILES = 5, 5
+
+
+@pytest.fixture(scope="module")
+def small_piles(tmp_path_factory):
+    """The small pile scene and its piles made in one process, the reference every run must equal."""
+    folder = tmp_path_factory.mktemp("fanout")
+    scenario = folder / "small_piles.yaml"
+    scenario.write_text((DIAGRAMS_DIR / "piles.yaml").read_text().replace("counts: {cup: 15, nut: 40}",
+                                                                           "counts: {cup: 3, nut: 4}"))
+    reference = folder / "one_worker.h5"
+    run_script("generate_piles.py", *_pile_args(scenario, reference), check=True)
+    return scenario, reference
+
+
+def _pile_args(scenario, out, *more):
+    return ("--object", "nut", "--num-piles", PILES, "--seed", SEED, "--scenario", scenario, "--out", out, *more)
+
+
+def _tagged(tag: str) -> dict[int, str]:
+    """pid -> command line of every live process whose environment carries the tag."""
+    found = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/environ", "rb") as f:
+                if f"{TAG}={tag}".encode() not in f.read().split(b"\0"):
+                    continue
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                cmdline = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+            with open(f"/proc/{entry}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] == "Z":  # a zombie is gone, only not yet reaped
+                    continue
+        except OSError:  # ended while we looked, or not ours to read
+            continue
+        found[int(entry)] = cmdline
+    return found
+
+
+def _no_ray_left(tag: str, timeout: float = 30.0) -> None:
+    deadline = time.time() + timeout
+    while _tagged(tag) and time.time() < deadline:
+        time.sleep(0.5)
+    assert not _tagged(tag), f"processes left behind: {_tagged(tag)}"
+
+
+def _start(scenario, out, tag, *more):
+    env = {**os.environ, TAG: tag}
+    return subprocess.Popen([sys.executable, str(SCRIPTS / "generate_piles.py"), *map(str, _pile_args(scenario, out)),
+                             *map(str, more)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _piles_in(path) -> int:
+    try:
+        return len(read_pile_file(path)["piles"])
+    except Exception:  # noqa: BLE001 - not written yet
+        return 0
+
+
+def _wait_for_piles(path, count, proc, timeout=300.0) -> None:
+    deadline = time.time() + timeout
+    while _piles_in(path) < count:
+        assert proc.poll() is None, f"the run ended early: {proc.communicate()}"
+        assert time.time() < deadline, "no piles written in time"
+        time.sleep(0.2)
+
+
+def _assert_same_piles(path, reference, count=PILES) -> None:
+    assert pile_seeds(path) == pile_seeds(reference)[:count] == list(range(SEED, SEED + count))
+    for name in read_pile_file(path)["piles"]:
+        a, b = load_pile(path, name), load_pile(reference, name)
+        for key in ("poses", "free", "usable", "grid", "cells", "classes", "grasp_of_cell"):
+            assert np.array_equal(a[key], b[key]), (name, key)
+        assert np.allclose(a["depth"], b["depth"], atol=1e-5)  # VTK's last float bit may differ by process
+
+
+def test_killed_worker_is_restarted_and_the_file_is_complete(small_piles, tmp_path):
+    scenario, reference = small_piles
+    out, tag = tmp_path / "killed_worker.h5", uuid.uuid4().hex
+    proc = _start(scenario, out, tag, "--workers", 2)
+    try:
+        _wait_for_piles(out, 1, proc)
+        workers = [pid for pid, cmd in _tagged(tag).items() if cmd.startswith("ray::_Worker")]
+        assert len(workers) == 2, _tagged(tag)
+        os.kill(workers[0], signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=600)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, stderr
+    assert "Ray: 2 workers on 1 node (a local Ray)" in stderr
+    _assert_same_piles(out, reference)
+    _no_ray_left(tag)
+
+
+def test_ctrl_c_keeps_finished_piles_and_append_finishes_them(small_piles, tmp_path):
+    scenario, reference = small_piles
+    out, tag = tmp_path / "interrupted.h5", uuid.uuid4().hex
+    proc = _start(scenario, out, tag, "--workers", 2)
+    try:
+        _wait_for_piles(out, 2, proc)
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130 and "interrupted" in stderr and "Traceback" not in stderr
+    kept = _piles_in(out)
+    assert 2 <= kept < PILES
+    _assert_same_piles(out, reference, kept)
+    _no_ray_left(tag)
+
+    resumed = run_script("generate_piles.py", *_pile_args(scenario, out, "--append", "--workers", 2), check=True)
+    assert f"has {kept} of these {PILES} piles" in resumed.stdout
+    _assert_same_piles(out, reference)
+
+
+def test_two_node_cluster_gives_the_same_piles(small_piles, tmp_path, monkeypatch):
+    """A head and a second node started on localhost; the command joins with --ray-address and
+    its two workers land one on each node, running the installed hmlfd as a cluster's nodes would."""
+    from ray.cluster_utils import Cluster
+
+    scenario, reference = small_piles
+    tag = uuid.uuid4().hex
+    monkeypatch.setenv(TAG, tag)  # the nodes' processes inherit it
+    monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "include_dashboard": False})
+    try:
+        cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        out = tmp_path / "cluster.h5"
+        proc = run_script("generate_piles.py", *_pile_args(scenario, out, "--workers", 2, "--ray-address",
+                                                           cluster.address), check=True)
+        assert f"Ray: 2 workers on 2 nodes (the cluster at {cluster.address})" in proc.stderr
+        _assert_same_piles(out, reference)
+    finally:
+        cluster.shutdown()
+    _no_ray_left(tag)
+
+
+def test_an_unreachable_cluster_is_one_line(small_piles, tmp_path):
+    scenario, _ = small_piles
+    proc = run_script("generate_piles.py", *_pile_args(scenario, tmp_path / "x.h5", "--workers", 2,
+                                                       "--ray-address", "127.0.0.1:9"), timeout=300)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "could not join the Ray cluster at 127.0.0.1:9" in proc.stderr.strip().splitlines()[-1]
+    assert not (tmp_path / "x.h5").exists()
