@@ -24,9 +24,9 @@ from hmlfd.errors import HmlfdError
 ADDRESS_ENV = "RAY_ADDRESS"  # Ray's own: the cluster its tools and ray.init() join
 RESTARTS = 3  # times a dead worker is started again (and its task rerun) before the command fails
 # Tasks handed to a worker at a time. One: a worker gets the next seed only when it is free, as
-# from a shared queue, so none sits idle at the end while another still holds a queued task (with
-# two, 8 piles on 2 workers ran at 0.92 of the old pool's speed); the round trip between tasks is
-# milliseconds against seconds of simulation.
+# from a shared queue, so none sits idle at the end while another still holds a queued task; the
+# round trip between tasks is under a millisecond against seconds of simulation
+# (benchmarks/fanout.py).
 TASKS_PER_WORKER = 1
 
 
