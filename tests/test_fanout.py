@@ -64,10 +64,17 @@ def _no_ray_left(tag: str, timeout: float = 30.0) -> None:
     assert not _tagged(tag), f"processes left behind: {_tagged(tag)}"
 
 
+def _ctrl_c_as_in_a_terminal():
+    # a shell starts background jobs (a CI runner's, a nohup'd suite) with SIGINT ignored, and
+    # children inherit that: give the command the handler it has when a user runs it
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(scenario, out, tag, *more):
     env = {**os.environ, TAG: tag}
     return subprocess.Popen([sys.executable, str(SCRIPTS / "generate_piles.py"), *map(str, _pile_args(scenario, out)),
-                             *map(str, more)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             *map(str, more)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_ctrl_c_as_in_a_terminal)
 
 
 def _piles_in(path) -> int:
@@ -122,7 +129,7 @@ def test_ctrl_c_keeps_finished_piles_and_append_finishes_them(small_piles, tmp_p
         _, stderr = proc.communicate(timeout=120)
     finally:
         proc.kill()
-    assert proc.returncode == 130 and "interrupted" in stderr and "Traceback" not in stderr
+    assert proc.returncode == 130 and "interrupted" in stderr and "Traceback" not in stderr, stderr[-3000:]
     kept = _piles_in(out)
     assert 2 <= kept < PILES
     _assert_same_piles(out, reference, kept)
