@@ -101,20 +101,33 @@ def _assert_same_piles(path, reference, count=PILES) -> None:
         assert np.allclose(a["depth"], b["depth"], atol=1e-5)  # VTK's last float bit may differ by process
 
 
-def test_killed_worker_is_restarted_and_the_file_is_complete(small_piles, tmp_path):
-    scenario, reference = small_piles
-    out, tag = tmp_path / "killed_worker.h5", uuid.uuid4().hex
+def _run_disturbed(scenario, out, tag, after_piles: int, disturb) -> subprocess.Popen:
+    """The command on 2 workers, `disturb(proc)` once the file holds `after_piles` piles, then
+    waited for to its end; returns the finished process (its stderr in .stderr_text)."""
     proc = _start(scenario, out, tag, "--workers", 2)
     try:
-        _wait_for_piles(out, 1, proc)
+        _wait_for_piles(out, after_piles, proc)
+        disturb(proc)
+        _, proc.stderr_text = proc.communicate(timeout=600)
+    finally:
+        proc.kill()
+    return proc
+
+
+def _kill_one_worker(tag):
+    def disturb(proc):
         workers = [pid for pid, cmd in _tagged(tag).items() if cmd.startswith("ray::_Worker")]
         assert len(workers) == 2, _tagged(tag)
         os.kill(workers[0], signal.SIGKILL)
-        stdout, stderr = proc.communicate(timeout=600)
-    finally:
-        proc.kill()
-    assert proc.returncode == 0, stderr
-    assert "Ray: 2 workers on 1 node (a local Ray)" in stderr
+    return disturb
+
+
+def test_killed_worker_is_restarted_and_the_file_is_complete(small_piles, tmp_path):
+    scenario, reference = small_piles
+    out, tag = tmp_path / "killed_worker.h5", uuid.uuid4().hex
+    proc = _run_disturbed(scenario, out, tag, 1, _kill_one_worker(tag))
+    assert proc.returncode == 0, proc.stderr_text
+    assert "Ray: 2 workers on 1 node (a local Ray)" in proc.stderr_text
     _assert_same_piles(out, reference)
     _no_ray_left(tag)
 
@@ -122,13 +135,8 @@ def test_killed_worker_is_restarted_and_the_file_is_complete(small_piles, tmp_pa
 def test_ctrl_c_keeps_finished_piles_and_append_finishes_them(small_piles, tmp_path):
     scenario, reference = small_piles
     out, tag = tmp_path / "interrupted.h5", uuid.uuid4().hex
-    proc = _start(scenario, out, tag, "--workers", 2)
-    try:
-        _wait_for_piles(out, 2, proc)
-        proc.send_signal(signal.SIGINT)
-        _, stderr = proc.communicate(timeout=120)
-    finally:
-        proc.kill()
+    proc = _run_disturbed(scenario, out, tag, 2, lambda p: p.send_signal(signal.SIGINT))
+    stderr = proc.stderr_text
     assert proc.returncode == 130 and "interrupted" in stderr and "Traceback" not in stderr, stderr[-3000:]
     kept = _piles_in(out)
     assert 2 <= kept < PILES
