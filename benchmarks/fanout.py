@@ -8,6 +8,9 @@ demonstrations.py's episode) over the same seeds; 1 worker is the commands' in-p
 `*_per_minute` is the throughput of ready workers (the pool started and every worker through its
 initializer); `*_seconds` splits each run into start, run and stop, and `*_with_start` is the
 ratio of whole runs, start-up included (Ray's start is a few seconds a command, whatever its size).
+`joined_2` is 2 workers on a Ray that was already running (started once, as `ray start --head`
+would, and joined by address as a command joins RAY_ADDRESS): what a user who runs many
+commands pays.
 `overhead_ms_per_task` is the wall time per task of a task that does nothing, run through the
 same pool with 2 workers: what Ray adds to every pile or episode. `overhead_fraction_of_pile`
 puts it against one pile's time (1 worker).
@@ -69,8 +72,11 @@ def run(engine: str, workers: int, initializer, initargs, task, seeds) -> dict:
         results = [task(seed) for seed in seeds]
         done = closed = time.perf_counter()
     else:
-        pool_of = worker_pool if engine == "ray" else old_pool
-        with pool_of(workers, initializer, initargs) as pool:
+        if engine == "old":
+            pool = old_pool(workers, initializer, initargs)
+        else:  # "ray": a private local Ray; otherwise the address of a running one to join
+            pool = worker_pool(workers, initializer, initargs, address=None if engine == "ray" else engine)
+        with pool as pool:
             list(pool.imap(_hold, range(workers)))
             ready = time.perf_counter() - 1.0  # the hold is not start-up
             results = list(pool.imap(task, seeds))
@@ -112,28 +118,49 @@ def main(argv=None):
                   list(range(0, args.demos))),
     }
     out = {"piles": args.piles, "demos": args.demos, "cpus": multiprocessing.cpu_count()}
+    measure_all(work, out)
+    if args.json:
+        print(json.dumps(out, sort_keys=True))
+
+
+def joined(initializer, initargs, task, seeds) -> dict:
+    """run() on a Ray started beforehand, as `ray start --head` would start it, and joined by
+    address as a command joins RAY_ADDRESS; its own start is not the command's."""
+    from ray.cluster_utils import Cluster
+
+    running_ray = Cluster(initialize_head=True, head_node_args={"num_cpus": 2, "include_dashboard": False})
+    try:
+        return run(running_ray.address, 2, initializer, initargs, task, seeds)
+    finally:
+        running_ray.shutdown()
+
+
+def measure_all(work, out):
     for kind, (initializer, initargs, task, seeds) in work.items():
         times = {"1": run("ray", 1, initializer, initargs, task, seeds),
                  "2": run("ray", 2, initializer, initargs, task, seeds),
-                 "old_pool_2": run("old", 2, initializer, initargs, task, seeds)}
+                 "old_pool_2": run("old", 2, initializer, initargs, task, seeds),
+                 "joined_2": joined(initializer, initargs, task, seeds)}
         rate = {k: round(60.0 * len(seeds) / t["run_s"], 3) for k, t in times.items()}
         out[f"{kind}_per_minute"] = {"1": rate["1"], "2": rate["2"]}
         out[f"{kind}_per_minute_old_pool"] = {"2": rate["old_pool_2"]}
         out[f"{kind}_ray_over_old_pool_2"] = round(rate["2"] / rate["old_pool_2"], 3)
         out[f"{kind}_seconds"] = {k: {key: round(v, 2) for key, v in t.items()} for k, t in times.items()}
         out[f"{kind}_ray_over_old_pool_2_with_start"] = round(times["old_pool_2"]["total_s"] / times["2"]["total_s"], 3)
+        out[f"{kind}_joined_ray_over_old_pool_2_with_start"] = round(
+            times["old_pool_2"]["total_s"] / times["joined_2"]["total_s"], 3)
         print(f"{kind}, on ready workers: 1 worker {rate['1']}/min, 2 on Ray {rate['2']}/min, 2 on the old pool "
               f"{rate['old_pool_2']}/min (Ray / old: {out[f'{kind}_ray_over_old_pool_2']}); start + stop: Ray "
               f"{times['2']['start_s'] + times['2']['stop_s']:.1f} s, old pool "
               f"{times['old_pool_2']['start_s'] + times['old_pool_2']['stop_s']:.1f} s; with them, Ray / old: "
-              f"{out[f'{kind}_ray_over_old_pool_2_with_start']}", flush=True)
+              f"{out[f'{kind}_ray_over_old_pool_2_with_start']}; joining a running Ray (start + stop "
+              f"{times['joined_2']['start_s'] + times['joined_2']['stop_s']:.1f} s): "
+              f"{out[f'{kind}_joined_ray_over_old_pool_2_with_start']}", flush=True)
     out["overhead_ms_per_task"] = round(overhead_ms(200), 2)
     pile_ms = 60000.0 / out["piles_per_minute"]["1"]  # one pile on one worker
     out["overhead_fraction_of_pile"] = round(out["overhead_ms_per_task"] / pile_ms, 5)
     print(f"Ray's cost per task: {out['overhead_ms_per_task']} ms, {100 * out['overhead_fraction_of_pile']:.2f} % "
           f"of a pile ({pile_ms:.0f} ms)")
-    if args.json:
-        print(json.dumps(out, sort_keys=True))
 
 
 if __name__ == "__main__":

@@ -9,7 +9,10 @@ writes files, in seed order, so results are the same for any number of workers o
 A worker process that dies (killed, out of memory) is restarted by Ray, builds its diagram
 again and reruns the task it held, which, being a function of its seed, gives the same result.
 The local Ray and every actor are stopped when the block ends, normally, on an error or on
-Ctrl-C: no Ray process outlives the command.
+Ctrl-C: no Ray process outlives the command. Starting and stopping a local Ray costs a few
+seconds a command (benchmarks/fanout.py); a user running many commands on one machine can start
+one with `ray start --head` and set RAY_ADDRESS, and each command then only joins it. (`ray stop`
+stops every Ray on the machine, a running command's private one too.)
 """
 
 import argparse

@@ -22,6 +22,51 @@ from hmlfd import DEFAULT_SCENARIO, REPO_ROOT  # noqa: E402 (after the thread co
 from hmlfd.world.scenario import load_scenario
 
 SCRIPTS = REPO_ROOT / "scripts"
+# Every process this session starts carries it (the xdist workers inherit the controller's), so
+# that the end of the session can tell its own Ray processes from anyone else's.
+SESSION_TAG = "HMLFD_TEST_SESSION"
+os.environ.setdefault(SESSION_TAG, f"{os.getpid()}-{time.time_ns()}")
+
+
+def tagged_processes(name: str, value: str) -> dict[int, str]:
+    """pid -> command line of every live process whose environment has name=value."""
+    found = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/environ", "rb") as f:
+                if f"{name}={value}".encode() not in f.read().split(b"\0"):
+                    continue
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                cmdline = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+            with open(f"/proc/{entry}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] == "Z":  # a zombie is gone, only not yet reaped
+                    continue
+        except OSError:  # ended while we looked, or not ours to read
+            continue
+        found[int(entry)] = cmdline
+    return found
+
+
+def _ray_processes() -> dict[int, str]:
+    return {pid: cmd for pid, cmd in tagged_processes(SESSION_TAG, os.environ[SESSION_TAG]).items()
+            if cmd.startswith("ray::") or "/ray/" in cmd or "raylet" in cmd or "gcs_server" in cmd}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """No Ray process outlives the tests that started it (issue 15): checked once, by the
+    controller, after every test process has ended."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    deadline = time.time() + 30.0  # a Ray that is still stopping
+    while _ray_processes() and time.time() < deadline:
+        time.sleep(0.5)
+    left = _ray_processes()
+    if left:
+        lines = "\n".join(f"  {pid}: {cmd[:120]}" for pid, cmd in sorted(left.items()))
+        print(f"\nRay processes left behind by the tests:\n{lines}", file=sys.stderr)
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
 def run_script(name, *args, timeout=600, check=False):

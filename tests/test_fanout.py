@@ -12,7 +12,7 @@ import uuid
 import numpy as np
 import pytest
 
-from conftest import SCRIPTS, run_script
+from conftest import SCRIPTS, run_script, tagged_processes
 from hmlfd import DIAGRAMS_DIR
 from hmlfd.grasping.pile_dataset import load_pile, pile_seeds, read_pile_file
 
@@ -37,24 +37,7 @@ def _pile_args(scenario, out, *more):
 
 
 def _tagged(tag: str) -> dict[int, str]:
-    """pid -> command line of every live process whose environment carries the tag."""
-    found = {}
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/environ", "rb") as f:
-                if f"{TAG}={tag}".encode() not in f.read().split(b"\0"):
-                    continue
-            with open(f"/proc/{entry}/cmdline", "rb") as f:
-                cmdline = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
-            with open(f"/proc/{entry}/stat") as f:
-                if f.read().rsplit(")", 1)[1].split()[0] == "Z":  # a zombie is gone, only not yet reaped
-                    continue
-        except OSError:  # ended while we looked, or not ours to read
-            continue
-        found[int(entry)] = cmdline
-    return found
+    return tagged_processes(TAG, tag)
 
 
 def _no_ray_left(tag: str, timeout: float = 30.0) -> None:
