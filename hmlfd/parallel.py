@@ -26,11 +26,6 @@ from hmlfd.errors import HmlfdError
 
 ADDRESS_ENV = "RAY_ADDRESS"  # Ray's own: the cluster its tools and ray.init() join
 RESTARTS = 3  # times a dead worker is started again (and its task rerun) before the command fails
-# Tasks handed to a worker at a time. One: a worker gets the next seed only when it is free, as
-# from a shared queue, so none sits idle at the end while another still holds a queued task; the
-# round trip between tasks is under a millisecond against seconds of simulation
-# (benchmarks/fanout.py).
-TASKS_PER_WORKER = 1
 
 
 class _JoinCluster(argparse.Action):
@@ -141,7 +136,10 @@ class RayPool:
         """fn(item) for every item, run on the workers, yielded in the items' order."""
         items = list(items)
         chunks = [items[i:i + chunksize] for i in range(0, len(items), chunksize)]
-        free = [a for a in self.actors for _ in range(TASKS_PER_WORKER)]
+        # one task a worker: it gets the next seed only when it is free, as from a shared queue,
+        # so none sits idle at the end while another still holds a queued task; the round trip
+        # between tasks is under a millisecond against seconds of simulation (benchmarks/fanout.py)
+        free = list(self.actors)
         pending, done, next_chunk, next_out = {}, {}, 0, 0
         while next_out < len(chunks):
             while free and next_chunk < len(chunks):

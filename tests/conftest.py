@@ -49,9 +49,19 @@ def tagged_processes(name: str, value: str) -> dict[int, str]:
     return found
 
 
-def _ray_processes() -> dict[int, str]:
-    return {pid: cmd for pid, cmd in tagged_processes(SESSION_TAG, os.environ[SESSION_TAG]).items()
-            if cmd.startswith("ray::") or "/ray/" in cmd or "raylet" in cmd or "gcs_server" in cmd}
+def lingering(name: str, value: str, timeout: float = 30.0, keep=lambda cmdline: True) -> dict[int, str]:
+    """tagged_processes(name, value) whose command line `keep` accepts, after waiting up to
+    `timeout` s for them to end (a Ray that is still stopping)."""
+    deadline = time.time() + timeout
+    while True:
+        left = {pid: cmd for pid, cmd in tagged_processes(name, value).items() if keep(cmd)}
+        if not left or time.time() >= deadline:
+            return left
+        time.sleep(0.5)
+
+
+def _is_ray(cmdline: str) -> bool:
+    return cmdline.startswith("ray::") or "/ray/" in cmdline or "raylet" in cmdline or "gcs_server" in cmdline
 
 
 def pytest_sessionfinish(session, exitstatus):
@@ -59,10 +69,7 @@ def pytest_sessionfinish(session, exitstatus):
     controller, after every test process has ended."""
     if os.environ.get("PYTEST_XDIST_WORKER"):
         return
-    deadline = time.time() + 30.0  # a Ray that is still stopping
-    while _ray_processes() and time.time() < deadline:
-        time.sleep(0.5)
-    left = _ray_processes()
+    left = lingering(SESSION_TAG, os.environ[SESSION_TAG], keep=_is_ray)
     if left:
         lines = "\n".join(f"  {pid}: {cmd[:120]}" for pid, cmd in sorted(left.items()))
         print(f"\nRay processes left behind by the tests:\n{lines}", file=sys.stderr)
@@ -242,6 +249,16 @@ def tiny_policy(two_demos, tmp_path_factory):
     root, metrics = made_once(tmp_path_factory, "policy", lambda root: train_policy([two_demos], root / "bundle",
                                                                                      schedule=tiny))
     return root / "bundle", metrics
+
+
+def small_pile_scenario(folder):
+    """diagrams/piles.yaml with 4 nuts and 3 cups a pile (fast to settle), written into `folder`."""
+    from hmlfd import DIAGRAMS_DIR
+
+    text = (DIAGRAMS_DIR / "piles.yaml").read_text().replace("counts: {cup: 15, nut: 40}", "counts: {cup: 3, nut: 4}")
+    path = folder / "small_piles.yaml"
+    path.write_text(text)
+    return path
 
 
 def in_ci() -> bool:

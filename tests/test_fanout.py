@@ -12,9 +12,8 @@ import uuid
 import numpy as np
 import pytest
 
-from conftest import SCRIPTS, run_script, tagged_processes
-from hmlfd import DIAGRAMS_DIR
-from hmlfd.grasping.pile_dataset import load_pile, pile_seeds, read_pile_file
+from conftest import SCRIPTS, lingering, run_script, small_pile_scenario, tagged_processes
+from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
 
 TAG = "HMLFD_FANOUT_TEST_TAG"  # marks the processes of one test, so it touches no other test's
 SEED, PILES = 5, 5
@@ -24,9 +23,7 @@ SEED, PILES = 5, 5
 def small_piles(tmp_path_factory):
     """The small pile scene and its piles made in one process, the reference every run must equal."""
     folder = tmp_path_factory.mktemp("fanout")
-    scenario = folder / "small_piles.yaml"
-    scenario.write_text((DIAGRAMS_DIR / "piles.yaml").read_text().replace("counts: {cup: 15, nut: 40}",
-                                                                           "counts: {cup: 3, nut: 4}"))
+    scenario = small_pile_scenario(folder)
     reference = folder / "one_worker.h5"
     run_script("generate_piles.py", *_pile_args(scenario, reference), check=True)
     return scenario, reference
@@ -40,11 +37,9 @@ def _tagged(tag: str) -> dict[int, str]:
     return tagged_processes(TAG, tag)
 
 
-def _no_ray_left(tag: str, timeout: float = 30.0) -> None:
-    deadline = time.time() + timeout
-    while _tagged(tag) and time.time() < deadline:
-        time.sleep(0.5)
-    assert not _tagged(tag), f"processes left behind: {_tagged(tag)}"
+def _no_ray_left(tag: str) -> None:
+    left = lingering(TAG, tag)
+    assert not left, f"processes left behind: {left}"
 
 
 def _ctrl_c_as_in_a_terminal():
@@ -76,7 +71,7 @@ def _wait_for_piles(path, count, proc, timeout=300.0) -> None:
 
 
 def _assert_same_piles(path, reference, count=PILES) -> None:
-    assert pile_seeds(path) == pile_seeds(reference)[:count] == list(range(SEED, SEED + count))
+    assert read_pile_file(path)["seeds"] == read_pile_file(reference)["seeds"][:count] == list(range(SEED, SEED + count))
     for name in read_pile_file(path)["piles"]:
         a, b = load_pile(path, name), load_pile(reference, name)
         for key in ("poses", "free", "usable", "grid", "cells", "classes", "grasp_of_cell"):

@@ -6,6 +6,7 @@ import pytest
 from hmlfd import DIAGRAMS_DIR
 from hmlfd.errors import HmlfdError
 from hmlfd.grasping.piles import build_pile_diagram, generate_pile, load_pile_scenario
+from conftest import small_pile_scenario
 
 
 def test_pile_settles_inside_the_bin_and_is_imaged(small_nut_piles):
@@ -187,20 +188,13 @@ def test_stage_labels_of_a_known_grasp():
     assert not usable(free, grasp_geometry(edge, pairs, X_WBin))[0, 0]
 
 
-def _small_scenario(tmp_path):
-    text = (DIAGRAMS_DIR / "piles.yaml").read_text().replace("counts: {cup: 15, nut: 40}", "counts: {cup: 3, nut: 4}")
-    path = tmp_path / "small_piles.yaml"
-    path.write_text(text)
-    return path
-
-
 def test_generate_piles_command(tmp_path):
     import h5py
 
     from conftest import last_json, run_in_process, run_script
     from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
 
-    scenario = _small_scenario(tmp_path)
+    scenario = small_pile_scenario(tmp_path)
     one, two = tmp_path / "one.h5", tmp_path / "two.h5"
     proc = run_script("generate_piles.py", "--object", "nut", "--num-piles", 3, "--seed", 5, "--out", one,
                       "--scenario", scenario, "--flush-every", 2, "--figure", tmp_path / "labels.png", "--json",
@@ -267,7 +261,7 @@ def test_relabel_restores_the_labels_of_older_rules(tmp_path):
 
     fresh, old = tmp_path / "fresh.h5", tmp_path / "old.h5"
     run_script("generate_piles.py", "--object", "nut", "--num-piles", 2, "--seed", 11, "--out", fresh,
-               "--scenario", _small_scenario(tmp_path), check=True)
+               "--scenario", small_pile_scenario(tmp_path), check=True)
     shutil.copyfile(fresh, old)
     with h5py.File(old, "a") as f:  # other rules' labels: every grasp usable, no positive cell
         f.attrs["label_version"] = 1
@@ -351,7 +345,7 @@ def test_terminated_generator_keeps_every_finished_pile(tmp_path):
 
     out = tmp_path / "piles.h5"
     cmd = [sys.executable, str(REPO_ROOT / "scripts" / "generate_piles.py"), "--object", "nut", "--num-piles", 50,
-           "--seed", 40, "--out", out, "--scenario", _small_scenario(tmp_path), "--flush-every", 100]
+           "--seed", 40, "--out", out, "--scenario", small_pile_scenario(tmp_path), "--flush-every", 100]
     proc = subprocess.Popen(list(map(str, cmd)), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.time() + 300

@@ -16,7 +16,7 @@ from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable
 from hmlfd.grasping.figures import plot_pile_labels
 from hmlfd.grasping.labels import GRID, OFFSETS, YAW_BINS, PileLabels, label_pile
-from hmlfd.grasping.pile_dataset import append_piles, pile_seeds, read_pile_file
+from hmlfd.grasping.pile_dataset import append_piles, read_pile_file
 from hmlfd.grasping.piles import build_pile_diagram, generate_pile, load_pile_scenario
 from hmlfd.parallel import add_fanout_arguments, worker_pool
 
@@ -116,11 +116,12 @@ def main(argv=None) -> int:
     header = None
     seeds = list(range(args.seed, args.seed + args.num_piles))
     if args.append and args.out.exists():
-        attrs = read_pile_file(args.out)["attrs"]
+        existing = read_pile_file(args.out)
+        attrs = existing["attrs"]
         if attrs["object"] != args.object or attrs["scenario"] != yaml_dump_typed(scenario):
             raise HmlfdError(f"--append: {args.out} holds {attrs['object']} piles of another scenario or object; "
                              "use another --out")
-        kept = set(pile_seeds(args.out))
+        kept = set(existing["seeds"])
         seeds = [seed for seed in seeds if seed not in kept]
         print(f"--append: {args.out} has {args.num_piles - len(seeds)} of these {args.num_piles} piles; "
               f"generating the other {len(seeds)}", flush=True)

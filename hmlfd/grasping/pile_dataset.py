@@ -57,8 +57,8 @@ def append_piles(path: Path, records: list, header: dict, start_new: bool = Fals
 
 
 def read_pile_file(path: Path, any_labels: bool = False) -> dict:
-    """Header attrs and pile names of a pile dataset; a file that is not one, or (unless
-    `any_labels`) one labelled by older rules, is a one-line error."""
+    """Header attrs, pile names and their seeds (in file order) of a pile dataset; a file that
+    is not one, or (unless `any_labels`) one labelled by older rules, is a one-line error."""
     with read_hdf5(path, "pile dataset") as f:
         if "piles" not in f or "object" not in f.attrs:
             raise HmlfdError(f"{path} is an HDF5 file but not an hmlfd pile dataset")
@@ -67,19 +67,13 @@ def read_pile_file(path: Path, any_labels: bool = False) -> dict:
             missing = [k for k in PILE_KEYS if k not in f["piles"][name]]
             if missing:
                 raise HmlfdError(f"{path}: {name} is incomplete (missing {missing})")
+        seeds = [int(f["piles"][name].attrs["seed"]) for name in names]
         attrs = dict(f.attrs)
     version = int(attrs.get("label_version", 1))
     if version != LABEL_VERSION and not any_labels:
         raise HmlfdError(f"{path} has labels of version {version}, this hmlfd makes version {LABEL_VERSION}: "
                          f"run scripts/relabel_piles.py --data {path}")
-    return {"attrs": attrs, "piles": names}
-
-
-def pile_seeds(path: Path) -> list[int]:
-    """The seed of every pile in a pile dataset, in file order."""
-    info = read_pile_file(path, any_labels=True)
-    with h5py.File(path, "r") as f:
-        return [int(f["piles"][name].attrs["seed"]) for name in info["piles"]]
+    return {"attrs": attrs, "piles": names, "seeds": seeds}
 
 
 def load_pile(path: Path, name: str) -> dict:
