@@ -17,6 +17,7 @@ COMMANDS = {
     "relabel-piles": ("hmlfd.grasping.relabel", "label existing piles again with the current grasp labels"),
     "train-gpn": ("hmlfd.grasping.train", "train the grasp proposal network (a grasp skill)"),
     "evaluate-grasping": ("hmlfd.grasping.evaluate", "pick from held-out piles with the skill and the baselines"),
+    "grasp-curve": ("hmlfd.grasping.curve", "plot a grasp skill's executed success against its training piles"),
     "train-policy": ("hmlfd.learning.train_policy", "train the encoder and the combined LSTM (a policy bundle)"),
     "learn-places": ("hmlfd.learning.places", "learn the hierarchy's place skills from the demonstrations' releases"),
     "segment-baselines": ("hmlfd.learning.segment_baselines", "statistical segmentation baselines for the action types"),

@@ -114,3 +114,30 @@ def test_mirror_augmentation_matches_the_mirrored_geometry():
     assert grids[2, 14, 0] == 1 and grids[4, 0, 14] == 1 and grids[6, 14, 14] == 1  # each mirror moves the cell
     assert torch.equal(big["x1"][2], torch.flip(part["x1"][0], [1]))  # image rows reversed
     assert torch.equal(big["x2"][9], torch.flip(part["x2"][0], [1, 2]))
+
+
+def test_the_skill_averages_its_mirrors_and_is_scored_on_its_validation_piles(tiny_nut_skill):
+    """Stage 2 answers a mirrored crop with the mirrored grasp (the mean over the bin's mirrors),
+    a skill trained without mirrors proposes from the image alone, and training scores the whole
+    skill on its validation piles."""
+    import json
+
+    from hmlfd.grasping.labels import mirror_class
+    from hmlfd.grasping.proposal import GraspProposal, load_skill
+
+    library, piles = tiny_nut_skill
+    cfg, stage1, stage2, meta = load_skill(library, "nut")
+    proposal = GraspProposal(cfg, stage1, stage2, meta)
+    assert len(proposal.views) == 4  # the pile camera looks straight down on the bin's centre
+    assert len(GraspProposal(cfg, stage1, stage2, meta, mirrors=False).views) == 1
+    assert len(GraspProposal(cfg, stage1, stage2, {**meta, "mirror_flips": {}}).views) == 1  # --no-augment
+    crops = torch.rand(3, 1, cfg.crop_size, cfg.crop_size)
+    p, h = proposal._refine(crops)
+    assert np.allclose(p.sum(axis=1), 1.0, atol=1e-5)
+    for view in proposal.views:
+        p_m, h_m = proposal._refine(torch.flip(crops, proposal._image_axes(view, 2)))
+        np.testing.assert_allclose(p_m, p[:, mirror_class(np.arange(486), *view)], atol=1e-6)
+        np.testing.assert_allclose(h_m, h, atol=1e-5)
+
+    valid = json.loads((library / "nut" / "metrics.json").read_text())["valid"]
+    assert valid["proposal_piles"] == 1 and 0.0 <= valid["proposal_hit_rate"] <= 1.0

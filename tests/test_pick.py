@@ -124,6 +124,27 @@ def test_evaluate_grasping_command(tmp_path, tiny_nut_skill):
     html = (tmp_path / "pick.html").read_text()
     assert len(html) > 100_000 and "meshcat" in html.lower()
 
+    # the learning curve from this run's result, which says how many piles its skill trained on
+    import json
+
+    assert summary["skill_train_piles"] == 2  # the tiny skill: 3 piles, 1 of them for validation
+    result = tmp_path / "result.json"
+    result.write_text(json.dumps(summary))
+    older = tmp_path / "older.json"
+    older.write_text(json.dumps({k: v for k, v in summary.items() if k != "skill_train_piles"}))
+    curve = tmp_path / "curve.png"
+    proc = run_in_process("plot_grasp_curve.py", "--result", result, "--result", f"20={older}", "--result",
+                          f"other recipe:{result}", "--out", curve, "--json")
+    assert proc.returncode == 0, proc.stderr
+    points = last_json(proc.stdout)["points"]
+    assert [(pt["series"], pt["train_piles"]) for pt in points] == [("gpn", 2), ("gpn", 20), ("other recipe", 2)]
+    assert points[0]["gpn"] == summary["methods"]["gpn"]["successes"]
+    assert curve.read_bytes()[:4] == b"\x89PNG"
+    for args, expect in (((older,), "does not say how many piles"), ((tmp_path / "nowhere.json",), "no such file"),
+                         ((f"x={result}",), "PILES must be a positive whole number"), ((curve,), "is not JSON")):
+        bad = run_in_process("plot_grasp_curve.py", *[a for r in args for a in ("--result", r)], "--out", tmp_path / "c.png")
+        assert bad.returncode == 2 and expect in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+
 
 def test_evaluate_grasping_bad_input(tmp_path, tiny_nut_skill):
     library, _ = tiny_nut_skill

@@ -225,7 +225,10 @@ def main(argv=None) -> int:
     if "gpn" in methods:
         if args.skill is None:
             raise HmlfdError("--skill is needed for the gpn method (or leave gpn out of --methods)")
-        load_skill(args.skill, args.object)  # a missing or mismatched skill fails now, not in a worker
+        # a missing or mismatched skill fails now, not in a worker; its training piles go in the JSON
+        train_piles = load_skill(args.skill, args.object)[3].get("metrics", {}).get("train_piles")
+    else:
+        train_piles = None
     if args.piles is not None:
         info = read_pile_file(args.piles)
         if info["attrs"]["object"] != args.object:
@@ -251,7 +254,8 @@ def main(argv=None) -> int:
     interrupted = False
 
     def document() -> dict:
-        return summarize(run.records(jobs), methods, args.object, time.perf_counter() - start)
+        summary = summarize(run.records(jobs), methods, args.object, time.perf_counter() - start)
+        return summary if train_piles is None else {**summary, "skill_train_piles": train_piles}
 
     def finished(result: dict) -> None:
         run.add(result)

@@ -136,6 +136,19 @@ def decode_class(cls: int, row: int, col: int, half_size) -> tuple[np.ndarray, f
     return xy, (k + 0.5) * np.pi / YAW_BINS
 
 
+def mirror_class(cls: np.ndarray, flip_rows: bool, flip_cols: bool) -> np.ndarray:
+    """Stage-2 classes of the mirrored crops: offsets mirror, and one mirror turns a yaw into -yaw."""
+    cell_ij, k = np.divmod(np.asarray(cls), YAW_BINS)
+    i, j = np.divmod(cell_ij, OFFSETS)
+    if flip_rows:
+        i = OFFSETS - 1 - i
+    if flip_cols:
+        j = OFFSETS - 1 - j
+    if flip_rows != flip_cols:
+        k = YAW_BINS - 1 - k
+    return (i * OFFSETS + j) * YAW_BINS + k
+
+
 @dataclass
 class PileLabels:
     grid: np.ndarray  # (15, 15) uint8 multi-hot

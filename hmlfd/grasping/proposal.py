@@ -4,7 +4,10 @@ Inputs:  depth (ImageDepth32F from the overhead camera), camera_pose (RigidTrans
 Outputs: grasp_pose (RigidTransform: tcp pose in the world, approaching straight down),
          grasp_score (1: stage-1 probability x stage-2 probability of the chosen grasp, 0 if none).
 Coarse to fine as in the thesis: stage 1 scores the 15 x 15 cells, the best cells above the
-threshold are cropped, stage 2 refines each to a centre and yaw, the best product wins.
+threshold are cropped, stage 2 refines each to a centre, a yaw and a height, and the best
+product of the two stages wins. Where the skill was trained on a camera that
+looks straight down on the bin's centre, each stage's answer is the mean over the image and its
+three mirrors (the mirrors it was trained on).
 
 The skill library is a folder with one sub-folder per object kind, each what
 `train_gpn.py --out <library>/<object>` writes; `load_skill(library, object)` finds one by name.
@@ -21,7 +24,7 @@ from pydrake.systems.sensors import ImageDepth32F
 
 from hmlfd.errors import HmlfdError
 from hmlfd.grasping.gpn import crop, height_map, load_gpn
-from hmlfd.grasping.labels import GRID, cell_centre, decode_class
+from hmlfd.grasping.labels import GRID, NUM_CLASSES, cell_centre, decode_class, mirror_class
 from hmlfd.grasping.piles import project
 
 MAX_CELLS = 8  # stage-1 cells refined by stage 2, best first
@@ -48,8 +51,13 @@ def load_skill(path: Path, object_name: str):
 class GraspProposal:
     """The GPN's inference on one depth image, outside any diagram (the system wraps it)."""
 
-    def __init__(self, cfg, stage1, stage2, meta):
+    def __init__(self, cfg, stage1, stage2, meta, mirrors: bool = True):
         self.cfg, self.stage1, self.stage2, self.meta = cfg, stage1, stage2, meta
+        # (flip grid rows, flip grid columns) of each view averaged; the image axis each flips
+        self.flips = dict(meta.get("mirror_flips") or {}) if mirrors else {}
+        self.views = ([(False, False), (True, False), (False, True), (True, True)] if self.flips
+                      else [(False, False)])
+        self.class_of_mirror = [torch.from_numpy(mirror_class(np.arange(NUM_CLASSES), *view)) for view in self.views]
         for key in ("bin_pose", "bin_inner_half_size", "camera_X_WC", "camera_K", "floor_distance", "opening"):
             if key not in meta:
                 raise HmlfdError(f"grasp skill for {meta.get('object')!r} lacks {key!r}; retrain it with train_gpn.py")
@@ -66,7 +74,7 @@ class GraspProposal:
         depth = np.where(np.isfinite(depth), depth, 10.0)
         floor_distance = float(self.meta["floor_distance"])
         heights = height_map(depth, floor_distance, self.cfg.height_scale)
-        p1 = torch.sigmoid(self.stage1(torch.from_numpy(heights[None])))[0].numpy().reshape(GRID, GRID)
+        p1 = self._cell_probabilities(torch.from_numpy(heights[None]))
         order = np.argsort(p1.ravel())[::-1][:MAX_CELLS]
         cells = [divmod(int(i), GRID) for i in order if p1.ravel()[i] >= self.cfg.threshold]
         if not cells:
@@ -75,8 +83,7 @@ class GraspProposal:
         X_WBin = X_WC @ self.X_CBin
         pixels = [self._pixel(cell_centre(r, c, self.half), floor_z, X_WC, X_WBin) for r, c in cells]
         crops = torch.from_numpy(np.stack([crop(heights, uv, self.cfg.crop_size) for uv in pixels]))
-        logits, heights2 = self.stage2(crops)
-        p2 = torch.softmax(logits, dim=1).numpy()
+        p2, heights2 = self._refine(crops)
         best = int(np.argmax([p1[r, c] * p2[k].max() for k, (r, c) in enumerate(cells)]))
         r, c = cells[best]
         cls = int(p2[best].argmax())
@@ -87,6 +94,28 @@ class GraspProposal:
         yaw_W = yaw + float(X_WBin.rotation().ToRollPitchYaw().yaw_angle())
         R = RotationMatrix.MakeZRotation(yaw_W) @ RotationMatrix.MakeXRotation(np.pi)  # z down, x along the grasp
         return RigidTransform(R, p_W), float(p1[r, c] * p2[best, cls])
+
+    def _image_axes(self, view, offset: int) -> list[int]:
+        return [offset + self.flips[name] for name, on in zip(("rows", "cols"), view) if on]
+
+    @torch.no_grad()
+    def _cell_probabilities(self, images):
+        """(15, 15) stage-1 probabilities of one image (1, 1, H, W), the mean over its views."""
+        views = torch.cat([torch.flip(images, self._image_axes(view, 2)) for view in self.views])
+        grids = torch.sigmoid(self.stage1(views)).reshape(-1, GRID, GRID)
+        back = [torch.flip(grid, [k for k, on in enumerate(view) if on]) for grid, view in zip(grids, self.views)]
+        return torch.stack(back).mean(dim=0).numpy()
+
+    @torch.no_grad()
+    def _refine(self, crops):
+        """Stage 2 on crops (B, 1, c, c): class probabilities (B, 486) and heights (B,), the means
+        over the crops' views (a mirrored crop's class c is the original's mirror_class(c))."""
+        probabilities, heights = [], []
+        for view, classes in zip(self.views, self.class_of_mirror):
+            logits, height = self.stage2(torch.flip(crops, self._image_axes(view, 2)))
+            probabilities.append(torch.softmax(logits, dim=1)[:, classes])
+            heights.append(height)
+        return torch.stack(probabilities).mean(dim=0).numpy(), torch.stack(heights).mean(dim=0).numpy()
 
     def virtual_view(self, points_W: np.ndarray, centre_xy, floor_z: float):
         """(depth (H, W, 1), X_WC): the depth image the skill's overhead camera would take if its

@@ -18,9 +18,10 @@ from hmlfd.cli import ArgumentParser, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import write_text_atomically
 from hmlfd.grasping.gpn import PRESETS, Stage1Net, Stage2Net, crop, height_map, save_gpn
-from hmlfd.grasping.labels import GRID, OFFSETS, YAW_BINS, cell_centre, decode_class, grasp_geometry
+from hmlfd.grasping.labels import GRID, cell_centre, decode_class, grasp_geometry, mirror_class
 from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
 from hmlfd.grasping.piles import project
+from hmlfd.grasping.proposal import GraspProposal
 from hmlfd.training import fit
 
 VALID_EVERY = 10
@@ -55,19 +56,6 @@ def mirror_flips(pixels: np.ndarray, image_size: int, tolerance: float = 0.75) -
     return flips if len(flips) == 2 and flips["rows"] != flips["cols"] else {}
 
 
-def mirror_class(cls: np.ndarray, flip_rows: bool, flip_cols: bool) -> np.ndarray:
-    """Stage-2 classes of the mirrored crops: offsets mirror, and one mirror turns a yaw into -yaw."""
-    cell_ij, k = np.divmod(np.asarray(cls), YAW_BINS)
-    i, j = np.divmod(cell_ij, OFFSETS)
-    if flip_rows:
-        i = OFFSETS - 1 - i
-    if flip_cols:
-        j = OFFSETS - 1 - j
-    if flip_rows != flip_cols:
-        k = YAW_BINS - 1 - k
-    return (i * OFFSETS + j) * YAW_BINS + k
-
-
 def augment_with_mirrors(part: dict, flips: dict) -> dict:
     """The training split plus its three mirror images of the bin (x, y and both): 4x the data."""
     if not flips:
@@ -100,8 +88,8 @@ def pile_opening(attrs) -> float:
 def load_training_data(paths, cfg, max_piles: int | None = None):
     """Stage-1 and stage-2 arrays from pile files (their first `max_piles` piles, in file order,
     when given), split into train and validation piles."""
-    split = {"train": {"x1": [], "y1": [], "x2": [], "y2": [], "h2": [], "truth": []},
-             "valid": {"x1": [], "y1": [], "x2": [], "y2": [], "h2": [], "truth": []}}
+    split = {"train": {"x1": [], "y1": [], "x2": [], "y2": [], "h2": [], "truth": [], "piles": []},
+             "valid": {"x1": [], "y1": [], "x2": [], "y2": [], "h2": [], "truth": [], "piles": []}}
     object_name, header = None, None
     infos = [(path, read_pile_file(path)) for path in paths]
     total = sum(len(info["piles"]) for _, info in infos)
@@ -133,6 +121,7 @@ def load_training_data(paths, cfg, max_piles: int | None = None):
                 raise HmlfdError(f"{path}:{name}: depth image has NaN or inf")
             held_out = count % VALID_EVERY == VALID_EVERY - 1 or (total < VALID_EVERY and count == total - 1)
             part = split["valid" if held_out else "train"]
+            part["piles"].append((path, name))
             count += 1
             heights = height_map(pile["depth"], attrs["floor_distance"], cfg.height_scale)
             part["x1"].append(heights)
@@ -191,6 +180,55 @@ def evaluate(stage1, stage2, part, cfg, half) -> dict:
     return out
 
 
+# A proposal "hits" when a usable labelled grasp lies this close to it: the open fingers clear a
+# nut's grasp pair by 6 mm a side, a nut's grasps lie 60 degrees apart, and the pads reach 10 mm.
+HIT_CENTRE_MM, HIT_YAW_DEG, HIT_HEIGHT_MM = 5.0, 15.0, 5.0
+
+
+def score_proposals(proposal, piles) -> dict:
+    """How the whole skill (stage 1's cell, stage 2's centre, yaw and height, as GraspProposal
+    picks them) does on labelled piles, without simulating: for each pile, the distance from the
+    proposed grasp to the nearest usable labelled grasp. The piles' `hit_rate` is what an executed
+    pick relies on; the per-pile rows say which part missed. `piles`: (file, pile name) pairs."""
+    rows, headers = [], {}
+    for path, name in piles:
+        if path not in headers:
+            headers[path] = read_pile_file(path)["attrs"]
+        attrs = headers[path]
+        X_WBin = RigidTransform(np.asarray(attrs["bin_pose"]))
+        X_WC = RigidTransform(np.asarray(attrs["camera_X_WC"]))
+        floor_in_bin = attrs["camera_X_WC"][2, 3] - attrs["floor_distance"] - attrs["bin_pose"][2, 3]
+        pile = load_pile(path, name)
+        X, score = proposal.propose(pile["depth"], X_WC)
+        row = {"seed": int(pile["seed"]), "score": round(float(score), 4), "proposed": X is not None}
+        ok = np.asarray(pile["usable"], dtype=bool)
+        if X is not None and ok.any():
+            geometry = grasp_geometry(pile["poses"], attrs["grasp_pairs"], X_WBin)
+            p_bin = X_WBin.inverse() @ X.translation()
+            x_axis = (X_WBin.inverse().rotation() @ X.rotation()).matrix()[:, 0]
+            yaw = np.mod(np.arctan2(x_axis[1], x_axis[0]), np.pi)
+            centres, yaws = geometry.centres[ok], geometry.yaws[ok]
+            xy_mm = 1000 * np.hypot(*(centres[:, :2] - p_bin[:2]).T)
+            d = np.abs(yaws - yaw) % np.pi
+            yaw_deg = np.degrees(np.minimum(d, np.pi - d))
+            dz_mm = 1000 * ((p_bin[2] - floor_in_bin) - (centres[:, 2] - floor_in_bin))
+            k = int(np.argmin(xy_mm))  # the nearest usable grasp; a nut's others share its centre
+            near = xy_mm <= HIT_CENTRE_MM
+            row.update(centre_mm=round(float(xy_mm[k]), 2), height_mm=round(float(dz_mm[k]), 2),
+                       yaw_deg=round(float(yaw_deg[near].min() if near.any() else yaw_deg[k]), 1),
+                       hit=bool(np.any(near & (yaw_deg <= HIT_YAW_DEG) & (np.abs(dz_mm) <= HIT_HEIGHT_MM))))
+        else:
+            row["hit"] = False
+        rows.append(row)
+    scored = [r for r in rows if "centre_mm" in r]
+    return {
+        "piles": len(rows), "hit_rate": float(np.mean([r["hit"] for r in rows])) if rows else 0.0,
+        "median_centre_mm": float(np.median([r["centre_mm"] for r in scored])) if scored else None,
+        "median_abs_height_mm": float(np.median([abs(r["height_mm"]) for r in scored])) if scored else None,
+        "rows": rows,
+    }
+
+
 def train_gpn(paths, out_dir, preset="default", epochs=40, batch=32, lr=1e-3, seed=0, augment=True,
               max_piles: int | None = None) -> dict:
     if preset not in PRESETS:
@@ -201,8 +239,10 @@ def train_gpn(paths, out_dir, preset="default", epochs=40, batch=32, lr=1e-3, se
     train, valid = split["train"], split["valid"]
     if len(train["x2"]) == 0:
         raise HmlfdError("the training piles have no free grasp at all: nothing for stage 2 to learn")
-    flips, pixels = header.pop("mirror_flips"), header.pop("cell_pixels")
-    flips = flips if augment else {}
+    pixels = header.pop("cell_pixels")
+    if not augment:
+        header["mirror_flips"] = {}
+    flips = header["mirror_flips"]  # the skill keeps them: GraspProposal averages over the mirrors it learned
     evaluated = dict(train)
     train = augment_with_mirrors(train, flips)
     torch.manual_seed(seed)
@@ -222,8 +262,11 @@ def train_gpn(paths, out_dir, preset="default", epochs=40, batch=32, lr=1e-3, se
         "final_loss": {"stage1": losses1[-1], "stage2": losses2[-1]},
         "train": evaluate(stage1, stage2, evaluated, cfg, half),
         "valid": evaluate(stage1, stage2, valid, cfg, half),
-        "train_s": round(time.perf_counter() - start, 2),
     }
+    if valid["piles"]:  # the whole skill on the validation piles, as a pick would use it
+        proposals = score_proposals(GraspProposal(cfg, stage1, stage2, header), valid["piles"])
+        metrics["valid"].update({f"proposal_{key}": value for key, value in proposals.items() if key != "rows"})
+    metrics["train_s"] = round(time.perf_counter() - start, 2)
     # what the GraspProposalSystem needs to turn a class into a pose: the bin, the camera
     meta = {"object": object_name, **header, "data": [str(p) for p in paths], "metrics": json.loads(json.dumps(metrics))}
     save_gpn(out_dir, replace(cfg), stage1, stage2, meta)
@@ -244,7 +287,8 @@ def main(argv=None) -> int:
     p.add_argument("--max-piles", type=positive_int, metavar="N",
                    help="train and validate on the first N piles of the files only (a learning curve from one file)")
     p.add_argument("--no-augment", action="store_true",
-                   help="train on the piles as they are (default: also on the bin's three mirror images)")
+                   help="train on the piles as they are (default: also on the bin's three mirror images, and the "
+                   "skill's proposals are then the mean over an image's mirrors)")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
     args = p.parse_args(argv)
     if args.out.exists() and not args.out.is_dir():
@@ -253,7 +297,7 @@ def main(argv=None) -> int:
                         augment=not args.no_augment, max_piles=args.max_piles)
     v = metrics["valid"]
     print(f"{metrics['object']} GPN ({args.preset}) on {metrics['train_piles']} piles in {metrics['train_s']:.0f} s -> "
-          f"{args.out}; validation: " + ", ".join(f"{k} {val:.3g}" for k, val in v.items()))
+          f"{args.out}; validation: " + ", ".join(f"{k} {val:.3g}" for k, val in v.items() if val is not None))
     if args.json:
         print_json(metrics)
     return 0
