@@ -141,7 +141,8 @@ def test_evaluate_grasping_command(tmp_path, tiny_nut_skill):
     assert points[0]["gpn"] == summary["methods"]["gpn"]["successes"]
     assert curve.read_bytes()[:4] == b"\x89PNG"
     for args, expect in (((older,), "does not say how many piles"), ((tmp_path / "nowhere.json",), "no such file"),
-                         ((f"x={result}",), "PILES must be a positive whole number"), ((curve,), "is not JSON")):
+                         ((f"x={result}",), "PILES must be a positive whole number"), ((curve,), "is not JSON"),
+                         ((tmp_path,), "Is a directory")):
         bad = run_in_process("plot_grasp_curve.py", *[a for r in args for a in ("--result", r)], "--out", tmp_path / "c.png")
         assert bad.returncode == 2 and expect in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
 

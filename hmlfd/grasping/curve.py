@@ -32,6 +32,8 @@ def read_point(spec: str) -> dict:
         result = json.loads(path.read_text())
     except FileNotFoundError:
         raise HmlfdError(f"--result {path}: no such file") from None
+    except OSError as e:  # a folder, no permission
+        raise HmlfdError(f"--result {path}: {e.strerror or e}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise HmlfdError(f"--result {path} is not JSON ({e})") from None
     if not isinstance(result, dict) or "methods" not in result or "n" not in result:
@@ -56,7 +58,7 @@ def read_point(spec: str) -> dict:
 def plot_curve(points: list, out: Path, title: str) -> Path:
     points = sorted(points, key=lambda p: p["train_piles"])
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    x = [p["train_piles"] for p in points]
+    x = sorted({p["train_piles"] for p in points})
     series = list(dict.fromkeys(p["series"] for p in points))
     for k, name in enumerate(series):
         mine = [p for p in points if p["series"] == name]
