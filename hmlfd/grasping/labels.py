@@ -149,6 +149,12 @@ def mirror_class(cls: np.ndarray, flip_rows: bool, flip_cols: bool) -> np.ndarra
     return (i * OFFSETS + j) * YAW_BINS + k
 
 
+def mirror_image_axes(flips: dict, flip_rows: bool, flip_cols: bool, offset: int = 2) -> list[int]:
+    """Tensor axes to flip for a mirror of the grid's rows and/or columns, given which image axis
+    mirrors each (`flips`, as train.mirror_flips finds them); `offset`: the axes before the image's."""
+    return [offset + flips[name] for name, on in (("rows", flip_rows), ("cols", flip_cols)) if on]
+
+
 @dataclass
 class PileLabels:
     grid: np.ndarray  # (15, 15) uint8 multi-hot

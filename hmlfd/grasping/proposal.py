@@ -24,7 +24,7 @@ from pydrake.systems.sensors import ImageDepth32F
 
 from hmlfd.errors import HmlfdError
 from hmlfd.grasping.gpn import crop, height_map, load_gpn
-from hmlfd.grasping.labels import GRID, NUM_CLASSES, cell_centre, decode_class, mirror_class
+from hmlfd.grasping.labels import GRID, NUM_CLASSES, cell_centre, decode_class, mirror_class, mirror_image_axes
 from hmlfd.grasping.piles import project
 
 MAX_CELLS = 8  # stage-1 cells refined by stage 2, best first
@@ -96,7 +96,7 @@ class GraspProposal:
         return RigidTransform(R, p_W), float(p1[r, c] * p2[best, cls])
 
     def _image_axes(self, view, offset: int) -> list[int]:
-        return [offset + self.flips[name] for name, on in zip(("rows", "cols"), view) if on]
+        return mirror_image_axes(self.flips, *view, offset=offset)
 
     @torch.no_grad()
     def _cell_probabilities(self, images):

@@ -18,7 +18,7 @@ from hmlfd.cli import ArgumentParser, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import write_text_atomically
 from hmlfd.grasping.gpn import PRESETS, Stage1Net, Stage2Net, crop, height_map, save_gpn
-from hmlfd.grasping.labels import GRID, cell_centre, decode_class, grasp_geometry, mirror_class
+from hmlfd.grasping.labels import GRID, cell_centre, decode_class, grasp_geometry, mirror_class, mirror_image_axes
 from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
 from hmlfd.grasping.piles import project
 from hmlfd.grasping.proposal import GraspProposal
@@ -62,7 +62,7 @@ def augment_with_mirrors(part: dict, flips: dict) -> dict:
         return part
     out = {key: [part[key]] for key in ("x1", "y1", "x2", "y2", "h2")}
     for flip_rows, flip_cols in ((True, False), (False, True), (True, True)):
-        image_axes = [2 + flips[name] for name, on in (("rows", flip_rows), ("cols", flip_cols)) if on]
+        image_axes = mirror_image_axes(flips, flip_rows, flip_cols)
         grid_axes = [1 + k for k, on in enumerate((flip_rows, flip_cols)) if on]
         out["x1"].append(torch.flip(part["x1"], image_axes))
         out["y1"].append(torch.flip(part["y1"].reshape(-1, GRID, GRID), grid_axes).reshape(-1, GRID * GRID))
@@ -193,11 +193,10 @@ def score_proposals(proposal, piles) -> dict:
     rows, headers = [], {}
     for path, name in piles:
         if path not in headers:
-            headers[path] = read_pile_file(path)["attrs"]
-        attrs = headers[path]
-        X_WBin = RigidTransform(np.asarray(attrs["bin_pose"]))
-        X_WC = RigidTransform(np.asarray(attrs["camera_X_WC"]))
-        floor_in_bin = attrs["camera_X_WC"][2, 3] - attrs["floor_distance"] - attrs["bin_pose"][2, 3]
+            attrs = read_pile_file(path)["attrs"]
+            headers[path] = (attrs, RigidTransform(np.asarray(attrs["bin_pose"])),
+                             RigidTransform(np.asarray(attrs["camera_X_WC"])))
+        attrs, X_WBin, X_WC = headers[path]
         pile = load_pile(path, name)
         X, score = proposal.propose(pile["depth"], X_WC)
         row = {"seed": int(pile["seed"]), "score": round(float(score), 4), "proposed": X is not None}
@@ -211,7 +210,7 @@ def score_proposals(proposal, piles) -> dict:
             xy_mm = 1000 * np.hypot(*(centres[:, :2] - p_bin[:2]).T)
             d = np.abs(yaws - yaw) % np.pi
             yaw_deg = np.degrees(np.minimum(d, np.pi - d))
-            dz_mm = 1000 * ((p_bin[2] - floor_in_bin) - (centres[:, 2] - floor_in_bin))
+            dz_mm = 1000 * (p_bin[2] - centres[:, 2])
             k = int(np.argmin(xy_mm))  # the nearest usable grasp; a nut's others share its centre
             near = xy_mm <= HIT_CENTRE_MM
             row.update(centre_mm=round(float(xy_mm[k]), 2), height_mm=round(float(dz_mm[k]), 2),
