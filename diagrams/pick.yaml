@@ -59,3 +59,7 @@ pick:
   success_lift: 0.10             # m an object must rise ...
   hold_time: 1.0                 # ... and stay up this long, gripper closed, to count
   max_time: 15.0                 # s of simulated time before a pick is called failed
+  # N per finger, in place of the RG2's 40 N: at 5 ms the full force pushed a finger 9 mm into a
+  # cup's 6 mm wall and through it, closing on nothing (docs/grasping.md, "Fingers through a cup
+  # wall"). Nuts keep 40 N.
+  grip_force: {cup: 15}

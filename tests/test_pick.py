@@ -1,5 +1,7 @@
 """The pick-from-pile diagram in real physics, and the evaluate_grasping command."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RotationMatrix
@@ -106,6 +108,48 @@ def test_a_pile_of_cups_gets_a_pick_diagram(tmp_path):
     piles = build_pile_diagram(pile_scenario, "cup")
     depth, _, _ = overhead_view(pd, pile_in_pick_world(pd, pile_record(piles, 3)["poses"], piles.bin_pose))
     assert np.isfinite(depth).all() and depth.min() < 0.70  # a cup stands out of the bin floor (0.74 m away)
+
+
+def test_the_fingers_stop_at_a_cups_wall_and_lift_it():
+    """Held-out dense pile 900001: the oracle grips an upright cup on the bin floor across its
+    rim. At the RG2's full 40 N a finger squeezed 9 mm into the 6 mm wall at 5 ms, went through
+    and closed on nothing; diagrams/pick.yaml's lower grip force for cups stops the fingers at the
+    wall, and the cup comes up."""
+    from hmlfd.grasping.piles import build_pile_diagram
+
+    scenario, pile_scenario = load_pick_scenario()
+    piles = build_pile_diagram(pile_scenario, "cup")
+    pd = build_pick_diagram(scenario, pile_scenario, "cup")
+    assert [a.effort_limit() for a in _finger_actuators(pd)] == [scenario.pick.grip_force["cup"]] * 2
+    pile = pile_record(piles, 900001)
+    poses = pile_in_pick_world(pd, pile["poses"], piles.bin_pose)
+    grasp = oracle_grasp(poses, pile["usable"], pile["free"], piles.grasp_points.pairs(), piles.bin_pose, pile["poses"])
+    target = min(range(len(poses)), key=lambda k: np.linalg.norm(poses[k].translation()[:2] - grasp.translation()[:2]))
+    upright = poses[target].rotation().matrix()[2, 2] > np.cos(np.radians(5))
+    assert upright and (pd.X_WBin.inverse() @ poses[target]).translation()[2] < pile_scenario.bin_floor_height + 0.002
+    result = run_pick(pd, poses, grasp)
+    assert result.success, result.message
+    assert result.lifted_object == target
+
+
+def _finger_actuators(pd):
+    plant = pd.station.GetSubsystemByName("plant")
+    rg2 = plant.GetModelInstanceByName("rg2")
+    return [plant.get_joint_actuator(i) for i in plant.GetJointActuatorIndices(rg2)]
+
+
+def test_grip_force_is_per_object_and_checked(small_pick):
+    path, _, nut_pd = small_pick
+    scenario, pile_scenario = load_pick_scenario(path)
+    assert "nut" not in scenario.pick.grip_force  # nuts keep the model's 40 N
+    assert [a.effort_limit() for a in _finger_actuators(nut_pd)] == [40.0, 40.0]
+    bad = path.parent / "bad_force.yaml"  # beside the small pile scenario it names
+    bad.write_text(path.read_text().replace("grip_force: {cup:", "grip_force: {bolt: 10, cup:"))
+    with pytest.raises(HmlfdError, match="grip_force names bolt"):
+        load_pick_scenario(bad)
+    too_strong = replace(scenario, pick=replace(scenario.pick, grip_force={"nut": 80.0}))
+    with pytest.raises(HmlfdError, match="station.gripper.force 80.0 N"):
+        build_pick_diagram(too_strong, pile_scenario, "nut")
 
 
 def test_evaluate_grasping_command(tmp_path, tiny_nut_skill):

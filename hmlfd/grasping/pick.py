@@ -50,6 +50,10 @@ class PickConfig:
     # stay fully simulated. 0 simulates every object.
     free_radius: float = 0.12
     update_period: float = 0.02  # s between the controller's plan checks
+    # Per-object grip force (N per finger) in place of station.gripper.force: the RG2's force is
+    # set per job, and a cup's thin wall wants less than a nut (docs/grasping.md, "Fingers
+    # through a cup wall").
+    grip_force: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -68,7 +72,11 @@ def load_pick_scenario(path: str | Path = DEFAULT_PICK_SCENARIO) -> tuple[PickSc
         raise HmlfdError(f"pick scenario {path}: {problem}")
     if scenario.pick.success_lift >= scenario.pick.motion.lift_height:
         raise HmlfdError(f"pick scenario {path}: pick.motion.lift_height must exceed pick.success_lift")
-    return scenario, load_pile_scenario(path.parent / scenario.pile_scenario)
+    pile_scenario = load_pile_scenario(path.parent / scenario.pile_scenario)
+    if unknown := sorted(set(scenario.pick.grip_force) - set(pile_scenario.pile.counts)):
+        raise HmlfdError(f"pick scenario {path}: pick.grip_force names {', '.join(unknown)}, not in the pile "
+                         f"scenario's objects ({', '.join(sorted(pile_scenario.pile.counts))})")
+    return scenario, pile_scenario
 
 
 # ---- the controller -------------------------------------------------------------------------
@@ -199,7 +207,10 @@ def build_pick_diagram(scenario: PickScenario, pile_scenario: PileScenario, obje
     if object_name not in pile_scenario.pile.counts:
         known = ", ".join(sorted(pile_scenario.pile.counts))
         raise HmlfdError(f"unknown object {object_name!r} (the pile scenario knows: {known})")
-    station_scenario = Scenario(station=replace(scenario.station, directives=list(scenario.station.directives) + [
+    gripper = scenario.station.gripper
+    if object_name in scenario.pick.grip_force:
+        gripper = replace(gripper, force=scenario.pick.grip_force[object_name])
+    station_scenario = Scenario(station=replace(scenario.station, gripper=gripper, directives=list(scenario.station.directives) + [
         ModelDirective(add_model=AddModel(name=f"{object_name}_{k}", file=f"package://hmlfd/objects/{object_name}.sdf"))
         for k in range(pile_scenario.pile.counts[object_name])
     ]))

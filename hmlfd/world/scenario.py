@@ -53,6 +53,9 @@ class GripperConfig:
     kp: float = 2000.0
     kd: float = 20.0
     max_opening: float = 0.11
+    # Per-finger force limit, N (the RG2's grip force is set per job, 3..40 N); None keeps the
+    # model's effort limit (40 N in models/rg2/rg2.sdf).
+    force: float | None = None
 
 
 @dataclass

@@ -132,8 +132,14 @@ def build_station(scenario: Scenario, meshcat=None, visualizer_period: float = 1
     finger_actuators = _actuators(plant, gripper)
     if len(finger_actuators) != 2:
         raise HmlfdError(f"gripper {scenario.station.gripper.model_instance!r} needs 2 finger actuators")
+    force = scenario.station.gripper.force
     for actuator in finger_actuators:
         actuator.set_controller_gains(PdControllerGains(p=scenario.station.gripper.kp, d=scenario.station.gripper.kd))
+        if force is not None:
+            if not 0 < force <= actuator.effort_limit():
+                raise HmlfdError(f"station.gripper.force {force} N: need 0 < force <= the model's "
+                                 f"{actuator.effort_limit():g} N")
+            actuator.set_effort_limit(force)
     # Couple the fingers (equal strokes) or they close unevenly and shove the object aside.
     left, right = (a.joint() for a in finger_actuators)
     plant.AddCouplerConstraint(joint0=left, joint1=right, gear_ratio=1.0, offset=0.0)
