@@ -37,7 +37,7 @@ def main():
     results = {}
     presets = {"skill": load_gpn(args.skill)[:3]} if args.skill else {n: (c, Stage1Net(c), Stage2Net(c)) for n, c in PRESETS.items()}
     for name, (cfg, s1, s2) in presets.items():
-        cfg = type(cfg)(**{**cfg.__dict__, "threshold": 0.0})  # always refine MAX_CELLS cells: the worst case
+        cfg = type(cfg)(**{**cfg.__dict__, "threshold": 0.0})  # always refine the best cell: no early way out
         gpn = GraspProposal(cfg, s1.eval(), s2.eval(), meta)
         X_WC = RigidTransform(cam["X_WC"])
         gpn.propose(records[0]["depth"], X_WC)  # warm-up

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from hmlfd.errors import HmlfdError
-from hmlfd.grasping.gpn import PRESETS, Stage1Net, Stage2Net, crop, height_map, load_gpn, save_gpn
+from hmlfd.grasping.gpn import PRESETS, Stage1Net, Stage2Net, crop, load_gpn, save_gpn
 
 
 @pytest.mark.parametrize("preset", sorted(PRESETS))
@@ -34,7 +34,10 @@ def test_a_training_step_lowers_the_loss_on_a_fixed_batch():
     from hmlfd.grasping.train import stage2_loss
 
     net2, xs = Stage2Net(cfg), torch.rand(6, 1, cfg.crop_size, cfg.crop_size)
-    ys = torch.stack([torch.randint(0, 486, (6,)).float(), torch.rand(6) * 0.3], dim=1)  # class, height
+    classes = torch.nn.functional.one_hot(torch.randint(0, 486, (6,)), 486).float()
+    classes[0] = 0.0
+    classes[0, [3, 9]] = 0.5  # a cell with two usable grasps
+    ys = torch.cat([classes, torch.rand(6, 1) * 0.3], dim=1)  # class distribution, height
     opt = torch.optim.Adam(net2.parameters(), lr=1e-3)
     before = stage2_loss(net2(xs), ys).item()
     for _ in range(5):
@@ -44,14 +47,49 @@ def test_a_training_step_lowers_the_loss_on_a_fixed_batch():
     assert stage2_loss(net2(xs), ys).item() < before
 
 
-def test_height_map_and_crop():
-    depth = np.full((128, 128, 1), 0.74, np.float32)
-    depth[60:70, 60:70] = 0.70  # a 4 cm object
-    h = height_map(depth, 0.74, 0.1)
-    assert h.shape == (1, 128, 128) and abs(h.max() - 0.4) < 1e-5 and h.min() == 0.0
-    c = crop(h, (64.0, 64.0), 32)
-    assert c.shape == (1, 32, 32) and abs(c.max() - 0.4) < 1e-5
-    assert crop(h, (0.0, 0.0), 32).shape == (1, 32, 32)  # padded at the border
+def overhead_depth(box_low, box_high, box_top, floor_distance=0.74, size=128, fov_y_deg=40.0):
+    """(depth (size, size, 1), X_WC, K) of a camera like the pile scenario's (0.74 m over the
+    floor at z = 0, image rows along x) seeing the floor and the top of one box (world xy corners,
+    top height): a small ray caster, so that the map's test needs no renderer."""
+    from pydrake.math import RigidTransform, RollPitchYaw
+
+    f = size / 2 / np.tan(np.radians(fov_y_deg) / 2)
+    K = np.array([[f, 0, size / 2 - 0.5], [0, f, size / 2 - 0.5], [0, 0, 1]])
+    X_WC = RigidTransform(RollPitchYaw(np.radians([180, 0, 90])), [0, 0, floor_distance]).GetAsMatrix4()
+    v, u = np.mgrid[0:size, 0:size]
+    rays = np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(K).T  # camera frame, z = 1
+    down = rays @ X_WC[:3, :3].T  # world directions; -z component is the depth's rate of descent
+    depth = np.full((size, size), floor_distance)
+    at_top = (floor_distance - box_top) * down[..., :2] / -down[..., 2:3] + X_WC[:2, 3]
+    hit = np.all((at_top >= box_low) & (at_top <= box_high), axis=-1)
+    depth[hit] = floor_distance - box_top
+    return depth[..., None].astype(np.float32), X_WC, K
+
+
+def test_bin_height_map_puts_an_object_where_it_stands_and_crops():
+    """The orthographic map places a raised box at its own xy wherever it stands in the view
+    (the camera's image shows a box's top displaced outward by parallax), and crops pad."""
+    from hmlfd.grasping.gpn import bin_height_map, cell_map_pixels, map_shape
+    from hmlfd.grasping.labels import cell_centre, cell_of
+
+    cfg, half = PRESETS["default"], np.array([0.20, 0.15])
+    for centre in ([0.0, 0.0], [0.16, 0.11], [-0.17, -0.05]):
+        low, high = np.array(centre) - 0.02, np.array(centre) + 0.02
+        depth, X_WC, K = overhead_depth(low, high, box_top=0.10)
+        heights = bin_height_map(depth, X_WC, K, np.eye(4), half, 0.0, cfg)
+        assert heights.shape == (1, *map_shape(half, cfg)) == (1, 110, 85)
+        rows, cols = np.nonzero(heights[0] > 0.5)
+        xy = (np.column_stack([rows, cols]) + 0.5) * cfg.map_resolution - half - cfg.map_margin  # pixel centres
+        assert abs(heights.max() - 1.0) < 1e-5 and heights.min() == 0.0  # 10 cm, in units of 0.1 m
+        assert np.all(xy >= low - 0.004) and np.all(xy <= high + 0.004)  # within a pixel of the box
+        assert len(rows) >= 0.8 * (0.04 / cfg.map_resolution) ** 2
+        r, c, _ = cell_of(np.array(centre), half)
+        u, v = cell_map_pixels(half, cfg)[r, c]
+        expected = cell_centre(r, c, half)
+        assert np.allclose((np.array([v, u]) + 0.5) * cfg.map_resolution - half - cfg.map_margin, expected, atol=1e-6)
+    c = crop(heights, (u, v), 32)
+    assert c.shape == (1, 32, 32)
+    assert crop(heights, (0.0, 0.0), 32).shape == (1, 32, 32)  # padded at the border
 
 
 def test_checkpoint_round_trip_and_errors(tmp_path):
@@ -82,10 +120,11 @@ def test_checkpoint_round_trip_and_errors(tmp_path):
 
 
 def test_mirror_augmentation_matches_the_mirrored_geometry():
-    """A mirrored bin's labels: stage-2 classes of mirrored grasps, and the grid flips the image
-    axes that the real overhead camera maps the grid onto."""
+    """A mirrored bin's labels: stage-2 classes of mirrored grasps, and the grid flips with the
+    height map's axes."""
     from hmlfd.grasping.labels import stage2_class
-    from hmlfd.grasping.train import augment_with_mirrors, mirror_class, mirror_flips
+    from hmlfd.grasping.gpn import cell_map_pixels, map_shape
+    from hmlfd.grasping.train import MAP_FLIPS, augment_with_mirrors, mirror_class
 
     rng = np.random.default_rng(0)
     for _ in range(200):
@@ -97,18 +136,23 @@ def test_mirror_augmentation_matches_the_mirrored_geometry():
         assert mirror_class(cls, False, True) == stage2_class([frac[0], 1 - frac[1]], np.pi - yaw)
         assert mirror_class(cls, True, True) == stage2_class(1 - frac, yaw)
 
-    # a synthetic camera whose grid rows run along image rows: the flips found are (rows: 0, cols: 1)
-    u, v = np.meshgrid(np.linspace(20, 107, 15), np.linspace(30, 97, 15))  # (15, 15): [row, col]
-    pixels = np.stack([u, v], axis=-1)  # pixel of cell (r, c): u along cols, v along rows
-    assert mirror_flips(pixels, 128) == {"rows": 0, "cols": 1}
-    assert mirror_flips(pixels + [5.0, 0.0], 128) == {}  # off-centre camera: no augmentation
+    # the height map's rows are the grid's rows: mirroring a map axis mirrors the cells exactly
+    cfg = PRESETS["default"]
+    pixels = cell_map_pixels(np.array([0.20, 0.15]), cfg)  # (15, 15, 2): u along cols, v along rows
+    rows, cols = map_shape(np.array([0.20, 0.15]), cfg)
+    assert MAP_FLIPS == {"rows": 0, "cols": 1}
+    np.testing.assert_allclose(pixels[::-1, :, 1], rows - 1 - pixels[:, :, 1], atol=1e-4)
+    np.testing.assert_allclose(pixels[:, ::-1, 0], cols - 1 - pixels[:, :, 0], atol=1e-4)
 
     part = {"x1": torch.arange(2 * 128 * 128, dtype=torch.float32).reshape(2, 1, 128, 128),
-            "y1": torch.zeros(2, 225), "x2": torch.rand(3, 1, 32, 32), "y2": torch.tensor([0, 100, 485]),
+            "y1": torch.zeros(2, 225), "x2": torch.rand(3, 1, 32, 32), "y2": torch.nn.functional.one_hot(torch.tensor([0, 100, 485]), 486).float(),
             "h2": torch.tensor([0.1, 0.2, 0.3])}
     part["y1"][0, 0] = 1.0  # cell (0, 0)
     big = augment_with_mirrors(part, {"rows": 0, "cols": 1})
-    assert big["x1"].shape == (8, 1, 128, 128) and big["y2"].shape == (12,)
+    assert big["x1"].shape == (8, 1, 128, 128) and big["y2"].shape == (12, 486)
+    for k, (flip_rows, flip_cols) in enumerate(((True, False), (False, True), (True, True))):  # each mirror's class
+        assert torch.equal(big["y2"][3 * (k + 1):3 * (k + 2)].argmax(dim=1),
+                           torch.from_numpy(mirror_class(np.array([0, 100, 485]), flip_rows, flip_cols)))
     assert torch.equal(big["h2"], part["h2"].repeat(4))  # heights do not mirror
     grids = big["y1"].reshape(-1, 15, 15)
     assert grids[2, 14, 0] == 1 and grids[4, 0, 14] == 1 and grids[6, 14, 14] == 1  # each mirror moves the cell
@@ -141,3 +185,4 @@ def test_the_skill_averages_its_mirrors_and_is_scored_on_its_validation_piles(ti
 
     valid = json.loads((library / "nut" / "metrics.json").read_text())["valid"]
     assert valid["proposal_piles"] == 1 and 0.0 <= valid["proposal_hit_rate"] <= 1.0
+    assert valid["proposal_cell_positive_rate"] in (0.0, 1.0) and 0.0 <= valid["stage2_top1_usable"] <= 1.0

@@ -188,6 +188,31 @@ def test_stage_labels_of_a_known_grasp():
     assert not usable(free, grasp_geometry(edge, pairs, X_WBin))[0, 0]
 
 
+def test_stage2_targets_share_a_cell_among_its_usable_grasps():
+    """An upright cup's rim pairs share one centre: the cell's stage-2 target spreads over the
+    yaws the fingers can reach, not one picked among them; a blocked pair gets no share."""
+    from pydrake.math import RigidTransform
+
+    from hmlfd.grasping.labels import cell_class_targets, cell_of, grasp_geometry, pile_labels, stage2_class
+
+    half = (0.20, 0.15)
+    angles = np.radians([15, 45, 75, 105, 135, 165])  # mid-bin yaws, 30 degrees apart
+    pairs = np.array([[[0.05 * np.cos(a), 0.05 * np.sin(a), 0.06], [-0.05 * np.cos(a), -0.05 * np.sin(a), 0.06]]
+                      for a in angles])
+    upright = np.array([[0.031, 0.017, 0.01, 1.0, 0.0, 0.0, 0.0]])
+    geo = grasp_geometry(upright, pairs, RigidTransform())
+    ok = np.array([[True, True, False, True, False, False]])  # three reachable pairs
+    labels = pile_labels(ok, geo, half)
+    targets = cell_class_targets(ok, geo, half, labels.cells)
+    row, col, frac = cell_of(np.array([0.031, 0.017]), half)
+    assert labels.cells.tolist() == [[row, col]] and targets.shape == (1, 486)
+    expected = {stage2_class(frac, a) for a in angles[[0, 1, 3]]}
+    assert set(np.flatnonzero(targets[0])) == expected and np.isclose(targets[0].sum(), 1.0)
+    assert labels.classes[0] in expected  # the single label is one of them
+    with pytest.raises(ValueError, match="no usable grasp"):  # cells that disagree with the flags
+        cell_class_targets(np.zeros_like(ok), geo, half, labels.cells)
+
+
 def test_generate_piles_command(tmp_path):
     import h5py
 

@@ -182,6 +182,21 @@ def pile_labels(free_usable: np.ndarray, geometry: GraspGeometry, half_size) -> 
     return PileLabels(grid, cells, classes, chosen)
 
 
+def cell_class_targets(usable_grasps: np.ndarray, geometry: GraspGeometry, half_size, cells) -> np.ndarray:
+    """(K, 486) float: for each positive cell, the stage-2 classes of every usable grasp whose
+    centre lies in it, each grasp weighted alike. An upright cup offers its six rim pairs in one
+    cell, and which of them the fingers can reach is what the depth image tells: one class picked
+    among them (PileLabels.classes) would teach stage 2 a coin toss."""
+    row, col, frac = cell_of(geometry.centres[..., :2], half_size)
+    targets = np.zeros((len(cells), NUM_CLASSES), dtype=np.float32)
+    for k, (r, c) in enumerate(np.asarray(cells, dtype=int).reshape(-1, 2)):
+        for n, g in zip(*np.nonzero(usable_grasps & (row == r) & (col == c))):
+            targets[k, stage2_class(frac[n, g], geometry.yaws[n, g])] += 1.0
+    if len(targets) and not np.all(targets.sum(axis=1) > 0):
+        raise ValueError("a positive cell holds no usable grasp")
+    return targets / np.maximum(targets.sum(axis=1, keepdims=True), 1e-9)
+
+
 def label_pile(poses7: np.ndarray, free: np.ndarray, depth: np.ndarray, X_WC: np.ndarray, K: np.ndarray,
                pairs: np.ndarray, X_WBin: RigidTransform, half_size, fingers: FingerConfig):
     """(geometry, usable (N, G), PileLabels) of one pile from what its record holds: object

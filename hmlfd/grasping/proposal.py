@@ -2,10 +2,17 @@
 
 Inputs:  depth (ImageDepth32F from the overhead camera), camera_pose (RigidTransform X_WC).
 Outputs: grasp_pose (RigidTransform: tcp pose in the world, approaching straight down),
-         grasp_score (1: stage-1 probability x stage-2 probability of the chosen grasp, 0 if none).
-Coarse to fine as in the thesis: stage 1 scores the 15 x 15 cells, the best cells above the
-threshold are cropped, stage 2 refines each to a centre, a yaw and a height, and the best
-product of the two stages wins. Where the skill was trained on a camera that
+         grasp_score (1: stage-1 probability of the cell x stage-2 probability of the chosen centre,
+         0 if none).
+Coarse to fine as in the thesis: stage 1 scores the 15 x 15 cells, and stage 2 refines the best
+one (if above the threshold) to a centre, a yaw and a height.
+The thesis takes the best product of the two stages' probabilities; stage 2 learns only from
+cells that hold a grasp, though, and its confidence on piles it has not seen says little about
+whether one does: on 27 validation piles of 279 dense cup piles, stage 1's best cell held a
+usable grasp in 12, the best product's in 9 (on the 50 held-out evaluation piles, 26 and 18).
+Stage 2's confidence is the probability of its centre, summed over the yaw bins there: a cup
+standing upright offers six rim pairs at one centre, and stage 2 learns to spread its probability
+over every one the fingers can reach (train.stage2_loss). Where the skill was trained on a camera that
 looks straight down on the bin's centre, each stage's answer is the mean over the image and its
 three mirrors (the mirrors it was trained on).
 
@@ -23,11 +30,8 @@ from pydrake.systems.framework import LeafSystem, ValueProducer
 from pydrake.systems.sensors import ImageDepth32F
 
 from hmlfd.errors import HmlfdError
-from hmlfd.grasping.gpn import crop, height_map, load_gpn
-from hmlfd.grasping.labels import GRID, NUM_CLASSES, cell_centre, decode_class, mirror_class, mirror_image_axes
-from hmlfd.grasping.piles import project
-
-MAX_CELLS = 8  # stage-1 cells refined by stage 2, best first
+from hmlfd.grasping.gpn import bin_height_map, cell_map_pixels, crop, floor_height_in_bin, load_gpn
+from hmlfd.grasping.labels import GRID, NUM_CLASSES, YAW_BINS, decode_class, mirror_class, mirror_image_axes
 
 
 def skill_folder(path: Path, object_name: str) -> Path:
@@ -65,35 +69,34 @@ class GraspProposal:
         self.X_CBin = RigidTransform(np.asarray(meta["camera_X_WC"])).inverse() @ RigidTransform(np.asarray(meta["bin_pose"]))
         self.half = np.asarray(meta["bin_inner_half_size"])
         self.K = np.asarray(meta["camera_K"])
+        self.cell_pixels = cell_map_pixels(self.half, cfg)
 
     @torch.no_grad()
     def propose(self, depth: np.ndarray, X_WC: RigidTransform):
         """(X_WTcp, score) of the best grasp, or (None, 0.0)."""
         if depth.shape[:2] != (self.cfg.image_size, self.cfg.image_size):
             raise HmlfdError(f"depth image is {depth.shape[:2]}, the skill expects {self.cfg.image_size}^2")
-        depth = np.where(np.isfinite(depth), depth, 10.0)
+        X_WBin = X_WC @ self.X_CBin
+        X_WC4, X_WBin4 = X_WC.GetAsMatrix4(), X_WBin.GetAsMatrix4()
         floor_distance = float(self.meta["floor_distance"])
-        heights = height_map(depth, floor_distance, self.cfg.height_scale)
+        floor_in_bin = floor_height_in_bin(X_WC4, X_WBin4, floor_distance)
+        heights = bin_height_map(depth, X_WC4, self.K, X_WBin4, self.half, floor_in_bin, self.cfg)
         p1 = self._cell_probabilities(torch.from_numpy(heights[None]))
-        order = np.argsort(p1.ravel())[::-1][:MAX_CELLS]
-        cells = [divmod(int(i), GRID) for i in order if p1.ravel()[i] >= self.cfg.threshold]
-        if not cells:
+        r, c = divmod(int(np.argmax(p1)), GRID)  # stage 1's best cell (see the module's docstring)
+        if p1[r, c] < self.cfg.threshold:
             return None, 0.0
         floor_z = X_WC.translation()[2] - floor_distance
-        X_WBin = X_WC @ self.X_CBin
-        pixels = [self._pixel(cell_centre(r, c, self.half), floor_z, X_WC, X_WBin) for r, c in cells]
-        crops = torch.from_numpy(np.stack([crop(heights, uv, self.cfg.crop_size) for uv in pixels]))
-        p2, heights2 = self._refine(crops)
-        best = int(np.argmax([p1[r, c] * p2[k].max() for k, (r, c) in enumerate(cells)]))
-        r, c = cells[best]
-        cls = int(p2[best].argmax())
+        p2, heights2 = self._refine(torch.from_numpy(crop(heights, self.cell_pixels[r, c], self.cfg.crop_size)[None]))
+        per_offset = p2[0].reshape(-1, YAW_BINS)  # (81 offsets, 6 yaw bins)
+        offset = int(per_offset.sum(axis=1).argmax())
+        cls = offset * YAW_BINS + int(per_offset[offset].argmax())
         xy, yaw = decode_class(cls, r, c, self.half)
-        z_bin = float(heights2[best]) * self.cfg.height_scale  # the grasp centre above the floor
+        z_bin = float(heights2[0]) * self.cfg.height_scale  # the grasp centre above the floor
         p_W = np.ravel(X_WBin @ np.array([xy[0], xy[1], 0.0]))
         p_W[2] = floor_z + max(z_bin, 0.005)
         yaw_W = yaw + float(X_WBin.rotation().ToRollPitchYaw().yaw_angle())
         R = RotationMatrix.MakeZRotation(yaw_W) @ RotationMatrix.MakeXRotation(np.pi)  # z down, x along the grasp
-        return RigidTransform(R, p_W), float(p1[r, c] * p2[best, cls])
+        return RigidTransform(R, p_W), float(p1[r, c] * per_offset[offset].sum())
 
     def _image_axes(self, view, offset: int) -> list[int]:
         return mirror_image_axes(self.flips, *view, offset=offset)
@@ -159,11 +162,6 @@ class GraspProposal:
                 if X is not None and score > best[1]:
                     best = (X, score)
         return best
-
-    def _pixel(self, xy_bin, floor_z, X_WC, X_WBin):
-        p = np.ravel(X_WBin @ np.array([xy_bin[0], xy_bin[1], 0.0]))
-        p[2] = floor_z
-        return project(p, X_WC.GetAsMatrix4(), self.K)
 
 
 class GraspProposalSystem(LeafSystem):

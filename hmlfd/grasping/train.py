@@ -17,10 +17,11 @@ from torch import nn
 from hmlfd.cli import ArgumentParser, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import write_text_atomically
-from hmlfd.grasping.gpn import PRESETS, Stage1Net, Stage2Net, crop, height_map, save_gpn
-from hmlfd.grasping.labels import GRID, cell_centre, decode_class, grasp_geometry, mirror_class, mirror_image_axes
+from hmlfd.grasping.gpn import (PRESETS, Stage1Net, Stage2Net, bin_height_map, cell_map_pixels, crop,
+                                floor_height_in_bin, map_shape, save_gpn)
+from hmlfd.grasping.labels import (GRID, NUM_CLASSES, cell_class_targets, cell_of, decode_class, grasp_geometry,
+                                   mirror_class, mirror_image_axes)
 from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
-from hmlfd.grasping.piles import project
 from hmlfd.grasping.proposal import GraspProposal
 from hmlfd.training import fit
 
@@ -31,31 +32,9 @@ VALID_EVERY = 10
 HEIGHT_WEIGHT = 100.0
 
 
-def cell_pixels(attrs) -> np.ndarray:
-    """(15, 15, 2) pixel (u, v) of every grid cell's centre on the bin floor."""
-    half = attrs["bin_inner_half_size"]
-    X_WBin = attrs["bin_pose"]
-    floor_z = attrs["camera_X_WC"][2, 3] - attrs["floor_distance"]
-    xy = np.array([[cell_centre(r, c, half) for c in range(GRID)] for r in range(GRID)])
-    pts_bin = np.concatenate([xy, np.zeros(xy.shape[:2] + (1,))], axis=-1)
-    pts_W = pts_bin @ X_WBin[:3, :3].T + X_WBin[:3, 3]
-    pts_W[..., 2] = floor_z
-    return project(pts_W, attrs["camera_X_WC"], attrs["camera_K"])
-
-
-def mirror_flips(pixels: np.ndarray, image_size: int, tolerance: float = 0.75) -> dict:
-    """Which image axis (0: rows, 1: columns) mirrors the grid's rows and which its columns, when
-    the camera looks straight down on the bin's centre (else {}): the flips that augmentation may use."""
-    flips = {}
-    for name, mirrored in (("rows", pixels[::-1, :]), ("cols", pixels[:, ::-1])):
-        for axis, coord in ((1, 0), (0, 1)):  # image axis 1 is u (pixels[..., 0]), axis 0 is v
-            other = 1 - coord
-            if (np.abs(mirrored[..., coord] - (image_size - 1 - pixels[..., coord])).max() < tolerance + 0.5
-                    and np.abs(mirrored[..., other] - pixels[..., other]).max() < tolerance):
-                flips[name] = axis
-    return flips if len(flips) == 2 and flips["rows"] != flips["cols"] else {}
-
-
+# The height map's rows run along the grid's rows (the bin's x) and its columns along the grid's
+# columns, centred on the bin: mirroring either image axis mirrors the bin exactly.
+MAP_FLIPS = {"rows": 0, "cols": 1}
 def augment_with_mirrors(part: dict, flips: dict) -> dict:
     """The training split plus its three mirror images of the bin (x, y and both): 4x the data."""
     if not flips:
@@ -67,7 +46,8 @@ def augment_with_mirrors(part: dict, flips: dict) -> dict:
         out["x1"].append(torch.flip(part["x1"], image_axes))
         out["y1"].append(torch.flip(part["y1"].reshape(-1, GRID, GRID), grid_axes).reshape(-1, GRID * GRID))
         out["x2"].append(torch.flip(part["x2"], image_axes))
-        out["y2"].append(torch.from_numpy(mirror_class(part["y2"].numpy(), flip_rows, flip_cols)))
+        # a mirrored crop's class j is the original's class mirror_class(j) (each mirror is its own inverse)
+        out["y2"].append(part["y2"][:, torch.from_numpy(mirror_class(np.arange(NUM_CLASSES), flip_rows, flip_cols))])
         out["h2"].append(part["h2"])  # heights do not mirror
     return {**part, **{key: torch.cat(values) for key, values in out.items()}}
 
@@ -106,10 +86,14 @@ def load_training_data(paths, cfg, max_piles: int | None = None):
         header.setdefault("opening", pile_opening(attrs))
         if not info["piles"]:
             raise HmlfdError(f"{path} holds no piles")
-        pixels = cell_pixels(attrs)
-        header.setdefault("mirror_flips", mirror_flips(pixels, cfg.image_size))
-        header.setdefault("cell_pixels", pixels)
-        half = attrs["bin_inner_half_size"]
+        half = np.asarray(attrs["bin_inner_half_size"], dtype=float)
+        if not np.allclose(half, header["bin_inner_half_size"]):
+            raise HmlfdError(f"{path}: its bin is {2 * half[:2]} m inside, the first file's "
+                             f"{2 * np.asarray(header['bin_inner_half_size'])[:2]}: one bin per skill")
+        header.setdefault("mirror_flips", dict(MAP_FLIPS))
+        header.setdefault("cell_pixels", cell_map_pixels(half, cfg))
+        X_WBin, X_WC = np.asarray(attrs["bin_pose"]), np.asarray(attrs["camera_X_WC"])
+        floor_in_bin = floor_height_in_bin(X_WC, X_WBin, attrs["floor_distance"])
         for name in info["piles"]:
             if count == total:
                 break
@@ -123,33 +107,40 @@ def load_training_data(paths, cfg, max_piles: int | None = None):
             part = split["valid" if held_out else "train"]
             part["piles"].append((path, name))
             count += 1
-            heights = height_map(pile["depth"], attrs["floor_distance"], cfg.height_scale)
+            heights = bin_height_map(pile["depth"], X_WC, attrs["camera_K"], X_WBin, half, floor_in_bin, cfg)
             part["x1"].append(heights)
             part["y1"].append(pile["grid"].reshape(-1).astype(np.float32))
-            geometry = grasp_geometry(pile["poses"], attrs["grasp_pairs"], RigidTransform(np.asarray(attrs["bin_pose"])))
-            floor_in_bin = attrs["camera_X_WC"][2, 3] - attrs["floor_distance"] - attrs["bin_pose"][2, 3]
-            for (r, c), cls, (n, g) in zip(pile["cells"], pile["classes"], pile["grasp_of_cell"]):
-                part["x2"].append(crop(heights, pixels[r, c], cfg.crop_size))
-                part["y2"].append(int(cls))
+            geometry = grasp_geometry(pile["poses"], attrs["grasp_pairs"], RigidTransform(X_WBin))
+            ok = np.asarray(pile["usable"], dtype=bool)
+            try:
+                targets = cell_class_targets(ok, geometry, half, pile["cells"])
+            except ValueError as e:
+                raise HmlfdError(f"{path}:{name}: its labels disagree ({e}); relabel it with scripts/relabel_piles.py") from None
+            cells_of_grasps = cell_of(geometry.centres[..., :2], half)[:2]
+            for (r, c), target, (n, g) in zip(pile["cells"], targets, pile["grasp_of_cell"]):
+                part["x2"].append(crop(heights, header["cell_pixels"][r, c], cfg.crop_size))
+                part["y2"].append(target)
                 part["h2"].append((geometry.centres[n, g, 2] - floor_in_bin) / cfg.height_scale)
-                part["truth"].append((r, c, *geometry.centres[n, g, :2], geometry.yaws[n, g]))
+                in_cell = ok & (cells_of_grasps[0] == r) & (cells_of_grasps[1] == c)
+                part["truth"].append((r, c, np.column_stack([geometry.centres[in_cell][:, :2], geometry.yaws[in_cell]])))
     if count < 2:
         raise HmlfdError("need at least 2 piles to train and validate")
     for part in split.values():
-        part["x1"] = torch.from_numpy(np.stack(part["x1"])) if part["x1"] else torch.zeros(0, 1, cfg.image_size, cfg.image_size)
+        part["x1"] = (torch.from_numpy(np.stack(part["x1"])) if part["x1"]
+                      else torch.zeros(0, 1, *map_shape(header["bin_inner_half_size"], cfg)))
         part["y1"] = torch.from_numpy(np.stack(part["y1"])) if part["y1"] else torch.zeros(0, GRID * GRID)
         part["x2"] = torch.from_numpy(np.stack(part["x2"])) if part["x2"] else torch.zeros(0, 1, cfg.crop_size, cfg.crop_size)
-        part["y2"] = torch.tensor(part["y2"], dtype=torch.long)
+        part["y2"] = torch.from_numpy(np.stack(part["y2"])) if part["y2"] else torch.zeros(0, NUM_CLASSES)
         part["h2"] = torch.tensor(part["h2"], dtype=torch.float32)
-        part["truth"] = np.array(part["truth"], dtype=float).reshape(-1, 5)
     return object_name, split, half, header
 
 
 def stage2_loss(output, target):
-    """Softmax cross-entropy on the class plus the weighted L1 error of the grasp height."""
+    """Softmax cross-entropy against the cell's class distribution (target[:, :486], see
+    labels.cell_class_targets) plus the weighted L1 error of the grasp height (target[:, 486])."""
     logits, height = output
-    return (nn.functional.cross_entropy(logits, target[:, 0].long())
-            + HEIGHT_WEIGHT * nn.functional.l1_loss(height, target[:, 1]))
+    return (nn.functional.cross_entropy(logits, target[:, :NUM_CLASSES])
+            + HEIGHT_WEIGHT * nn.functional.l1_loss(height, target[:, NUM_CLASSES]))
 
 
 @torch.no_grad()
@@ -167,14 +158,17 @@ def evaluate(stage1, stage2, part, cfg, half) -> dict:
     if len(part["x2"]):
         logits, heights = stage2(part["x2"])
         classes = logits.argmax(dim=1).numpy()
-        out["stage2_top1"] = float(np.mean(classes == part["y2"].numpy()))
+        # the predicted class is one of the cell's usable grasps (any of them will do)
+        out["stage2_top1_usable"] = float(np.mean(part["y2"].numpy()[np.arange(len(classes)), classes] > 0))
         out["stage2_height_error_mm"] = 1000 * cfg.height_scale * float((heights - part["h2"]).abs().mean())
         centre_err, yaw_err = [], []
-        for cls, (r, c, x, y, yaw) in zip(classes, part["truth"]):
+        for cls, (r, c, grasps) in zip(classes, part["truth"]):  # to the nearest of the cell's usable grasps
             xy, yaw_hat = decode_class(cls, int(r), int(c), half)
-            centre_err.append(np.hypot(xy[0] - x, xy[1] - y))
-            d = abs(yaw_hat - yaw) % np.pi
-            yaw_err.append(min(d, np.pi - d))
+            distance = np.hypot(grasps[:, 0] - xy[0], grasps[:, 1] - xy[1])
+            d = np.abs(yaw_hat - grasps[:, 2]) % np.pi
+            nearest = distance <= distance.min() + 1e-3  # a cup's rim pairs share its centre
+            centre_err.append(distance.min())
+            yaw_err.append(np.minimum(d, np.pi - d)[nearest].min())
         out["stage2_centre_error_mm"] = 1000 * float(np.mean(centre_err))
         out["stage2_yaw_error_deg"] = float(np.degrees(np.mean(yaw_err)))
     return out
@@ -188,8 +182,11 @@ HIT_CENTRE_MM, HIT_YAW_DEG, HIT_HEIGHT_MM = 5.0, 15.0, 5.0
 def score_proposals(proposal, piles) -> dict:
     """How the whole skill (stage 1's cell, stage 2's centre, yaw and height, as GraspProposal
     picks them) does on labelled piles, without simulating: for each pile, the distance from the
-    proposed grasp to the nearest usable labelled grasp. The piles' `hit_rate` is what an executed
-    pick relies on; the per-pile rows say which part missed. `piles`: (file, pile name) pairs."""
+    proposed grasp to the nearest usable labelled grasp, and whether its cell is a positive one.
+    `hit_rate` asks for a labelled grasp within a few mm; `cell_positive_rate` only for the cell,
+    and is what executed cup picks followed: on 50 held-out dense cup piles, 18 of 19 picks in a
+    positive cell lifted a cup, 47 of 81 elsewhere (docs/grasping.md). The per-pile rows say which
+    part missed. `piles`: (file, pile name) pairs."""
     rows, headers = [], {}
     for path, name in piles:
         if path not in headers:
@@ -201,9 +198,12 @@ def score_proposals(proposal, piles) -> dict:
         X, score = proposal.propose(pile["depth"], X_WC)
         row = {"seed": int(pile["seed"]), "score": round(float(score), 4), "proposed": X is not None}
         ok = np.asarray(pile["usable"], dtype=bool)
+        if X is not None:
+            p_bin = X_WBin.inverse() @ X.translation()
+            r, c, _ = cell_of(p_bin[:2], attrs["bin_inner_half_size"])
+            row["cell_positive"] = bool(r >= 0 and pile["grid"][r, c])
         if X is not None and ok.any():
             geometry = grasp_geometry(pile["poses"], attrs["grasp_pairs"], X_WBin)
-            p_bin = X_WBin.inverse() @ X.translation()
             x_axis = (X_WBin.inverse().rotation() @ X.rotation()).matrix()[:, 0]
             yaw = np.mod(np.arctan2(x_axis[1], x_axis[0]), np.pi)
             centres, yaws = geometry.centres[ok], geometry.yaws[ok]
@@ -218,10 +218,12 @@ def score_proposals(proposal, piles) -> dict:
                        hit=bool(np.any(near & (yaw_deg <= HIT_YAW_DEG) & (np.abs(dz_mm) <= HIT_HEIGHT_MM))))
         else:
             row["hit"] = False
+        row.setdefault("cell_positive", False)
         rows.append(row)
     scored = [r for r in rows if "centre_mm" in r]
     return {
         "piles": len(rows), "hit_rate": float(np.mean([r["hit"] for r in rows])) if rows else 0.0,
+        "cell_positive_rate": float(np.mean([r["cell_positive"] for r in rows])) if rows else 0.0,
         "median_centre_mm": float(np.median([r["centre_mm"] for r in scored])) if scored else None,
         "median_abs_height_mm": float(np.median([abs(r["height_mm"]) for r in scored])) if scored else None,
         "rows": rows,
@@ -251,7 +253,7 @@ def train_gpn(paths, out_dir, preset="default", epochs=40, batch=32, lr=1e-3, se
     pos = float(train["y1"].mean().clamp(min=1e-3))
     bce = nn.BCEWithLogitsLoss(pos_weight=torch.tensor((1 - pos) / pos).clamp(max=20.0))
     losses1 = fit(stage1, train["x1"], train["y1"], bce, epochs, batch, lr, "GPN stage 1", seed)
-    targets2 = torch.stack([train["y2"].float(), train["h2"]], dim=1)  # class, height
+    targets2 = torch.cat([train["y2"], train["h2"][:, None]], dim=1)  # class distribution, height
     losses2 = fit(stage2, train["x2"], targets2, stage2_loss, epochs, batch, lr, "GPN stage 2", seed)
     metrics = {
         "object": object_name, "preset": preset, "epochs": epochs,
