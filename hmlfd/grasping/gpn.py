@@ -5,14 +5,15 @@ change, `bin_height_map`): each pixel a fixed 4 x 4 mm square of the bin's floor
 highest point seen above it. In the camera's own image a cup's rim 10 cm up near the bin's end
 appears a whole grid cell further out than it stands (parallax, 0.2 m x 0.1 / 0.65), so the
 same filters could not say which cell it stands in; on the map every cell is the same pixels,
-mirrors are exact, and stage 1's best cell held a usable cup grasp in 14 of 27
-validation piles instead of 6 (docs/grasping.md).
+and the mirrors are exact. Stage 1's best cell held a usable cup grasp in 12 of 27 validation piles
+instead of 6, and the skill lifted a cup from 48 of 50 held-out dense piles instead of 36
+(docs/grasping.md).
 Stage 1: the height map -> 225 logits, one per cell of the 15 x 15 grid over the bin;
 multi-label, sigmoid cross-entropy; ELU activations. It is fully convolutional: a score map read
 at each cell's centre pixel, so every cell is judged by the same filters (with a dense head per cell, 216 piles were memorised: train P/R 0.90/1.00, valid 0.37/0.41).
 Stage 2: a square crop of the height map centred on one cell -> 486 logits (9 x 9 centre
-offsets x 6 yaw bins, see labels.py); single label, softmax cross-entropy; ELU. Our addition: a
-second head regresses the grasp centre's height above the floor (L1). A rule read off the
+offsets x 6 yaw bins, see labels.py); softmax cross-entropy towards every usable grasp of the
+cell (labels.cell_class_targets; the thesis has one label); ELU. Our addition: a second head regresses the grasp centre's height above the floor (L1). A rule read off the
 depth image (the highest surface near the centre, less a learned depth) was more than 8 mm too
 high for a third of the usable nut grasps: where a neighbour leans over the nut, or it is tilted.
 The thesis' figures 4.7 and 4.8 (the layer tables) are lost, so both presets are ours:
