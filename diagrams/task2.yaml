@@ -122,3 +122,6 @@ hierarchy:
   # to enter its next grasp segment before the hierarchy starts it
   centre_grasps: true
   next_grasp_wait: 8.0
+  # after a place skill, with grasps to come, the arm stays where it retreated until the next
+  # grasp skill starts ("lstm": the LSTM drives it at once)
+  hand_back: hold

@@ -108,7 +108,8 @@ def test_a_place_skill_carries_to_its_target_lets_go_and_hands_back(scenario, ti
     """The switch in a diagram of its own, just after a grasp skill lifted (its state set so):
     the library's place skill for the nut moves the arm to above the world-frame target, lowers
     the tcp to where the held nut's origin would be at it, opens, retreats, and hands control back
-    to the LSTM, remembering where it let go."""
+    to the LSTM, remembering where it let go. A grasp is still to come, so the arm then stays
+    where the skill retreated (hand_back "hold"), not where the 'LSTM' commands it."""
     from hmlfd.learning.action_types import NON_GRIPPER
     from hmlfd.motion import primitives as motion
     from hmlfd.replay.hierarchy import LSTM, PLACE_PHASES, SKILL, SKILL_PHASES
@@ -117,7 +118,8 @@ def test_a_place_skill_carries_to_its_target_lets_go_and_hands_back(scenario, ti
     shutil.copytree(tiny_nut_skill[0], library)
     target = [0.45, 0.15, 0.02]
     PlaceSkills([Place("nut", "world", target, [0.0] * 3)], {"nut": 0.0, "cup": 0.0}, demos=2).save(library)
-    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
+    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut", "nut"]))
+    assert s.hierarchy.hand_back == "hold"
     X_lifted = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.55, 0.40, 0.22])
     rig = switch_in_a_diagram(s, library, X_lifted, NON_GRIPPER, 0.0)
     diagram, context, station, switch, kin, q_lifted = rig.diagram, rig.context, rig.station, rig.switch, \
@@ -151,6 +153,12 @@ def test_a_place_skill_carries_to_its_target_lets_go_and_hands_back(scenario, ti
     p_now = kin.tcp_pose(q_now).translation()
     assert np.linalg.norm(p_now[:2] - target[:2]) < 0.01
     assert retreat_openings and min(retreat_openings) > 0.02  # (then the LSTM's gripper command holds: here, closed)
+    # the 'LSTM' commands the joints it started at (the tcp 0.3 m away), but the arm holds
+    simulator.AdvanceTo(context.get_time() + 2.0)
+    assert switch.state(switch_context).mode == LSTM and switch.state(switch_context).grasps_started == 1
+    p_held = kin.tcp_pose(station.GetOutputPort("joints").Eval(station_context)).translation()
+    assert np.linalg.norm(p_held - p_now) < 0.005
+    assert np.linalg.norm(kin.tcp_pose(q_lifted).translation() - p_held) > 0.2
 
 
 def test_a_hierarchy_with_place_skills_needs_them_in_its_library(scenario, tiny_policy, tiny_nut_skill, tmp_path):

@@ -18,6 +18,8 @@ enters is handed to the grasp skill of that segment's object.
                                    target (in the world frame, or over an object the hierarchy
                                    placed before, found again in the wrist depth image), lower,
                                    open, retreat; then control returns to the LSTM
+                                   (with hand_back "hold" and grasps to come, the arm stays
+                                   where it retreated until the next grasp skill starts)
                                ->  with "lstm": control returns to the LSTM; the gripper stays
                                    closed, and no new grasp starts, until its next release segment
 
@@ -225,7 +227,7 @@ class HierarchicalSwitch(LeafSystem):
             late = st.handed_back_at is not None and t - st.handed_back_at > self._cfg.next_grasp_wait
             if more and ((action_type == GRASP and new.armed) or late):
                 new = self._start_skill(context, st, t, late)
-            else:
+            elif not (more and st.handed_back_at is not None and self._cfg.hand_back == "hold"):
                 target = np.asarray(self.get_input_port(1).Eval(context), float)
                 new = replace(new, command=st.command + np.clip(target - st.command, -self._max_step, self._max_step))
         state.get_mutable_abstract_state(self._plan).set_value(new)

@@ -184,6 +184,10 @@ class HierarchyConfig:
     # segment before the hierarchy starts it (the demonstrations went from a release to the
     # next grasp segment in 3-5 s)
     next_grasp_wait: float = 8.0
+    # after a place skill lets go, with grasps still to come: "hold" keeps the arm where the skill
+    # retreated to until the next grasp skill starts (the LSTM's moves there knocked over the cup
+    # the nut had just gone into, traced); "lstm": the LSTM drives it at once
+    hand_back: str = "hold"
 
 
 @dataclass
@@ -342,6 +346,8 @@ def check_scenario(s: Scenario, where: str) -> None:
         bad(problem)
     if h.places not in ("skills", "lstm"):
         bad(f"hierarchy.places must be skills or lstm, not {h.places!r}")
+    if h.hand_back not in ("hold", "lstm"):
+        bad(f"hierarchy.hand_back must be hold or lstm, not {h.hand_back!r}")
     for key in ("locate_rise", "locate_reach"):
         values = getattr(h, key)
         if any(o not in values for o in h.grasp_objects) or any(not v > 0 for v in values.values()):
