@@ -64,7 +64,7 @@ def plot_curve(points: list, out: Path, title: str) -> Path:
         mine = [p for p in points if p["series"] == name]
         colour = STYLE["gpn"][0] if k == 0 else plt.cm.tab10(4 + k)
         ax.plot([p["train_piles"] for p in mine], [100 * p["gpn"] / p["n"] for p in mine], color=colour, marker="o",
-                linestyle="-", label=name)
+                linestyle="-", label=name, zorder=3)  # above the baselines: a skill as good as the oracle stays seen
         for p in mine:
             ax.annotate(f"{p['gpn']}/{p['n']}", (p["train_piles"], 100 * p["gpn"] / p["n"]), textcoords="offset points",
                         xytext=(6, -12 if k == 0 else 6), fontsize=8, color=colour)
