@@ -180,6 +180,21 @@ def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
                          "is its head running (ray start --head)?") from None
 
 
+def _stop_autoscaler_monitor(ray) -> None:
+    """Kill a private local Ray's autoscaler monitor before ray.shutdown(). That stops the
+    raylet and the GCS first; the monitor's SIGTERM handler then tries to report to the gone GCS,
+    and shutdown waits a full second before it kills it: 1.0 of its 1.4 s. A fixed-size local Ray
+    has nothing for the monitor to scale. Ray's own attributes (pinned ray==2.60.0); where they
+    are not found, shutdown does it the slow way."""
+    node = getattr(getattr(ray, "_private", None), "worker", None)
+    node = getattr(node, "_global_node", None)
+    for info in (getattr(node, "all_processes", None) or {}).get("monitor", []):
+        process = getattr(info, "process", None)
+        if process is not None and process.poll() is None:
+            process.kill()
+            process.wait(timeout=5)
+
+
 @contextmanager
 def worker_pool(workers: int, initializer, initargs=(), address: str | None = None):
     """`workers` Ray actors that each run `initializer(*initargs)` once, as a RayPool. Starts a
@@ -219,4 +234,6 @@ def worker_pool(workers: int, initializer, initargs=(), address: str | None = No
         for actor in actors:
             ray.kill(actor, no_restart=True)
         if started:
+            if not address:
+                _stop_autoscaler_monitor(ray)
             ray.shutdown()
