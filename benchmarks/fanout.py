@@ -15,13 +15,19 @@ commands pays.
 same pool with 2 workers: what Ray adds to every pile or episode. `overhead_fraction_of_pile`
 puts it against one pile's time (1 worker).
 
-Example: benchmarks/fanout.py --piles 8 --demos 4 --json
+With `--repeats N` the three 2-worker engines run N times each, in turn (Ray, old pool, joined
+Ray, Ray, ...), and every figure of theirs is the median over the N: one run of 8 piles on this
+shared machine moves by 10-25 % from one run to the next, more than the engines differ.
+`*_runs` keeps each run's seconds.
+
+Example: benchmarks/fanout.py --piles 8 --demos 4 --repeats 3 --json
 """
 
 import argparse
 import json
 import multiprocessing
 import signal
+import statistics
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -103,13 +109,15 @@ def main(argv=None):
     p.add_argument("--pile-scenario", type=Path, default=generate.DEFAULT_PILE_SCENARIO,
                    help="pile scenario (default diagrams/piles.yaml)")
     p.add_argument("--object", default="nut", help="pile object (default nut)")
+    p.add_argument("--repeats", type=int, default=1,
+                   help="runs of each 2-worker engine, in turn; their medians are reported (default 1)")
     p.add_argument("--quick", action="store_true", help="a first look: 2 piles and 2 episodes")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     args = p.parse_args(argv)
     if args.quick:
         args.piles, args.demos = 2, 2
-    if args.piles < 1 or args.demos < 1:
-        p.error("--piles and --demos must be positive")
+    if args.piles < 1 or args.demos < 1 or args.repeats < 1:
+        p.error("--piles, --demos and --repeats must be positive")
     load_pile_scenario(args.pile_scenario)  # a bad scenario fails here, not in a worker
     work = {
         "piles": (generate._init_worker, (str(args.pile_scenario), args.object), generate._worker_pile,
@@ -117,8 +125,8 @@ def main(argv=None):
         "demos": (record._init_worker, (scenario_to_yaml(load_scenario(DEFAULT_SCENARIO)),), record._worker_episode,
                   list(range(0, args.demos))),
     }
-    out = {"piles": args.piles, "demos": args.demos, "cpus": multiprocessing.cpu_count()}
-    measure_all(work, out)
+    out = {"piles": args.piles, "demos": args.demos, "repeats": args.repeats, "cpus": multiprocessing.cpu_count()}
+    measure_all(work, out, args.repeats)
     if args.json:
         print(json.dumps(out, sort_keys=True))
 
@@ -135,12 +143,20 @@ def joined(initializer, initargs, task, seeds) -> dict:
         running_ray.shutdown()
 
 
-def measure_all(work, out):
+def median_times(runs: list[dict]) -> dict:
+    return {key: statistics.median(r[key] for r in runs) for key in runs[0]}
+
+
+def measure_all(work, out, repeats: int = 1):
     for kind, (initializer, initargs, task, seeds) in work.items():
+        runs = {"2": [], "old_pool_2": [], "joined_2": []}
+        for _ in range(repeats):  # in turn, so that a slow spell of the machine falls on every engine
+            runs["2"].append(run("ray", 2, initializer, initargs, task, seeds))
+            runs["old_pool_2"].append(run("old", 2, initializer, initargs, task, seeds))
+            runs["joined_2"].append(joined(initializer, initargs, task, seeds))
         times = {"1": run("ray", 1, initializer, initargs, task, seeds),
-                 "2": run("ray", 2, initializer, initargs, task, seeds),
-                 "old_pool_2": run("old", 2, initializer, initargs, task, seeds),
-                 "joined_2": joined(initializer, initargs, task, seeds)}
+                 **{engine: median_times(r) for engine, r in runs.items()}}
+        out[f"{kind}_runs"] = {engine: [round(t["total_s"], 2) for t in r] for engine, r in runs.items()}
         rate = {k: round(60.0 * len(seeds) / t["run_s"], 3) for k, t in times.items()}
         out[f"{kind}_per_minute"] = {"1": rate["1"], "2": rate["2"]}
         out[f"{kind}_per_minute_old_pool"] = {"2": rate["old_pool_2"]}
