@@ -192,7 +192,10 @@ def _stop_autoscaler_monitor(ray) -> None:
         process = getattr(info, "process", None)
         if process is not None and process.poll() is None:
             process.kill()
-            process.wait(timeout=5)
+            try:
+                process.wait(timeout=5)
+            except Exception:  # noqa: BLE001 - not reaped yet: ray.shutdown() still stops the rest
+                pass
 
 
 @contextmanager
@@ -234,6 +237,8 @@ def worker_pool(workers: int, initializer, initargs=(), address: str | None = No
         for actor in actors:
             ray.kill(actor, no_restart=True)
         if started:
-            if not address:
-                _stop_autoscaler_monitor(ray)
-            ray.shutdown()
+            try:
+                if not address:
+                    _stop_autoscaler_monitor(ray)
+            finally:
+                ray.shutdown()
