@@ -18,6 +18,7 @@ stops every Ray on the machine, a running command's private one too.)
 import argparse
 import logging
 import os
+import subprocess
 import sys
 from contextlib import contextmanager
 
@@ -191,10 +192,10 @@ def _stop_autoscaler_monitor(ray) -> None:
     for info in (getattr(node, "all_processes", None) or {}).get("monitor", []):
         process = getattr(info, "process", None)
         if process is not None and process.poll() is None:
-            process.kill()
             try:
+                process.kill()
                 process.wait(timeout=5)
-            except Exception:  # noqa: BLE001 - not reaped yet: ray.shutdown() still stops the rest
+            except (OSError, subprocess.TimeoutExpired):  # gone already, or not reaped yet: shutdown stops the rest
                 pass
 
 
