@@ -187,9 +187,10 @@ def _stop_autoscaler_monitor(ray) -> None:
     and shutdown waits a full second before it kills it: 1.0 of its 1.4 s. A fixed-size local Ray
     has nothing for the monitor to scale. Ray's own attributes (pinned ray==2.60.0); where they
     are not found, shutdown does it the slow way."""
-    node = getattr(getattr(ray, "_private", None), "worker", None)
-    node = getattr(node, "_global_node", None)
-    for info in (getattr(node, "all_processes", None) or {}).get("monitor", []):
+    private = getattr(ray, "_private", None)
+    node = getattr(getattr(private, "worker", None), "_global_node", None)
+    monitor = getattr(getattr(private, "ray_constants", None), "PROCESS_TYPE_MONITOR", "monitor")
+    for info in (getattr(node, "all_processes", None) or {}).get(monitor, []):
         process = getattr(info, "process", None)
         if process is not None and process.poll() is None:
             try:
