@@ -18,7 +18,8 @@ puts it against one pile's time (1 worker).
 With `--repeats N` the three 2-worker engines run N times each, in turn (Ray, old pool, joined
 Ray, Ray, ...), and every figure of theirs is the median over the N: one run of 8 piles on this
 shared machine moves by 10-25 % from one run to the next, more than the engines differ.
-`*_runs` keeps each run's seconds.
+`*_runs` keeps each run's seconds, and `*_ray_over_old_pool_2_each_turn` the ratio on ready
+workers of each turn, whose two runs came one after the other.
 
 Example: benchmarks/fanout.py --piles 8 --demos 4 --repeats 3 --json
 """
@@ -157,6 +158,9 @@ def measure_all(work, out, repeats: int = 1):
         times = {"1": run("ray", 1, initializer, initargs, task, seeds),
                  **{engine: median_times(r) for engine, r in runs.items()}}
         out[f"{kind}_runs"] = {engine: [round(t["total_s"], 2) for t in r] for engine, r in runs.items()}
+        # each turn's own ratio on ready workers: the two engines ran one after the other in it
+        out[f"{kind}_ray_over_old_pool_2_each_turn"] = [
+            round(old["run_s"] / ray["run_s"], 3) for ray, old in zip(runs["2"], runs["old_pool_2"])]
         rate = {k: round(60.0 * len(seeds) / t["run_s"], 3) for k, t in times.items()}
         out[f"{kind}_per_minute"] = {"1": rate["1"], "2": rate["2"]}
         out[f"{kind}_per_minute_old_pool"] = {"2": rate["old_pool_2"]}
