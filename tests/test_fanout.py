@@ -1,6 +1,7 @@
 """Fan-out on Ray (hmlfd/parallel.py), driven through generate_piles.py on small real piles: a
 worker killed mid-run, the driver stopped with Ctrl-C and resumed with --append, a two-node
-cluster on this machine, and no Ray process left behind by any of them."""
+cluster on this machine, and no Ray process left behind by any of them; and benchmarks/fanout.py,
+which measures Ray against the pool hmlfd had before it."""
 
 import os
 import signal
@@ -156,3 +157,28 @@ def test_an_unreachable_cluster_is_one_line(small_piles, tmp_path):
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "could not join the Ray cluster at 127.0.0.1:9" in proc.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_fanout_benchmark_reports_every_engine(small_piles):
+    """benchmarks/fanout.py --quick on the small piles: the commands' own worker functions on 1
+    worker, 2 Ray actors, the old pool and a joined Ray, and the figures the README quotes."""
+    from conftest import REPO_ROOT, last_json
+
+    scenario, _ = small_piles
+    proc = subprocess.run([sys.executable, str(REPO_ROOT / "benchmarks" / "fanout.py"), "--quick", "--pile-scenario",
+                           str(scenario), "--json"], capture_output=True, text=True, timeout=900, cwd=REPO_ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = last_json(proc.stdout)
+    assert out["piles"] == 2 and out["demos"] == 2 and out["repeats"] == 1
+    for kind in ("piles", "demos"):
+        rate, old = out[f"{kind}_per_minute"], out[f"{kind}_per_minute_old_pool"]["2"]
+        assert rate["1"] > 0 and rate["2"] > 0 and old > 0
+        assert out[f"{kind}_ray_over_old_pool_2"] == pytest.approx(rate["2"] / old, rel=0.01)
+        assert out[f"{kind}_ray_over_old_pool_2_each_turn"] == [pytest.approx(out[f"{kind}_ray_over_old_pool_2"],
+                                                                               abs=0.002)]  # one turn: the same run
+        for engine in ("2", "old_pool_2", "joined_2"):
+            seconds = out[f"{kind}_seconds"][engine]
+            assert seconds["start_s"] > 0 and seconds["run_s"] > 0
+            assert seconds["total_s"] == pytest.approx(seconds["start_s"] + seconds["run_s"] + seconds["stop_s"], abs=0.05)
+    assert 0 < out["overhead_ms_per_task"] and 0 < out["overhead_fraction_of_pile"] < 0.05
+    assert "Ray's cost per task" in proc.stdout
