@@ -70,12 +70,15 @@ class FingerConfig:
 
 
 def depth_points(depth: np.ndarray, X_WC: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(H*W, 3) world points of a depth image (H, W[, 1]) from a Drake camera at X_WC (4x4)."""
+    """(H*W, 3) world points of a depth image (H, W[, 1]) from a Drake camera at X_WC (4x4). A
+    pixel whose depth is inf (Drake's "nothing within range") gives a point that is not finite,
+    which callers drop."""
     depth = np.asarray(depth, dtype=float).reshape(depth.shape[0], depth.shape[1])
     v, u = np.mgrid[0:depth.shape[0], 0:depth.shape[1]]
     rays = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3) @ np.linalg.inv(K).T
     p_C = rays * depth.reshape(-1, 1)
-    return p_C @ X_WC[:3, :3].T + X_WC[:3, 3]
+    with np.errstate(invalid="ignore"):  # inf - inf in the rotation of such a point: nan, expected
+        return p_C @ X_WC[:3, :3].T + X_WC[:3, 3]
 
 
 def fingers_clear(geometry: GraspGeometry, points_bin: np.ndarray, opening: float, fingers: FingerConfig) -> np.ndarray:
