@@ -167,18 +167,41 @@ class RayPool:
         return _Pending(self._ray, ref)
 
 
-def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
-    """A head that does not answer is a one-line error now, not a wait without end in ray.init."""
+HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"  # + empty SETTINGS
+HTTP2_SETTINGS = 0x04  # the frame type a gRPC server (Ray's GCS, the Ray Client server) answers first
+
+
+def _check_ray_head(address: str, timeout_s: float = 10.0) -> None:
+    """A head that does not answer, or a service there that is not one (the dashboard's port,
+    a web server), is a one-line error now, not minutes of retries inside ray.init. Ray's head
+    is a gRPC server: it answers HTTP/2's connection preface with a SETTINGS frame."""
     import socket
 
     host, _, port = address.removeprefix("ray://").rpartition(":")
     if address == "auto" or not port.isdigit():
         return  # Ray finds it, or says what is wrong with the address
     try:
-        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+        connection = socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s)
     except OSError as e:
         raise HmlfdError(f"could not join the Ray cluster at {address}: nothing answers there ({e.strerror or e}); "
                          "is its head running (ray start --head)?") from None
+    answer = b""
+    try:
+        connection.sendall(HTTP2_PREFACE)
+        while len(answer) < 9:  # a frame's header
+            chunk = connection.recv(9 - len(answer))
+            if not chunk:
+                break
+            answer += chunk
+    except OSError:  # silent until the timeout, or reset
+        pass
+    finally:
+        connection.close()
+    if len(answer) < 9 or answer[3] != HTTP2_SETTINGS:
+        said = f"it answered {answer[:9]!r}" if answer else f"it gave no answer in {timeout_s:g} s"
+        raise HmlfdError(f"could not join the Ray cluster at {address}: what listens there is not a Ray head ({said}); "
+                         "give the head's address as `ray start --head` prints it (port 6379 by default, "
+                         "not the dashboard's 8265)")
 
 
 def _stop_autoscaler_monitor(ray) -> None:
@@ -211,7 +234,7 @@ def worker_pool(workers: int, initializer, initargs=(), address: str | None = No
     started = not ray.is_initialized()
     if started:
         if address:
-            _check_reachable(address)
+            _check_ray_head(address)
         try:
             if address:
                 ray.init(address=address, include_dashboard=False, configure_logging=False,

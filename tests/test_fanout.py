@@ -150,13 +150,38 @@ def test_two_node_cluster_gives_the_same_piles(small_piles, tmp_path, monkeypatc
     _no_ray_left(tag)
 
 
+def _join_fails(scenario, tmp_path, address) -> str:
+    """generate_piles.py told to join `address`: it fails at once, with one line, and writes nothing."""
+    proc = run_script("generate_piles.py", *_pile_args(scenario, tmp_path / "x.h5", "--workers", 2,
+                                                       "--ray-address", address), timeout=300)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    assert not (tmp_path / "x.h5").exists()
+    return proc.stderr.strip().splitlines()[-1]
+
+
 def test_an_unreachable_cluster_is_one_line(small_piles, tmp_path):
     scenario, _ = small_piles
-    proc = run_script("generate_piles.py", *_pile_args(scenario, tmp_path / "x.h5", "--workers", 2,
-                                                       "--ray-address", "127.0.0.1:9"), timeout=300)
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert "could not join the Ray cluster at 127.0.0.1:9" in proc.stderr.strip().splitlines()[-1]
-    assert not (tmp_path / "x.h5").exists()
+    assert "could not join the Ray cluster at 127.0.0.1:9: nothing answers there" in _join_fails(
+        scenario, tmp_path, "127.0.0.1:9")
+
+
+def test_a_web_server_is_not_taken_for_a_ray_head(small_piles, tmp_path):
+    """The dashboard's port, or any web server, given as the head: one line, not minutes of
+    ray.init's retries."""
+    import http.server
+    import threading
+
+    scenario, _ = small_piles
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.BaseHTTPRequestHandler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    address = f"127.0.0.1:{server.server_address[1]}"
+    try:
+        line = _join_fails(scenario, tmp_path, address)
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert f"could not join the Ray cluster at {address}: what listens there is not a Ray head" in line
+    assert "6379" in line
 
 
 def test_fanout_benchmark_reports_every_engine(small_piles):
