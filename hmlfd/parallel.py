@@ -198,7 +198,7 @@ def _check_ray_head(address: str, timeout_s: float = 10.0) -> None:
     finally:
         connection.close()
     if len(answer) < 9 or answer[3] != HTTP2_SETTINGS:
-        said = f"it answered {answer[:9]!r}" if answer else f"it gave no answer in {timeout_s:g} s"
+        said = f"it answered {answer[:9]!r}" if answer else f"nothing came back in {timeout_s:g} s, or it hung up"
         raise HmlfdError(f"could not join the Ray cluster at {address}: what listens there is not a Ray head ({said}); "
                          "give the head's address as `ray start --head` prints it (port 6379 by default, "
                          "not the dashboard's 8265)")
