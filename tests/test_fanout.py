@@ -13,7 +13,7 @@ import uuid
 import numpy as np
 import pytest
 
-from conftest import SCRIPTS, lingering, run_script, small_pile_scenario, tagged_processes
+from conftest import REPO_ROOT, SCRIPTS, last_json, lingering, run_script, small_pile_scenario, tagged_processes
 from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
 
 TAG = "HMLFD_FANOUT_TEST_TAG"  # marks the processes of one test, so it touches no other test's
@@ -187,8 +187,6 @@ def test_a_web_server_is_not_taken_for_a_ray_head(small_piles, tmp_path):
 def test_fanout_benchmark_reports_every_engine(small_piles):
     """benchmarks/fanout.py --quick on the small piles: the commands' own worker functions on 1
     worker, 2 Ray actors, the old pool and a joined Ray, and the figures the README quotes."""
-    from conftest import REPO_ROOT, last_json
-
     scenario, _ = small_piles
     proc = subprocess.run([sys.executable, str(REPO_ROOT / "benchmarks" / "fanout.py"), "--quick", "--pile-scenario",
                            str(scenario), "--json"], capture_output=True, text=True, timeout=900, cwd=REPO_ROOT)
