@@ -15,7 +15,9 @@ import torch
 
 from hmlfd.learning.encoder import ENCODER_PRESETS, StereoDepthEncoder, depth_targets, rmse_loss
 from hmlfd.learning.recurrent import RecurrentConfig, RecurrentPolicy, sequence_loss
-from hmlfd.learning.train_policy import SCHEDULES
+from hmlfd.learning.recipe import RECIPES
+
+PRESET_RECIPES = {"default": RECIPES["vision"], "thesis": RECIPES["thesis"]}
 
 
 def _timed(step, repeats: int) -> float:
@@ -27,7 +29,7 @@ def _timed(step, repeats: int) -> float:
 
 
 def measure(preset: str, repeats: int) -> dict:
-    cfg, schedule = ENCODER_PRESETS[preset], SCHEDULES[preset]
+    cfg, schedule = ENCODER_PRESETS[preset], PRESET_RECIPES[preset]
     torch.manual_seed(0)
     encoder = StereoDepthEncoder(cfg)
     batch = schedule.encoder_batch
@@ -75,7 +77,7 @@ def measure(preset: str, repeats: int) -> dict:
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--presets", nargs="+", default=sorted(SCHEDULES), choices=sorted(SCHEDULES))
+    p.add_argument("--presets", nargs="+", default=sorted(PRESET_RECIPES), choices=sorted(PRESET_RECIPES))
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     args = p.parse_args()

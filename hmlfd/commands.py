@@ -12,7 +12,6 @@ COMMANDS = {
     "demo": ("hmlfd.main_job", "the main job: every stage on the default scene (make demo)"),
     "record": ("hmlfd.recording.record", "record scripted demonstrations of task 2 into HDF5"),
     "plot-demos": ("hmlfd.recording.plots", "plot a demonstration dataset (thesis figures 3.6-3.10)"),
-    "views": ("hmlfd.recording.views", "render wrist-camera views for the encoder's locating heads, no physics"),
     "piles": ("hmlfd.grasping.generate", "generate piles and their labelled grasps"),
     "relabel-piles": ("hmlfd.grasping.relabel", "label existing piles again with the current grasp labels"),
     "train-gpn": ("hmlfd.grasping.train", "train the grasp proposal network (a grasp skill)"),

@@ -8,10 +8,10 @@ folder (default runs/demo/).
   cup_piles  the same for cups
   skills     train the two grasp skills (GPN) into the skill library
   places     learn the hierarchy's place skills from the demonstrations into the same library
-  policy     train the encoder and the combined LSTM (Algorithm 3), with the closed-loop levers of
-             RECIPE: action chunks of tcp poses aimed at the located cup, nut and box, the
-             encoder's object-locating heads, random-shift augmentation
-  privileged the same learner on the objects' true poses: the diagnostic upper bound
+  policy     train the encoder and the combined LSTM (Algorithm 3) on the vision recipe
+             (learning/recipe.py; the bundle keeps it in training.yaml)
+  privileged the same learner on the objects' true poses, the privileged recipe: the
+             diagnostic upper bound
   evaluate   closed-loop episodes from held-out seeds: scripted, lstm, hierarchical, privileged
   replay     MeshCat HTML of one hierarchical episode
   diagrams   pictures of the record, station and replay diagrams
@@ -68,17 +68,6 @@ EVAL_SEED = 100_000
 # hierarchy finished 10-20 %; on 60 sparse cup and 40 sparse nut piles it finished 90 % of 50
 # held-out seeds (docs/closed_loop.md), and these piles take a third of the dense ones' time.
 TASK_PILES = ["--scenario", str(REPO_ROOT / "diagrams" / "piles_sparse.yaml")]
-# The learner's closed-loop levers (docs/closed_loop.md): ACT's action chunks of one
-# second with temporal ensembling, as tcp poses aimed at the cup, the nut and the box, read from
-# inputs that hold no position in the room; for vision, an encoder that also locates the cup and
-# the nut, trained with random shifts.
-CONTROL = ["--chunk", "10", "--joint-target", "tcp", "--state-inputs", "box_in_tcp", "tcp_height", "gripper",
-           "--anchors", "cup", "nut", "box"]
-RECIPE = [*CONTROL, "--locate-objects", "--random-shift", "4"]
-# The diagnostic's LSTM is the mean of 3 trained from seeds 0-2: on true poses that ensemble
-# finished 40-50 % of held-out episodes where its members alone finished 5-40 % (docs/closed_loop.md,
-# "The round before"). The vision policy keeps one: its limit is where the encoder locates the cup.
-PRIVILEGED_MEMBERS = ["--members", "3"]
 
 
 def make_parser() -> ArgumentParser:
@@ -111,9 +100,9 @@ def stage_commands(out: Path, size: Size, workers: int) -> list[tuple[str, list[
         ("skills", [["train_gpn.py", "--data", str(out / "piles" / f"{o}.h5"), "--out", str(skills / o),
                      "--epochs", str(size.gpn_epochs), "--json"] for o in ("nut", "cup")]),
         ("places", [["learn_places.py", "--data", str(demos), "--out", str(skills), "--json"]]),
-        ("policy", [["train_policy.py", "--data", str(demos), "--out", str(policy), *RECIPE, *policy_size, "--json"]]),
+        ("policy", [["train_policy.py", "--data", str(demos), "--out", str(policy), *policy_size, "--json"]]),
         ("privileged", [["train_policy.py", "--data", str(demos), "--out", str(privileged), "--observation",
-                         "privileged", *CONTROL, *PRIVILEGED_MEMBERS, "--no-comparison", "--no-figures",
+                         "privileged", "--no-figures",
                          *(["--sequence-epochs", str(size.sequence_epochs)] if size.sequence_epochs else []), "--json"]]),
         ("evaluate", [["evaluate_policy.py", "--policy", str(policy), "--skills", str(skills), "--privileged-policy",
                        str(privileged), "--modes", "scripted,lstm,hierarchical,privileged", "--episodes",

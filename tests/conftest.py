@@ -3,6 +3,7 @@ once per test session by the real command line, reused by the schema, plot and H
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -221,16 +222,16 @@ def tiny_nut_skill(tmp_path_factory, small_nut_piles):
 
 @pytest.fixture(scope="session")
 def two_demos(recorded, tmp_path_factory):
-    """The recorded demonstration twice (one to train, one held out): a real file, quick to train on."""
-    import shutil
-
+    """Two real demonstrations, one to train and one held out: the recorded one (seed 3) and a
+    second recorded from seed 4, so that the held-out figures are never training data."""
     import h5py
     import numpy as np
 
     def make(root):
+        run_script("record_demonstrations.py", "--num-demos", 1, "--seed", 4, "--out", root / "second.h5", check=True)
         shutil.copyfile(recorded["h5"], root / "two.h5")
-        with h5py.File(root / "two.h5", "a") as f:
-            f.copy(f["data/demo_0"], f["data"], "demo_1")
+        with h5py.File(root / "two.h5", "a") as f, h5py.File(root / "second.h5", "r") as second:
+            second.copy(second["data/demo_0"], f["data"], "demo_1")
             del f["mask"]
             f.create_dataset("mask/train", data=np.array([b"demo_0"]))
             f.create_dataset("mask/valid", data=np.array([b"demo_1"]))
@@ -239,15 +240,25 @@ def two_demos(recorded, tmp_path_factory):
     return root / "two.h5"
 
 
+def tiny_recipe(base: str = "vision", **fields):
+    """A recipe of learning/recipe.py (`base`) at a test's size: one encoder epoch, three LSTM
+    epochs, no comparison LSTMs; `fields` override it."""
+    import dataclasses
+
+    from hmlfd.learning.recipe import RECIPES
+
+    tiny = {"encoder_epochs": 1, "encoder_batch": 16, "sequence_epochs": 3, "sequence_batch": 2, "comparison": False}
+    return dataclasses.replace(RECIPES[base], **{**tiny, **fields})
+
+
 @pytest.fixture(scope="session")
 def tiny_policy(two_demos, tmp_path_factory):
-    """A real (if barely trained) policy bundle: one encoder epoch, three LSTM epochs."""
-    from hmlfd.learning.train_policy import Schedule, train_policy
+    """A real (if barely trained) policy bundle of the vision recipe, with its comparison LSTMs:
+    one encoder epoch, three LSTM epochs."""
+    from hmlfd.learning.train_policy import train_policy
 
-    tiny = Schedule(encoder_epochs=1, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=3, sequence_batch=2,
-                    sequence_lr=3e-3)
-    root, metrics = made_once(tmp_path_factory, "policy", lambda root: train_policy([two_demos], root / "bundle",
-                                                                                     schedule=tiny))
+    root, metrics = made_once(tmp_path_factory, "policy", lambda root: train_policy(
+        [two_demos], root / "bundle", tiny_recipe(comparison=True)))
     return root / "bundle", metrics
 
 

@@ -19,14 +19,14 @@ from hmlfd import REPO_ROOT
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.bundle import load_bundle
 from hmlfd.learning.privileged import object_locations, object_symmetries, privileged_features
-from hmlfd.learning.recurrent import action_targets
+from hmlfd.learning.action_targets import action_targets
 from hmlfd.recording.demonstrator import CONTACT_ARRIVAL_TOLERANCE, DONE, sample_episode
 from hmlfd.recording.episode import build_record_diagram, initial_object_poses
 from hmlfd.replay.controller import temporal_ensemble
 from hmlfd.world.models import located_at
 from hmlfd.world.station import set_robot_at_home, station_handles
 
-from conftest import SCRIPTS, made_once
+from conftest import SCRIPTS, made_once, tiny_recipe
 
 
 def _expert_episode(scenario, seed):
@@ -237,84 +237,8 @@ def test_aimed_action_head_follows_its_anchor_with_gain_one():
         RecurrentConfig(anchors=("cup",), observation="privileged")
 
 
-def test_a_goal_aimed_action_covers_its_gain_of_the_way_to_the_goal_and_stops_only_there():
-    """aim_form goal: position = gain x (anchor blend + offset); the gain, not a residual that must
-    match a tcp weight, says how far, so no gain moves the arm past its goal or stops it short
-    of it for good."""
-    import torch
-
-    from hmlfd.learning.recurrent import PolicyNormalization, RecurrentConfig, RecurrentPolicy
-
-    cfg = RecurrentConfig(observation="privileged", joint_target="tcp", chunk=2, anchors=("cup", "nut"),
-                          aim_form="goal", state_inputs=("gripper",), box=(0.6, -0.5, 0.0))
-    D, O = cfg.input_dim, cfg.output_dim
-    norm = PolicyNormalization(np.zeros(D), np.full(D, 0.5), np.full(O, 0.1), np.full(O, 0.2))
-    model = RecurrentPolicy(cfg, norm).eval()
-    x = torch.randn(1, 3, D)
-    cup_in_tcp = 0.5 * x[0, :, 0:3].numpy()
-    for gain_logit, gain in ((0.0, 0.5), (20.0, 1.0), (-20.0, 0.0)):
-        with torch.no_grad():
-            model.action_head.weight.zero_()
-            model.action_head.bias.zero_()
-            model.action_head.bias[O::3] = 20.0  # each chunk action's (cup, nut, gain): the goal is the cup
-            model.action_head.bias[O + 2::3] = gain_logit
-            out, _ = model(x)
-        y = norm.actions(out["action"][0].numpy(), np.zeros((3, 6)), "tcp")
-        assert np.allclose(y[..., :3], gain * cup_in_tcp[:, None], atol=1e-4)
-        assert np.allclose(out["aim"][0].numpy(), [gain, 0.0, 1 - gain], atol=1e-4)  # the tcp's share: 1 - gain
-    with torch.no_grad():  # an offset moves the goal, scaled by the same gain
-        model.action_head.bias[O + 2::3] = 0.0
-        model.action_head.bias[0] = 1.0  # chunk action 0's x offset: 1 normalized unit of 1 s's x (0.2 m)
-        out, _ = model(x)
-    y = norm.actions(out["action"][0].numpy(), np.zeros((3, 6)), "tcp")
-    assert np.allclose(y[:, 0, 0], 0.5 * (cup_in_tcp[:, 0] + 0.2), atol=1e-4)
-    with pytest.raises(Exception, match="aim form"):
-        RecurrentConfig(aim_form="straight")
-
-
-def test_goal_labels_go_straight_to_the_teachers_next_rest_pose_whenever_the_move_began():
-    """goal_following_poses: a minimum-jerk move from A to B, then a rest, then a move to C. From
-    the same tcp pose, two ticks of the move that began at different times get the same label;
-    labels head for B in a straight line at the move's mean speed, never past it, and a resting
-    command holds its pose. A move into contact keeps the teacher's poses."""
-    from hmlfd.learning.recurrent import RecurrentConfig, goal_following_poses
-
-    def at(p):
-        X = np.eye(4)
-        X[:3, 3] = p
-        return X
-
-    A, B, C = np.array([0.5, 0.0, 0.3]), np.array([0.5, 0.3, 0.3]), np.array([0.5, 0.3, 0.1])
-    s = np.linspace(0, 1, 11)[1:]
-    jerk = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
-    path = [A] * 3 + [A + f * (B - A) for f in jerk] + [B] * 4 + [B + f * (C - B) for f in jerk] + [C] * 3
-    commanded = np.stack([at(p) for p in path])
-    T = len(path)
-    now = np.stack([at(A + np.array([0.0, 0.0, 0.02]))] * T)  # the tcp 2 cm off the path, all along
-    labels = goal_following_poses(now, commanded, chunk=3, rate_hz=10.0)
-    speed = 0.3 / 1.0  # the move's mean speed: 30 cm in 10 ticks
-    for t in (4, 8):  # one and five ticks into the move towards B: the same label from the same pose
-        way = B - now[t, :3, 3]
-        assert np.allclose(labels[t, 0, :3, 3], now[t, :3, 3] + way / np.linalg.norm(way) * speed / 10, atol=1e-9)
-    assert np.allclose(labels[4], labels[8])
-    # at rest: back to the resting command at the least speed (5 mm a tick), not yet towards B
-    assert np.allclose(labels[0, :, :3, 3], [A + [0, 0, 0.02 - 0.005 * (i + 1)] for i in range(3)])
-    assert np.allclose(labels[:, :, :3, :3], np.eye(3))  # no turn in the plan, none in the labels
-    on_path = goal_following_poses(commanded, commanded, chunk=3, rate_hz=10.0)
-    assert np.all(on_path[3:13, :, 1, 3] <= B[1] + 1e-12)  # never past B
-    assert np.allclose(on_path[12:15, 0, :3, 3], B)  # resting at B: holds B till the next move
-    # with the gripper closing in the rest at C, the move to C is a descent to a grasp: the
-    # teacher's own poses; the free move to B still goes for its goal
-    gripper = np.r_[np.full(T - 2, 0.1), 0.05, 0.0]
-    mixed = goal_following_poses(now, commanded, chunk=3, rate_hz=10.0, gripper=gripper)
-    assert np.allclose(mixed[4], labels[4])
-    assert np.allclose(mixed[18], commanded[18:21]) and not np.allclose(labels[18], commanded[18:21])
-    with pytest.raises(Exception, match="joint target tcp"):
-        RecurrentConfig(action_labels="goal")
-
-
 def test_chunk_weights_teach_a_rollouts_later_actions_only_while_the_teacher_drove():
-    from hmlfd.learning.recurrent import chunk_weights
+    from hmlfd.learning.action_targets import chunk_weights
 
     assert np.all(chunk_weights(4, 3) == 1.0)  # a demonstration: the teacher's plan throughout
     w = chunk_weights(6, 3, np.array([1, 1, 0, 1, 1, 1]))
@@ -323,35 +247,8 @@ def test_chunk_weights_teach_a_rollouts_later_actions_only_while_the_teacher_dro
     assert w[3].tolist() == [1, 1, 1]
 
 
-def test_rollout_frames_keep_the_chosen_drivers_frames_only():
-    from hmlfd.learning.train_policy import rollout_frame_weights
-
-    weights = np.arange(1.0, 13.0).reshape(4, 3)
-    driving = np.array([[1.0], [0.0], [0.0], [1.0]])
-    assert np.array_equal(rollout_frame_weights(weights, driving, "all"), weights)
-    assert np.array_equal(rollout_frame_weights(weights, driving, "teacher"), weights * [[1], [0], [0], [1]])
-    assert np.array_equal(rollout_frame_weights(weights, driving, "learner"), weights * [[0], [1], [1], [0]])
-    assert np.array_equal(rollout_frame_weights(weights, driving, "teacher", 0.25), 0.25 * weights * [[1], [0], [0], [1]])
-
-
-def test_an_ignored_action_type_teaches_nothing():
-    import torch
-
-    from hmlfd.learning.recurrent import IGNORED_ACTION_TYPE, RecurrentConfig, RecurrentPolicy, sequence_loss
-
-    model = RecurrentPolicy(RecurrentConfig(mode="segmentation", state_inputs=("gripper",), observation="privileged"))
-    logits = torch.tensor([[[4.0, 0.0, 0.0], [0.0, 4.0, 0.0], [0.0, 0.0, 4.0]]])
-    mask = torch.ones(1, 3)
-    right = sequence_loss(model, {"action_type": logits}, {"action_type": torch.tensor([[0, 1, 2]]), "mask": mask})
-    # a wrong label where the type is ignored changes nothing; where it is taught, it costs
-    ignored = sequence_loss(model, {"action_type": logits},
-                            {"action_type": torch.tensor([[0, 1, IGNORED_ACTION_TYPE]]), "mask": mask})
-    wrong = sequence_loss(model, {"action_type": logits}, {"action_type": torch.tensor([[0, 1, 0]]), "mask": mask})
-    assert torch.isclose(ignored, right) and wrong > right + 1.0
-
-
 def test_chunk_labels_take_a_rollouts_later_actions_from_the_teachers_plan_where_the_learner_drove():
-    from hmlfd.learning.recurrent import chunk_labels
+    from hmlfd.learning.action_targets import chunk_labels
 
     T, chunk = 5, 3
     actions = np.arange(T, dtype=float)[:, None] * np.ones((1, 7))  # action t: all t
@@ -424,14 +321,10 @@ def test_no_replay_diagram_but_the_privileged_diagnostic_gives_the_policy_an_obj
 
 @pytest.fixture(scope="module")
 def privileged_policy(two_demos, tmp_path_factory):
-    from hmlfd.learning.recurrent import RecurrentConfig
-    from hmlfd.learning.train_policy import Schedule, train_policy
+    from hmlfd.learning.train_policy import train_policy
 
-    tiny = Schedule(encoder_epochs=0, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=3, sequence_batch=2,
-                    sequence_lr=3e-3)
     root, _ = made_once(tmp_path_factory, "privileged_policy", lambda root: train_policy(
-        [two_demos], root / "bundle", schedule=tiny, recurrent=RecurrentConfig(observation="privileged", chunk=4),
-        make_figures=False, comparison=False))
+        [two_demos], root / "bundle", tiny_recipe("privileged", chunk=4, members=1), make_figures=False))
     return root / "bundle"
 
 
@@ -440,14 +333,12 @@ def test_an_ensemble_policy_is_its_members_mean_and_runs_in_replay(scenario, two
     step with the state carried, and the controller system runs it in a replay diagram."""
     import torch
 
-    from hmlfd.learning.recurrent import PolicyEnsemble, RecurrentConfig
-    from hmlfd.learning.train_policy import Schedule, train_policy
+    from hmlfd.learning.recurrent import PolicyEnsemble
+    from hmlfd.learning.train_policy import train_policy
     from hmlfd.replay.episode import build_replay_diagram, run_replay_episode
 
-    tiny = Schedule(encoder_epochs=0, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=2, sequence_batch=2,
-                    sequence_lr=3e-3)
-    train_policy([two_demos], tmp_path / "ensemble", schedule=tiny, make_figures=False, comparison=False,
-                 recurrent=RecurrentConfig(observation="privileged", chunk=3, members=2))
+    train_policy([two_demos], tmp_path / "ensemble", tiny_recipe("privileged", sequence_epochs=2, chunk=3, members=2),
+                 make_figures=False)
     bundle = load_bundle(tmp_path / "ensemble")
     model = bundle.controller
     assert isinstance(model, PolicyEnsemble) and len(model.members) == 2
@@ -468,112 +359,6 @@ def test_an_ensemble_policy_is_its_members_mean_and_runs_in_replay(scenario, two
     # the controller system holds the members' states side by side (a wrong size would raise)
     result = run_replay_episode(build_replay_diagram(scenario, "privileged", bundle), seed=5, until=0.45)
     assert result.sim_time == pytest.approx(0.45) and list(result.step_success) == [-1] * 6
-
-
-def test_a_sliding_horizon_policy_answers_from_its_last_horizon_ticks_alone(two_demos, tmp_path):
-    """A policy trained on 3-step windows, replayed with a sliding horizon: two runs that saw
-    different features in their first two ticks and the same ever after command the same once
-    those ticks have left the window (and the chunks predicted from it). An older horizon bundle,
-    saved before the choice existed, keeps the resets it was replayed with."""
-    from hmlfd.learning.bundle import PolicyConfig
-    from hmlfd.learning.recurrent import RecurrentConfig
-    from hmlfd.learning.train_policy import Schedule, train_policy
-    from hmlfd.replay.controller import CombinedLstmControllerSystem
-
-    tiny = Schedule(encoder_epochs=0, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=2, sequence_batch=2,
-                    sequence_lr=3e-3)
-    horizon, chunk = 3, 2
-    train_policy([two_demos], tmp_path / "sliding", schedule=tiny, make_figures=False, comparison=False,
-                 recurrent=RecurrentConfig(observation="privileged", chunk=chunk, horizon=horizon))
-    bundle = load_bundle(tmp_path / "sliding")
-    rc = bundle.config.recurrent
-    assert (rc.horizon, rc.horizon_replay) == (horizon, "sliding")
-    rng = np.random.default_rng(0)
-    same = rng.normal(size=rc.feature_dim)
-
-    def commands(first_features, ticks):
-        system = CombinedLstmControllerSystem(bundle)
-        context = system.CreateDefaultContext()
-        for port, value in ((1, [0.5, 0.0, 0.4, 1.0, 0.0, 0.0, 0.0]), (2, np.full(6, 0.3)), (3, [0.05])):
-            system.get_input_port(port).FixValue(context, np.asarray(value, dtype=float))
-        simulator = Simulator(system, context)
-        simulator.Initialize()
-        out = []
-        for tick in range(ticks):
-            system.get_input_port(0).FixValue(context, first_features if tick < 2 else same)
-            simulator.AdvanceTo(tick / bundle.config.rate_hz + 1e-4)  # just past this tick's update
-            out.append(np.concatenate([system.GetOutputPort("gripper_command").Eval(context),
-                                       system.GetOutputPort("joint_command").Eval(context)]))
-        return np.array(out)
-
-    ticks = 2 + horizon + chunk + 2
-    a, b = commands(rng.normal(size=rc.feature_dim), ticks), commands(rng.normal(size=rc.feature_dim), ticks)
-    assert np.abs(a[:2] - b[:2]).max() > 1e-6  # the first ticks do differ
-    gone = 2 + horizon + chunk - 1  # the first tick whose window and chunks never saw them
-    np.testing.assert_allclose(a[gone:], b[gone:], atol=1e-9)
-    saved = bundle.config.to_dict()
-    del saved["recurrent"]["horizon_replay"]
-    assert PolicyConfig.from_dict(saved).recurrent.horizon_replay == "reset"
-    with pytest.raises(HmlfdError, match="horizon replay"):
-        RecurrentConfig(horizon=3, horizon_replay="forget")
-
-
-def test_gripper_events_count_the_commanded_closes_and_opens_and_remember_where():
-    """A close is a command under 5 mm, an open one over 2 cm after a close: a command that creeps
-    to 1.2 cm is no open. The inputs: (closes, opens) and the tcp at the last event in the tcp's frame."""
-    from hmlfd.learning.recurrent import gripper_event_memories, state_vector
-
-    commands = [0.11, 0.11, 0.05, 0.0, 0.0, 0.012, 0.03, 0.0]
-    tcp = np.arange(24.0).reshape(8, 3) / 100
-    memory = gripper_event_memories(commands, tcp)
-    assert memory[:, :2].tolist() == [[0, 0]] * 3 + [[1, 0]] * 3 + [[1, 1], [2, 1]]
-    assert np.allclose(memory[:3, 3:], tcp[0]) and np.allclose(memory[3:6, 3:], tcp[3])
-    assert np.allclose(memory[6, 3:], tcp[6]) and np.allclose(memory[7, 3:], tcp[7])
-    level = np.tile([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], (8, 1))  # the tcp's axes the world's
-    level[:, :3] = tcp[[0, 1, 2, 3, 4, 5, 6, 7]] + [0.0, 0.0, 0.1]
-    x = state_vector(level, np.zeros((8, 6)), np.zeros((8, 6)), np.zeros((8, 1)), ("gripper_events", "last_event_in_tcp"),
-                     events=memory)
-    assert np.allclose(x[4], [1, 0, *(tcp[3] - tcp[4] - [0, 0, 0.1])])
-    with pytest.raises(HmlfdError, match="event memory"):
-        state_vector(level, np.zeros((8, 6)), np.zeros((8, 6)), np.zeros((8, 1)), ("gripper_events",))
-
-
-def test_the_controller_counts_its_own_gripper_commands_as_training_counts_the_teachers(two_demos, tmp_path):
-    """A gripper_events policy whose head always commands a closed gripper: the controller's
-    event memory at each tick is what training computes from the commands in force (the opening
-    at the first tick, then its own previous command) and the tcp."""
-    import torch
-
-    from hmlfd.learning.recurrent import ACTION_DIM, RecurrentConfig, gripper_event_memories
-    from hmlfd.learning.train_policy import Schedule, train_policy
-    from hmlfd.replay.controller import CombinedLstmControllerSystem
-
-    tiny = Schedule(encoder_epochs=0, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=1, sequence_batch=2,
-                    sequence_lr=3e-3)
-    train_policy([two_demos], tmp_path / "events", schedule=tiny, make_figures=False, comparison=False,
-                 recurrent=RecurrentConfig(observation="privileged", state_inputs=("gripper", "gripper_events", "last_event_in_tcp")))
-    bundle = load_bundle(tmp_path / "events")
-    norm = bundle.normalization
-    with torch.no_grad():  # every chunk action's gripper command: 0 m (closed)
-        head = bundle.controller.action_head
-        head.weight[ACTION_DIM - 1::ACTION_DIM] = 0.0
-        head.bias[ACTION_DIM - 1::ACTION_DIM] = float(-norm.target_mean[ACTION_DIM - 1] / norm.target_std[ACTION_DIM - 1])
-    system = CombinedLstmControllerSystem(bundle)
-    context = system.CreateDefaultContext()
-    ee_pose = np.array([0.5, 0.0, 0.4, 0.0, 1.0, 0.0, 0.0])
-    for port, value in ((0, np.zeros(bundle.config.recurrent.feature_dim)), (1, ee_pose), (2, np.full(6, 0.3)),
-                        (3, [0.08])):
-        system.get_input_port(port).FixValue(context, np.asarray(value, dtype=float))
-    simulator = Simulator(system, context)
-    simulator.Initialize()
-    memories, in_force = [], []
-    for tick in range(4):
-        in_force.append(system.GetOutputPort("gripper_command").Eval(context)[0])
-        simulator.AdvanceTo(tick / bundle.config.rate_hz + 1e-4)
-        memories.append(context.get_discrete_state(system._events).get_value().copy())
-    assert in_force[0] == pytest.approx(0.08) and abs(in_force[1]) < 1e-6  # the opening, then closed
-    np.testing.assert_allclose(memories, gripper_event_memories(in_force, np.tile(ee_pose[:3], (4, 1))), atol=1e-9)
-    assert [m[0] for m in memories] == [0, 1, 1, 1]
 
 
 def test_privileged_bundle_runs_its_diagnostic_mode(scenario, privileged_policy):
@@ -599,14 +384,11 @@ def test_privileged_bundle_runs_its_diagnostic_mode(scenario, privileged_policy)
 
 
 def test_tcp_frame_bundle_keeps_its_kinematics_and_commands_joints_near_the_arm(two_demos, scenario, tmp_path):
-    from hmlfd.learning.recurrent import RecurrentConfig
-    from hmlfd.learning.train_policy import Schedule, train_policy
+    from hmlfd.learning.train_policy import train_policy
     from hmlfd.replay.episode import build_replay_diagram
 
-    tiny = Schedule(encoder_epochs=0, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=3, sequence_batch=2,
-                    sequence_lr=3e-3)
-    metrics = train_policy([two_demos], tmp_path / "tcp", schedule=tiny, make_figures=False, comparison=False,
-                           recurrent=RecurrentConfig(observation="privileged", chunk=3, joint_target="tcp"))
+    metrics = train_policy([two_demos], tmp_path / "tcp", tiny_recipe("privileged", chunk=3, members=1, anchors=()),
+                           make_figures=False)
     assert metrics["joint_target"] == "tcp" and np.isfinite(metrics["joint_rmse"]["combined"])
     bundle = load_bundle(tmp_path / "tcp")
     assert len(bundle.config.kinematics) == 32
@@ -734,18 +516,11 @@ def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos
     training reports the held-out position error from the recorded true poses, and the replay
     diagram of its bundle reads images only. The keypoint policy reads them through the object
     memory, whose prior comes from the demonstrations and which is scored at every tick."""
-    from hmlfd.learning.recurrent import RecurrentConfig
-    from hmlfd.learning.train_policy import Schedule, train_policy
+    from hmlfd.learning.train_policy import train_policy
     from hmlfd.replay.episode import build_replay_diagram
 
-    tiny = Schedule(encoder_epochs=1, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=2, sequence_batch=2,
-                    sequence_lr=3e-3)
-    recurrent = RecurrentConfig(chunk=3, joint_target="tcp", anchors=("cup", "nut", "box"),
-                                state_inputs=("box_in_tcp", "tcp_height", "gripper"))
-    metrics = train_policy([two_demos], tmp_path / "bundle", schedule=tiny, make_figures=False, comparison=False,
-                           recurrent=recurrent,
-                           encoder_options={"locate_objects": 2, "random_shift": 4, "locator": locator},
-                           object_memory=locator == "keypoints")
+    recipe = tiny_recipe(sequence_epochs=2, chunk=3, locator=locator, object_memory=locator == "keypoints")
+    metrics = train_policy([two_demos], tmp_path / "bundle", recipe, make_figures=False)
     assert metrics["encoder"]["locator"] == locator
     located = metrics["encoder"]["held_out_locations"]
     assert set(located["position_error_cm"]) == {"cup", "nut"}
@@ -791,8 +566,9 @@ def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos
     assert set(located["cup"]) == {"error_cm", "near_error_cm", "near_bias_cm"}
     assert np.all(np.isfinite(rd.controller.joint_command.Eval(rd.controller.controller.GetMyContextFromRoot(context))))
     with pytest.raises(Exception, match="locate"):  # anchors on objects no one locates
-        train_policy([two_demos], tmp_path / "unlocated", schedule=tiny, make_figures=False, comparison=False,
-                     recurrent=recurrent)
+        train_policy([two_demos], tmp_path / "unlocated", dataclasses.replace(recipe, locate_objects=False,
+                                                                               object_memory=False),
+                     make_figures=False)
 
 
 def test_diagnose_grasps_reports_each_seed(privileged_policy):
@@ -842,28 +618,6 @@ def test_the_privileged_diagnostic_can_see_located_poses_with_a_bias_and_a_jitte
         build_replay_diagram(scenario, "lstm", load_bundle(privileged_policy), pose_error=PoseError(noise=0.01))
     with pytest.raises(HmlfdError, match="pose error .m. bias must be a finite number"):
         PoseError(bias=-0.01)
-
-
-def test_dagger_with_dart_drives_the_teachers_windows_as_the_demonstrations_were_driven(scenario, privileged_policy):
-    """dagger.py --dart: where the teacher drives, the arm follows its command perturbed by the
-    scenario's command noise while the labels stay its clean plan; without it the arm is where
-    the label is (measured: 2.6 mrad at the 90th percentile, against 39 with DART)."""
-    from hmlfd.replay.dagger import build_dagger_diagram
-    from hmlfd.replay.episode import run_replay_episode
-
-    bundle = load_bundle(privileged_policy)
-    with pytest.raises(HmlfdError, match="command_noise"):
-        build_dagger_diagram(scenario, "privileged", bundle, dart=True)
-    noisy = dataclasses.replace(scenario, demonstrator=dataclasses.replace(scenario.demonstrator, command_noise=0.03))
-    off_label = {}
-    for dart in (False, True):
-        rd = build_dagger_diagram(noisy, "privileged", bundle, dart=dart)
-        wanted = "driven_joint_command" if dart else "joint_command"
-        assert ("expert", wanted) in _sources_of(rd.diagram, rd.mixer)
-        data = run_replay_episode(rd, seed=7, until=4.0, beta=1.0).data  # the teacher drives throughout
-        labels, joints = np.asarray(data["joint_command"]), np.asarray(data["joints"])
-        off_label[dart] = np.percentile(np.max(np.abs(joints - labels), axis=1), 90)  # rad, the worst joint
-    assert off_label[False] < 0.006 and off_label[True] > 0.015, off_label
 
 
 def test_round_figure_draws_rounds_whose_evaluation_was_stopped(tmp_path):

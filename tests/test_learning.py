@@ -138,25 +138,6 @@ def test_recurrent_shapes_and_state(mode, heads):
         model(torch.randn(2, 9, 5))
 
 
-def test_recurrent_without_visual_features_reads_the_located_objects_alone():
-    located = RecurrentConfig(located=2, camera=tuple(np.eye(4).ravel()), state_inputs=("gripper",))
-    x = torch.randn(1, 6, located.input_dim)
-    changed = x.clone()
-    changed[..., :FEATURES] += 3.0  # other visual features, the located rows and the state the same
-    moved = x.clone()
-    moved[..., FEATURES] += 3.0  # the cup located elsewhere
-    for visual, differs in ((True, True), (False, False)):
-        torch.manual_seed(0)
-        model = RecurrentPolicy(replace(located, visual_features=visual)).eval()
-        with torch.no_grad():
-            out, _ = model(x)
-            assert (not torch.allclose(model(changed)[0]["action"], out["action"])) == differs
-            assert not torch.allclose(model(moved)[0]["action"], out["action"])
-    for cfg in (RecurrentConfig(visual_features=False), RecurrentConfig(observation="privileged", visual_features=False)):
-        with pytest.raises(HmlfdError, match="without the visual features"):
-            cfg.check_sources()
-
-
 def _steps_lower_loss(model, loss_fn, steps=15):
     torch.manual_seed(0)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
@@ -261,11 +242,11 @@ def test_train_policy_command_line(two_demos, tiny_policy, tmp_path):
     out, _ = tiny_policy
     proc = run_script("train_policy.py", "--data", two_demos, "--out", tmp_path / "p", "--encoder", out,
                       "--encoder-epochs", 0, "--sequence-epochs", 2, "--no-figures", "--joint-target", "absolute",
-                      "--state-inputs", "ee_pose", "joints", "gripper", "--json", check=True)
+                      "--anchors", "--state-inputs", "ee_pose", "joints", "gripper", "--json", check=True)
     summary = last_json(proc.stdout)
     assert summary["encoder"]["from"] == str(out) and summary["demos"] == {"train": 1, "valid": 1}
     assert (summary["joint_target"], summary["state_inputs"]) == ("absolute", ["ee_pose", "joints", "gripper"])
-    assert load_bundle(tmp_path / "p").config.recurrent.input_dim == 256 + 7 + 6 + 1
+    assert load_bundle(tmp_path / "p").config.recurrent.input_dim == 256 + 2 * 4 + 7 + 6 + 1  # the located cup and nut
     assert "joint-action RMSE (rad)" in proc.stdout
     # the encoder came over unchanged: same features as the bundle it was taken from
     a, b = load_bundle(out).encoder, load_bundle(tmp_path / "p").encoder
@@ -273,51 +254,54 @@ def test_train_policy_command_line(two_demos, tiny_policy, tmp_path):
     bad = run_in_process("train_policy.py", "--data", tmp_path / "missing.h5", "--out", tmp_path / "q")
     assert bad.returncode == 2 and "no such file" in bad.stderr and "Traceback" not in bad.stderr
     bad = run_in_process("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--state-inputs", "ee_pose", "cup_pose")
-    assert bad.returncode == 2 and "state inputs must be distinct names" in bad.stderr
+    assert bad.returncode == 2 and "unknown state input or anchor cup_pose" in bad.stderr
     bad = run_in_process("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--encoder", out, "--preset", "thesis")
     assert bad.returncode == 2 and "'default' encoder" in bad.stderr
-    bad = run_in_process("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--locator", "keypoints")
-    assert bad.returncode == 2 and "--locator keypoints chooses how --locate-objects locates" in bad.stderr
-    bad = run_in_process("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--memory-process-std", 0.002)
-    assert bad.returncode == 2 and "give --object-memory too" in bad.stderr
-    bad = run_in_process("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--horizon-replay", "reset")
-    assert bad.returncode == 2 and "give --horizon too" in bad.stderr
-    bad = run_in_process("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--aim-form", "goal")
-    assert bad.returncode == 2 and "give --anchors too" in bad.stderr
-    bad = run_in_process("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--encoder", out,
-                         "--encoder-epochs", 0, "--no-visual-features")
-    assert bad.returncode == 2 and "without the visual features reads the located objects alone" in bad.stderr
+    bad = run_in_process("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--no-locate-objects",
+                         "--object-memory")
+    assert bad.returncode == 2 and "an object memory carries located objects" in bad.stderr
+    bad = run_in_process("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--joint-target", "offset")
+    assert bad.returncode == 2 and "anchors need tcp-frame actions" in bad.stderr
+    bad = run_in_process("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--config", tmp_path / "none.yaml")
+    assert bad.returncode == 2 and "training config file not found" in bad.stderr
+    (tmp_path / "typo.yaml").write_text("chunk: 5\nchunks: 4\n")
+    bad = run_in_process("train_policy.py", "--data", two_demos, "--out", tmp_path / "q", "--config", tmp_path / "typo.yaml")
+    assert bad.returncode == 2 and "chunks" in bad.stderr and "unknown" in bad.stderr
 
 
-def test_a_time_warped_demonstration_is_the_recording_at_another_speed(two_demos, tmp_path):
-    """time_warped(demo, s) samples the recording every s ticks: at 0.5 every other sample is a
-    recorded one (and each action the recorded command of the next recorded sample), poses stay
-    unit quaternions, images come from the sample before; training adds one copy per speed."""
-    from hmlfd.errors import HmlfdError
-    from hmlfd.learning.demo_data import load_demonstrations, time_warped
-    from hmlfd.learning.recurrent import RecurrentConfig
-    from hmlfd.learning.train_policy import Schedule, train_policy
+def test_no_options_train_the_main_jobs_recipe_and_a_bundles_recipe_trains_it_again_byte_for_byte(
+        two_demos, tiny_policy, tmp_path):
+    """train_policy.py with no recipe options is the vision recipe, the main job's policy stage
+    passes none (its privileged stage --observation alone), and a bundle's saved recipe
+    (training.yaml) trains the same weights again, byte for byte."""
+    from hmlfd.learning.recipe import RECIPES, load_training_config
+    from hmlfd.learning.train_policy import make_parser, recipe_from_arguments
+    from hmlfd.main_job import SIZES, stage_commands
 
-    demo = next(d for d in load_demonstrations([two_demos]) if not d.valid)
-    same = time_warped(demo, 1.0)
-    assert all(np.allclose(same.obs[k], demo.obs[k]) for k in demo.obs) and np.allclose(same.actions, demo.actions)
-    slow = time_warped(demo, 0.5)
-    assert len(slow) == 2 * len(demo) - 1 and not slow.valid
-    for key in ("joints", "ee_pose", "gripper", "object_poses", "rgb_left"):
-        assert np.allclose(slow.obs[key][::2], demo.obs[key])
-    assert np.allclose(slow.actions[1::2], demo.actions[:len(demo) - 1])
-    assert np.allclose(slow.obs["joints"][1], (demo.obs["joints"][0] + demo.obs["joints"][1]) / 2)
-    assert np.allclose(slow.obs["time"].ravel(), np.arange(len(slow)) / demo.rate_hz + demo.obs["time"][0])
-    fast = time_warped(demo, 1.25)
-    assert np.allclose(np.linalg.norm(fast.obs["ee_pose"][:, 3:], axis=1), 1.0)
-    assert np.allclose(fast.obs["joints"][4], demo.obs["joints"][5])
-    with pytest.raises(HmlfdError, match="speed must lie in"):
-        time_warped(demo, 0.0)
-    tiny = Schedule(encoder_epochs=0, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=1, sequence_batch=2,
-                    sequence_lr=3e-3)
-    metrics = train_policy([two_demos], tmp_path / "warped", schedule=tiny, make_figures=False, comparison=False,
-                           recurrent=RecurrentConfig(observation="privileged"), time_warps=(0.5, 1.25))
-    assert metrics["time_warps"] == [0.5, 1.25] and metrics["frames"]["time_warped"] == len(slow) + len(fast)
+    def recipe(*argv):
+        return recipe_from_arguments(make_parser().parse_args(["--data", "d.h5", "--out", "p", *argv]))
+
+    assert recipe() == RECIPES["vision"] and recipe("--observation", "privileged") == RECIPES["privileged"]
+    assert recipe("--chunk", "5").chunk == 5 and recipe("--anchors").anchors == ()
+    stages = dict(stage_commands(tmp_path, SIZES["default"], 2))
+    assert stages["policy"][0][5:] == ["--json"]  # train_policy.py --data D --out P --json
+    assert stages["privileged"][0][5:] == ["--observation", "privileged", "--no-figures", "--json"]
+    out, _ = tiny_policy
+    saved = load_training_config(out)
+    assert saved == load_bundle(out).training and saved.comparison and saved.encoder_epochs == 1
+    run_script("train_policy.py", "--data", two_demos, "--out", tmp_path / "again", "--config", out, "--no-figures",
+               check=True)
+    first, again = load_bundle(out), load_bundle(tmp_path / "again")
+    assert again.training == saved
+    for part in ("encoder", "controller"):
+        a, b = getattr(first, part).state_dict(), getattr(again, part).state_dict()
+        assert list(a) == list(b)
+        assert all(a[k].numpy().tobytes() == b[k].numpy().tobytes() for k in a), part
+    run_script("train_policy.py", "--data", two_demos, "--out", tmp_path / "other", "--config", out, "--seed", 1,
+               "--no-comparison", "--no-figures", check=True)
+    other = load_bundle(tmp_path / "other")
+    assert other.training.seed == 1 and not torch.equal(other.controller.lstm.weight_ih_l0,
+                                                        first.controller.lstm.weight_ih_l0)
 
 
 def test_segment_baselines_score_boundaries(two_demos, tiny_policy):
@@ -333,48 +317,3 @@ def test_segment_baselines_score_boundaries(two_demos, tiny_policy):
     assert result["true_segments_per_demo"] > 6
 
 
-def test_rendered_views_are_drawn_by_index_and_train_the_encoder_alone(two_demos, tmp_path):
-    """render_views.py: views from the training demonstration's frames, labelled with the poses
-    they were rendered at, each drawn from its index alone (rendered again out of order, in
-    another process's order, they are the same: so any number of workers writes the same file);
-    train_policy.py --views adds them to the encoder's training only; a damaged file is refused
-    in one line."""
-    import h5py
-
-    from hmlfd.learning.demo_data import load_demonstrations
-    from hmlfd.learning.recurrent import RecurrentConfig
-    from hmlfd.learning.train_policy import Schedule, train_policy
-    from hmlfd.recording import views as rendering
-    from hmlfd.recording.dataset import recorded_scenario
-    from hmlfd.world.scenario import scenario_to_yaml
-
-    one = tmp_path / "one.h5"
-    proc = run_script("render_views.py", "--data", two_demos, "--num-views", 4, "--out", one, "--json", check=True)
-    assert last_json(proc.stdout)["count"] == 4
-    a = rendering.load_views(one)
-    assert len(a) == 4 and a.obs["rgb_left"].std() > 10 and not np.array_equal(a.obs["rgb_left"], a.obs["rgb_right"])
-    train = [d for d in load_demonstrations([two_demos]) if not d.valid]
-    jobs = rendering.view_jobs(train, 4, seed=0)
-    rendering._init_worker(scenario_to_yaml(recorded_scenario(two_demos)), rendering.ViewSettings(), 0)
-    for i in (3, 1):  # out of order, in this process
-        again = rendering._render(jobs[i])
-        for key in rendering.VIEW_KEYS:
-            assert np.array_equal(again[key], a.obs[key][i]), key
-    # moved from the demonstration's frames, not copies of them
-    recorded = train[0].obs["joints"]
-    assert np.min(np.abs(a.obs["joints"][:, None] - recorded[None]).max(axis=2)) > 1e-3
-    tiny = Schedule(encoder_epochs=1, encoder_batch=16, encoder_lr=1e-3, sequence_epochs=2, sequence_batch=2,
-                    sequence_lr=3e-3)
-    recurrent = RecurrentConfig(chunk=3, joint_target="tcp", anchors=("cup",), state_inputs=("tcp_height", "gripper"))
-    metrics = train_policy([two_demos], tmp_path / "bundle", schedule=tiny, make_figures=False, comparison=False,
-                           recurrent=recurrent, encoder_options={"locate_objects": 2}, views=[one])
-    assert metrics["views"] == 4 and metrics["frames"]["train"] == metrics["frames"]["valid"]  # the LSTM: demos only
-    with pytest.raises(HmlfdError, match="views train a new encoder"):
-        train_policy([two_demos], tmp_path / "p", schedule=tiny, recurrent=RecurrentConfig(observation="privileged"),
-                     make_figures=False, comparison=False, views=[one])
-    with h5py.File(one, "a") as f:
-        f.attrs["count"] = 9
-    with pytest.raises(HmlfdError, match="truncated or damaged"):
-        rendering.load_views(one)
-    proc = run_script("render_views.py", "--data", two_demos, "--num-views", 6, "--out", one)
-    assert proc.returncode == 2 and "--append" in proc.stderr and "Traceback" not in proc.stderr

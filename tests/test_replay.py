@@ -233,7 +233,7 @@ def test_support_height_is_the_table_top_even_near_its_edge(scenario):
     assert np.percentile(with_clutter[:, 2], 2) < -0.3  # what the old estimate (2nd percentile) read
 
 
-def test_the_offset_filter_averages_offsets_and_adds_the_joints_of_now(scenario, tiny_policy):
+def test_the_offset_filter_averages_offsets_and_adds_the_joints_of_now(scenario, two_demos, tmp_path):
     """A chunk-1 offset policy's §5.3 filter: the command at tick k is the arm's joints at k plus
     the mean of the last 10 predicted offsets ('stay here' zeros before the first), not the mean
     of 10 targets, each an offset from a joint position the arm has left (that put the command
@@ -241,10 +241,14 @@ def test_the_offset_filter_averages_offsets_and_adds_the_joints_of_now(scenario,
     so the two differ by up to 45 mrad."""
     import torch
 
-    from hmlfd.learning.recurrent import state_vector
+    from conftest import tiny_recipe
+    from hmlfd.learning.robot_state import state_vector
+    from hmlfd.learning.train_policy import train_policy
     from hmlfd.replay.controller import CombinedLstmControllerSystem
 
-    bundle = load_bundle(tiny_policy[0])
+    train_policy([two_demos], tmp_path / "offset", tiny_recipe("privileged", chunk=1, joint_target="offset", anchors=(),
+                                                               members=1), make_figures=False)
+    bundle = load_bundle(tmp_path / "offset")
     cfg = bundle.config
     assert (cfg.recurrent.chunk, cfg.recurrent.joint_target, cfg.filter_window) == (1, "offset", 10)
     system = CombinedLstmControllerSystem(bundle)

@@ -2,7 +2,8 @@
 
 `<dir>/policy.pt` holds plain tensors and primitives only (loaded with weights_only=True):
 format, the full PolicyConfig, the encoder and combined-LSTM weights, the normalization
-statistics and training metadata. `<dir>/metrics.json` and `<dir>/figures/` sit beside it.
+statistics, the training recipe (recipe.py) and training metadata. `<dir>/training.yaml` (the
+recipe again, to read or to train from), `<dir>/metrics.json` and `<dir>/figures/` sit beside it.
 """
 
 from dataclasses import asdict, dataclass, field
@@ -11,9 +12,10 @@ from pathlib import Path
 import torch
 
 from hmlfd.errors import HmlfdError
-from hmlfd.files import atomic_output
+from hmlfd.files import atomic_output, write_text_atomically
 from hmlfd.learning.action_types import ActionTypeConfig
 from hmlfd.learning.encoder import ENCODER_PRESETS, EncoderConfig, StereoDepthEncoder
+from hmlfd.learning.recipe import CONFIG_NAME, TrainingConfig, training_config_from_dict, training_config_yaml
 from hmlfd.learning.recurrent import PolicyEnsemble, PolicyNormalization, RecurrentConfig, RecurrentPolicy, make_controller
 
 # 3: observation (vision or privileged) and action chunks; 4: tcp actions, anchors, located
@@ -95,8 +97,7 @@ class PolicyConfig:
     @staticmethod
     def from_dict(d: dict) -> "PolicyConfig":
         try:
-            # a horizon bundle from before horizon_replay was replayed with resets, and still is
-            recurrent = {"horizon_replay": "reset", **d["recurrent"]} if d["recurrent"].get("horizon") else d["recurrent"]
+            recurrent = _without_retired_options(d["recurrent"])
             return PolicyConfig(
                 preset=d["preset"], encoder=EncoderConfig(**d["encoder"]), recurrent=RecurrentConfig(**recurrent),
                 action_types=ActionTypeConfig(**d["action_types"]), rate_hz=float(d["rate_hz"]),
@@ -104,6 +105,20 @@ class PolicyConfig:
                 kinematics=tuple(d.get("kinematics", ())), cameras=tuple(d.get("cameras", ())))
         except (KeyError, TypeError) as e:
             raise HmlfdError(f"policy config does not match this version of hmlfd ({e})") from None
+
+
+# options of bundles trained before they were taken out (docs/experiments.md), at the value that
+# left them off; a bundle that used one is refused
+RETIRED_OPTIONS = {"horizon": 0, "horizon_replay": None, "aim_form": "blend", "action_labels": "plan",
+                   "visual_features": True}
+
+
+def _without_retired_options(recurrent: dict) -> dict:
+    used = [k for k, off in RETIRED_OPTIONS.items() if k in recurrent and off is not None and recurrent[k] != off]
+    if used:
+        raise HmlfdError(f"the bundle was trained with {', '.join(f'{k}={recurrent[k]!r}' for k in used)}, an option "
+                         "this version of hmlfd no longer has (docs/experiments.md): train it again")
+    return {k: v for k, v in recurrent.items() if k not in RETIRED_OPTIONS}
 
 
 @dataclass
@@ -115,6 +130,10 @@ class PolicyBundle:
     meta: dict = field(default_factory=dict)
     # the segmentation-only and controller-only LSTMs trained beside it, kept for comparisons
     comparison: dict = field(default_factory=dict)
+    # the recipe it was trained with (None: a bundle from before recipes were kept), and the
+    # bundle whose encoder it continued (None: a new encoder)
+    training: TrainingConfig | None = None
+    encoder_from: str | None = None
 
 
 def save_bundle(directory: Path, bundle: PolicyBundle) -> Path:
@@ -125,8 +144,12 @@ def save_bundle(directory: Path, bundle: PolicyBundle) -> Path:
         torch.save({"format": FORMAT_VERSION, "config": bundle.config.to_dict(),
                     "encoder": bundle.encoder.state_dict() if bundle.encoder is not None else {}, "controller": bundle.controller.state_dict(),
                     "normalization": bundle.normalization.to_dict(), "meta": bundle.meta,
+                    "training": bundle.training.to_dict() if bundle.training else None,
+                    "encoder_from": bundle.encoder_from,
                     "comparison": {name: {"config": asdict(model.cfg), "state": model.state_dict()}
                                    for name, model in bundle.comparison.items()}}, tmp)
+    if bundle.training is not None:
+        write_text_atomically(directory / CONFIG_NAME, training_config_yaml(bundle.training))
     return path
 
 
@@ -190,7 +213,10 @@ def load_bundle(directory: Path, expected: PolicyConfig | None = None) -> Policy
         raise HmlfdError(f"{path}: normalization has {normalization.input_mean.shape} inputs, "
                          f"the controller {config.recurrent.input_dim}")
     controller.eval()
-    return PolicyBundle(config, encoder, controller, normalization, blob.get("meta", {}))
+    training = blob.get("training")
+    return PolicyBundle(config, encoder, controller, normalization, blob.get("meta", {}),
+                        training=training_config_from_dict(training) if training else None,
+                        encoder_from=blob.get("encoder_from"))
 
 
 def load_comparison_models(directory: Path) -> dict:
@@ -200,8 +226,8 @@ def load_comparison_models(directory: Path) -> dict:
     models = {}
     for name, entry in blob.get("comparison", {}).items():
         try:
-            model = RecurrentPolicy(RecurrentConfig(**entry["config"]))
-        except (KeyError, TypeError) as e:
+            model = RecurrentPolicy(RecurrentConfig(**_without_retired_options(entry["config"])))
+        except (KeyError, TypeError, HmlfdError) as e:
             raise HmlfdError(f"{path}: comparison model {name!r} has a config this hmlfd cannot read ({e})") from None
         _load_weights(model, entry["state"], path, f"{name} LSTM")
         models[name] = model.eval()

@@ -28,48 +28,6 @@ class Demonstration:
         return len(self.actions)
 
 
-# the quaternion slices (w, x, y, z) of the pose observations, renormalized after interpolation
-_QUATERNIONS = {"ee_pose": (slice(3, 7),), "object_poses": (slice(3, 7), slice(10, 14))}
-
-
-def time_warped(demo: Demonstration, speed: float) -> Demonstration:
-    """`demo` as if played `speed` times as fast (0.8: slower), sampled at its own rate: poses,
-    joints, gripper and actions interpolated between its samples, images and step indices taken
-    from the sample before. A training copy (never held out) whose task takes another number of
-    ticks, so that a learner cannot tell where the task is from the time since it started."""
-    if not (0.25 <= speed <= 4.0):
-        raise HmlfdError(f"a time warp's speed must lie in [0.25, 4], got {speed}")
-    if demo.kind == "dagger":
-        raise HmlfdError(f"{demo.source}: a DAgger rollout's labels hold for its own ticks; only demonstrations are warped")
-    at = np.arange(0.0, len(demo) - 1 + 1e-9, speed)  # the new samples, in old ticks
-    before_at = np.floor(at).astype(int)
-
-    def blend(values: np.ndarray, quaternions=(), at=at) -> np.ndarray:
-        before = np.floor(at).astype(int)
-        after, frac = np.minimum(before + 1, len(values) - 1), (at - before)[:, None]
-        v0, v1 = values[before].astype(np.float64), values[after].astype(np.float64)
-        for q in quaternions:  # the shorter way round between the two samples
-            flip = np.sum(v0[:, q] * v1[:, q], axis=1) < 0
-            v1[flip, q] *= -1
-        out = (1 - frac) * v0 + frac * v1
-        for q in quaternions:
-            out[:, q] /= np.linalg.norm(out[:, q], axis=1, keepdims=True)
-        return out
-
-    obs = {}
-    for key, value in demo.obs.items():
-        value = np.asarray(value)
-        if key in IMAGE_KEYS or key == "step_index":
-            obs[key] = value[before_at]
-        elif key == "time":
-            obs[key] = np.arange(len(at), dtype=np.float64)[:, None] / demo.rate_hz + value[0]
-        else:
-            obs[key] = blend(value, _QUATERNIONS.get(key, ())).astype(value.dtype)
-    # actions[t] is the command of sample t + 1: the new sample k's is the old one's at (k + 1) speed
-    actions = blend(demo.actions, at=np.clip((np.arange(len(at)) + 1) * speed - 1, 0, len(demo) - 1))
-    return Demonstration(f"{demo.source}@{speed:g}x", False, obs, actions, demo.rate_hz, demo.kind, demo.round)
-
-
 def _split_and_rate(path: Path, names: list[str]) -> tuple[set[str], float]:
     with h5py.File(path, "r") as f:
         valid = {n.decode() for n in f["mask/valid"][()]} if "mask/valid" in f else set()

@@ -94,13 +94,14 @@ def pelt_boundaries(signals: list[np.ndarray]) -> list[list[int]]:
 def lstm_boundaries(policy_dir: Path, demos) -> dict:
     """Action-type changes predicted by the policy's combined LSTM and its segmentation LSTM."""
     from hmlfd.learning.bundle import load_bundle, load_comparison_models
-    from hmlfd.learning.train_policy import policy_inputs, predict
+    from hmlfd.learning.offline_evaluation import predict
+    from hmlfd.learning.sequences import policy_inputs
 
     bundle = load_bundle(policy_dir)
     models = {"lstm_combined": bundle.controller, "lstm_segmentation": load_comparison_models(policy_dir)["segmentation"]}
     out = {name: [] for name in models}
     for d in demos:
-        x = bundle.normalization.inputs(policy_inputs(bundle.config.recurrent, bundle.encoder, d.obs, d.rate_hz, d.actions))
+        x = bundle.normalization.inputs(policy_inputs(bundle.config.recurrent, bundle.encoder, d.obs, d.rate_hz))
         for name, model in models.items():
             labels = predict(model, x)["action_type"].argmax(axis=1)
             out[name].append([i for i, _, _ in transitions(labels)])

@@ -45,7 +45,8 @@ from hmlfd.learning.bundle import PolicyBundle
 from hmlfd.learning.encoder import FEATURES, StereoDepthEncoder, located_features
 from hmlfd.learning.object_memory import ObjectMemory, ObjectMemorySystem
 from hmlfd.learning.privileged import PrivilegedFeatureSystem
-from hmlfd.learning.recurrent import ACTION_DIM, EVENTS_SIZE, LOCATED_SIZE, advance_gripper_events, state_vector
+from hmlfd.learning.recurrent import ACTION_DIM, LOCATED_SIZE
+from hmlfd.learning.robot_state import state_vector
 
 ARM_DOF = 6
 
@@ -85,8 +86,6 @@ class CombinedLstmControllerSystem(LeafSystem):
         self._lstm_shape = (rc.layers, 1, rc.members * rc.hidden)  # an ensemble's members side by side
         self._state_inputs, self._joint_target, self._box = rc.state_inputs, rc.joint_target, rc.box
         self._chunk, self._decay = rc.chunk, cfg.ensemble_decay
-        self._reset_every = rc.horizon if rc.horizon_replay == "reset" else 0
-        self._sliding = rc.horizon if rc.horizon_replay == "sliding" else 0
         if self._chunk > 1:
             self._window = 1  # temporal ensembling smooths a chunked policy
         # a tcp-frame policy's actions become joints through the closed-form IK
@@ -108,12 +107,8 @@ class CombinedLstmControllerSystem(LeafSystem):
         self._tick_state = self.DeclareDiscreteState(1)
         # the last `chunk` chunks, newest first, as joint values + gripper (chunk x chunk x 7)
         self._chunks = self.DeclareDiscreteState(self._chunk * self._chunk * ACTION_DIM)
-        # a sliding-horizon policy: the last `horizon` ticks' normalized inputs, oldest first
-        self._inputs_window = self.DeclareDiscreteState(max(self._sliding, 1) * rc.input_dim)
-        self._input_dim = rc.input_dim
         # gripper command (1), action type (1), samples taken (1)
         self._command = self.DeclareDiscreteState(3)
-        self._events = self.DeclareDiscreteState(EVENTS_SIZE)  # the gripper event inputs' memory
         self.DeclareInitializationDiscreteUpdateEvent(self._start)
         self.DeclarePeriodicDiscreteUpdateEvent(1.0 / self._rate, 0.0, self._step)
         self.DeclareVectorOutputPort("joint_command", ARM_DOF, self._calc_joint_command,
@@ -153,37 +148,21 @@ class CombinedLstmControllerSystem(LeafSystem):
         state.get_mutable_vector(self._joint_next_state).SetFromVector(joints)
         state.get_mutable_vector(self._tick_state).SetFromVector([context.get_time()])
         state.get_mutable_vector(self._chunks).SetZero()
-        state.get_mutable_vector(self._inputs_window).SetZero()
         state.get_mutable_vector(self._command).SetFromVector([self.get_input_port(3).Eval(context)[0], 0.0, 0.0])
-        state.get_mutable_vector(self._events).SetFromVector([0.0, 0.0, 0.0, *self.get_input_port(1).Eval(context)[:3]])
 
     def _step(self, context, state):
         features = self.get_input_port(0).Eval(context)
         ee_pose = self.get_input_port(1).Eval(context)
         joints = self.get_input_port(2).Eval(context)
         gripper = self.get_input_port(3).Eval(context)
-        gripper_command, _, taken = self._state(context, self._command)
+        taken = self._state(context, self._command)[2]
         velocity = (joints - self._state(context, self._last_joints)) * self._rate if taken > 0 else np.zeros(ARM_DOF)
-        # the command in force since the last tick, as a demonstration's previous action
-        events = advance_gripper_events(self._state(context, self._events), gripper_command, ee_pose[:3])
-        state.get_mutable_vector(self._events).SetFromVector(events)
         state_inputs = state_vector(ee_pose[None], joints[None], velocity[None], gripper[None], self._state_inputs,
-                                    self._box, events[None])
+                                    self._box)
         x = self._norm.inputs(np.concatenate([features[None], state_inputs], axis=1))
-        lstm = self._state(context, self._lstm)
-        if self._reset_every and int(taken) % self._reset_every == 0:  # trained on windows from a zero state
-            lstm = np.zeros_like(lstm)
-        hc = torch.from_numpy(lstm.astype(np.float32)).reshape(2, *self._lstm_shape)
-        sequence = x
-        if self._sliding:  # from a zero state over the last `horizon` ticks, this one last
-            window = self._state(context, self._inputs_window).reshape(self._sliding, self._input_dim)
-            window = np.concatenate([window[1:], x.astype(float)])
-            state.get_mutable_vector(self._inputs_window).SetFromVector(window.reshape(-1))
-            sequence = window[-min(int(taken) + 1, self._sliding):].astype(np.float32)
-            hc = torch.zeros_like(hc)
+        hc = torch.from_numpy(self._state(context, self._lstm).astype(np.float32)).reshape(2, *self._lstm_shape)
         with torch.no_grad():
-            out, (h, c) = self._model(torch.from_numpy(sequence)[None], (hc[0].contiguous(), hc[1].contiguous()))
-        out = {k: v[:, -1:] for k, v in out.items()}  # this tick's outputs
+            out, (h, c) = self._model(torch.from_numpy(x)[None], (hc[0].contiguous(), hc[1].contiguous()))
         chunk = self._norm.actions(out["action"][0].numpy(), joints[None], self._joint_target)[0]  # (chunk, 7)
         action_type = float(out["action_type"][0, -1].argmax())
         tcp_now = self._kinematics.tcp_matrices(joints[None])[0] if self._kinematics else None

@@ -102,16 +102,11 @@ def _vector(values):
 
 
 def build_dagger_diagram(scenario: Scenario, mode: str, bundle, skills: Path | None = None,
-                         intervene: float = INTERVENE_DEVIATION, dart: bool = False) -> ReplayDiagram:
+                         intervene: float = INTERVENE_DEVIATION) -> ReplayDiagram:
     """One function wires a DAgger rollout: station, the learned controller of `mode`, the
     teacher in expert mode beside it, the mixer between them and the station (`intervene` rad
     off the path hands the arm to the teacher; 0: never), the recorder of observations + the
-    teacher's labels, and the task monitor. With `dart`, where the teacher drives it drives as
-    it did in the demonstrations: its command perturbed by the scenario's command_noise (DART,
-    Laskey et al. 2017), its label still the clean plan."""
-    if dart and not scenario.demonstrator.command_noise > 0:
-        raise HmlfdError("DART driving needs the scenario's demonstrator.command_noise > 0 (the demonstrations' "
-                         "record_demonstrations.py --command-noise)")
+    teacher's labels, and the task monitor."""
     if mode not in ROLLOUT_MODES:
         raise HmlfdError(f"DAgger rolls out {', '.join(ROLLOUT_MODES)}, not {mode!r}")
     builder = DiagramBuilder()
@@ -122,8 +117,7 @@ def build_dagger_diagram(scenario: Scenario, mode: str, bundle, skills: Path | N
     builder.Connect(expert.GetOutputPort("deviation"), mixer.GetInputPort("expert_deviation"))
     builder.Connect(policy.joint_command, mixer.GetInputPort("learner_joint_command"))
     builder.Connect(policy.gripper_command, mixer.GetInputPort("learner_gripper_command"))
-    builder.Connect(expert.GetOutputPort("driven_joint_command" if dart else "joint_command"),
-                    mixer.GetInputPort("expert_joint_command"))
+    builder.Connect(expert.GetOutputPort("joint_command"), mixer.GetInputPort("expert_joint_command"))
     builder.Connect(expert.GetOutputPort("gripper_command"), mixer.GetInputPort("expert_gripper_command"))
     builder.Connect(mixer.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
     builder.Connect(mixer.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
@@ -164,22 +158,20 @@ class DaggerSettings:
     sequence_epochs: int | None = None
     encoder_epochs: int | None = None
     intervene: float = INTERVENE_DEVIATION
-    dart: bool = False  # the teacher drives with the demonstrations' command noise
     seconds: float | None = None  # simulate each rollout and evaluation at most this long (None: the scenario's)
 
 
 _WORKER = {}
 
 
-def _init_rollout_worker(scenario_yaml: str, skills, intervene: float, dart: bool = False,
-                         seconds: float | None = None) -> None:
+def _init_rollout_worker(scenario_yaml: str, skills, intervene: float, seconds: float | None = None) -> None:
     import torch
 
     from hmlfd.world.scenario import scenario_from_yaml
 
     torch.set_num_threads(1)
     _WORKER.clear()
-    _WORKER.update(scenario=scenario_from_yaml(scenario_yaml), skills=skills, diagrams={}, intervene=intervene, dart=dart,
+    _WORKER.update(scenario=scenario_from_yaml(scenario_yaml), skills=skills, diagrams={}, intervene=intervene,
                    seconds=seconds)
 
 
@@ -191,23 +183,23 @@ def _rollout(job):
     key = (mode, str(policy))
     if key not in _WORKER["diagrams"]:
         _WORKER["diagrams"] = {key: build_dagger_diagram(_WORKER["scenario"], mode, load_bundle(policy), _WORKER["skills"],
-                                                         _WORKER["intervene"], _WORKER["dart"])}
+                                                         _WORKER["intervene"])}
     return run_replay_episode(_WORKER["diagrams"][key], seed, until=_WORKER["seconds"], beta=beta)
 
 
 def roll_out(scenario: Scenario, jobs: list, skills, workers: int, on_result, intervene: float = INTERVENE_DEVIATION,
-             dart: bool = False, seconds: float | None = None) -> None:
+             seconds: float | None = None) -> None:
     """Runs (mode, policy, seed, beta) rollouts, in order, calling on_result(job, result) as each ends."""
     from hmlfd.parallel import worker_pool
     from hmlfd.world.scenario import scenario_to_yaml
 
     if workers > 1:
         with worker_pool(workers, _init_rollout_worker,
-                         (scenario_to_yaml(scenario), skills, intervene, dart, seconds)) as pool:
+                         (scenario_to_yaml(scenario), skills, intervene, seconds)) as pool:
             for job, result in zip(jobs, pool.imap(_rollout, jobs)):
                 on_result(job, result)
     else:
-        _init_rollout_worker(scenario_to_yaml(scenario), skills, intervene, dart, seconds)
+        _init_rollout_worker(scenario_to_yaml(scenario), skills, intervene, seconds)
         for job in jobs:
             on_result(job, _rollout(job))
 
@@ -215,7 +207,8 @@ def roll_out(scenario: Scenario, jobs: list, skills, workers: int, on_result, in
 def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> dict:
     """The rounds (see the module's docstring); returns the summary also written to dagger.json."""
     from hmlfd.learning.bundle import load_bundle
-    from hmlfd.learning.train_policy import SCHEDULES, train_policy
+    from hmlfd.learning.recipe import with_overrides
+    from hmlfd.learning.train_policy import train_policy
     from hmlfd.recording.dataset import append_episode
     from hmlfd.replay.evaluate import episode_record, evaluate_episodes, summarize
     from hmlfd.world.scenario import scenario_to_yaml
@@ -228,15 +221,15 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
     modes = tuple(settings.modes)
     if privileged != (modes == ("privileged",)):
         raise HmlfdError("a privileged bundle rolls out --modes privileged alone, a vision bundle lstm and/or hierarchical")
-    schedule = SCHEDULES[start_bundle.config.preset]
-    if settings.sequence_epochs is not None:
-        schedule = replace(schedule, sequence_epochs=settings.sequence_epochs)
-    if settings.encoder_epochs is not None:
-        schedule = replace(schedule, encoder_epochs=settings.encoder_epochs)
-    rc = start_bundle.config.recurrent
+    if start_bundle.training is None:
+        raise HmlfdError(f"{settings.policy} keeps no training recipe (a bundle from before recipes were saved): "
+                         "train it again with scripts/train_policy.py, so that DAgger retrains on its recipe")
+    # the rounds retrain on the start bundle's own recipe
+    recipe = with_overrides(start_bundle.training, sequence_epochs=settings.sequence_epochs,
+                            encoder_epochs=settings.encoder_epochs)
     summary = {"data": [str(p) for p in settings.data], "start_policy": str(settings.policy), "modes": list(modes),
                "betas": beta_schedule(settings.rounds, settings.beta0), "intervene": settings.intervene,
-               "dart": settings.dart, "seconds": settings.seconds, "rounds": [],
+               "seconds": settings.seconds, "recipe": recipe.to_dict(), "rounds": [],
                "demonstrations": None, "eval_seed": settings.eval_seed, "eval_episodes": settings.eval_episodes}
     policy = Path(settings.policy)
     yaml = scenario_to_yaml(scenario)
@@ -257,16 +250,14 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
             progress(f"round {r} {mode} seed {seed}: {int(np.sum(result.step_success == 1))}/6 steps, {n} labelled "
                      f"steps{'; teacher: ' + result.expert_message if result.expert_message else ''}")
 
-        roll_out(scenario, jobs, settings.skills, settings.workers, store, settings.intervene, settings.dart,
-                 settings.seconds)
+        roll_out(scenario, jobs, settings.skills, settings.workers, store, settings.intervene, settings.seconds)
         rollout_s = time.perf_counter() - t0
         policy = out / f"round_{r}" / "policy"
         t1 = time.perf_counter()
         # a vision policy's encoder goes on from the last round's (the images of its rollouts added)
         encoder = None if privileged else (settings.policy if r == 0 else out / f"round_{r - 1}" / "policy")
-        metrics = train_policy([*settings.data, rollouts], policy, start_bundle.config.preset, encoder, 0,
-                               start_bundle.config.action_types, schedule, make_figures=False, recurrent=rc,
-                               comparison=False, ensemble_decay=start_bundle.config.ensemble_decay)
+        metrics = train_policy([*settings.data, rollouts], policy, replace(recipe, comparison=False), encoder,
+                               make_figures=False)
         train_s = time.perf_counter() - t1
         results, interrupted = evaluate_episodes(scenario, modes, settings.eval_seed, settings.eval_episodes,
                                                  settings.workers, policy=None if privileged else policy,
@@ -351,15 +342,13 @@ def main(argv=None) -> int:
     p.add_argument("--intervene", type=non_negative_float, default=INTERVENE_DEVIATION, metavar="RAD",
                    help="the teacher takes the arm for a window when it is this far off the teacher's path "
                    "(default %(default)s; 0: only beta decides)")
-    p.add_argument("--dart", action="store_true",
-                   help="where the teacher drives, perturb its command by the demonstrations' command noise (the "
-                   "scenario's demonstrator.command_noise), as when it recorded them; its labels stay its clean plan")
     p.add_argument("--eval-episodes", type=positive_int, default=10, help="held-out episodes per mode after each round")
     p.add_argument("--eval-seed", type=non_negative_int, default=100_000, help="first held-out seed (default 100000)")
     p.add_argument("--seconds", type=positive_float, help="simulate each rollout and held-out episode at most this "
                    "long (default: the scenario's max_episode_time; a short cap labels the task's first steps only)")
-    p.add_argument("--sequence-epochs", type=positive_int, help="override the preset's LSTM epochs when retraining")
-    p.add_argument("--encoder-epochs", type=non_negative_int, help="override the preset's encoder epochs when retraining")
+    p.add_argument("--sequence-epochs", type=positive_int, help="override the start bundle's recipe's LSTM epochs "
+                   "when retraining (each round retrains on that recipe, training.yaml)")
+    p.add_argument("--encoder-epochs", type=non_negative_int, help="override its encoder epochs when retraining")
     p.add_argument("--scenario", type=Path,
                    help="scenario YAML (default: the one the first --data file was recorded with, so that the "
                    "teacher who labels the rollouts is the teacher of the demonstrations: the same wrist "
@@ -384,11 +373,8 @@ def main(argv=None) -> int:
             raise HmlfdError(f"--data {path}: no such file")
     settings = DaggerSettings(tuple(args.data), args.policy, args.skills, args.rounds, args.episodes, args.seed,
                               args.out, modes, args.beta, args.eval_episodes, args.eval_seed, args.workers,
-                              args.sequence_epochs, args.encoder_epochs, args.intervene, args.dart, args.seconds)
+                              args.sequence_epochs, args.encoder_epochs, args.intervene, args.seconds)
     scenario = load_scenario(args.scenario) if args.scenario else recorded_scenario(args.data[0])
-    if args.dart and not scenario.demonstrator.command_noise > 0:
-        raise HmlfdError("--dart: the scenario's demonstrator.command_noise is 0 (record the demonstrations with "
-                         "--command-noise, or pass a --scenario that sets it)")
     summary = run_dagger(settings, scenario)
     if args.json:
         print_json(summary)
