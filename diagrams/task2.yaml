@@ -117,11 +117,6 @@ hierarchy:
   # locate_rise above the support within locate_reach of where it should be
   locate_rise: {cup: 0.06, nut: 0.01}
   locate_reach: {cup: 0.07, nut: 0.035}
-  # the grasp goes onto the axis of the object found there (every user-defined grasp of the
-  # cup and the nut is a diameter); after a place skill, the LSTM has next_grasp_wait seconds
-  # to enter its next grasp segment before the hierarchy starts it
-  centre_grasps: true
+  # after a place skill, with grasps to come, the arm stays where it retreated; the LSTM has
+  # next_grasp_wait seconds to enter its next grasp segment before the hierarchy starts it
   next_grasp_wait: 8.0
-  # after a place skill, with grasps to come, the arm stays where it retreated until the next
-  # grasp skill starts ("lstm": the LSTM drives it at once)
-  hand_back: hold

@@ -84,7 +84,7 @@ def test_a_round_object_is_located_in_the_wrist_depth_image(scenario, name, wher
     view_height with the camera a few cm off the object's axis: the fitted circle's centre is
     within 5 mm of the object's true axis."""
     from hmlfd.replay.episode import WRIST_DEPTH_PORT
-    from hmlfd.replay.hierarchy import locate_round, support_height, wrist_points
+    from hmlfd.replay.wrist_depth import locate_round, support_height, wrist_points
 
     cfg = scenario.hierarchy
     X_tcp = RigidTransform(RotationMatrix.MakeXRotation(np.pi),
@@ -109,17 +109,16 @@ def test_a_place_skill_carries_to_its_target_lets_go_and_hands_back(scenario, ti
     the library's place skill for the nut moves the arm to above the world-frame target, lowers
     the tcp to where the held nut's origin would be at it, opens, retreats, and hands control back
     to the LSTM, remembering where it let go. A grasp is still to come, so the arm then stays
-    where the skill retreated (hand_back "hold"), not where the 'LSTM' commands it."""
+    where the skill retreated, not where the 'LSTM' commands it."""
     from hmlfd.learning.action_types import NON_GRIPPER
     from hmlfd.motion import primitives as motion
-    from hmlfd.replay.hierarchy import LSTM, PLACE_PHASES, SKILL, SKILL_PHASES
+    from hmlfd.replay.skill_kit import LSTM, PLACE_PHASES, SKILL, SKILL_PHASES
 
     library = tmp_path / "library"
     shutil.copytree(tiny_nut_skill[0], library)
     target = [0.45, 0.15, 0.02]
     PlaceSkills([Place("nut", "world", target, [0.0] * 3)], {"nut": 0.0, "cup": 0.0}, demos=2).save(library)
     s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut", "nut"]))
-    assert s.hierarchy.hand_back == "hold"
     X_lifted = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.55, 0.40, 0.22])
     rig = switch_in_a_diagram(s, library, X_lifted, NON_GRIPPER, 0.0)
     diagram, context, station, switch, kin, q_lifted = rig.diagram, rig.context, rig.station, rig.switch, \
@@ -180,7 +179,9 @@ def test_where_the_gpn_proposes_nothing_the_switch_grasps_the_located_axis(scena
     table seen from search height, the grasp straight down across the nut's located axis at its
     grasp points' height (12 mm), the tcp's yaw kept."""
     from hmlfd.replay.episode import WRIST_DEPTH_PORT
-    from hmlfd.replay.hierarchy import grasp_switch, support_height, wrist_points
+    from hmlfd.replay.grasp_executor import located_grasp
+    from hmlfd.replay.hierarchy import grasp_switch
+    from hmlfd.replay.wrist_depth import support_height, wrist_points
 
     cfg = dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm")
     nut = [0.56, 0.38, 0.0]
@@ -194,7 +195,7 @@ def test_where_the_gpn_proposes_nothing_the_switch_grasps_the_located_axis(scena
     points = wrist_points(station.GetOutputPort(WRIST_DEPTH_PORT).Eval(station_context),
                           station.GetOutputPort(f"{camera.name}_pose").Eval(station_context), K, X_tcp, cfg.self_margin)
     floor = support_height(points, cfg.support_bin)
-    X = switch._located_grasp(points, "nut", X_tcp, floor, cfg.search_reach)
+    X = located_grasp(switch.kit, points, "nut", X_tcp, floor, cfg.search_reach)
     assert X is not None
     np.testing.assert_allclose(X.translation(), [nut[0], nut[1], 0.012], atol=0.005)
     np.testing.assert_allclose(X.rotation().matrix(), X_tcp.rotation().matrix(), atol=1e-9)

@@ -57,7 +57,7 @@ def test_hierarchy_hands_a_grasp_segment_to_the_skill_and_back(scenario, tiny_nu
 
     from conftest import switch_in_a_diagram
     from hmlfd.learning.action_types import GRASP
-    from hmlfd.replay.hierarchy import LSTM, SKILL
+    from hmlfd.replay.skill_kit import LSTM, SKILL
 
     library, _ = tiny_nut_skill
     s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm"))
@@ -209,7 +209,7 @@ def test_support_height_is_the_table_top_even_near_its_edge(scenario):
     from hmlfd.grasping.labels import depth_points
     from hmlfd.kinematics.ur10_ik import Ur10Kinematics
     from hmlfd.replay.episode import WRIST_DEPTH_PORT
-    from hmlfd.replay.hierarchy import support_height
+    from hmlfd.replay.wrist_depth import support_height
     from hmlfd.world.station import station_handles
 
     station = build_station(scenario)
@@ -292,7 +292,8 @@ def test_under_the_lstm_the_switch_moves_at_its_speed_limit_from_where_a_skill_l
 
     from hmlfd.kinematics.ur10_ik import VELOCITY_LIMITS, Ur10Kinematics
     from hmlfd.learning.action_types import NON_GRIPPER
-    from hmlfd.replay.hierarchy import LSTM, HierarchicalSwitch, HierarchyState
+    from hmlfd.replay.hierarchy import HierarchicalSwitch
+    from hmlfd.replay.skill_kit import LSTM, HierarchyState
 
     config = dataclasses.replace(scenario.hierarchy, grasp_objects=[])  # no skill may start: the LSTM drives
     kinematics = Ur10Kinematics.from_scenario(scenario)

@@ -176,18 +176,10 @@ class HierarchyConfig:
     # above the support by locate_rise, within locate_reach of where it should be)
     locate_rise: dict[str, float] = field(default_factory=lambda: {"cup": 0.06, "nut": 0.01})
     locate_reach: dict[str, float] = field(default_factory=lambda: {"cup": 0.07, "nut": 0.035})
-    # the grasp skill's proposal is moved onto the object's axis as located in its close look,
-    # for objects whose user-defined grasps are all diameters (cup and nut): the GPN's proposal
-    # is a few cm off, and a cup pinched by its wall swings and is set down tilted
-    centre_grasps: bool = True
     # with place skills: after one hands back, the LSTM has this long to enter its next grasp
     # segment before the hierarchy starts it (the demonstrations went from a release to the
     # next grasp segment in 3-5 s)
     next_grasp_wait: float = 8.0
-    # after a place skill lets go, with grasps still to come: "hold" keeps the arm where the skill
-    # retreated to until the next grasp skill starts (the LSTM's moves there knocked over the cup
-    # the nut had just gone into, traced); "lstm": the LSTM drives it at once
-    hand_back: str = "hold"
 
 
 @dataclass
@@ -299,8 +291,28 @@ def _nest_grasp_motion(text: str) -> str:
     return "\n".join(out[:-1]) + "\n" if nested else text
 
 
+# hierarchy options taken out (docs/experiments.md), with the value every run since kept: a file
+# written before may still hold them at that value
+_RETIRED_HIERARCHY_KEYS = {"centre_grasps": "true", "hand_back": "hold"}
+
+
+def _drop_retired_keys(text: str) -> str:
+    out, in_hierarchy = [], False
+    for line in text.splitlines():
+        if line[:1].isalpha():
+            in_hierarchy = line.startswith("hierarchy:")
+        key, _, value = line.strip().partition(":")
+        if in_hierarchy and line[:2] == "  " and line[2:3].isalpha() and key in _RETIRED_HIERARCHY_KEYS:
+            if value.strip() != _RETIRED_HIERARCHY_KEYS[key]:
+                raise HmlfdError(f"hierarchy.{key}: {value.strip()} is an option this version of hmlfd no longer has "
+                                 "(docs/experiments.md)")
+            continue
+        out.append(line)
+    return "\n".join(out) + "\n"
+
+
 def scenario_from_yaml(text: str) -> Scenario:
-    text = _nest_grasp_motion(text)
+    text = _drop_retired_keys(_nest_grasp_motion(text))
     if _is_unsplit(text):
         return _split(yaml_load_typed(schema=_UnsplitScenario, data=text))
     return yaml_load_typed(schema=Scenario, data=text)
@@ -346,8 +358,6 @@ def check_scenario(s: Scenario, where: str) -> None:
         bad(problem)
     if h.places not in ("skills", "lstm"):
         bad(f"hierarchy.places must be skills or lstm, not {h.places!r}")
-    if h.hand_back not in ("hold", "lstm"):
-        bad(f"hierarchy.hand_back must be hold or lstm, not {h.hand_back!r}")
     for key in ("locate_rise", "locate_reach"):
         values = getattr(h, key)
         if any(o not in values for o in h.grasp_objects) or any(not v > 0 for v in values.values()):
