@@ -36,6 +36,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/piles.py
 	$(BIN)/python benchmarks/train.py
 	$(BIN)/python benchmarks/replay.py
+	$(BIN)/python benchmarks/fanout.py
 
 clean-runs:
 	rm -rf runs

@@ -16,6 +16,7 @@ from hmlfd.grasping.generate import pile_header, pile_record
 from hmlfd.grasping.gpn import PRESETS, Stage1Net, Stage2Net, load_gpn
 from hmlfd.grasping.piles import build_pile_diagram, load_pile_scenario
 from hmlfd.grasping.proposal import GraspProposal
+from hmlfd.grasping.train import skill_header
 
 
 def main():
@@ -24,8 +25,11 @@ def main():
     p.add_argument("--piles", type=int, default=3)
     p.add_argument("--images", type=int, default=50)
     p.add_argument("--skill", help="trained skill folder (its preset and weights)")
+    p.add_argument("--quick", action="store_true", help="a small size: one pile, 5 images (a test runs it)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
+    if args.quick:
+        args.piles, args.images = 1, 5
     torch.set_num_threads(2)
     scenario = load_pile_scenario(DIAGRAMS_DIR / "piles.yaml")
     pd = build_pile_diagram(scenario, args.object)
@@ -33,11 +37,12 @@ def main():
     records = [pile_record(pd, 5000 + k) for k in range(args.piles)]
     piles_per_minute = 60.0 * args.piles / (time.perf_counter() - t0)
     cam = records[0]["_camera"]
-    meta = pile_header(pd, records[0])
+    attrs = pile_header(pd, records[0])
     results = {}
     presets = {"skill": load_gpn(args.skill)[:3]} if args.skill else {n: (c, Stage1Net(c), Stage2Net(c)) for n, c in PRESETS.items()}
     for name, (cfg, s1, s2) in presets.items():
         cfg = type(cfg)(**{**cfg.__dict__, "threshold": 0.0})  # always refine the best cell: no early way out
+        meta = load_gpn(args.skill)[3] if args.skill else {"object": args.object, **skill_header(attrs, cfg)}
         gpn = GraspProposal(cfg, s1.eval(), s2.eval(), meta)
         X_WC = RigidTransform(cam["X_WC"])
         gpn.propose(records[0]["depth"], X_WC)  # warm-up

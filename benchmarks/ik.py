@@ -90,8 +90,11 @@ def main():
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--num-poses", type=int, default=10000)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quick", action="store_true", help="a small size: 200 poses (a test runs it)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
+    if args.quick:
+        args.num_poses = 200
     rng = np.random.default_rng(args.seed)
     joints = rng.uniform(LOWER, UPPER, (args.num_poses, 6))
     poses = [ur_analytic_ik.ur10.forward_kinematics(*q) for q in joints]

@@ -12,8 +12,8 @@ import numpy as np
 from pydrake.systems.analysis import Simulator
 
 from hmlfd import DEFAULT_SCENARIO
-from hmlfd.recording.demonstrator import sample_episode
-from hmlfd.recording.episode import build_record_diagram, initial_object_poses, run_episode
+from hmlfd.recording.episode import build_record_diagram, run_episode
+from hmlfd.world.episodes import initial_object_poses, sample_episode
 from hmlfd.world.scenario import load_scenario
 from hmlfd.world.station import build_station, set_robot_at_home, station_handles
 
@@ -57,8 +57,11 @@ def main():
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--demos", type=int, default=3)
     p.add_argument("--frames", type=int, default=100)
+    p.add_argument("--quick", action="store_true", help="a small size: 1 demonstration, 20 frames (a test runs it)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
+    if args.quick:
+        args.demos, args.frames = 1, 20
     scenario = load_scenario(DEFAULT_SCENARIO)
     rd = build_record_diagram(scenario)
     walls, sims = [], []

@@ -27,7 +27,7 @@ from hmlfd.learning.recurrent import PolicyNormalization, RecurrentConfig, Recur
 from hmlfd.replay.controller import temporal_ensemble
 from hmlfd.replay.episode import build_replay_diagram, run_replay_episode
 from hmlfd.world.scenario import load_scenario
-from hmlfd.recording.demonstrator import sample_episode
+from hmlfd.world.episodes import sample_episode
 from hmlfd.world.station import set_robot_configuration
 from record import physics_only_rtf  # benchmarks/record.py, beside this file
 
@@ -118,8 +118,11 @@ def main():
     p.add_argument("--seconds", type=float, default=10.0, help="simulated seconds of closed-loop replay")
     p.add_argument("--seed", type=int, default=100000)
     p.add_argument("--repeats", type=int, default=50)
+    p.add_argument("--quick", action="store_true", help="a small size: 1 s of replay, 5 repeats (a test runs it)")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     args = p.parse_args()
+    if args.quick:
+        args.seconds, args.repeats = 1.0, 5
     torch.set_num_threads(2)
     scenario = load_scenario(DEFAULT_SCENARIO)
     bundle = load_bundle(args.policy) if args.policy else random_bundle(args.preset, args.chunk)

@@ -79,8 +79,11 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--presets", nargs="+", default=sorted(PRESET_RECIPES), choices=sorted(PRESET_RECIPES))
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--quick", action="store_true", help="one repeat of the default preset (a test runs it)")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     args = p.parse_args()
+    if args.quick:
+        args.presets, args.repeats = ["default"], 1
     torch.set_num_threads(2)
     results = {name: measure(name, args.repeats) for name in args.presets}
     for name, r in results.items():

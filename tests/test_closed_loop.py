@@ -18,10 +18,14 @@ from pydrake.systems.analysis import Simulator
 from hmlfd import REPO_ROOT
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.bundle import load_bundle
-from hmlfd.learning.privileged import object_locations, object_symmetries, privileged_features
+from hmlfd.learning.privileged import privileged_features
+from hmlfd.world.geometry import object_locations, object_symmetries
 from hmlfd.learning.action_targets import action_targets
-from hmlfd.recording.demonstrator import CONTACT_ARRIVAL_TOLERANCE, DONE, sample_episode
-from hmlfd.recording.episode import build_record_diagram, initial_object_poses
+from hmlfd.recording.demonstrator import CONTACT_ARRIVAL_TOLERANCE
+from hmlfd.recording.teacher_plans import DONE
+from hmlfd.world.episodes import sample_episode
+from hmlfd.recording.episode import build_record_diagram
+from hmlfd.world.episodes import initial_object_poses
 from hmlfd.replay.controller import temporal_ensemble
 from hmlfd.world.models import located_at
 from hmlfd.world.station import set_robot_at_home, station_handles
@@ -358,7 +362,7 @@ def test_an_ensemble_policy_is_its_members_mean_and_runs_in_replay(scenario, two
     assert state[0].shape == (1, 1, 2 * model.cfg.hidden)
     # the controller system holds the members' states side by side (a wrong size would raise)
     result = run_replay_episode(build_replay_diagram(scenario, "privileged", bundle), seed=5, until=0.45)
-    assert result.sim_time == pytest.approx(0.45) and list(result.step_success) == [-1] * 6
+    assert result.sim_time == pytest.approx(0.45) and not result.success
 
 
 def test_privileged_bundle_runs_its_diagnostic_mode(scenario, privileged_policy):
@@ -370,7 +374,7 @@ def test_privileged_bundle_runs_its_diagnostic_mode(scenario, privileged_policy)
     fed = _sources_of(rd.diagram, rd.controller.encoder)
     assert (rd.station.get_name(), "object_poses") in fed
     result = run_replay_episode(rd, seed=5, until=0.45)
-    assert result.sim_time == pytest.approx(0.45) and list(result.step_success) == [-1] * 6
+    assert result.sim_time == pytest.approx(0.45) and not result.success
     with pytest.raises(Exception, match="vision bundle"):
         build_replay_diagram(scenario, "lstm", bundle)
     # as one system: the diagnostic's inputs, and no cameras to place

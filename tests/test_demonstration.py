@@ -8,7 +8,7 @@ import pytest
 from pydrake.math import RigidTransform
 
 from hmlfd.kinematics.ur10_ik import VELOCITY_LIMITS
-from hmlfd.recording.demonstrator import sample_episode
+from hmlfd.world.episodes import sample_episode
 from hmlfd.recording.episode import build_record_diagram, run_episode
 from hmlfd.world.predicates import NUM_STEPS, TaskPoses, nut_in_cup, step_passed
 
@@ -33,6 +33,35 @@ def test_full_demonstration_passes_all_six_steps(full_episode):
     steps = np.round(r.data["step_index"][:, 0]).astype(int)
     assert set(range(NUM_STEPS)) <= set(steps.tolist())  # every step was recorded
     assert np.all(np.diff(steps) >= 0)
+
+
+def test_the_monitors_predicate_mode_passes_every_step_of_the_teachers_episode(scenario):
+    """The monitor as it judges every learned episode, with no step index to follow: beside the
+    teacher's own monitor, in the teacher's real episode, it passes all six steps in order, each
+    the moment its predicate holds; cut off after the cup is in the box, it has passed exactly
+    steps 1 and 2."""
+    from pydrake.systems.framework import DiagramBuilder
+
+    from hmlfd.recording.episode import RecordDiagram, add_recorder, add_task_monitor, add_teacher
+    from hmlfd.world.station import build_station
+
+    builder = DiagramBuilder()
+    station = builder.AddSystem(build_station(scenario))
+    teacher = add_teacher(builder, station, scenario)
+    builder.Connect(teacher.GetOutputPort("driven_joint_command"), station.GetInputPort("joint_command"))
+    builder.Connect(teacher.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
+    recorder = add_recorder(builder, station, teacher, scenario)
+    indexed = add_task_monitor(builder, station, scenario)
+    builder.Connect(teacher.GetOutputPort("step_index"), indexed.GetInputPort("step_index"))
+    by_predicate = add_task_monitor(builder, station, scenario, name="predicate_monitor")
+    rd = RecordDiagram(scenario, builder.Build(), station, teacher, recorder, by_predicate)
+    spec = sample_episode(scenario, 11)
+    whole = run_episode(rd, spec)
+    assert whole.message == "ok" and whole.step_success.tolist() == [1] * NUM_STEPS
+    steps = np.round(whole.data["step_index"][:, 0]).astype(int)
+    cut = float(whole.data["time"][np.argmax(steps >= 2), 0])  # the teacher starts picking the nut
+    partial = run_episode(rd, spec, until=cut + 0.5)
+    assert partial.step_success.tolist() == [1, 1, -1, -1, -1, -1] and not partial.success
 
 
 def test_a_cup_shift_moves_the_cup_with_the_nut_once_and_step_5_picks_it_where_it_went(full_episode):
@@ -140,7 +169,7 @@ def test_predicates_reject_wrong_worlds(scenario):
 
 def test_command_noise_drives_the_arm_off_plan_and_records_the_plan(record_diagram, scenario):
     """DART-style perturbation: the arm follows plan + noise in free space, the data keeps the plan."""
-    from hmlfd.recording.demonstrator import perturbation
+    from hmlfd.recording.dart import perturbation
 
     noisy_scenario = dataclasses.replace(
         scenario, demonstrator=dataclasses.replace(scenario.demonstrator, command_noise=0.05))

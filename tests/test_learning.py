@@ -2,7 +2,6 @@
 (scripts/train_policy.py) and the policy bundle, on a real recorded demonstration."""
 
 import shutil
-from dataclasses import replace
 
 import h5py
 import numpy as np
@@ -81,7 +80,7 @@ def test_keypoint_locator_triangulates_what_it_sees(scenario):
     features are its keypoints, and what it locates is their triangulation."""
     from dataclasses import replace
 
-    from hmlfd.learning.privileged import stereo_geometry
+    from hmlfd.world.geometry import stereo_geometry
 
     stereo = stereo_geometry(scenario)
     fx, fy, cx, cy = stereo[:4]

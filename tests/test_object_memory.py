@@ -11,7 +11,7 @@ from pydrake.trajectories import PiecewisePolynomial
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.encoder import FEATURES
 from hmlfd.learning.object_memory import MIN_LOGIT, PROCESS_STD_M, ObjectMemory, ObjectMemorySystem
-from hmlfd.learning.privileged import left_camera_in_tcp
+from hmlfd.world.geometry import left_camera_in_tcp
 from hmlfd.learning.recurrent import RecurrentConfig
 
 DOWN = np.array([0.0, 1.0, 0.0, 0.0])  # wxyz: the tcp turned half about x, its z axis down

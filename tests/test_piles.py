@@ -63,7 +63,8 @@ def test_pile_throughput_benchmark_quick():
     for path in ("scenario", "baseline"):  # both paths made whole, settled piles, measured the same way
         run = out[path]["1"]
         assert run["piles"] == 2 and run["settled_fraction"] == 1.0 and run["in_bin_fraction"] == 1.0
-        assert run["grasps_per_minute"] == pytest.approx(60 * 4 * 3 * 2 / run["wall_s"], rel=0.01)  # 4 nuts x 3 grasps
+        grasps = 4 * 3 * 2  # 4 nuts x 3 grasps, 2 piles; wall_s is rounded to 0.1 s
+        assert 60 * grasps / (run["wall_s"] + 0.05) <= run["grasps_per_minute"] <= 60 * grasps / max(run["wall_s"] - 0.05, 1e-3)
         assert 0 <= out[path]["drift"]["mean_mm"] <= out[path]["drift"]["max_mm"] < 10
     assert "piles/min" in proc.stdout and "old path" in proc.stdout
 

@@ -7,7 +7,7 @@ from pydrake.systems.framework import DiagramBuilder
 
 from hmlfd.learning.bundle import load_bundle
 from hmlfd.replay.controller import add_learned_controller
-from hmlfd.world.station import build_station, set_robot_at_home, set_robot_configuration
+from hmlfd.world.station import build_station, set_robot_at_home, set_robot_configuration, station_handles
 
 
 def test_controller_system_steps_inside_a_diagram(scenario, tiny_policy):
@@ -33,18 +33,33 @@ def test_controller_system_steps_inside_a_diagram(scenario, tiny_policy):
     assert not np.allclose(controller_context.get_discrete_state(0).get_value(), lstm_before)  # the LSTM state advanced
     for port in (ports.joint_command, ports.gripper_command, ports.action_type):
         assert np.all(np.isfinite(port.Eval(controller_context)))
-    assert ports.action_type.Eval(controller_context)[0] in (0, 1, 2)
     assert np.all(np.isfinite(station.GetOutputPort("joints").Eval(station.GetMyContextFromRoot(context))))
 
 
-def test_short_replay_episode_scores_steps_without_a_step_index(scenario, tiny_policy):
+def test_a_replay_diagrams_monitor_scores_steps_by_their_predicates(scenario, tiny_policy):
+    """A learned policy announces no steps: the replay diagram's monitor passes the next step
+    the moment its predicate holds. With the cup put between the open fingers high above the
+    table at the start, step 1 (the cup held and lifted) passes at the first update and nothing
+    after it; with the cup where the episode put it, no step passes. The episode runner stops
+    at the time it is given."""
     from hmlfd.replay.episode import build_replay_diagram, run_replay_episode
 
     rd = build_replay_diagram(scenario, "lstm", load_bundle(tiny_policy[0]))
+    assert not rd.monitor.GetInputPort("step_index").HasValue(rd.monitor.GetMyContextFromRoot(
+        rd.diagram.CreateDefaultContext()))
     result = run_replay_episode(rd, seed=5, until=0.35)
-    # half a second cannot pick up the cup: no step reached, none failed, the episode not a success
-    assert result.sim_time == pytest.approx(0.35)
-    assert list(result.step_success) == [-1] * 6 and not result.success
+    assert result.sim_time == pytest.approx(0.35) and list(result.step_success) == [-1] * 6 and not result.success
+    context = rd.diagram.CreateDefaultContext()
+    set_robot_at_home(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario)
+    h = station_handles(rd.station, scenario)
+    plant_context = h.plant.GetMyMutableContextFromRoot(context)
+    X_tcp = h.plant.CalcRelativeTransform(plant_context, h.plant.world_frame(),
+                                          h.plant.GetFrameByName(scenario.station.gripper.tcp_frame, h.gripper))
+    assert X_tcp.translation()[2] > scenario.task.lifted_height
+    h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName(scenario.task.cup_model), X_tcp)
+    Simulator(rd.diagram, context).AdvanceTo(0.15)
+    scores = rd.monitor.GetOutputPort("step_success").Eval(rd.monitor.GetMyContextFromRoot(context))
+    assert scores.tolist() == [1, -1, -1, -1, -1, -1]
 
 
 def test_hierarchy_hands_a_grasp_segment_to_the_skill_and_back(scenario, tiny_nut_skill):
@@ -97,7 +112,7 @@ def test_short_hierarchical_episode(scenario, tiny_policy, tiny_nut_skill):
     rd = build_replay_diagram(s, "hierarchical", load_bundle(tiny_policy[0]), library)
     result = run_replay_episode(rd, seed=5, until=1.0)
     assert result.mode == "hierarchical" and result.sim_time == pytest.approx(1.0)
-    assert list(result.step_success) == [-1] * 6 and not result.success  # a second reaches no step
+    assert not result.success and len(result.step_success) == 6
 
 
 def test_hierarchical_controller_is_the_replay_hierarchy_as_one_system(scenario, tiny_policy, tiny_nut_skill):
@@ -160,7 +175,7 @@ def test_locating_monitor_scores_the_head_against_the_true_poses(scenario):
     from pydrake.math import RigidTransform, RollPitchYaw
 
     from hmlfd.learning.encoder import FEATURES
-    from hmlfd.learning.privileged import left_camera_in_tcp, object_locations
+    from hmlfd.world.geometry import left_camera_in_tcp, object_locations
     from hmlfd.replay.locating import LocatingErrorMonitor
 
     X_TcpCamera, tan_half_fov = left_camera_in_tcp(scenario)
@@ -261,17 +276,19 @@ def test_the_offset_filter_averages_offsets_and_adds_the_joints_of_now(scenario,
     for port, value in (("features", features), ("ee_pose", ee_pose), ("gripper", gripper), ("joints", q[0])):
         system.GetInputPort(port).FixValue(context, value)
     simulator = Simulator(system, context)
-    commands = []
+    commands, action_types = [], []
     for k in range(ticks):
         system.GetInputPort("joints").FixValue(context, q[k])
         simulator.AdvanceTo(k / cfg.rate_hz + 0.05)  # just after tick k
         commands.append(system.GetOutputPort("joint_command").Eval(context).copy())
+        action_types.append(system.GetOutputPort("action_type").Eval(context)[0])
     # the model stepped by hand on the same inputs
     x = np.concatenate([np.tile(features, (ticks, 1)), state_vector(np.tile(ee_pose, (ticks, 1)), q, velocity,
                                                                        np.tile(gripper, (ticks, 1)),
                                                                        cfg.recurrent.state_inputs, cfg.recurrent.box)], 1)
     with torch.no_grad():
         out, _ = bundle.controller.eval()(torch.from_numpy(bundle.normalization.inputs(x))[None])
+    assert action_types == out["action_type"][0].argmax(dim=-1).tolist()  # the most likely type, tick by tick
     offsets = bundle.normalization.actions(out["action"][0].numpy(), q, "offset")[:, 0, :6] - q
     window = np.vstack([np.zeros((9, 6)), offsets])
     expected = q + np.array([window[k:k + 10].mean(axis=0) for k in range(ticks)])

@@ -137,3 +137,34 @@ def test_the_readme_embedding_snippet_runs_in_a_diagram_of_your_own(tiny_policy,
     assert image.shape == (128, 128, 4) and image[..., :3].std() > 5  # a rendered scene, not one colour
     command = controller.GetOutputPort("joint_command").Eval(own)
     assert command.shape == (6,) and np.all(np.isfinite(command)) and np.abs(command - example.HOME).max() < 0.5
+
+
+def test_evaluation_summarizes_the_teachers_finished_episodes(tmp_path):
+    """evaluate_policy.py --modes scripted on two held-out seeds, to the end: the teacher
+    finishes both, and the summary's rates and mean time are those of its episodes."""
+    proc = run_script("evaluate_policy.py", "--modes", "scripted", "--episodes", 2, "--seed", 100000, "--out",
+                      tmp_path / "eval.json", "--json", check=True)
+    summary = last_json(proc.stdout)
+    scripted, episodes = summary["modes"]["scripted"], summary["episodes"]
+    assert [e["step_success"] for e in episodes] == [[1] * 6, [1] * 6] and all(e["success"] for e in episodes)
+    assert scripted["n"] == 2 and scripted["success_rate"] == 1.0 and scripted["step_success"] == [1.0] * 6
+    assert scripted["mean_sim_time"] == pytest.approx(np.mean([e["sim_time"] for e in episodes]))
+    assert 20 < scripted["mean_sim_time"] < 60  # the teacher's task takes about half a minute
+
+
+def test_summarize_counts_passed_steps_per_mode():
+    """Rates from episodes that pass some steps: a failed step and a step never reached both
+    count as not passed; each mode apart; a mode with no episode has no figures."""
+    from hmlfd.replay.evaluate import summarize
+
+    def record(mode, steps, sim_time):
+        return {"mode": mode, "seed": 0, "success": steps == [1] * 6, "step_success": steps, "sim_time": sim_time}
+
+    records = [record("lstm", [1] * 6, 30.0), record("lstm", [1, 1, 0, -1, -1, -1], 50.0),
+               record("lstm", [1, -1, -1, -1, -1, -1], 40.0), record("hierarchical", [1, 1, 1, 1, 1, 0], 60.0)]
+    summary = summarize(records, ["lstm", "hierarchical", "privileged"])
+    assert summary["lstm"]["n"] == 3 and summary["lstm"]["success_rate"] == pytest.approx(1 / 3)
+    assert summary["lstm"]["step_success"] == pytest.approx([1.0, 2 / 3, 1 / 3, 1 / 3, 1 / 3, 1 / 3])
+    assert summary["lstm"]["mean_sim_time"] == pytest.approx(40.0)
+    assert summary["hierarchical"]["success_rate"] == 0.0 and summary["hierarchical"]["step_success"] == [1.0] * 5 + [0.0]
+    assert summary["privileged"]["n"] == 0 and summary["privileged"]["success_rate"] is None

@@ -31,7 +31,7 @@ from hmlfd.grasping.pile_dataset import load_pile, read_pile_file
 from hmlfd.grasping.piles import build_pile_diagram, model_top
 from hmlfd.grasping.proposal import load_skill
 from hmlfd.parallel import add_fanout_arguments, worker_pool
-from hmlfd.recording.demonstrator import top_down_grasp
+from hmlfd.world.geometry import top_down_grasp
 from hmlfd.resume import ResumableRun, fingerprint, text_fingerprint
 from hmlfd.viewer import add_meshcat_arguments, meshcat_from_args
 

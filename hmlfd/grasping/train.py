@@ -52,6 +52,17 @@ def augment_with_mirrors(part: dict, flips: dict) -> dict:
     return {**part, **{key: torch.cat(values) for key, values in out.items()}}
 
 
+def skill_header(attrs, cfg) -> dict:
+    """What a skill's proposals need from its pile file's attributes (`attrs`, as pile_header
+    writes them): the bin, the camera and the floor, how far the fingers opened for the object when
+    its grasps were labelled (the skill opens as far), the mirrors it averages over and each grid
+    cell's pixels in the height map of `cfg`."""
+    header = {key: np.asarray(attrs[key]).tolist() for key in
+              ("bin_pose", "bin_inner_half_size", "camera_K", "floor_distance", "camera_X_WC")}
+    return {**header, "opening": pile_opening(attrs), "mirror_flips": dict(MAP_FLIPS),
+            "cell_pixels": cell_map_pixels(np.asarray(attrs["bin_inner_half_size"], dtype=float), cfg)}
+
+
 def pile_opening(attrs) -> float:
     """m: the opening the fingers of a pile file's scenario take for its object's grasp pairs."""
     from pydrake.common.yaml import yaml_load_typed
@@ -80,18 +91,13 @@ def load_training_data(paths, cfg, max_piles: int | None = None):
         if object_name not in (None, attrs["object"]):
             raise HmlfdError(f"{path} holds {attrs['object']} piles, the others {object_name}: one object per skill")
         object_name = attrs["object"]
-        header = header or {key: np.asarray(attrs[key]).tolist() for key in
-                            ("bin_pose", "bin_inner_half_size", "camera_K", "floor_distance", "camera_X_WC")}
-        # how far the fingers opened for the object when its grasps were labelled: the skill opens as far
-        header.setdefault("opening", pile_opening(attrs))
+        header = header or skill_header(attrs, cfg)
         if not info["piles"]:
             raise HmlfdError(f"{path} holds no piles")
         half = np.asarray(attrs["bin_inner_half_size"], dtype=float)
         if not np.allclose(half, header["bin_inner_half_size"]):
             raise HmlfdError(f"{path}: its bin is {2 * half[:2]} m inside, the first file's "
                              f"{2 * np.asarray(header['bin_inner_half_size'])[:2]}: one bin per skill")
-        header.setdefault("mirror_flips", dict(MAP_FLIPS))
-        header.setdefault("cell_pixels", cell_map_pixels(half, cfg))
         X_WBin, X_WC = np.asarray(attrs["bin_pose"]), np.asarray(attrs["camera_X_WC"])
         floor_in_bin = floor_height_in_bin(X_WC, X_WBin, attrs["floor_distance"])
         for name in info["piles"]:

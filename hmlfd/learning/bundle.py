@@ -53,7 +53,7 @@ def training_cameras(scenario, ports=("rgb_left", "rgb_right")) -> tuple:
     """The CameraSpecs of the scenario's cameras that export `ports` (the stereo pair)."""
     import numpy as np
 
-    from hmlfd.learning.privileged import camera_in_tcp, rgb_camera_config
+    from hmlfd.world.geometry import camera_in_tcp, rgb_camera_config
 
     specs = []
     for port in ports:

@@ -7,7 +7,7 @@ from torch import nn
 
 from hmlfd.learning.encoder import (LOCATION_SCALE, EncoderConfig, StereoDepthEncoder, depth_targets, project, random_shift,
                                     rmse_loss)
-from hmlfd.learning.privileged import NEAR_RANGE_M, object_locations
+from hmlfd.world.geometry import NEAR_RANGE_M, object_locations
 from hmlfd.learning.recipe import TrainingConfig
 from hmlfd.training import fit
 

@@ -38,7 +38,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 from hmlfd.errors import HmlfdError
 from hmlfd.kinematics.poses import quaternion_matrices
 from hmlfd.learning.encoder import FEATURES
-from hmlfd.learning.privileged import OBJECTS, object_frames, object_symmetries
+from hmlfd.world.geometry import OBJECTS, object_frames, object_symmetries
 from hmlfd.learning.recurrent import LOCATED_SIZE
 
 PROCESS_STD_M = 0.01

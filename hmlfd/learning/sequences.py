@@ -7,7 +7,8 @@ import torch
 
 from hmlfd.learning.encoder import encode_frames, located_features
 from hmlfd.learning.object_memory import ObjectMemory
-from hmlfd.learning.privileged import object_symmetries, privileged_features
+from hmlfd.learning.privileged import privileged_features
+from hmlfd.world.geometry import object_symmetries
 from hmlfd.learning.recipe import TrainingConfig
 from hmlfd.learning.recurrent import ACTION_DIM, PolicyNormalization, RecurrentConfig, RecurrentPolicy, sequence_loss
 from hmlfd.learning.robot_state import robot_state

@@ -32,7 +32,7 @@ from hmlfd.learning.encoder import ENCODER_PRESETS, StereoDepthEncoder
 from hmlfd.learning.encoder_training import location_errors, reconstruction_rmse_m, train_encoder
 from hmlfd.learning.object_memory import ObjectMemory
 from hmlfd.learning.offline_evaluation import evaluate, summary_lines, write_figures
-from hmlfd.learning.privileged import OBJECTS, box_position, left_camera_in_tcp, stereo_geometry
+from hmlfd.world.geometry import OBJECTS, box_position, left_camera_in_tcp, stereo_geometry
 from hmlfd.learning.recipe import RECIPES, TrainingConfig, load_training_config, with_overrides
 from hmlfd.learning.recurrent import PolicyEnsemble, PolicyNormalization, RecurrentConfig
 from hmlfd.learning.sequences import policy_inputs, sequence_batch, train_recurrent

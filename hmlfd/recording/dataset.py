@@ -28,7 +28,7 @@ import numpy as np
 from hmlfd import __version__
 from hmlfd.errors import HmlfdError
 from hmlfd.files import updated_hdf5
-from hmlfd.recording.demonstrator import PLAN_AHEAD_TICKS, PLAN_AHEAD_WIDTH
+from hmlfd.recording.teacher_plans import PLAN_AHEAD_TICKS, PLAN_AHEAD_WIDTH
 
 OBS_KEYS = {
     "ee_pose": ((7,), np.float64),

@@ -16,36 +16,27 @@ it built was undone (the cup not in the box before the nut is picked, the nut no
 before the cup is picked with it). Recording uses expert=False: the plan as scheduled.
 """
 
-import functools
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.math import RigidTransform
 from pydrake.systems.framework import EventStatus, LeafSystem
 
-from hmlfd.kinematics.motion import Segment, move_duration
 from hmlfd.kinematics.ur10_ik import Ur10Kinematics
 from hmlfd.motion import primitives as motion
 from hmlfd.motion.primitives import GRIP_MARGIN
+from hmlfd.recording.dart import perturbation
+from hmlfd.recording.teacher_plans import (
+    DONE, FAILED, PLAN_AHEAD_TICKS, PLAN_AHEAD_WIDTH, RUNNING, DemoState, PhasePlanner, PlanningFailure, flying_start,
+    plan_ahead)
+from hmlfd.world.episodes import EpisodeSpec, sample_episode
 from hmlfd.world.models import load_grasp_points, located_at
 from hmlfd.world.predicates import (
     NUM_STEPS, STEP_NAMES, TaskPoses, cup_in_box, is_upright, nut_in_cup, step_passed)
 from hmlfd.world.scenario import Scenario
 
 SETTLE_TIME = 0.6  # s held still at the very end, before the last step is scored
-NOISE_FREQUENCIES = (0.15, 0.6)  # Hz, range of the perturbation's sinusoids (3 per joint)
-
-RUNNING, DONE, FAILED = 0, 1, -1
-
-# The plan ahead (plan_ahead port): the teacher's current move sampled at the next PLAN_AHEAD_TICKS
-# recorder ticks, per tick its joints (6), gripper (1) and 1 where the move still covers that
-# tick (0 past its end, where the teacher's next move is not planned yet). A DAgger rollout
-# records it so that every element of an action chunk is labelled from the state it was
-# predicted at, where the learner drove too.
-PLAN_AHEAD_TICKS = 10
-PLAN_AHEAD_WIDTH = 8
-
 # The expert's tolerances (expert=True only)
 RETIME_TOLERANCE = 0.1  # s: an arm this far ahead of or behind the move's clock sets the clock (one recorder sample)
 REPLAN_DEVIATION = 0.1  # rad (largest joint): farther than this from the move's path, replan from where the arm is
@@ -65,69 +56,6 @@ RELEASE_RADIUS = 0.006  # m: the nut is 50 mm across its corners, the cup's open
 RELEASE_RADIUS_IN_THE_OPENING = 0.012  # m, once the nut's lower half is below the rim (the wall guides it:
 # measured, let go 7-9 mm off the axis there, it fell in every time)
 RELEASE_HEIGHT_ABOVE_RIM = (-0.02, 0.045)  # m, of the nut's middle
-
-
-@dataclass(frozen=True)
-class EpisodeSpec:
-    """Everything random about one demonstration. The same spec gives the same episode."""
-
-    seed: int
-    cup_pose: tuple  # (x, y, yaw) on the table
-    nut_pose: tuple
-    place_xy: tuple  # where the cup with the nut goes at the end
-    box_offset: tuple  # (dx, dy) of the cup's target from the box centre
-    joint_limit_set: int
-    speed_fraction: float
-    approach_height: float
-    lift_height: float
-    demo_seed: int  # grasp choices; differs from `seed` only when a test asks
-    cup_shift: tuple = (0.0, 0.0)  # (dx, dy) m the cup and nut are moved once the nut is in (DemonstratorConfig)
-
-
-def sample_episode(scenario: Scenario, seed: int) -> EpisodeSpec:
-    """Draws an episode from `seed` (numpy Generator). Object placement and the teacher's own
-    randomness use separate streams, so a test can vary one and keep the other."""
-    task, demo = scenario.task, scenario.demonstrator
-    world = np.random.default_rng([seed, 0])
-
-    def in_region(region):
-        return tuple(float(v) for v in world.uniform(region.low, region.high))
-
-    cup = in_region(task.cup_region) + (float(world.uniform(-np.pi, np.pi)),)
-    nut = in_region(task.nut_region) + (float(world.uniform(-np.pi, np.pi)),)
-    place = in_region(task.place_region)
-    teacher = np.random.default_rng([seed, 1])
-    j = demo.box_target_jitter
-    return EpisodeSpec(
-        seed=int(seed),
-        cup_pose=cup,
-        nut_pose=nut,
-        place_xy=place,
-        box_offset=tuple(float(v) for v in teacher.uniform(-j, j, 2)),
-        joint_limit_set=int(teacher.integers(len(demo.joint_limit_sets))),
-        speed_fraction=float(teacher.uniform(*demo.speed_fraction)),
-        approach_height=float(teacher.uniform(*demo.approach_height)),
-        lift_height=float(teacher.uniform(*demo.lift_height)),
-        demo_seed=int(seed),
-        cup_shift=_shift(teacher, demo.cup_shift),
-    )
-
-
-def _shift(rng, size: float) -> tuple:
-    """(dx, dy) of length size/2 to size in a random direction (drawn last, so that a scenario
-    without a shift draws everything else as before)."""
-    length, angle = rng.uniform(0.5, 1.0) * size, rng.uniform(-np.pi, np.pi)
-    return (float(length * np.cos(angle)), float(length * np.sin(angle))) if size > 0 else (0.0, 0.0)
-
-
-@dataclass(frozen=True)
-class DemoState:
-    step: int = 0  # 0..5, NUM_STEPS when finished
-    phase: int = -1  # index into the step's phases; -1 = not started
-    segment: Segment | None = None
-    status: int = RUNNING
-    message: str = ""
-    memory: dict = field(default_factory=dict)  # waypoints carried between phases
 
 
 PICK_PHASES = ("above", "descend", "close", "lift")
@@ -267,7 +195,7 @@ class ScriptedDemonstrator(LeafSystem):
             new = self._next(context, st, spec, t)
             if replanned and new.segment is not None and new.segment.is_move:
                 new = replace(new, segment=flying_start(new.segment, spec.speed_fraction))
-        except _PlanningFailure as e:
+        except PlanningFailure as e:
             new = replace(st, step=e.step, status=FAILED, message=f"step {e.step + 1} ({STEP_NAMES[e.step]}): {e}")
         state.get_mutable_abstract_state(self._plan).set_value(new)
         return EventStatus.Succeeded()
@@ -321,7 +249,7 @@ class ScriptedDemonstrator(LeafSystem):
             # tilted in the gripper (a learner's off-centre grasp) is not fallen: it still lifts and
             # places; only one lying on its side is out of a top-down grasp's reach
             if not is_upright(poses[self._body[target]], FALLEN_TILT_DEG) and not self._holds(poses, tcp, target):
-                raise _PlanningFailure(f"the {target} fell over", st.step)
+                raise PlanningFailure(f"the {target} fell over", st.step)
             # held is where the object is, not how far the fingers closed: a learner's grasp that
             # pinches the cup's 4 mm wall closes to a few mm and still lifts it (the place plans
             # from how the object hangs, so it goes on from there)
@@ -423,170 +351,11 @@ class ScriptedDemonstrator(LeafSystem):
             phases = PICK_PHASES if kind == "pick" else PLACE_PHASES
         poses = self.get_input_port(1).Eval(context)
         rng = np.random.default_rng([spec.demo_seed, step, phase])
-        plan = _PhasePlanner(self, spec, poses, st.segment, dict(st.memory), rng, t)
+        plan = PhasePlanner(self, spec, poses, st.segment, dict(st.memory), rng, t)
         try:
             segment, memory = getattr(plan, f"{kind}_{phases[phase]}")(target)
-        except _PlanningFailure as e:
-            raise _PlanningFailure(str(e), step) from None
+        except PlanningFailure as e:
+            raise PlanningFailure(str(e), step) from None
         return replace(st, step=step, phase=phase, segment=segment, memory=memory)
 
 
-class _PlanningFailure(Exception):
-    def __init__(self, message, step=0):
-        super().__init__(message)
-        self.step = step
-
-
-class _PhasePlanner:
-    """Computes one phase's segment from the world as it is now. Short-lived helper."""
-
-    def __init__(self, demo: ScriptedDemonstrator, spec, poses, last: Segment, memory, rng, t):
-        self.d, self.spec, self.poses, self.last, self.memory, self.rng, self.t = demo, spec, poses, last, memory, rng, t
-        limits = demo._scenario.demonstrator.joint_limit_sets[spec.joint_limit_set]
-        self.lower, self.upper = np.asarray(limits.lower), np.asarray(limits.upper)
-        self.cfg = demo._scenario.demonstrator
-
-    # -- helpers --
-    def pose(self, name) -> RigidTransform:
-        return self.poses[self.d._body[name]]
-
-    def tcp(self) -> RigidTransform:
-        return self.poses[self.d._tcp_body] @ self.d._X_BTcp
-
-    def ik(self, X_WTcp, q_ref, what):
-        result = self.d._kin.solve(X_WTcp, q_ref, self.lower, self.upper, self.d._drake_ik)
-        if result.q is None:
-            p = np.round(X_WTcp.translation(), 3)
-            raise _PlanningFailure(f"unreachable {what} pose at {p.tolist()}: {result.reason}")
-        return result.q
-
-    def free_move(self, q1, g1=None):
-        return motion.free_move(self.last, q1, self.t, self.spec.speed_fraction, g1)
-
-    def contact_move(self, q1):
-        return motion.contact_move(self.last, q1, self.t, self.spec.speed_fraction)
-
-    def approached_from(self, X: RigidTransform, dz: float) -> RigidTransform:
-        """The pose `dz` above X, moved sideways by up to approach_jitter (the phase's own draw)."""
-        j = self.cfg.approach_jitter
-        return motion.raised(X, dz, self.rng.uniform(-j, j, 2) if j > 0 else (0.0, 0.0))
-
-    # -- pick --
-    def pick_above(self, obj):
-        X_WO = self.pose(obj)
-        grasps = self.d._grasps[obj]
-        candidates = []
-        for a, b in grasps:
-            for fa, fb in ((a, b), (b, a)):
-                X = top_down_grasp(X_WO, fa, fb)
-                r = self.d._kin.solve(X, self.last.q1, self.lower, self.upper, None)
-                if r.q is not None:
-                    cost = motion.joint_cost(r.q, self.last.q1)
-                    candidates.append((cost, X, r.q, float(np.linalg.norm(fb - fa))))
-        if not candidates:
-            raise _PlanningFailure(f"no reachable grasp of the {obj} at {np.round(X_WO.translation(), 3).tolist()}")
-        candidates.sort(key=lambda c: c[0])
-        _, X_grasp, q_grasp, width = candidates[int(self.rng.integers(min(self.cfg.grasp_choices, len(candidates))))]
-        X_pre = self.approached_from(X_grasp, self.spec.approach_height)
-        q_pre = self.ik(X_pre, q_grasp, "pre-grasp")
-        opening = min(self.d._scenario.station.gripper.max_opening, width + GRIP_MARGIN)
-        self.memory.update(X_grasp=X_grasp, q_grasp=q_grasp, opening=opening, X_WO=X_WO)
-        return self.free_move(q_pre, opening), self.memory
-
-    def pick_descend(self, obj):
-        return self.contact_move(self.memory["q_grasp"]), self.memory
-
-    def pick_close(self, obj):
-        return motion.close(self.last, self.t), self.memory
-
-    def pick_lift(self, obj):
-        X_lift = motion.raised(self.memory["X_grasp"], self.spec.lift_height)
-        q_lift = self.ik(X_lift, self.last.q1, "lift")
-        return self.contact_move(q_lift), self.memory
-
-    # -- place --
-    def place_transit(self, where):
-        held = "nut" if where == "cup_rim" else "cup"
-        X_WO = self.pose(held)
-        X_OTcp = X_WO.inverse() @ self.tcp()  # how the object hangs in the gripper now
-        yaw = float(RollPitchYaw(X_WO.rotation()).yaw_angle())
-        task = self.d._scenario.task
-        if where == "box":
-            X_WBox = self.pose("box")
-            p = X_WBox @ np.array([*self.spec.box_offset, task.box_floor_height + self.cfg.place_clearance])
-        elif where == "cup_rim":
-            X_WCup = self.pose("cup")
-            p = X_WCup @ np.array([0.0, 0.0, task.cup_height + self.cfg.drop_clearance])
-        else:  # table
-            p = np.array([*self.spec.place_xy, self.cfg.place_clearance])
-        X_WTarget = RigidTransform(RotationMatrix.MakeZRotation(yaw), np.ravel(p))
-        X_release = X_WTarget @ X_OTcp
-        q_release = self.ik(X_release, self.last.q1, f"release over the {where}")
-        X_above = self.approached_from(X_release, self.spec.approach_height)
-        q_above = self.ik(X_above, q_release, f"approach to the {where}")
-        self.memory.update(q_release=q_release, q_above=q_above)
-        return self.free_move(q_above), self.memory
-
-    def place_lower(self, where):
-        return self.contact_move(self.memory["q_release"]), self.memory
-
-    def place_open(self, where):
-        return motion.release(self.last, self.memory["opening"], self.t), self.memory
-
-    def place_retreat(self, where):
-        return self.contact_move(self.memory["q_above"]), self.memory
-
-
-FLYING_START = 0.25  # time fraction of its profile at which a move redone from off the path starts
-
-
-def plan_ahead(st: DemoState, t: float, tick: float, ticks: int = PLAN_AHEAD_TICKS) -> np.ndarray:
-    """(ticks, PLAN_AHEAD_WIDTH) the current segment at t + tick, ..., t + ticks * tick: joints,
-    gripper and whether the segment still covers that time (all 0 once the teacher is done)."""
-    out = np.zeros((ticks, PLAN_AHEAD_WIDTH))
-    if st.segment is None or st.status != RUNNING:
-        return out
-    for i in range(ticks):
-        ti = t + (i + 1) * tick
-        q, g = st.segment.at(ti)
-        out[i, :6], out[i, 6], out[i, 7] = q, g, float(ti <= st.segment.t_end + 1e-9)
-    return out
-
-
-def flying_start(segment: Segment, speed_fraction: float) -> Segment:
-    """The move `segment` (from where the arm is to its goal) as the tail of a longer one, so it
-    starts at FLYING_START of its profile, in motion, instead of from rest: an arm that a learner
-    drove off the path is told to go on at the teacher's pace, not to start over slowly."""
-    b = FLYING_START**3 * (10 - 15 * FLYING_START + 6 * FLYING_START**2)
-    q0 = (segment.q0 - b * segment.q1) / (1 - b)
-    T = move_duration(q0, segment.q1, speed_fraction, segment.T)
-    return replace(segment, t0=segment.t0 - FLYING_START * T, T=T, q0=q0)
-
-
-def perturbation(seed: int, t: float) -> np.ndarray:
-    """(6,) a smooth random signal of unit std per joint: three sinusoids each, with
-    frequencies and phases drawn from `seed`. A function of time, so it needs no state."""
-    f, phase = _perturbation_waves(seed)
-    return np.sqrt(2 / 3) * np.sin(2 * np.pi * f * t + phase).sum(axis=1)
-
-
-@functools.lru_cache(maxsize=64)
-def _perturbation_waves(seed: int):
-    """(frequencies, phases), each (6, 3), of `seed`'s perturbation: drawn once, not at every
-    evaluation of the arm's command (every physics step)."""
-    rng = np.random.default_rng([seed, 2])
-    return rng.uniform(*NOISE_FREQUENCIES, (6, 3)), rng.uniform(0, 2 * np.pi, (6, 3))
-
-
-def top_down_grasp(X_WO: RigidTransform, fingertip_a, fingertip_b) -> RigidTransform:
-    """The tcp pose that puts the fingertips on a grasp point pair, approaching straight down:
-    tcp at their midpoint, gripper x along a->b (flattened to horizontal), z pointing down."""
-    pa, pb = X_WO @ np.asarray(fingertip_a), X_WO @ np.asarray(fingertip_b)
-    pa, pb = np.ravel(pa), np.ravel(pb)
-    x = pb - pa
-    x[2] = 0.0
-    x /= np.linalg.norm(x)
-    z = np.array([0.0, 0.0, -1.0])
-    y = np.cross(z, x)
-    R = RotationMatrix(np.column_stack([x, y, z]))
-    return RigidTransform(R, (pa + pb) / 2)

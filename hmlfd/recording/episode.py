@@ -5,12 +5,14 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.math import RigidTransform
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, EventStatus
 
 from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
-from hmlfd.recording.demonstrator import DONE, FAILED, PLACE_PHASES, STEPS, EpisodeSpec, ScriptedDemonstrator
+from hmlfd.recording.demonstrator import PLACE_PHASES, STEPS, ScriptedDemonstrator
+from hmlfd.recording.teacher_plans import DONE, FAILED
+from hmlfd.world.episodes import EpisodeSpec, initial_object_poses
 from hmlfd.recording.recorder import DEPTH_INPUTS, RGB_INPUTS, VECTOR_INPUTS, DemonstrationRecorder
 from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES, TaskMonitor, object_positions
 from hmlfd.world.scenario import Scenario, cup_room_in_box
@@ -61,12 +63,12 @@ def add_recorder(builder: DiagramBuilder, station, teacher: ScriptedDemonstrator
     return recorder
 
 
-def add_task_monitor(builder: DiagramBuilder, station, scenario: Scenario) -> TaskMonitor:
+def add_task_monitor(builder: DiagramBuilder, station, scenario: Scenario, name: str = "task_monitor") -> TaskMonitor:
     """Adds the TaskMonitor, reading the station's body poses (its step_index is left unconnected)."""
     h = station_handles(station, scenario)
     tcp = h.plant.GetFrameByName(scenario.station.gripper.tcp_frame, h.gripper)
     monitor = builder.AddNamedSystem(
-        "task_monitor", TaskMonitor(h.plant, scenario.task, tcp.body().index(), tcp.GetFixedPoseInBodyFrame()))
+        name, TaskMonitor(h.plant, scenario.task, tcp.body().index(), tcp.GetFixedPoseInBodyFrame()))
     builder.Connect(station.GetOutputPort("body_poses"), monitor.GetInputPort("body_poses"))
     return monitor
 
@@ -115,13 +117,6 @@ class EpisodeResult:
     @property
     def seed(self) -> int:
         return self.spec.seed
-
-
-def initial_object_poses(spec: EpisodeSpec) -> dict:
-    def on_table(x, y, yaw):
-        return RigidTransform(RotationMatrix.MakeZRotation(yaw), [x, y, 0.0])
-
-    return {"cup": on_table(*spec.cup_pose), "nut": on_table(*spec.nut_pose)}
 
 
 def advance_episode(simulator, meshcat, end_time: float, resume=None) -> float:

@@ -23,7 +23,7 @@ from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable, write_text_atomically
 from hmlfd.parallel import add_fanout_arguments, worker_pool
 from hmlfd.recording.dataset import append_episode, read_dataset_info
-from hmlfd.recording.demonstrator import sample_episode
+from hmlfd.world.episodes import sample_episode
 from hmlfd.recording.episode import build_record_diagram, run_episode
 from hmlfd.viewer import add_meshcat_arguments, meshcat_from_args
 from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES

@@ -20,8 +20,8 @@ def first_grasp(rd, seed: int, until: float = 15.0) -> dict:
     """Runs `rd` (a replay diagram) from seed's initial state until its first close; what it missed by."""
     from pydrake.systems.analysis import Simulator
 
-    from hmlfd.recording.demonstrator import sample_episode
-    from hmlfd.recording.episode import initial_object_poses
+    from hmlfd.world.episodes import sample_episode
+    from hmlfd.world.episodes import initial_object_poses
     from hmlfd.world.station import set_robot_at_home, station_handles
 
     scenario = rd.scenario

@@ -26,10 +26,10 @@ from pydrake.systems.framework import DiagramBuilder, EventStatus
 
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.bundle import PolicyBundle
-from hmlfd.recording.demonstrator import sample_episode
+from hmlfd.world.episodes import initial_object_poses, sample_episode
 from hmlfd.recording.episode import (
-    add_task_monitor, advance_episode, build_record_diagram, initial_object_poses, run_episode)
-from hmlfd.learning.privileged import POSE_SIZE
+    add_task_monitor, advance_episode, build_record_diagram, run_episode)
+from hmlfd.world.geometry import POSE_SIZE
 from hmlfd.replay.controller import LearnedControllerPorts, add_learned_controller
 from hmlfd.replay.pose_error import ObjectPoseErrorSystem, PoseError
 from hmlfd.world.predicates import NUM_STEPS, TaskMonitor, object_positions
@@ -180,7 +180,7 @@ def add_locating_monitors(builder: DiagramBuilder, station, scenario: Scenario, 
     the head against the station's true poses (the judge's side, as the TaskMonitor; it feeds
     nothing to the policy), and for one with an object memory a second that scores what the
     memory gives the LSTM at every tick. None where there is nothing to score."""
-    from hmlfd.learning.privileged import left_camera_in_tcp
+    from hmlfd.world.geometry import left_camera_in_tcp
     from hmlfd.replay.locating import LocatingErrorMonitor
 
     rc = bundle.config.recurrent

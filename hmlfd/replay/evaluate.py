@@ -23,7 +23,7 @@ from hmlfd import DEFAULT_SCENARIO
 from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_float, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable
-from hmlfd.learning.privileged import NEAR_RANGE_M
+from hmlfd.world.geometry import NEAR_RANGE_M
 from hmlfd.parallel import add_fanout_arguments, worker_pool
 from hmlfd.replay.episode import MODES, ReplayResult, build_replay_diagram, run_replay_episode
 from hmlfd.replay.pose_error import PoseError

@@ -19,7 +19,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import LeafSystem
 
 from hmlfd.learning.encoder import FEATURES
-from hmlfd.learning.privileged import NEAR_RANGE_M, OBJECTS, POSE_SIZE, object_locations
+from hmlfd.world.geometry import NEAR_RANGE_M, OBJECTS, POSE_SIZE, object_locations
 
 STATS = 7  # per object: ticks seen, sum of |error| seen, ticks near, sum of |error| near, sum of error near (3)
 

@@ -17,7 +17,7 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from hmlfd.errors import require_non_negative
-from hmlfd.learning.privileged import POSE_SIZE
+from hmlfd.world.geometry import POSE_SIZE
 
 
 @dataclass(frozen=True)
