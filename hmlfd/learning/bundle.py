@@ -110,7 +110,7 @@ class PolicyConfig:
 # options of bundles trained before they were taken out (docs/experiments.md), at the value that
 # left them off; a bundle that used one is refused
 RETIRED_OPTIONS = {"horizon": 0, "horizon_replay": None, "aim_form": "blend", "action_labels": "plan",
-                   "visual_features": True}
+                   "visual_features": True, "input_noise": 0.0}
 
 
 def _without_retired_options(recurrent: dict) -> dict:

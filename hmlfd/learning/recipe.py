@@ -62,7 +62,6 @@ class TrainingConfig:
     ensemble_decay: float = 0.1
     hidden: int = 128
     input_dropout: float = 0.1
-    input_noise: float = 0.0
     members: int = 1  # LSTMs from seeds seed .. seed + members - 1; the policy runs their mean
     sequence_epochs: int = 300
     sequence_batch: int = 4  # demonstrations per step

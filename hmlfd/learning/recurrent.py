@@ -56,7 +56,6 @@ class RecurrentConfig:
     action_weight: float = 1.0  # weight of the action MSE beside the action-type cross-entropy
     observation: str = "vision"  # or "privileged": true object poses, a diagnostic
     chunk: int = 1  # actions predicted per step (ACT's k)
-    input_noise: float = 0.0  # std of Gaussian noise on the normalized inputs in training
     # the box's origin in the world (m), which box_in_tcp and the privileged features see from
     # the tcp; () when neither is used
     box: tuple = ()
@@ -169,16 +168,13 @@ class RecurrentPolicy(nn.Module):
         """(B, T, input_dim) -> ({'action_type': (B, T, 3) logits, 'action': (B, T, 7 * chunk)}, (h, c))."""
         if inputs.ndim != 3 or inputs.shape[-1] != self.cfg.input_dim:
             raise HmlfdError(f"the recurrent model expects (B, T, {self.cfg.input_dim}) inputs, got {tuple(inputs.shape)}")
-        clean = inputs
-        if self.training and self.cfg.input_noise > 0:
-            inputs = inputs + self.cfg.input_noise * torch.randn_like(inputs)
         core, state = self.lstm(self.dropout(inputs), state)
         out = {}
         if self.action_type_head is not None:
             out["action_type"] = self.action_type_head(core)
         if self.action_head is not None:
             head = self.action_head(core)
-            out["action"] = head if not self.cfg.anchors else self._aimed(head, clean, out)
+            out["action"] = head if not self.cfg.anchors else self._aimed(head, inputs, out)
         return out, state
 
     def _aimed(self, head: torch.Tensor, inputs: torch.Tensor, out: dict) -> torch.Tensor:

@@ -55,7 +55,7 @@ def recurrent_config(config: TrainingConfig) -> RecurrentConfig:
     """The combined LSTM's config that the recipe asks for (training fills in the box, the camera
     and the object memory from the scenario and the data)."""
     return RecurrentConfig(state_inputs=config.state_inputs, joint_target=config.joint_target,
-                           observation=config.observation, chunk=config.chunk, input_noise=config.input_noise,
+                           observation=config.observation, chunk=config.chunk,
                            hidden=config.hidden, input_dropout=config.input_dropout, anchors=config.anchors,
                            members=config.members)
 
@@ -224,7 +224,6 @@ OPTION_HELP = {
     "ensemble_decay": "temporal ensembling weight exp(-m i), i = 0 for the oldest chunk's prediction",
     "hidden": "LSTM width",
     "input_dropout": "dropout on the LSTM's inputs in training",
-    "input_noise": "std of Gaussian noise on the LSTM's normalized inputs in training",
     "members": "train the policy's LSTM N times from seeds seed .. seed + N - 1; replay runs their mean",
     "sequence_epochs": "LSTM epochs",
     "sequence_batch": "LSTM minibatch (demonstrations)",
@@ -237,7 +236,7 @@ NUMBER_TYPES = {"seed": int, "max_demos": positive_int, "window": positive_int, 
                 "release_offset": non_negative_int, "random_shift": non_negative_int, "encoder_epochs": non_negative_int,
                 "encoder_batch": positive_int, "encoder_lr": positive_float, "memory_process_std": positive_float,
                 "chunk": positive_int, "ensemble_decay": non_negative_float, "hidden": positive_int,
-                "input_dropout": non_negative_float, "input_noise": non_negative_float, "members": positive_int,
+                "input_dropout": non_negative_float, "members": positive_int,
                 "sequence_epochs": positive_int, "sequence_batch": positive_int, "sequence_lr": positive_float}
 
 
