@@ -6,7 +6,7 @@ ended outside the bin are removed (parked far away, out of every camera and ever
 overhead depth and label cameras then image the pile.
 
 Contact: compliant hydroelastic (the object models carry the properties) at 5 ms steps settles a
-pile; point contact never does (DESIGN.md; measured here: 15 nuts still jitter, max |v| 0.46, after 4 s).
+pile; point contact never does (measured here: 15 nuts still jitter, max |v| 0.46, after 4 s).
 Hydroelastic costs about 8 times point contact per simulated second, so the fall (the first
 `fall_time` s: free flight and the first impacts) runs in point contact on a copy of the plant,
 and the scenario's contact model takes the state from there and settles the pile. Still means
