@@ -165,8 +165,12 @@ def test_training_steps_lower_the_loss_on_a_fixed_batch():
     assert losses[-1] < 0.8 * losses[0]
 
 
-def test_train_policy_writes_bundle_metrics_and_figures(tiny_policy):
+def test_train_policy_writes_bundle_metrics_and_figures(tiny_policy, two_demos):
     out, metrics = tiny_policy
+    with h5py.File(two_demos, "r") as f:  # the held-out demonstration is another episode, not a copy
+        train, valid = (f[f"data/{name}/obs/object_poses"][0] for name in ("demo_0", "demo_1"))
+        assert f["mask/valid"][:].tolist() == [b"demo_1"] and np.abs(train - valid).max() > 0.01
+    assert metrics["joint_rmse"]["combined"] != metrics["joint_rmse_train"]["combined"]
     for key in ("action_type_macro_f1", "train_s"):
         assert np.isfinite(metrics[key])
     for key in ("combined", "controller", "hold"):
