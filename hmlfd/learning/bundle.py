@@ -130,10 +130,8 @@ class PolicyBundle:
     meta: dict = field(default_factory=dict)
     # the segmentation-only and controller-only LSTMs trained beside it, kept for comparisons
     comparison: dict = field(default_factory=dict)
-    # the recipe it was trained with (None: a bundle from before recipes were kept), and the
-    # bundle whose encoder it continued (None: a new encoder)
+    # the recipe it was trained with (None: a bundle from before recipes were kept)
     training: TrainingConfig | None = None
-    encoder_from: str | None = None
 
 
 def save_bundle(directory: Path, bundle: PolicyBundle) -> Path:
@@ -145,7 +143,6 @@ def save_bundle(directory: Path, bundle: PolicyBundle) -> Path:
                     "encoder": bundle.encoder.state_dict() if bundle.encoder is not None else {}, "controller": bundle.controller.state_dict(),
                     "normalization": bundle.normalization.to_dict(), "meta": bundle.meta,
                     "training": bundle.training.to_dict() if bundle.training else None,
-                    "encoder_from": bundle.encoder_from,
                     "comparison": {name: {"config": asdict(model.cfg), "state": model.state_dict()}
                                    for name, model in bundle.comparison.items()}}, tmp)
     if bundle.training is not None:
@@ -215,8 +212,7 @@ def load_bundle(directory: Path, expected: PolicyConfig | None = None) -> Policy
     controller.eval()
     training = blob.get("training")
     return PolicyBundle(config, encoder, controller, normalization, blob.get("meta", {}),
-                        training=training_config_from_dict(training) if training else None,
-                        encoder_from=blob.get("encoder_from"))
+                        training=training_config_from_dict(training) if training else None)
 
 
 def load_comparison_models(directory: Path) -> dict:

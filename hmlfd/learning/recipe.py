@@ -24,6 +24,9 @@ from hmlfd.learning.recurrent import ANCHORS, JOINT_TARGETS, OBSERVATIONS
 from hmlfd.learning.robot_state import STATE_SIZES
 
 CONFIG_NAME = "training.yaml"
+# the fields that take one of a few names, and those names
+CHOICES = {"observation": tuple(OBSERVATIONS), "preset": tuple(ENCODER_PRESETS), "locator": LOCATORS,
+           "joint_target": JOINT_TARGETS}
 
 
 @dataclass(frozen=True)
@@ -72,9 +75,7 @@ class TrainingConfig:
     def __post_init__(self):
         for name in ("state_inputs", "anchors"):  # YAML gives lists; a frozen config holds tuples
             object.__setattr__(self, name, tuple(getattr(self, name)))
-        choices = {"observation": tuple(OBSERVATIONS), "preset": tuple(ENCODER_PRESETS), "locator": LOCATORS,
-                   "joint_target": JOINT_TARGETS}
-        for name, allowed in choices.items():
+        for name, allowed in CHOICES.items():
             if getattr(self, name) not in allowed:
                 raise HmlfdError(f"training config: {name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
         unknown = [k for k in self.state_inputs if k not in STATE_SIZES] + [a for a in self.anchors if a not in ANCHORS]

@@ -33,7 +33,7 @@ from hmlfd.learning.encoder_training import location_errors, reconstruction_rmse
 from hmlfd.learning.object_memory import ObjectMemory
 from hmlfd.learning.offline_evaluation import evaluate, summary_lines, write_figures
 from hmlfd.world.geometry import OBJECTS, box_position, left_camera_in_tcp, stereo_geometry
-from hmlfd.learning.recipe import RECIPES, TrainingConfig, load_training_config, with_overrides
+from hmlfd.learning.recipe import CHOICES, RECIPES, TrainingConfig, load_training_config, with_overrides
 from hmlfd.learning.recurrent import PolicyEnsemble, PolicyNormalization, RecurrentConfig
 from hmlfd.learning.sequences import policy_inputs, sequence_batch, train_recurrent
 from hmlfd.recording.dataset import recorded_scenario
@@ -184,7 +184,7 @@ def train_policy(paths, out_dir, config: TrainingConfig = TrainingConfig(), enco
     save_bundle(out_dir, PolicyBundle(policy_config, encoder, models["combined"], normalization,
                                       {"metrics": json.loads(json.dumps(metrics)), "hmlfd_data": [str(p) for p in paths]},
                                       {m: models[m] for m in ("segmentation", "controller") if m in models},
-                                      training=config, encoder_from=str(encoder_dir) if encoder_dir else None))
+                                      training=config))
     if make_figures:
         metrics["figures"] = [str(p) for p in write_figures(out_dir / "figures", encoder, valid,
                                                             _part(labels, is_train, False), predictions, demos[0],
@@ -230,8 +230,6 @@ OPTION_HELP = {
     "sequence_lr": "LSTM learning rate",
     "comparison": "also train the segmentation-only and controller-only LSTMs (the thesis' comparison)",
 }
-CHOICES = {"observation": ("vision", "privileged"), "preset": tuple(ENCODER_PRESETS), "locator": ("linear", "keypoints"),
-           "joint_target": ("offset", "absolute", "tcp")}
 NUMBER_TYPES = {"seed": int, "max_demos": positive_int, "window": positive_int, "grasp_offset": non_negative_int,
                 "release_offset": non_negative_int, "random_shift": non_negative_int, "encoder_epochs": non_negative_int,
                 "encoder_batch": positive_int, "encoder_lr": positive_float, "memory_process_std": positive_float,
@@ -283,8 +281,7 @@ def recipe_from_arguments(args) -> TrainingConfig:
     else:
         base = RECIPES["privileged" if args.observation == "privileged" else
                        "thesis" if args.preset == "thesis" else "vision"]
-    overrides = {f.name: getattr(args, f.name) for f in fields(TrainingConfig)}
-    return with_overrides(base, **{k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()})
+    return with_overrides(base, **{f.name: getattr(args, f.name) for f in fields(TrainingConfig)})
 
 
 def main(argv=None) -> int:
