@@ -13,7 +13,7 @@ from pydrake.systems.analysis import Simulator
 
 from hmlfd import DEFAULT_SCENARIO
 from hmlfd.recording.episode import build_record_diagram, run_episode
-from hmlfd.world.episodes import initial_object_poses, sample_episode
+from hmlfd.world.episodes import sample_episode, set_episode_world
 from hmlfd.world.scenario import load_scenario
 from hmlfd.world.station import build_station, set_robot_at_home, station_handles
 
@@ -43,8 +43,7 @@ def physics_only_rtf(scenario, spec, sim_time):
     set_robot_at_home(station, context, scenario)
     h = station_handles(station, scenario)
     plant_context = station.GetMutableSubsystemContext(h.plant, context)
-    for name, X in initial_object_poses(spec).items():
-        h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName(name), X)
+    set_episode_world(h.plant, plant_context, scenario.task, spec)
     station.GetInputPort("joint_command").FixValue(context, scenario.station.arm.home)
     station.GetInputPort("gripper_command").FixValue(context, [scenario.station.gripper.max_opening])
     sim = Simulator(station, context)

@@ -11,4 +11,5 @@ __version__ = "0.1.0"
 REPO_ROOT = Path(__file__).resolve().parent.parent
 MODELS_DIR = REPO_ROOT / "models"
 DIAGRAMS_DIR = REPO_ROOT / "diagrams"
-DEFAULT_SCENARIO = DIAGRAMS_DIR / "task2.yaml"
+DEFAULT_SCENARIO = DIAGRAMS_DIR / "workcell.yaml"
+DEFAULT_TASK = DIAGRAMS_DIR / "tasks" / "task2.yaml"

@@ -60,7 +60,7 @@ SIZES = {
 # descents, so that the data shows how it steers back and in, and a cup knocked 1.5-3 cm once the
 # nut is in, so that step 5 is seen to follow the cup (see record_demonstrations.py --help).
 TEACHER = ["--joint-limit-set", "wrist_down", "--grasp-choices", "1", "--command-noise", "0.03",
-           "--approach-jitter", "0.03", "--cup-shift", "0.03"]
+           "--approach-jitter", "0.03", "--container-shift", "0.03"]
 EVAL_SEED = 100_000
 # The hierarchy's grasp skills learn from the scene task 2 shows them: a cup or a nut standing
 # apart on a flat floor. Trained on the dense default piles (task 1's benchmark, 20 cup piles),

@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 
 from hmlfd.errors import HmlfdError
-from hmlfd.recording.dataset import IMAGE_KEYS, OBS_KEYS, OPTIONAL_OBS_KEYS, load_demo, read_dataset_info
+from hmlfd.recording.dataset import IMAGE_KEYS, OBS_KEYS, OPTIONAL_OBS_KEYS, POSE_KEYS, load_demo, read_dataset_info
 
 
 @dataclass
@@ -48,6 +48,8 @@ def check_demonstration(demo: Demonstration, image_size: int) -> None:
         value = demo.obs[key]
         if key in IMAGE_KEYS:
             shape = (image_size, image_size, shape[2])
+        if key in POSE_KEYS and value.ndim == 2 and value.shape[1] % shape[0] == 0 and value.shape[1]:
+            shape = value.shape[1:]  # 7 per object (landmark) of the task
         if value.shape != (length, *shape):
             raise HmlfdError(f"{demo.source}: obs/{key} has shape {value.shape}, expected {(length, *shape)}")
         if value.dtype.kind == "f" and not np.all(np.isfinite(value)):

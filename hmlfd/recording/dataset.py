@@ -1,15 +1,18 @@
 """Demonstration datasets: HDF5 laid out like robomimic.
 
-  data/                       attrs: scenario (YAML), total (samples), env ("hmlfd-task2"),
-                                     hmlfd_version, rate_hz
-  data/demo_<i>/              attrs: seed, success, step_success (6), num_samples, message,
+  data/                       attrs: scenario (YAML, the task file's contents in its `task`),
+                                     total (samples), env ("hmlfd-<task name>"), hmlfd_version,
+                                     rate_hz, objects and landmarks (the task's names, in the
+                                     order of object_poses and landmark_poses)
+  data/demo_<i>/              attrs: seed, success, step_success (one per step), num_samples, message,
                                      source ("demonstration", or "dagger" with round, mode, beta:
                                      the learner's own states, labelled by the teacher)
   data/demo_<i>/obs/<key>     ee_pose (T,7) joints (T,6) gripper (T,1) time (T,1)
                               step_index (T,1) float64; rgb_left, rgb_right (T,128,128,3) uint8;
-                              depth (T,128,128,1) float32 metres; object_poses (T,14)
-                              float64, the cup's and nut's true xyz + wxyz (training and the
-                              privileged diagnostic only; files from before it lack it);
+                              depth (T,128,128,1) float32 metres; object_poses (T, 7 x
+                              objects) and landmark_poses (T, 7 x landmarks) float64, their true
+                              xyz + wxyz (training and the privileged diagnostic only; files
+                              from before them lack them, and task 2's landmark is its box);
                               DAgger rollouts only: expert_driving (T,1) and plan_ahead (T,80)
   data/demo_<i>/actions       (T,7): next joint targets (6) + next gripper command (1)
   data/demo_<i>/dones         (T,) uint8, 1 on the last sample
@@ -29,6 +32,7 @@ from hmlfd import __version__
 from hmlfd.errors import HmlfdError
 from hmlfd.files import updated_hdf5
 from hmlfd.recording.teacher_plans import PLAN_AHEAD_TICKS, PLAN_AHEAD_WIDTH
+from hmlfd.world.geometry import POSE_SIZE
 
 OBS_KEYS = {
     "ee_pose": ((7,), np.float64),
@@ -39,18 +43,20 @@ OBS_KEYS = {
     "rgb_left": ((128, 128, 3), np.uint8),
     "rgb_right": ((128, 128, 3), np.uint8),
     "depth": ((128, 128, 1), np.float32),
-    "object_poses": ((14,), np.float64),
+    "object_poses": ((POSE_SIZE,), np.float64),  # POSE_KEYS: POSE_SIZE per object (landmark)
+    "landmark_poses": ((POSE_SIZE,), np.float64),
     "expert_driving": ((1,), np.float64),
     "plan_ahead": ((PLAN_AHEAD_TICKS * PLAN_AHEAD_WIDTH,), np.float64),
 }
 # keys that older files lack (object_poses) or only DAgger rollouts hold (expert_driving: 1 where
 # the teacher drove the arm; plan_ahead: the teacher's move at the next ticks, recording/
 # demonstrator.py, which older rollouts lack); whatever needs one says so when it is missing
-OPTIONAL_OBS_KEYS = ("object_poses", "expert_driving", "plan_ahead")
+OPTIONAL_OBS_KEYS = ("object_poses", "landmark_poses", "expert_driving", "plan_ahead")
+POSE_KEYS = ("object_poses", "landmark_poses")
 ROLLOUT_ONLY_OBS_KEYS = ("expert_driving", "plan_ahead")
 IMAGE_KEYS = ("rgb_left", "rgb_right", "depth")
 ACTION_DIM = 7
-ENV_NAME = "hmlfd-task2"
+ENV_PREFIX = "hmlfd-"
 VALID_EVERY = 10
 
 
@@ -101,8 +107,15 @@ def recorded_scenario(path: Path):
     return scenario_from_yaml(yaml) if yaml else load_scenario(DEFAULT_SCENARIO)
 
 
+def recorded_names(path: Path) -> tuple[tuple, tuple]:
+    """(object names, landmark names) of a dataset's task, in the order of its object_poses and
+    landmark_poses (a file from before task files: task 2's cup and nut, and its box)."""
+    task = recorded_scenario(path).task
+    return task.object_names, task.landmark_names
+
+
 def append_episode(path: Path, scenario_yaml: str, rate_hz: float, result, start_new: bool = False,
-                   attrs: dict | None = None) -> str:
+                   attrs: dict | None = None, task=None) -> str:
     """Adds one finished episode to `path` atomically (or, with start_new, replaces `path` by a
     dataset holding just this episode); returns its demo name. `attrs` are stored on the episode
     beside the standard ones (a DAgger rollout's source, round, mode and beta)."""
@@ -110,7 +123,10 @@ def append_episode(path: Path, scenario_yaml: str, rate_hz: float, result, start
         data = f.require_group("data")
         if "scenario" not in data.attrs:
             data.attrs["scenario"] = scenario_yaml
-            data.attrs["env"] = ENV_NAME
+            data.attrs["env"] = ENV_PREFIX + (task.name if task is not None else "task2")
+            if task is not None:
+                data.attrs["objects"] = np.array(task.object_names, dtype="S")
+                data.attrs["landmarks"] = np.array(task.landmark_names, dtype="S")
             data.attrs["hmlfd_version"] = __version__
             data.attrs["rate_hz"] = rate_hz
             data.attrs["total"] = 0

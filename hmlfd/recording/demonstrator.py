@@ -1,4 +1,4 @@
-"""The scripted demonstrator of task 2 (Algorithm 1 of the thesis), as a Drake LeafSystem.
+"""The scripted demonstrator of any task file (Algorithm 1 of the thesis), as a Drake LeafSystem.
 
 At the start of each step it queries the true pose of the object the step is about, asks IK
 for the joint configurations of a few waypoints, and drives the arm there along minimum-jerk
@@ -11,9 +11,11 @@ With `expert=True` the same teacher answers from any state (the expert that DAgg
 labels while a learner drives the arm): it replans the current phase from the measured joints
 when the arm is far off its plan, waits at the end of a move until the arm has arrived, starts
 a pick over when the object moved away from the planned grasp or the grasp came up empty, goes
-back to the pick when the held object was dropped, and goes back to an earlier step when what
-it built was undone (the cup not in the box before the nut is picked, the nut not in the cup
-before the cup is picked with it). Recording uses expert=False: the plan as scheduled.
+back to the pick when the held object was dropped, goes on past a place that someone else did,
+and goes back to an earlier step when what it built was undone (task 2: the cup not in the box
+before the nut is picked, the nut not in the cup before the cup is picked with it). It reads all
+of this from the task's relations, not from step numbers, so it answers for any task file.
+Recording uses expert=False: the plan as scheduled.
 """
 
 from dataclasses import replace
@@ -31,10 +33,10 @@ from hmlfd.recording.teacher_plans import (
     DONE, FAILED, PLAN_AHEAD_TICKS, PLAN_AHEAD_WIDTH, RUNNING, DemoState, PhasePlanner, PlanningFailure, flying_start,
     plan_ahead)
 from hmlfd.world.episodes import EpisodeSpec, sample_episode
-from hmlfd.world.models import load_grasp_points, located_at
-from hmlfd.world.predicates import (
-    NUM_STEPS, STEP_NAMES, TaskPoses, cup_in_box, is_upright, nut_in_cup, step_passed)
+from hmlfd.world.models import load_grasp_points, located_at, task_body_indices
+from hmlfd.world.predicates import is_upright, relation_holds, step_passed, support_height
 from hmlfd.world.scenario import Scenario
+from hmlfd.world.task import PICK, PLACE, load_shape
 
 SETTLE_TIME = 0.6  # s held still at the very end, before the last step is scored
 # The expert's tolerances (expert=True only)
@@ -45,10 +47,11 @@ CONTACT_ARRIVAL_TOLERANCE = 0.008  # rad: ... and this close before the gripper 
 ARRIVAL_TIMEOUT = 2.0  # s past a free move's scheduled end after which the expert goes on regardless
 OBJECT_MOVED = 0.015  # m the object may move from where its grasp was planned before the pick starts over
 FALLEN_TILT_DEG = 30.0  # an object to pick tilted more than this has fallen over: no top-down grasp reaches it
-# Where a held nut drops into the cup, whatever the joints: its middle this close to the cup's axis,
-# from this far below the rim (the nut fits through the cup's opening) to this far above it (the
-# teacher's own release point is drop_clearance + half the nut above it). A learner that holds
-# the nut there is told to let go, not to home in on the teacher's joints first. Measured, in 12
+# Where a held object drops into its target (task 2: the nut into the cup), whatever the joints: its
+# middle this close to the target's axis, from this far below the rim (the nut fits through the
+# cup's opening) to this far above it (the teacher's own release point is drop_clearance + half the
+# nut above it). A learner that holds it there is told to let go, not to home in on the teacher's
+# joints first. Measured, in 12
 # of 18 DAgger rollouts the learner carried the nut 0.3-1.2 cm below the rim, past the teacher's
 # release pose, and let go there, and the nut fell in; every label until then said "keep it closed
 # and go back up" (docs/closed_loop.md, "the teacher's let go").
@@ -61,23 +64,17 @@ RELEASE_HEIGHT_ABOVE_RIM = (-0.02, 0.045)  # m, of the nut's middle
 PICK_PHASES = ("above", "descend", "close", "lift")
 PLACE_PHASES = ("transit", "lower", "open", "retreat")
 FREE_SPACE_PHASES = (0, 3)  # above/transit and lift/retreat: no contact is made or broken
-# (kind, object) per step: the object picked, or the object held and where it goes.
-STEPS = (
-    ("pick", "cup"),
-    ("place", "box"),
-    ("pick", "nut"),
-    ("place", "cup_rim"),
-    ("pick", "cup"),
-    ("place", "table"),
-)
-assert len(STEPS) == NUM_STEPS
+
+
+def phases_of(step) -> tuple:
+    return PICK_PHASES if step.kind == PICK else PLACE_PHASES
 
 
 class ScriptedDemonstrator(LeafSystem):
     """Inputs: joints (6), body_poses (abstract). Outputs: joint_command (6, rad: the plan),
     driven_joint_command (6, rad: the plan plus the DART-style perturbation, what drives the
     arm; equal to joint_command when demonstrator.command_noise is 0), gripper_command (1, m),
-    step_index (1: 0..5, 6 when done), status (1: 0 running, 1 done, -1 failed), deviation (1,
+    step_index (1: 0..steps-1, the task's number of steps when done), status (1: 0 running, 1 done, -1 failed), deviation (1,
     expert mode: rad off the current move's path), plan_ahead (PLAN_AHEAD_TICKS x 8: the
     current move at the next recorder ticks, see plan_ahead). The plan lives
     in the context's abstract state; set the episode's randomness with `set_episode` before
@@ -89,18 +86,16 @@ class ScriptedDemonstrator(LeafSystem):
         self._scenario = scenario
         self._kin = kinematics
         self._drake_ik = drake_ik
-        task = scenario.task
-        self._body = {
-            "cup": int(plant.GetBodyByName(task.cup_model).index()),
-            "nut": int(plant.GetBodyByName(task.nut_model).index()),
-            "box": int(plant.GetBodyByName(task.box_model).index()),
-        }
+        self._task = task = scenario.task
+        self._steps = task.steps
+        self._n = task.num_steps
+        self._step_names = task.step_names()
+        self._body = task_body_indices(plant, task)
         gripper = plant.GetModelInstanceByName(scenario.station.gripper.model_instance)
         tcp = plant.GetFrameByName(scenario.station.gripper.tcp_frame, gripper)
         self._tcp_body = int(tcp.body().index())
         self._X_BTcp = tcp.GetFixedPoseInBodyFrame()
-        self._grasps = {"cup": load_grasp_points(task.cup_model).pairs(),
-                        "nut": load_grasp_points(task.nut_model).pairs()}
+        self._grasps = {o.name: load_grasp_points(o.model).pairs() for o in task.objects}
         self._home = np.asarray(scenario.station.arm.home, float)
 
         self.DeclareVectorInputPort("joints", 6)
@@ -145,7 +140,7 @@ class ScriptedDemonstrator(LeafSystem):
         q = self._command(context)[0]
         sigma = self._scenario.demonstrator.command_noise
         st = self.plan(context)
-        free = st.segment is not None and st.step < NUM_STEPS and st.phase in FREE_SPACE_PHASES and st.segment.T > 0
+        free = st.segment is not None and st.step < self._n and st.phase in FREE_SPACE_PHASES and st.segment.T > 0
         if sigma > 0 and free:
             t = context.get_time()
             envelope = np.sin(np.pi * np.clip((t - st.segment.t0) / st.segment.T, 0.0, 1.0))
@@ -196,7 +191,7 @@ class ScriptedDemonstrator(LeafSystem):
             if replanned and new.segment is not None and new.segment.is_move:
                 new = replace(new, segment=flying_start(new.segment, spec.speed_fraction))
         except PlanningFailure as e:
-            new = replace(st, step=e.step, status=FAILED, message=f"step {e.step + 1} ({STEP_NAMES[e.step]}): {e}")
+            new = replace(st, step=e.step, status=FAILED, message=f"step {e.step + 1} ({self._step_names[e.step]}): {e}")
         state.get_mutable_abstract_state(self._plan).set_value(new)
         return EventStatus.Succeeded()
 
@@ -221,31 +216,30 @@ class ScriptedDemonstrator(LeafSystem):
 
     def _off_plan(self, context, st: DemoState, t: float) -> bool:
         return self._deviation(context, st) > REPLAN_DEVIATION or self._world_says(context, st) is not None \
-            or self._nut_over_cup(context, st)
+            or self._over_drop_target(context, st)
 
     def _world_says(self, context, st: DemoState):
         """When the world is not what the current phase assumes: (step, phase, memory, reason),
         to go on as if that phase of that step had just ended (phase -1: start the step over);
-        else None."""
-        if st.step >= NUM_STEPS or st.phase < 0:
+        else None. Read from the task's relations, for any task."""
+        if st.step >= self._n or st.phase < 0:
             return None
         poses = self.get_input_port(1).Eval(context)
-        kind, target = STEPS[st.step]
-        world = self._task_poses(poses)
-        tcp = world.tcp
+        task, s = self._task, self._steps[st.step]
+        world = self._world(poses)
+        tcp = world["tcp"]
         _, g = self._measured(context)
-        if kind == "pick":
-            name = PICK_PHASES[st.phase]
-            # a learner may be ahead of the plan: what the next steps build is already there
-            if st.step == 0 and name == "above" and cup_in_box(world, self._scenario.task):
-                return 1, len(PLACE_PHASES) - 1, {}, "the cup is in the box already"
-            if st.step == 2 and name == "above" and nut_in_cup(world, self._scenario.task):
-                return 3, len(PLACE_PHASES) - 1, {}, "the nut is in the cup already"
-            # ... or behind it: what earlier steps built must still hold
-            if st.step == 2 and name == "above" and not cup_in_box(world, self._scenario.task):
-                return 0, -1, {}, "the cup is not in the box"
-            if st.step == 4 and name == "above" and not nut_in_cup(world, self._scenario.task):
-                return 2, -1, {}, "the nut is not in the cup"
+        if s.kind == PICK:
+            name, target = PICK_PHASES[st.phase], s.pick
+            nxt = st.step + 1
+            if name == "above":
+                # a learner may be ahead of the plan: the place this pick is for holds already
+                if nxt < self._n and self._steps[nxt].kind == PLACE and step_passed(task, nxt, world):
+                    return nxt, len(PLACE_PHASES) - 1, {}, f"the {target} is {_relation(self._steps[nxt])} already"
+                # ... or behind it: what earlier places built (but the object to pick now) must still hold
+                for other, i in sorted(task.standing(st.step).items(), key=lambda kv: kv[1]):
+                    if other != target and not relation_holds(task, self._steps[i], world):
+                        return i - 1, -1, {}, f"the {other} is not {_relation(self._steps[i])}"
             # tilted in the gripper (a learner's off-centre grasp) is not fallen: it still lifts and
             # places; only one lying on its side is out of a top-down grasp's reach
             if not is_upright(poses[self._body[target]], FALLEN_TILT_DEG) and not self._holds(poses, tcp, target):
@@ -254,8 +248,9 @@ class ScriptedDemonstrator(LeafSystem):
             # pinches the cup's 4 mm wall closes to a few mm and still lifts it (the place plans
             # from how the object hangs, so it goes on from there)
             closed_on_it = g < self._opening(target) - GRIP_MARGIN
+            support = support_height(task, st.step, target, world)
             if name in ("above", "descend") and self._holds(poses, tcp, target) and closed_on_it \
-                    and poses[self._body[target]].translation()[2] > self._support(st.step, poses) + self._scenario.task.lifted_height / 2:
+                    and poses[self._body[target]].translation()[2] > support + task.lifted_height / 2:
                 return st.step, PICK_PHASES.index("close"), {"X_grasp": tcp, "opening": self._opening(target)}, \
                     f"the {target} is in the gripper already"
             X_planned = st.memory.get("X_WO")
@@ -266,44 +261,37 @@ class ScriptedDemonstrator(LeafSystem):
             if name == "lift" and not self._holds(poses, tcp, target):
                 return st.step, -1, {}, f"the grasp of the {target} came up empty"
             return None
-        held = "nut" if target == "cup_rim" else "cup"
         name = PLACE_PHASES[st.phase]
-        if name in ("transit", "lower") and not self._holds(poses, tcp, held):
-            if step_passed(st.step, world, self._scenario.task):  # put down where it belongs, by someone else
-                return st.step, len(PLACE_PHASES) - 1, {}, f"the {held} is in place already"
-            return st.step - 1, -1, {}, f"the {held} was dropped"
+        if name in ("transit", "lower") and not self._holds(poses, tcp, s.place):
+            if step_passed(task, st.step, world):  # put down where it belongs, by someone else
+                return st.step, len(PLACE_PHASES) - 1, {}, f"the {s.place} is {_relation(s)} already"
+            return st.step - 1, -1, {}, f"the {s.place} was dropped"
         return None
 
-    def _support(self, step: int, poses) -> float:
-        """Height of the surface the object of pick step `step` rests on: the box's floor for the
-        cup with the nut, the table otherwise."""
-        if step == 4:
-            return float(poses[self._body["box"]].translation()[2]) + self._scenario.task.box_floor_height
-        return 0.0
-
-    def _task_poses(self, poses) -> TaskPoses:
-        b = self._body
-        return TaskPoses(poses[b["cup"]], poses[b["nut"]], poses[b["box"]], poses[self._tcp_body] @ self._X_BTcp)
+    def _world(self, poses) -> dict:
+        """name -> pose of every object and landmark, and the tcp's as "tcp"."""
+        return {**{name: poses[i] for name, i in self._body.items()}, "tcp": poses[self._tcp_body] @ self._X_BTcp}
 
     def _opening(self, name) -> float:
         width = min(float(np.linalg.norm(b - a)) for a, b in self._grasps[name])
         return min(self._scenario.station.gripper.max_opening, width + GRIP_MARGIN)
 
     def _holds(self, poses, tcp, name) -> bool:
-        return float(np.linalg.norm(poses[self._body[name]].translation() - tcp.translation())) < self._scenario.task.held_distance
+        return float(np.linalg.norm(poses[self._body[name]].translation() - tcp.translation())) < self._task.held_distance
 
-    def _nut_over_cup(self, context, st: DemoState) -> bool:
-        """Carrying the nut to the cup or lowering it (step 4), and it is where it drops into the cup
-        when let go (RELEASE_*)."""
-        if st.step >= NUM_STEPS or st.phase < 0 or STEPS[st.step] != ("place", "cup_rim") \
+    def _over_drop_target(self, context, st: DemoState) -> bool:
+        """Carrying an object to drop it into its target (task 2: the nut to the cup) or lowering
+        it, and it is where it drops in when let go (RELEASE_*)."""
+        if st.step >= self._n or st.phase < 0 or not self._steps[st.step].drop \
                 or PLACE_PHASES[st.phase] not in ("transit", "lower"):
             return False
+        s = self._steps[st.step]
         poses = self.get_input_port(1).Eval(context)
-        world = self._task_poses(poses)
-        if not self._holds(poses, world.tcp, "nut") or not is_upright(world.nut, FALLEN_TILT_DEG):
+        world = self._world(poses)
+        if not self._holds(poses, world["tcp"], s.place) or not is_upright(world[s.place], FALLEN_TILT_DEG):
             return False
-        middle = (world.cup.inverse() @ (world.nut @ located_at(self._scenario.task.nut_model))).ravel()
-        above_rim = middle[2] - self._scenario.task.cup_height
+        middle = (world[s.into].inverse() @ (world[s.place] @ located_at(self._task.model_of(s.place)))).ravel()
+        above_rim = middle[2] - load_shape(self._task.model_of(s.into)).height
         low, high = RELEASE_HEIGHT_ABOVE_RIM
         radius = RELEASE_RADIUS_IN_THE_OPENING if above_rim < 0.005 else RELEASE_RADIUS
         return bool(np.hypot(middle[0], middle[1]) < radius and low <= above_rim <= high)
@@ -316,17 +304,17 @@ class ScriptedDemonstrator(LeafSystem):
         says = self._world_says(context, st)
         if says is not None:  # go on from there, from where the arm is
             step, phase, memory, reason = says
-            if STEPS[step][0] == "pick" and phase == PICK_PHASES.index("close"):
+            if self._steps[step].kind == PICK and phase == PICK_PHASES.index("close"):
                 here = motion.here(q, 0.0, t)  # in the gripper already: it stays closed as the lift begins
             return replace(st, step=step, phase=phase, segment=here, message=reason,
                            memory={**st.memory, **memory} if phase >= 0 else memory), False
-        if self._nut_over_cup(context, st):  # let go here: the release holds the arm where it is
+        if self._over_drop_target(context, st):  # let go here: the release holds the arm where it is
             return replace(st, phase=PLACE_PHASES.index("lower"), segment=here), False
         if self._deviation(context, st) > REPLAN_DEVIATION:
             # redo this step's last move (a close or an open redoes the move into contact)
             phase = st.phase - 1 if (st.phase % 4) == 2 else st.phase
             return replace(st, phase=phase - 1, segment=here), True
-        contact = st.step < NUM_STEPS and (st.phase % 4) == 1  # the descent / the lowering
+        contact = st.step < self._n and (st.phase % 4) == 1  # the descent / the lowering
         tolerance = CONTACT_ARRIVAL_TOLERANCE if contact else ARRIVAL_TOLERANCE
         arrived = float(np.max(np.abs(q - st.segment.q1))) <= tolerance
         # into contact only once there; a free move goes on after a while (something in the way)
@@ -339,23 +327,23 @@ class ScriptedDemonstrator(LeafSystem):
             q, g = np.asarray(self.get_input_port(0).Eval(context), float), self._scenario.station.gripper.max_opening
             st = replace(st, segment=motion.here(q, g, t))
         step, phase = st.step, st.phase + 1
-        if step >= NUM_STEPS:  # the final settle has elapsed
+        if step >= self._n:  # the final settle has elapsed
             return replace(st, status=DONE)
-        kind, target = STEPS[step]
-        phases = PICK_PHASES if kind == "pick" else PLACE_PHASES
-        if phase >= len(phases):
+        if phase >= len(phases_of(self._steps[step])):
             step, phase = step + 1, 0
-            if step >= NUM_STEPS:
+            if step >= self._n:
                 return replace(st, step=step, phase=0, segment=motion.hold(st.segment, SETTLE_TIME, t))
-            kind, target = STEPS[step]
-            phases = PICK_PHASES if kind == "pick" else PLACE_PHASES
+        s = self._steps[step]
         poses = self.get_input_port(1).Eval(context)
         rng = np.random.default_rng([spec.demo_seed, step, phase])
         plan = PhasePlanner(self, spec, poses, st.segment, dict(st.memory), rng, t)
         try:
-            segment, memory = getattr(plan, f"{kind}_{phases[phase]}")(target)
+            segment, memory = getattr(plan, f"{s.kind}_{phases_of(s)[phase]}")(step)
         except PlanningFailure as e:
             raise PlanningFailure(str(e), step) from None
         return replace(st, step=step, phase=phase, segment=segment, memory=memory)
 
 
+def _relation(step) -> str:
+    """How a place step's object ends up: "in the box", "on the table"."""
+    return f"{'in' if step.into else 'on'} the {step.target}"

@@ -10,18 +10,23 @@ from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder, EventStatus
 
 from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
-from hmlfd.recording.demonstrator import PLACE_PHASES, STEPS, ScriptedDemonstrator
+from hmlfd.recording.demonstrator import PLACE_PHASES, ScriptedDemonstrator
+from hmlfd.recording.recorder import DEPTH_INPUTS, RGB_INPUTS, DemonstrationRecorder, vector_inputs
 from hmlfd.recording.teacher_plans import DONE, FAILED
-from hmlfd.world.episodes import EpisodeSpec, initial_object_poses
-from hmlfd.recording.recorder import DEPTH_INPUTS, RGB_INPUTS, VECTOR_INPUTS, DemonstrationRecorder
-from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES, TaskMonitor, object_positions
-from hmlfd.world.scenario import Scenario, cup_room_in_box
+from hmlfd.world.episodes import EpisodeSpec, set_episode_world
+from hmlfd.world.models import task_body
+from hmlfd.world.predicates import CONTACT_SLACK, TaskMonitor, object_positions
+from hmlfd.world.scenario import Scenario
 from hmlfd.world.station import build_station, set_robot_at_home, station_handles
+from hmlfd.world.task import TABLE, Task, load_shape
 
 
-# (step, phase) at whose start a demonstration's cup_shift is applied: step 4's retreat, the nut
-# just let go into the cup and the fingers above the rim.
-CUP_SHIFT_POINT = (STEPS.index(("place", "cup_rim")), PLACE_PHASES.index("retreat"))
+def container_shift_point(task: Task) -> tuple | None:
+    """(step, phase) at whose start a demonstration's container shift is applied: the retreat of
+    the task's first drop into an object (task 2's step 4: the nut just let go into the cup, the
+    fingers above the rim); None for a task with no such drop."""
+    k = task.first_drop()
+    return None if k is None else (k, PLACE_PHASES.index("retreat"))
 
 
 @dataclass
@@ -53,9 +58,9 @@ def add_recorder(builder: DiagramBuilder, station, teacher: ScriptedDemonstrator
                  name: str = "demonstration_recorder", extra_inputs: dict | None = None) -> DemonstrationRecorder:
     """Adds a recorder of the station's observations with the teacher's commands and step index
     as the labels (whoever drives the arm); `extra_inputs` are left for the caller to connect."""
-    recorder = builder.AddNamedSystem(name, DemonstrationRecorder(scenario.recorder.rate_hz,
-                                                                  scenario.recorder.max_depth, extra_inputs))
-    for port in VECTOR_INPUTS:
+    recorder = builder.AddNamedSystem(name, DemonstrationRecorder(scenario.recorder.rate_hz, scenario.recorder.max_depth,
+                                                                  scenario.task, extra_inputs))
+    for port in vector_inputs(scenario.task):
         source = teacher if port in ("step_index", "joint_command", "gripper_command") else station
         builder.Connect(source.GetOutputPort(port), recorder.GetInputPort(port))
     for port in RGB_INPUTS + DEPTH_INPUTS:
@@ -89,24 +94,29 @@ def build_record_diagram(scenario: Scenario, meshcat=None, expert: bool = False)
     return RecordDiagram(scenario, diagram, station, demonstrator, recorder, monitor, meshcat)
 
 
-def inside_the_box(plant, plant_context, task, offset: np.ndarray) -> np.ndarray:
-    """`offset` (world, m) for the cup, mirrored in the box's x or y where it would take the
-    cup into the box's wall (5 mm clear of it)."""
-    X_WBox = plant.EvalBodyPoseInWorld(plant_context, plant.GetBodyByName(task.box_model))
-    p_B = X_WBox.inverse() @ plant.EvalBodyPoseInWorld(plant_context, plant.GetBodyByName(task.cup_model)).translation()
-    d_B = X_WBox.rotation().inverse() @ offset
-    limit = cup_room_in_box(task)
+def kept_inside(plant, plant_context, task: Task, container: str, offset: np.ndarray) -> np.ndarray:
+    """`offset` (world, m) for the `container`, mirrored in the x or y of whatever it stands in
+    (task 2: the box) where it would take the container into that one's wall (5 mm clear of it)."""
+    k = task.first_drop()
+    holder = task.support(k, container)
+    if holder == TABLE:
+        return offset
+    X_WH = plant.EvalBodyPoseInWorld(plant_context, task_body(plant, holder))
+    p_H = X_WH.inverse() @ plant.EvalBodyPoseInWorld(plant_context, task_body(plant, container)).translation()
+    d_H = X_WH.rotation().inverse() @ offset
+    opening = load_shape(task.model_of(holder)).opening
+    limit = opening.extent - load_shape(task.model_of(container)).outline.extent - CONTACT_SLACK
     for i in (0, 1):
-        if abs(p_B[i] + d_B[i]) > limit:
-            d_B[i] = -d_B[i]
-    return X_WBox.rotation() @ d_B
+        if abs(p_H[i] + d_H[i]) > limit:
+            d_H[i] = -d_H[i]
+    return X_WH.rotation() @ d_H
 
 
 @dataclass
 class EpisodeResult:
     spec: EpisodeSpec
     success: bool
-    step_success: np.ndarray  # (6,) int: 1 passed, 0 failed, -1 never reached
+    step_success: np.ndarray  # (steps,) int: 1 passed, 0 failed, -1 never reached
     message: str
     sim_time: float
     wall_time: float
@@ -149,48 +159,53 @@ def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = Fal
     set_robot_at_home(rd.station, station_context, scenario)
     plant = station_handles(rd.station, scenario).plant
     plant_context = plant.GetMyMutableContextFromRoot(context)
-    for name, X in initial_object_poses(spec).items():
-        plant.SetFreeBodyPose(plant_context, plant.GetBodyByName(name), X)
+    set_episode_world(plant, plant_context, scenario.task, spec)
     rd.demonstrator.set_episode(rd.demonstrator.GetMyMutableContextFromRoot(context), spec)
 
     simulator = Simulator(rd.diagram, context)
     demo_context = rd.demonstrator.GetMyContextFromRoot(context)
     status_port = rd.demonstrator.GetOutputPort("status")
 
-    shift_pending = [any(spec.cup_shift)]
+    task = scenario.task
+    shift_point = container_shift_point(task)
+    shift_pending = [any(spec.container_shift) and shift_point is not None]
 
     def at_shift_point():  # called every physics step: read the plan only while a shift is pending
         if not shift_pending[0]:
             return False
         plan = rd.demonstrator.plan(demo_context)
-        return (plan.step, plan.phase) == CUP_SHIFT_POINT
+        return (plan.step, plan.phase) == shift_point
 
     def monitor(root_context):
         status = status_port.Eval(demo_context)[0]
         if status != 0:
             return EventStatus.ReachedTermination(rd.demonstrator, "demonstrator finished")
         if at_shift_point():
-            return EventStatus.ReachedTermination(rd.demonstrator, "the cup is to be shifted")
+            return EventStatus.ReachedTermination(rd.demonstrator, "the container is to be shifted")
         return EventStatus.Succeeded()
 
-    def shift_cup(root_context):
+    def shift_container(root_context):
         if not at_shift_point():
             return False
         shift_pending[0] = False
-        offset = inside_the_box(plant, plant_context, scenario.task, np.array([*spec.cup_shift, 0.0]))
-        for name in ("cup", "nut"):  # together: the nut stays where it lies in the cup
-            body = plant.GetBodyByName(name)
+        k = shift_point[0]
+        container = task.steps[k].into
+        offset = kept_inside(plant, plant_context, task, container, np.array([*spec.container_shift, 0.0]))
+        inside = [o for o, i in task.standing(k + 1).items() if task.steps[i].target == container]
+        for name in (container, *inside):  # together: what is in it stays where it lies
+            body = task_body(plant, name)
             X = plant.GetFreeBodyPose(plant_context, body)
             plant.SetFreeBodyPose(plant_context, body, RigidTransform(X.rotation(), X.translation() + offset))
         return True
 
     simulator.set_monitor(monitor)
     wall = advance_episode(simulator, rd.meshcat if record_meshcat else None,
-                           until if until is not None else scenario.max_episode_time, resume=shift_cup)
+                           until if until is not None else scenario.max_episode_time, resume=shift_container)
 
     plan = rd.demonstrator.plan(demo_context)
     step_success = rd.monitor.final_scores(rd.monitor.GetMyContextFromRoot(context))
-    failed = [f"{i + 1} ({STEP_NAMES[i]})" for i in range(NUM_STEPS) if step_success[i] == 0]
+    names = task.step_names()
+    failed = [f"{i + 1} ({names[i]})" for i in range(task.num_steps) if step_success[i] == 0]
     if plan.status == FAILED:
         message = plan.message
     elif plan.status != DONE:

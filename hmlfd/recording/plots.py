@@ -11,16 +11,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from hmlfd.errors import HmlfdError  # noqa: E402
-from hmlfd.recording.dataset import load_demo, read_dataset_info  # noqa: E402
-from hmlfd.world.predicates import STEP_NAMES  # noqa: E402
+from hmlfd.recording.dataset import load_demo, read_dataset_info, recorded_scenario  # noqa: E402
 
 JOINT_NAMES = ("shoulder pan", "shoulder lift", "elbow", "wrist 1", "wrist 2", "wrist 3")
 KEYS = ("ee_pose", "joints", "gripper", "time", "step_index")
 
 
 def _shade_steps(ax, t, steps):
-    """Alternate light bands for the demonstrator's six steps."""
-    for k in range(len(STEP_NAMES)):
+    """Alternate light bands for the demonstrator's steps."""
+    for k in range(int(steps.max()) + 1 if steps.size else 0):
         inside = np.flatnonzero(steps == k)
         if inside.size and k % 2 == 0:
             ax.axvspan(t[inside[0]], t[inside[-1]], color="0.92", zorder=0)
@@ -34,6 +33,7 @@ def plot_dataset(path: Path, out_dir: Path, num_paths: int = 5, demo: str | None
     demo = demo or names[0]
     if demo not in names:
         raise HmlfdError(f"{path} has no demo {demo!r} (it has {names[0]} .. {names[-1]})")
+    task = recorded_scenario(path).task
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
@@ -48,7 +48,7 @@ def plot_dataset(path: Path, out_dir: Path, num_paths: int = 5, demo: str | None
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
-    ax.set_title("End-effector paths (tcp), task 2")
+    ax.set_title(f"End-effector paths (tcp), task {task.name}")
     ax.legend(fontsize=7, loc="upper left")
     written.append(_save(fig, out_dir / "ee_paths_3d.png"))
 
@@ -67,7 +67,7 @@ def plot_dataset(path: Path, out_dir: Path, num_paths: int = 5, demo: str | None
     for ax in axes:
         _shade_steps(ax, t, steps)
         ax.legend(fontsize=8, ncol=4)
-    axes[0].set_title(f"End-effector pose, {demo} (grey bands: steps 1, 3, 5)")
+    axes[0].set_title(f"End-effector pose, {demo}, task {task.name} (grey bands: steps 1, 3, 5, ...)")
     written.append(_save(fig, out_dir / "ee_pose.png"))
 
     # Figure 3.9: joint values over time.

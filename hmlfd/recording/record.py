@@ -1,4 +1,5 @@
-"""record_demonstrations: ask for N successful demonstrations of task 2 and store them.
+"""record_demonstrations: ask for N successful demonstrations of a task (task 2 by default, any
+task file with --task) and store them.
 
 Attempt k uses seed S + k. A failed attempt (an IK target out of reach, a step predicate that
 does not hold, a timeout) is reported and the next seed is tried, up to --max-attempts
@@ -17,7 +18,6 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from hmlfd import DEFAULT_SCENARIO
 from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable, write_text_atomically
@@ -26,16 +26,16 @@ from hmlfd.recording.dataset import append_episode, read_dataset_info
 from hmlfd.world.episodes import sample_episode
 from hmlfd.recording.episode import build_record_diagram, run_episode
 from hmlfd.viewer import add_meshcat_arguments, meshcat_from_args
-from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES
-from hmlfd.world.scenario import check_scenario, load_scenario, scenario_from_yaml, scenario_to_yaml
+from hmlfd.world.scenario import (
+    add_scenario_arguments, check_scenario, scenario_from_args, scenario_from_yaml, scenario_to_yaml)
 
 
 def make_parser() -> ArgumentParser:
     p = ArgumentParser(
         prog="record_demonstrations.py",
-        description="Record scripted demonstrations of task 2 (pick the cup, place it in the box, "
-        "pick the nut, drop it in the cup, pick the cup with the nut, place it on the table) "
-        "into an HDF5 dataset laid out like robomimic.",
+        description="Record scripted demonstrations of a task (by default task 2: pick the cup, place it in "
+        "the box, pick the nut, drop it in the cup, pick the cup with the nut, place it on the table; any "
+        "task file with --task, docs/tasks.md) into an HDF5 dataset laid out like robomimic.",
         epilog="Attempt k uses seed S + k. A failed attempt is reported with its reason and retried with "
         "the next seed, up to --max-attempts. Each finished episode is written atomically, so an interrupted "
         "run keeps every episode it finished. Exit status: 0 when all N were recorded, 1 when it gave up, "
@@ -44,7 +44,7 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--num-demos", type=positive_int, required=True, help="successful demonstrations wanted")
     p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the first attempt (default 0)")
     p.add_argument("--out", type=Path, required=True, help="HDF5 file to write")
-    p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO, help="scenario YAML (default diagrams/task2.yaml)")
+    add_scenario_arguments(p)
     p.add_argument("--max-attempts", type=positive_int, help="give up after this many attempts (default 2N + 5)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--append", action="store_true",
@@ -62,14 +62,11 @@ def make_parser() -> ArgumentParser:
                    help="move the point above each grasp and release sideways by up to this much (m), so "
                    "that descents come in at a slant and show a learner how to steer in (default: the "
                    "scenario's, 0)")
-    p.add_argument("--cup-shift", type=non_negative_float, metavar="M",
-                   help="once the nut is in the cup, move the cup with it sideways in the box by M/2 to M "
-                   "(m, random direction), so that step 5 is seen to follow the cup (default: the "
+    p.add_argument("--container-shift", type=non_negative_float, metavar="M",
+                   help="once the task's first drop into an object is done (task 2: the nut into the cup), "
+                   "move that container with what is in it sideways by M/2 to M (m, random direction, kept "
+                   "inside what holds it), so that the next pick is seen to follow it (default: the "
                    "scenario's, 0)")
-    p.add_argument("--box-jitter", type=non_negative_float, metavar="M",
-                   help="put the cup down in the box up to M (m, x and y) from its centre, so that the "
-                   "later steps are seen from a cup that is not where it always is (default: the "
-                   "scenario's, 0.015)")
     p.add_argument("--joint-limit-set", metavar="NAME",
                    help="teach with this one of the scenario's joint-limit sets only (one wrist branch), "
                    "not a random one per episode")
@@ -81,8 +78,8 @@ def make_parser() -> ArgumentParser:
 
 
 def teacher_scenario(scenario, args):
-    """The scenario with the teacher set by --command-noise, --approach-jitter, --cup-shift,
-    --box-jitter, --joint-limit-set, --grasp-choices.
+    """The scenario with the teacher set by --command-noise, --approach-jitter, --container-shift,
+    --joint-limit-set, --grasp-choices.
     A policy learns from demonstrations by regression, so a teacher whose choice between two
     motions is not visible in the images (which wrist branch, which of three grasps) teaches it
     their average; these flags take such choices away."""
@@ -93,10 +90,8 @@ def teacher_scenario(scenario, args):
         demo = replace(demo, approach_jitter=args.approach_jitter)
     if args.grasp_choices is not None:
         demo = replace(demo, grasp_choices=args.grasp_choices)
-    if args.cup_shift is not None:
-        demo = replace(demo, cup_shift=args.cup_shift)
-    if args.box_jitter is not None:
-        demo = replace(demo, box_target_jitter=args.box_jitter)
+    if args.container_shift is not None:
+        demo = replace(demo, container_shift=args.container_shift)
     if args.joint_limit_set is not None:
         sets = [s for s in demo.joint_limit_sets if s.name == args.joint_limit_set]
         if not sets:
@@ -110,8 +105,7 @@ def teacher_scenario(scenario, args):
 
 def main(argv=None) -> int:
     args = make_parser().parse_args(argv)
-    scenario = load_scenario(args.scenario)
-    scenario = teacher_scenario(scenario, args)
+    scenario = teacher_scenario(scenario_from_args(args), args)
     scenario_yaml = scenario_to_yaml(scenario)
     check_writable(args.out)
     if args.html:
@@ -145,7 +139,7 @@ def main(argv=None) -> int:
 
     start = time.perf_counter()
     attempted, succeeded, failures = 0, 0, []
-    step_passes = np.zeros(NUM_STEPS, dtype=int)
+    step_passes = np.zeros(scenario.task.num_steps, dtype=int)
     replace_existing = args.overwrite
     html_saved = None
     bar = tqdm(total=needed, desc="demonstrations", unit="demo", dynamic_ncols=True)
@@ -163,7 +157,8 @@ def main(argv=None) -> int:
                 tqdm.write(f"attempt {attempted} (seed {seed}) failed: {result.message}; retrying with seed {seed + 1}")
                 continue
             # --overwrite: the old file is replaced, in one rename, only once a new episode is ready
-            append_episode(args.out, scenario_yaml, scenario.recorder.rate_hz, result, start_new=replace_existing)
+            append_episode(args.out, scenario_yaml, scenario.recorder.rate_hz, result, start_new=replace_existing,
+                           task=scenario.task)
             replace_existing = False
             succeeded += 1
             if args.html and not html_saved:
@@ -191,7 +186,8 @@ def main(argv=None) -> int:
             "attempted": attempted,
             "succeeded": succeeded,
             "failed": failures,
-            "step_success": {name: int(n) for name, n in zip(STEP_NAMES, step_passes)},
+            "task": scenario.task.name,
+            "step_success": {name: int(n) for name, n in zip(scenario.task.step_names(), step_passes)},
             "wall_s": round(wall, 2),
             "out": str(args.out),
             "html": html_saved,

@@ -4,8 +4,9 @@ fixed rate (10 Hz by default) into an episode log kept in the context.
 Observation keys (robomimic-style, Table 3.1 of the thesis plus bookkeeping):
   ee_pose (7: xyz + wxyz), joints (6), gripper (1, opening m), rgb_left, rgb_right
   (HxWx3 uint8), depth (HxWx1 float32 m), time (1, s), step_index (1), and object_poses
-  (14: the cup's and the nut's true xyz + wxyz), which only training and the privileged
-  diagnostic read: a deployed policy never sees it.
+  (7 per object of the task, in its order: true xyz + wxyz; task 2: the cup's, the nut's) and
+  landmark_poses (7 per landmark), which only training and the privileged diagnostic read: a
+  deployed policy never sees them.
 Commands: joint_command (6), gripper_command (1); the dataset's `actions` are the commands of
 the next sample (next joint targets + gripper command).
 """
@@ -15,8 +16,14 @@ from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import LeafSystem
 from pydrake.systems.sensors import ImageDepth32F, ImageRgba8U
 
-VECTOR_INPUTS = {"ee_pose": 7, "joints": 6, "gripper": 1, "step_index": 1, "joint_command": 6, "gripper_command": 1,
-                 "object_poses": 14}
+ROBOT_INPUTS = {"ee_pose": 7, "joints": 6, "gripper": 1, "step_index": 1, "joint_command": 6, "gripper_command": 1}
+
+
+def vector_inputs(task) -> dict:
+    """name -> size of every vector the recorder samples for `task`."""
+    return {**ROBOT_INPUTS, "object_poses": 7 * len(task.objects),
+            **({"landmark_poses": 7 * len(task.landmarks)} if task.landmarks else {})}
+
 RGB_INPUTS = ("rgb_left", "rgb_right")
 DEPTH_INPUTS = ("depth",)
 
@@ -53,11 +60,12 @@ class EpisodeLog:
 
 
 class DemonstrationRecorder(LeafSystem):
-    def __init__(self, rate_hz: float = 10.0, max_depth: float = 2.0, extra_inputs: dict | None = None):
-        """`extra_inputs` (name -> size) are recorded too (a DAgger rollout's expert_driving)."""
+    def __init__(self, rate_hz: float, max_depth: float, task, extra_inputs: dict | None = None):
+        """Records the robot, and the poses of `task`'s objects and landmarks; `extra_inputs`
+        (name -> size) are recorded too (a DAgger rollout's expert_driving)."""
         super().__init__()
         self._max_depth = float(max_depth)
-        self._vector_inputs = {**VECTOR_INPUTS, **(extra_inputs or {})}
+        self._vector_inputs = {**vector_inputs(task), **(extra_inputs or {})}
         for name, size in self._vector_inputs.items():
             self.DeclareVectorInputPort(name, size)
         for name in RGB_INPUTS:

@@ -11,6 +11,7 @@ from hmlfd.kinematics.motion import Segment, move_duration
 from hmlfd.motion import primitives as motion
 from hmlfd.motion.primitives import GRIP_MARGIN
 from hmlfd.world.geometry import top_down_grasp
+from hmlfd.world.task import TABLE, load_shape
 
 RUNNING, DONE, FAILED = 0, 1, -1
 # The plan ahead (plan_ahead port): the teacher's current move sampled at the next PLAN_AHEAD_TICKS
@@ -24,7 +25,7 @@ PLAN_AHEAD_WIDTH = 8
 
 @dataclass(frozen=True)
 class DemoState:
-    step: int = 0  # 0..5, NUM_STEPS when finished
+    step: int = 0  # 0..steps-1, the task's number of steps when finished
     phase: int = -1  # index into the step's phases; -1 = not started
     segment: Segment | None = None
     status: int = RUNNING
@@ -42,7 +43,8 @@ class PlanningFailure(Exception):
 
 class PhasePlanner:
     """Computes one phase's segment from the world as it is now, for the teacher `demo` (a
-    ScriptedDemonstrator: its scenario, bodies, grasps and kinematics). Short-lived helper."""
+    ScriptedDemonstrator: its scenario, bodies, grasps and kinematics). Short-lived helper; each
+    phase's method takes the index of its step in the task."""
 
     def __init__(self, demo, spec, poses, last: Segment, memory, rng, t):
         self.d, self.spec, self.poses, self.last, self.memory, self.rng, self.t = demo, spec, poses, last, memory, rng, t
@@ -76,7 +78,8 @@ class PhasePlanner:
         return motion.raised(X, dz, self.rng.uniform(-j, j, 2) if j > 0 else (0.0, 0.0))
 
     # -- pick --
-    def pick_above(self, obj):
+    def pick_above(self, k):
+        obj = self.d._steps[k].pick
         X_WO = self.pose(obj)
         grasps = self.d._grasps[obj]
         candidates = []
@@ -97,32 +100,32 @@ class PhasePlanner:
         self.memory.update(X_grasp=X_grasp, q_grasp=q_grasp, opening=opening, X_WO=X_WO)
         return self.free_move(q_pre, opening), self.memory
 
-    def pick_descend(self, obj):
+    def pick_descend(self, k):
         return self.contact_move(self.memory["q_grasp"]), self.memory
 
-    def pick_close(self, obj):
+    def pick_close(self, k):
         return motion.close(self.last, self.t), self.memory
 
-    def pick_lift(self, obj):
+    def pick_lift(self, k):
         X_lift = motion.raised(self.memory["X_grasp"], self.spec.lift_height)
         q_lift = self.ik(X_lift, self.last.q1, "lift")
         return self.contact_move(q_lift), self.memory
 
     # -- place --
-    def place_transit(self, where):
-        held = "nut" if where == "cup_rim" else "cup"
-        X_WO = self.pose(held)
+    def place_transit(self, k):
+        step = self.d._steps[k]
+        X_WO = self.pose(step.place)
         X_OTcp = X_WO.inverse() @ self.tcp()  # how the object hangs in the gripper now
         yaw = float(RollPitchYaw(X_WO.rotation()).yaw_angle())
-        task = self.d._scenario.task
-        if where == "box":
-            X_WBox = self.pose("box")
-            p = X_WBox @ np.array([*self.spec.box_offset, task.box_floor_height + self.cfg.place_clearance])
-        elif where == "cup_rim":
-            X_WCup = self.pose("cup")
-            p = X_WCup @ np.array([0.0, 0.0, task.cup_height + self.cfg.drop_clearance])
-        else:  # table
-            p = np.array([*self.spec.place_xy, self.cfg.place_clearance])
+        where = step.target
+        if step.onto == TABLE:
+            p = np.array([*self.spec.place_targets[k], self.cfg.place_clearance])
+        elif step.drop:  # above the target's rim, on its axis
+            shape = load_shape(self.d._task.model_of(where))
+            p = self.pose(where) @ np.array([0.0, 0.0, shape.height + self.cfg.drop_clearance])
+        else:  # onto the target's floor, at the episode's spot
+            shape = load_shape(self.d._task.model_of(where))
+            p = self.pose(where) @ np.array([*self.spec.place_targets[k], shape.floor + self.cfg.place_clearance])
         X_WTarget = RigidTransform(RotationMatrix.MakeZRotation(yaw), np.ravel(p))
         X_release = X_WTarget @ X_OTcp
         q_release = self.ik(X_release, self.last.q1, f"release over the {where}")
@@ -131,13 +134,13 @@ class PhasePlanner:
         self.memory.update(q_release=q_release, q_above=q_above)
         return self.free_move(q_above), self.memory
 
-    def place_lower(self, where):
+    def place_lower(self, k):
         return self.contact_move(self.memory["q_release"]), self.memory
 
-    def place_open(self, where):
+    def place_open(self, k):
         return motion.release(self.last, self.memory["opening"], self.t), self.memory
 
-    def place_retreat(self, where):
+    def place_retreat(self, k):
         return self.contact_move(self.memory["q_above"]), self.memory
 
 

@@ -242,12 +242,12 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
         def store(job, result):
             mode, _, seed, b = job
             n = len(result.data["time"])
-            append_episode(rollouts, yaml, scenario.recorder.rate_hz, result,
+            append_episode(rollouts, yaml, scenario.recorder.rate_hz, result, task=scenario.task,
                            attrs={"source": "dagger", "round": r, "mode": mode, "beta": b,
                                   "teacher_message": result.expert_message})
             labelled["episodes"] += 1
             labelled["steps"] += n
-            progress(f"round {r} {mode} seed {seed}: {int(np.sum(result.step_success == 1))}/6 steps, {n} labelled "
+            progress(f"round {r} {mode} seed {seed}: {int(np.sum(result.step_success == 1))}/{len(result.step_success)} steps, {n} labelled "
                      f"steps{'; teacher: ' + result.expert_message if result.expert_message else ''}")
 
         roll_out(scenario, jobs, settings.skills, settings.workers, store, settings.intervene, settings.seconds)
@@ -263,7 +263,7 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
                                                  settings.workers, policy=None if privileged else policy,
                                                  skills=settings.skills, privileged_policy=policy if privileged else None,
                                                  seconds=settings.seconds)
-        evaluation = summarize([episode_record(r) for r in results], list(modes))
+        evaluation = summarize([episode_record(r) for r in results], list(modes), scenario.task.num_steps)
         summary["demonstrations"] = metrics["demos"]
         summary["rounds"].append({
             "round": r, "beta": beta, "policy": str(policy), "episodes": labelled["episodes"],
@@ -315,7 +315,7 @@ def main(argv=None) -> int:
     from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_float, positive_int, print_json
     from hmlfd.parallel import add_fanout_arguments
     from hmlfd.recording.dataset import recorded_scenario
-    from hmlfd.world.scenario import load_scenario
+    from hmlfd.world.scenario import load_scenario, with_task
 
     p = ArgumentParser(
         prog="dagger.py",
@@ -353,6 +353,8 @@ def main(argv=None) -> int:
                    help="scenario YAML (default: the one the first --data file was recorded with, so that the "
                    "teacher who labels the rollouts is the teacher of the demonstrations: the same wrist "
                    "branch, grasp choice and approaches)")
+    p.add_argument("--task", type=Path, metavar="FILE", help="the task file (docs/tasks.md; default: the task the "
+                   "first --data file was recorded with)")
     add_fanout_arguments(p, what="simulation worker processes")
     p.add_argument("--json", action="store_true", help="print one JSON summary as the last line of stdout")
     args = p.parse_args(argv)
@@ -374,7 +376,9 @@ def main(argv=None) -> int:
     settings = DaggerSettings(tuple(args.data), args.policy, args.skills, args.rounds, args.episodes, args.seed,
                               args.out, modes, args.beta, args.eval_episodes, args.eval_seed, args.workers,
                               args.sequence_epochs, args.encoder_epochs, args.intervene, args.seconds)
-    scenario = load_scenario(args.scenario) if args.scenario else recorded_scenario(args.data[0])
+    scenario = load_scenario(args.scenario, args.task) if args.scenario else recorded_scenario(args.data[0])
+    if args.task and not args.scenario:
+        scenario = with_task(scenario, args.task)
     summary = run_dagger(settings, scenario)
     if args.json:
         print_json(summary)

@@ -20,8 +20,8 @@ def first_grasp(rd, seed: int, until: float = 15.0) -> dict:
     """Runs `rd` (a replay diagram) from seed's initial state until its first close; what it missed by."""
     from pydrake.systems.analysis import Simulator
 
-    from hmlfd.world.episodes import sample_episode
-    from hmlfd.world.episodes import initial_object_poses
+    from hmlfd.world.episodes import sample_episode, set_episode_world
+    from hmlfd.world.models import task_body
     from hmlfd.world.station import set_robot_at_home, station_handles
 
     scenario = rd.scenario
@@ -30,13 +30,13 @@ def first_grasp(rd, seed: int, until: float = 15.0) -> dict:
     plant = station_handles(rd.station, scenario).plant
     plant_context = plant.GetMyMutableContextFromRoot(context)
     spec = sample_episode(scenario, seed)
-    for name, X in initial_object_poses(spec).items():
-        plant.SetFreeBodyPose(plant_context, plant.GetBodyByName(name), X)
+    set_episode_world(plant, plant_context, scenario.task, spec)
     simulator = Simulator(rd.diagram, context)
     simulator.Initialize()
     station_context = rd.station.GetMyContextFromRoot(context)
     controller_context = rd.controller.controller.GetMyContextFromRoot(context)
-    cup = plant.GetBodyByName(scenario.task.cup_model)
+    first = scenario.task.steps[0].pick  # the object of the first grasp (task 2: the cup)
+    cup = task_body(plant, first)
     while context.get_time() < until:
         simulator.AdvanceTo(context.get_time() + 0.1)
         if rd.controller.gripper_command.Eval(controller_context)[0] < CLOSING:
@@ -45,7 +45,7 @@ def first_grasp(rd, seed: int, until: float = 15.0) -> dict:
             return {"seed": seed, "time": round(context.get_time(), 1),
                     "miss_cm": round(100 * float(np.hypot(*(p_cup[:2] - tcp[:2]))), 1),
                     "height_cm": round(100 * float(tcp[2] - p_cup[2] - GRASP_HEIGHT), 1),
-                    "cup_pushed_cm": round(100 * float(np.hypot(*(p_cup[:2] - np.array(spec.cup_pose[:2])))), 1)}
+                    "cup_pushed_cm": round(100 * float(np.hypot(*(p_cup[:2] - np.array(spec.object_poses[scenario.task.object_names.index(first)][:2])))), 1)}
     return {"seed": seed, "time": None, "miss_cm": None, "height_cm": None, "cup_pushed_cm": None}
 
 

@@ -26,13 +26,13 @@ from pydrake.systems.framework import DiagramBuilder, EventStatus
 
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.bundle import PolicyBundle
-from hmlfd.world.episodes import initial_object_poses, sample_episode
+from hmlfd.world.episodes import sample_episode, set_episode_world
 from hmlfd.recording.episode import (
     add_task_monitor, advance_episode, build_record_diagram, run_episode)
 from hmlfd.world.geometry import POSE_SIZE
 from hmlfd.replay.controller import LearnedControllerPorts, add_learned_controller
 from hmlfd.replay.pose_error import ObjectPoseErrorSystem, PoseError
-from hmlfd.world.predicates import NUM_STEPS, TaskMonitor, object_positions
+from hmlfd.world.predicates import TaskMonitor, object_positions
 from hmlfd.world.scenario import Scenario
 from hmlfd.world.station import build_station, set_robot_at_home, station_handles
 
@@ -205,7 +205,7 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
     """Simulates one episode from the initial state of `seed` in the diagram's mode (in a DAgger
     rollout diagram, the teacher drives with probability `beta`)."""
     scenario = rd.scenario
-    spec = replace(sample_episode(scenario, seed), cup_shift=(0.0, 0.0))  # a recording knob: replay is the plain task
+    spec = replace(sample_episode(scenario, seed), container_shift=(0.0, 0.0))  # a recording knob: replay is the plain task
     end_time = until if until is not None else scenario.max_episode_time
     if rd.mode == "scripted":
         r = run_episode(rd.record, spec, record_meshcat=record_meshcat, until=end_time)
@@ -215,8 +215,7 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
     set_robot_at_home(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario)
     plant = station_handles(rd.station, scenario).plant
     plant_context = plant.GetMyMutableContextFromRoot(context)
-    for name, X in initial_object_poses(spec).items():
-        plant.SetFreeBodyPose(plant_context, plant.GetBodyByName(name), X)
+    set_episode_world(plant, plant_context, scenario.task, spec)
     if rd.expert is not None:
         rd.expert.set_episode(rd.expert.GetMyMutableContextFromRoot(context), spec)
         rd.mixer.set_episode(rd.mixer.GetMyMutableContextFromRoot(context), seed, beta)
@@ -236,7 +235,7 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
         progress["next_look"] = root_context.get_time() + rd.monitor.period / 2
         s = scores.Eval(monitor_context)
         passed = int(np.sum(s == 1))
-        if passed == NUM_STEPS:
+        if passed == scenario.task.num_steps:
             return EventStatus.ReachedTermination(rd.monitor, "all steps passed")
         if rd.expert is not None and rd.expert.GetOutputPort("status").Eval(expert_context)[0] != 0:
             return EventStatus.ReachedTermination(rd.expert, "the teacher finished or gave up")
@@ -250,7 +249,7 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
     simulator.set_monitor(watch)
     wall = advance_episode(simulator, rd.meshcat if record_meshcat else None, end_time)
     step_success = rd.monitor.final_scores(monitor_context)
-    success = bool(np.all(step_success == 1) and len(step_success) == NUM_STEPS)
+    success = bool(np.all(step_success == 1) and len(step_success) == scenario.task.num_steps)
     t = context.get_time()
     if success:
         message = ""

@@ -1,5 +1,5 @@
-"""evaluate_policy: closed-loop episodes of task 2 from held-out initial states, for the three
-modes measured in the same run on the same seeds:
+"""evaluate_policy: closed-loop episodes of a task (task 2 by default, any task file with --task)
+from held-out initial states, for the modes measured in the same run on the same seeds:
 
   scripted      the demonstrator that taught the policy (the upper bound)
   lstm          the combined LSTM alone, on camera images and the robot's own state
@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from hmlfd import DEFAULT_SCENARIO
 from hmlfd.cli import ArgumentParser, non_negative_float, non_negative_int, positive_float, positive_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable
@@ -28,8 +27,7 @@ from hmlfd.parallel import add_fanout_arguments, worker_pool
 from hmlfd.replay.episode import MODES, ReplayResult, build_replay_diagram, run_replay_episode
 from hmlfd.replay.pose_error import PoseError
 from hmlfd.resume import ResumableRun, fingerprint, text_fingerprint
-from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES
-from hmlfd.world.scenario import load_scenario, scenario_from_yaml, scenario_to_yaml
+from hmlfd.world.scenario import add_scenario_arguments, scenario_from_args, scenario_from_yaml, scenario_to_yaml
 
 DEFAULT_SEED = 100_000  # far from the demonstrations' seeds (0 and up)
 DEFAULT_MODES = ("scripted", "lstm", "hierarchical")
@@ -39,7 +37,7 @@ DIAGNOSTIC_MODES = ("privileged",)
 def make_parser() -> ArgumentParser:
     p = ArgumentParser(
         prog="evaluate_policy.py",
-        description="Run task 2 in closed loop from held-out initial states for the scripted teacher, the LSTM "
+        description="Run a task (task 2 unless --task) in closed loop from held-out initial states for the scripted teacher, the LSTM "
         "alone and the hierarchy (LSTM + grasp skills), and report full-task and per-step success rates.",
         epilog="Episode i uses seed S + i for every mode. An interrupted run (Ctrl-C, kill) reports the episodes "
         "it finished, and --resume goes on with it. Example: evaluate_policy.py --policy runs/demo/policy --skills runs/demo/skills "
@@ -55,7 +53,7 @@ def make_parser() -> ArgumentParser:
                    help=f"seed of the first episode (default {DEFAULT_SEED}); use seeds no demonstration used")
     p.add_argument("--modes", default=",".join(DEFAULT_MODES),
                    help=f"comma-separated subset of {','.join(MODES)} (default {','.join(DEFAULT_MODES)})")
-    p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO, help="scenario YAML (default diagrams/task2.yaml)")
+    add_scenario_arguments(p)
     p.add_argument("--seconds", type=positive_float, help="simulate each episode at most this long (default: the scenario's "
                    "max_episode_time; a learned episode also ends after hierarchy.stall_time without progress)")
     add_fanout_arguments(p)
@@ -128,18 +126,18 @@ def _worker_episode(job):
     return _WORKER_RUNNER(*job)
 
 
-def summarize(records: list[dict], modes: list[str], pose_error: PoseError = PoseError()) -> dict:
+def summarize(records: list[dict], modes: list[str], num_steps: int, pose_error: PoseError = PoseError()) -> dict:
     """Per mode: n, full-task success rate, per-step success, mean simulated time, from
-    `episode_record`s."""
+    `episode_record`s of a task of `num_steps` steps."""
     summary = {}
     for mode in modes:
         mine = [r for r in records if r["mode"] == mode]
         n = len(mine)
-        steps = np.array([r["step_success"] for r in mine]).reshape(n, NUM_STEPS) if n else np.zeros((0, NUM_STEPS))
+        steps = np.array([r["step_success"] for r in mine]).reshape(n, num_steps) if n else np.zeros((0, num_steps))
         summary[mode] = {
             "n": n,
             "success_rate": float(np.mean([r["success"] for r in mine])) if n else None,
-            "step_success": [float(v) for v in (steps == 1).mean(axis=0)] if n else [None] * NUM_STEPS,
+            "step_success": [float(v) for v in (steps == 1).mean(axis=0)] if n else [None] * num_steps,
             "mean_sim_time": float(np.mean([r["sim_time"] for r in mine])) if n else None,
         }
         located = [r["locating"] for r in mine if r.get("locating")]
@@ -163,8 +161,8 @@ def _mean_or_none(values) -> float | None:
     return round(float(np.mean(values)), 2) if values else None
 
 
-def print_table(summary: dict) -> None:
-    head = f"{'mode':<13} {'task':>7} " + " ".join(f"{i + 1}:{name[:10]:>10}" for i, name in enumerate(STEP_NAMES))
+def print_table(summary: dict, step_names) -> None:
+    head = f"{'mode':<13} {'task':>7} " + " ".join(f"{i + 1}:{name[:10]:>10}" for i, name in enumerate(step_names))
     print(head)
     for mode, s in summary.items():
         if not s["n"]:
@@ -185,7 +183,7 @@ def _cm(value) -> str:
     return "-" if value is None else f"{value:.1f} cm"
 
 
-def save_figure(summary: dict, path: Path) -> None:
+def save_figure(summary: dict, path: Path, step_names, title: str = "") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -194,12 +192,14 @@ def save_figure(summary: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(9, 4))
     modes = [m for m, s in summary.items() if s["n"]]
     width = 0.8 / max(len(modes), 1)
-    x = np.arange(NUM_STEPS + 1)
+    x = np.arange(len(step_names) + 1)
     for k, mode in enumerate(modes):
         s = summary[mode]
         ax.bar(x + k * width, [*s["step_success"], s["success_rate"]], width, label=f"{mode}{' (diagnostic)' if mode in DIAGNOSTIC_MODES else ''} (n={s['n']})")
-    ax.set_xticks(x + width * (len(modes) - 1) / 2, [f"{i + 1} {n}" for i, n in enumerate(STEP_NAMES)] + ["full task"],
+    ax.set_xticks(x + width * (len(modes) - 1) / 2, [f"{i + 1} {n}" for i, n in enumerate(step_names)] + ["full task"],
                   rotation=20, ha="right")
+    if title:
+        ax.set_title(title, fontsize=9, loc="left")
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate")
     ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(modes), fontsize=8, frameon=False)  # above the bars
@@ -222,7 +222,8 @@ def main(argv=None) -> int:
     pose_error = PoseError(args.pose_bias, args.pose_noise)
     if pose_error.any and "privileged" not in modes:
         raise HmlfdError("--pose-bias and --pose-noise are for mode privileged (add it to --modes)")
-    scenario = load_scenario(args.scenario)
+    scenario = scenario_from_args(args)
+    step_names = list(scenario.task.step_names())
     for path, option in ((args.out, "--out"), (args.resume, "--resume"), (args.figure, "--figure")):
         if path:
             check_writable(path, option)
@@ -246,8 +247,10 @@ def main(argv=None) -> int:
             "privileged_policy": str(args.privileged_policy) if args.privileged_policy else None,
             "skills": str(args.skills) if args.skills else None,
             "pose_error": {"bias": pose_error.bias, "noise": pose_error.noise},
-            "modes": summarize(records, modes, pose_error),
-            "step_names": list(STEP_NAMES),
+            "task": scenario.task.name,
+            "task_file": scenario.task_file,
+            "modes": summarize(records, modes, len(step_names), pose_error),
+            "step_names": step_names,
             "episodes": records,
             "wall_time": round(time.perf_counter() - start, 1),
             "interrupted": interrupted,
@@ -265,9 +268,10 @@ def main(argv=None) -> int:
     records = out["episodes"]
     print(f"{len(records)} of {len(jobs)} episodes, {wall:.0f} s in this run (seeds {args.seed}..{args.seed + args.episodes - 1})"
           + (" - interrupted" if interrupted else ""))
-    print_table(out["modes"])
+    print(f"task {scenario.task.name} ({scenario.task_file})")
+    print_table(out["modes"], step_names)
     if args.figure and records:
-        save_figure(out["modes"], args.figure)
+        save_figure(out["modes"], args.figure, step_names, f"task {scenario.task.name}")
         print(f"figure: {args.figure}")
     run.save(out)
     if interrupted and run.out is not None:
@@ -328,9 +332,10 @@ def evaluate_episodes(scenario, modes, seed: int, episodes: int, workers: int = 
 def _progress(bar, r: ReplayResult) -> None:
     passed = int(np.sum(r.step_success == 1))
     bar.update(1)
-    bar.set_postfix(mode=r.mode, seed=str(r.seed), steps=f"{passed}/{NUM_STEPS}", sim_s=round(r.sim_time, 1))
+    steps = len(r.step_success)
+    bar.set_postfix(mode=r.mode, seed=str(r.seed), steps=f"{passed}/{steps}", sim_s=round(r.sim_time, 1))
     if not r.success:
-        tqdm.write(f"{r.mode} seed {r.seed}: {passed}/{NUM_STEPS} steps; {r.message}")
+        tqdm.write(f"{r.mode} seed {r.seed}: {passed}/{steps} steps; {r.message}")
 
 
 def cli() -> None:

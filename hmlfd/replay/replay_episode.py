@@ -5,14 +5,12 @@ from pathlib import Path
 
 import numpy as np
 
-from hmlfd import DEFAULT_SCENARIO
 from hmlfd.cli import ArgumentParser, non_negative_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable, write_text_atomically
 from hmlfd.replay.episode import MODES, build_replay_diagram, run_replay_episode
 from hmlfd.viewer import add_meshcat_arguments, meshcat_from_args
-from hmlfd.world.predicates import NUM_STEPS, STEP_NAMES
-from hmlfd.world.scenario import load_scenario
+from hmlfd.world.scenario import add_scenario_arguments, scenario_from_args
 
 
 def make_parser() -> ArgumentParser:
@@ -26,7 +24,7 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--skills", type=Path, help="skill library (grasp skills, and places.json from learn_places.py); with it the default mode is hierarchical")
     p.add_argument("--seed", type=non_negative_int, default=100_000, help="initial state's seed (default 100000)")
     p.add_argument("--mode", choices=MODES, help="default: hierarchical with --skills, else lstm")
-    p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO, help="scenario YAML (default diagrams/task2.yaml)")
+    add_scenario_arguments(p)
     p.add_argument("--seconds", type=float, help="simulate at most this long (default: the scenario's max_episode_time)")
     p.add_argument("--html", type=Path, help="save the episode as a MeshCat HTML replay (open it in any browser)")
     add_meshcat_arguments(p, live="the episode")
@@ -39,7 +37,8 @@ def main(argv=None) -> int:
     mode = args.mode or ("hierarchical" if args.skills else "lstm")
     if args.seconds is not None and not args.seconds > 0:
         raise HmlfdError(f"--seconds must be positive, got {args.seconds}")
-    scenario = load_scenario(args.scenario)
+    scenario = scenario_from_args(args)
+    step_names = scenario.task.step_names()
     if args.html:
         check_writable(args.html, "--html")
     bundle = None
@@ -55,9 +54,9 @@ def main(argv=None) -> int:
     rd = build_replay_diagram(scenario, mode, bundle, args.skills, meshcat)
     result = run_replay_episode(rd, args.seed, until=args.seconds, record_meshcat=meshcat is not None)
     passed = int(np.sum(result.step_success == 1))
-    print(f"{mode}, seed {args.seed}: {'success' if result.success else 'failed'}, {passed}/{NUM_STEPS} steps, "
+    print(f"{mode}, seed {args.seed}: {'success' if result.success else 'failed'}, {passed}/{len(step_names)} steps, "
           f"{result.sim_time:.1f} s simulated in {result.wall_time:.1f} s" + (f" ({result.message})" if result.message else ""))
-    for i, name in enumerate(STEP_NAMES):
+    for i, name in enumerate(step_names):
         print(f"  {i + 1} {name:<20} {'passed' if result.step_success[i] == 1 else 'not passed'}")
     for t, message in result.events:
         print(f"  {t:6.1f} s  {message}")

@@ -54,9 +54,29 @@ def scenario_plant(scenario):
     from pydrake.multibody.plant import MultibodyPlant
 
     plant = MultibodyPlant(0.0)
-    ProcessModelDirectives(ModelDirectives(directives=scenario.station.directives), make_parser(plant))
+    ProcessModelDirectives(ModelDirectives(directives=station_directives(scenario)), make_parser(plant))
     plant.Finalize()
     return plant, plant.CreateDefaultContext()
+
+
+def station_directives(scenario) -> list:
+    """The station's model directives, then those of its task's landmarks and objects."""
+    from hmlfd.world.task import task_directives
+
+    return [*scenario.station.directives, *task_directives(scenario.task)]
+
+
+def task_body(plant, name: str):
+    """The body of the task's object or landmark `name`: the one body of its model instance (so
+    that two instances of one model are told apart)."""
+    if not plant.HasModelInstanceNamed(name):
+        raise HmlfdError(f"the plant has no object or landmark named {name!r}")
+    return plant.get_body(plant.GetBodyIndices(plant.GetModelInstanceByName(name))[0])
+
+
+def task_body_indices(plant, task) -> dict:
+    """name -> body index (int) of every object and landmark of `task`."""
+    return {name: int(task_body(plant, name).index()) for name in (*task.object_names, *task.landmark_names)}
 
 
 def grasp_points_path(object_name: str) -> Path:

@@ -1,40 +1,28 @@
-"""Task 2 predicates, computed from plant state (body poses), and the TaskMonitor system that
-scores each of the six steps the moment the demonstrator (or a policy) finishes it."""
+"""The task's predicates, computed from plant state (body poses) and the task file, and the
+TaskMonitor system that scores each step the moment the teacher (or a policy) finishes it.
 
-from dataclasses import dataclass
+A pick holds when the object is in the gripper and lifted above what it rests on, with whatever
+stands in it (the nut in the cup) still there. A place holds when its relation holds (`into` a
+target: inside its opening, upright on its floor, or anywhere inside for a drop; `onto: table`:
+upright on the table, clear of every landmark) and every earlier place whose object has not been
+picked since still holds.
+"""
 
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from hmlfd.world.models import located_at
-from hmlfd.world.scenario import TaskConfig, cup_room_in_box
+from hmlfd.world.models import located_at, task_body, task_body_indices
+from hmlfd.world.task import PICK, TABLE, Step, Task, load_shape
 
-STEP_NAMES = (
-    "pick_cup",
-    "place_cup_in_box",
-    "pick_nut",
-    "drop_nut_in_cup",
-    "pick_cup_with_nut",
-    "place_cup_on_table",
-)
-NUM_STEPS = len(STEP_NAMES)
+CONTACT_SLACK = 0.005  # m an object placed into a target may lean into its wall and still count
 
 
-@dataclass
-class TaskPoses:
-    cup: RigidTransform
-    nut: RigidTransform
-    box: RigidTransform
-    tcp: RigidTransform
-
-
-def object_positions(plant, plant_context, task: TaskConfig) -> dict:
+def object_positions(plant, plant_context, task: Task) -> dict:
     """Where the task's objects are now: name -> xyz (m, rounded to mm)."""
-    names = {"cup": task.cup_model, "nut": task.nut_model}
-    return {k: [round(float(v), 3) for v in plant.EvalBodyPoseInWorld(plant_context, plant.GetBodyByName(n)).translation()]
-            for k, n in names.items()}
+    return {name: [round(float(v), 3) for v in plant.EvalBodyPoseInWorld(plant_context, task_body(plant, name)).translation()]
+            for name in task.object_names}
 
 
 def is_upright(X_WO: RigidTransform, tolerance_deg: float) -> bool:
@@ -42,96 +30,100 @@ def is_upright(X_WO: RigidTransform, tolerance_deg: float) -> bool:
     return float(z[2]) >= np.cos(np.radians(tolerance_deg))
 
 
-def held(X_WO: RigidTransform, X_WTcp: RigidTransform, min_height: float, task: TaskConfig) -> bool:
+def held(X_WO: RigidTransform, X_WTcp: RigidTransform, min_height: float, task: Task) -> bool:
     near = np.linalg.norm(X_WO.translation() - X_WTcp.translation()) < task.held_distance
     return near and X_WO.translation()[2] > min_height
 
 
-def cup_in_box(p: TaskPoses, task: TaskConfig) -> bool:
-    p_B = p.box.inverse() @ p.cup.translation()
-    inside = np.all(np.abs(p_B[:2]) < cup_room_in_box(task, clearance=-0.005))  # 5 mm of slack for contact
-    on_floor = abs(p_B[2] - task.box_floor_height) < task.resting_tolerance
-    return bool(inside and on_floor and is_upright(p.cup, task.upright_tolerance_deg))
+def relation_holds(task: Task, step: Step, poses: dict) -> bool:
+    """Whether the place `step`'s relation holds in the world `poses` (name -> pose)."""
+    X_O = poses[step.place]
+    model = task.model_of(step.place)
+    radius = load_shape(model).outline.extent
+    if step.onto == TABLE:
+        clear = all(load_shape(lm.model).outline.outside(poses[lm.name].inverse() @ X_O.translation(), radius)
+                    for lm in task.landmarks)
+        on_table = abs(X_O.translation()[2]) < task.resting_tolerance
+        return bool(clear and on_table and is_upright(X_O, task.upright_tolerance_deg))
+    X_T, target = poses[step.into], load_shape(task.model_of(step.into))
+    if step.drop:  # anywhere inside, at any tilt: its middle within the opening, below the rim
+        p = (X_T.inverse() @ (X_O @ located_at(model))).ravel()
+        return bool(target.opening.contains(p) and 0.0 < p[2] < target.height)
+    p = X_T.inverse() @ X_O.translation()
+    inside = target.opening.contains(p, radius - CONTACT_SLACK)
+    on_floor = abs(p[2] - target.floor) < task.resting_tolerance
+    return bool(inside and on_floor and is_upright(X_O, task.upright_tolerance_deg))
 
 
-def nut_in_cup(p: TaskPoses, task: TaskConfig) -> bool:
-    nut_centre = p.nut @ located_at(task.nut_model)
-    p_C = (p.cup.inverse() @ nut_centre).ravel()
-    return bool(np.hypot(p_C[0], p_C[1]) < task.cup_inner_radius and 0.0 < p_C[2] < task.cup_height)
+def support_height(task: Task, k: int, name: str, poses: dict) -> float:
+    """Height (m) of the surface object `name` rests on before step k: the floor of what it was
+    placed into, or the table."""
+    target = task.support(k, name)
+    if target == TABLE:
+        return 0.0
+    return float(poses[target].translation()[2]) + load_shape(task.model_of(target)).floor
 
 
-def cup_on_table_outside_box(p: TaskPoses, task: TaskConfig) -> bool:
-    p_B = p.box.inverse() @ p.cup.translation()
-    outside = np.any(np.abs(p_B[:2]) > task.box_outer_half_size + task.cup_outer_radius)
-    on_table = abs(p.cup.translation()[2]) < task.resting_tolerance
-    return bool(outside and on_table and is_upright(p.cup, task.upright_tolerance_deg))
-
-
-def step_passed(step: int, p: TaskPoses, task: TaskConfig) -> bool:
-    """Whether step `step` (0-based, see STEP_NAMES) holds in the world `p`."""
-    if step == 0:
-        return held(p.cup, p.tcp, task.lifted_height, task)
-    if step == 1:
-        return cup_in_box(p, task)
-    if step == 2:
-        return held(p.nut, p.tcp, task.lifted_height, task)
-    if step == 3:
-        return nut_in_cup(p, task)
-    if step == 4:
-        lifted = held(p.cup, p.tcp, p.box.translation()[2] + task.box_floor_height + task.lifted_height, task)
-        return lifted and nut_in_cup(p, task)
-    if step == 5:
-        return cup_on_table_outside_box(p, task) and nut_in_cup(p, task)
-    raise ValueError(f"no step {step}")
+def step_passed(task: Task, k: int, poses: dict) -> bool:
+    """Whether step k (0-based) holds in the world `poses` (name -> pose, and "tcp")."""
+    s, standing = task.steps[k], task.standing(k)
+    if s.kind == PICK:
+        lifted = held(poses[s.pick], poses["tcp"], support_height(task, k, s.pick, poses) + task.lifted_height, task)
+        return bool(lifted and all(relation_holds(task, task.steps[standing[c]], poses) for c in task.carried_along()[k]))
+    return relation_holds(task, s, poses) and all(
+        relation_holds(task, task.steps[i], poses) for name, i in standing.items() if name != s.place)
 
 
 class TaskMonitor(LeafSystem):
     """Scores a step when `step_index` moves past it.
 
-    Inputs: body_poses (abstract), step_index (1). Output: step_success (6): -1 not yet
-    scored, 0 failed, 1 passed. The scores live in the context's discrete state.
-    With step_index left unconnected (a learned policy, which announces no steps), the next
-    step passes the moment its predicate holds; a step never reached stays -1.
+    Inputs: body_poses (abstract), step_index (1). Output: step_success (one per step of the
+    task): -1 not yet scored, 0 failed, 1 passed. The scores live in the context's discrete state.
+    With step_index left unconnected (a learned policy, which announces no steps), the first step
+    from the next one on whose predicate holds passes, and the ones it skipped are scored failed
+    (a step reached out of order is still recorded); a step never reached stays -1.
     """
 
-    def __init__(self, plant, task: TaskConfig, tcp_body_index, X_BTcp: RigidTransform, period: float = 0.1):
+    def __init__(self, plant, task: Task, tcp_body_index, X_BTcp: RigidTransform, period: float = 0.1):
         super().__init__()
         self._task = task
-        self._index = {
-            "cup": int(plant.GetBodyByName(task.cup_model).index()),
-            "nut": int(plant.GetBodyByName(task.nut_model).index()),
-            "box": int(plant.GetBodyByName(task.box_model).index()),
-            "tcp_body": int(tcp_body_index),
-        }
+        self._num_steps = task.num_steps
+        self._index = task_body_indices(plant, task)
+        self._tcp_body = int(tcp_body_index)
         self._X_BTcp = X_BTcp
         self.period = period  # s: scores change only at these updates
         self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
         self.DeclareVectorInputPort("step_index", 1)
-        # state: [next step to score, score of step 0..5]
-        self._state = self.DeclareDiscreteState(np.concatenate([[0.0], -np.ones(NUM_STEPS)]))
+        # state: [next step to score, score of each step]
+        self._state = self.DeclareDiscreteState(np.concatenate([[0.0], -np.ones(self._num_steps)]))
         self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
-        self.DeclareVectorOutputPort("step_success", NUM_STEPS, self._output, {self.discrete_state_ticket(self._state)})
+        self.DeclareVectorOutputPort("step_success", self._num_steps, self._output,
+                                     {self.discrete_state_ticket(self._state)})
 
-    def poses(self, context) -> TaskPoses:
+    def poses(self, context) -> dict:
         X = self.get_input_port(0).Eval(context)
-        i = self._index
-        return TaskPoses(X[i["cup"]], X[i["nut"]], X[i["box"]], X[i["tcp_body"]] @ self._X_BTcp)
+        return {**{name: X[i] for name, i in self._index.items()}, "tcp": X[self._tcp_body] @ self._X_BTcp}
 
     def _reached(self, context, next_step: int) -> int:
         if self.get_input_port(1).HasValue(context):
             return int(round(self.get_input_port(1).Eval(context)[0]))
-        if next_step < NUM_STEPS and step_passed(next_step, self.poses(context), self._task):
-            return next_step + 1
+        poses = self.poses(context)
+        for k in range(next_step, self._num_steps):
+            if step_passed(self._task, k, poses):
+                return k + 1
         return next_step
+
+    def _scored(self, x: np.ndarray, reached: int, poses: dict) -> np.ndarray:
+        scores = x[1:].copy()
+        for step in range(int(x[0]), min(reached, self._num_steps)):
+            scores[step] = 1.0 if step_passed(self._task, step, poses) else 0.0
+        return scores
 
     def _update(self, context, discrete_state):
         x = context.get_discrete_state(self._state).get_value().copy()
-        next_step = int(x[0])
-        reached = self._reached(context, next_step)
-        if reached > next_step:
-            poses = self.poses(context)
-            for step in range(next_step, min(reached, NUM_STEPS)):
-                x[1 + step] = 1.0 if step_passed(step, poses, self._task) else 0.0
+        reached = self._reached(context, int(x[0]))
+        if reached > int(x[0]):
+            x[1:] = self._scored(x, reached, self.poses(context))
             x[0] = reached
         discrete_state.get_mutable_vector(self._state).SetFromVector(x)
 
@@ -139,13 +131,8 @@ class TaskMonitor(LeafSystem):
         """The scores with any step that the step index has passed but no update has scored
         yet scored now (the simulation may stop between two updates)."""
         x = context.get_discrete_state(self._state).get_value()
-        scores = x[1:].astype(int)
         reached = self._reached(context, int(x[0]))
-        if reached > int(x[0]):
-            poses = self.poses(context)
-            for step in range(int(x[0]), min(reached, NUM_STEPS)):
-                scores[step] = int(step_passed(step, poses, self._task))
-        return scores
+        return (self._scored(x, reached, self.poses(context)) if reached > int(x[0]) else x[1:]).astype(int)
 
     def _output(self, context, output: BasicVector):
         output.SetFromVector(context.get_discrete_state(self._state).get_value()[1:])

@@ -13,7 +13,7 @@ never silently ignored. Drake's own schema types are used where they exist
 
 
 from contextlib import contextmanager
-from dataclasses import MISSING, dataclass, field, fields, make_dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
@@ -22,6 +22,7 @@ from pydrake.multibody.plant import MultibodyPlantConfig
 from pydrake.systems.sensors import CameraConfig
 
 from hmlfd.errors import HmlfdError
+from hmlfd.world.task import Task, check_task, load_task
 
 
 @dataclass
@@ -59,42 +60,6 @@ class GripperConfig:
 
 
 @dataclass
-class Region:
-    """An axis-aligned box in the world frame: low and high corners, metres."""
-
-    low: list[float] = field(default_factory=lambda: [0.0, 0.0])
-    high: list[float] = field(default_factory=lambda: [0.0, 0.0])
-
-
-@dataclass
-class TaskConfig:
-    cup_model: str = "cup"
-    nut_model: str = "nut"
-    box_model: str = "box"
-    cup_region: Region = field(default_factory=Region)
-    nut_region: Region = field(default_factory=Region)
-    place_region: Region = field(default_factory=Region)
-    # Geometry the predicates need (the models' own numbers; see models/objects/*.sdf).
-    cup_height: float = 0.10
-    cup_inner_radius: float = 0.0315
-    cup_outer_radius: float = 0.0375
-    box_inner_half_size: float = 0.10
-    box_outer_half_size: float = 0.11
-    box_floor_height: float = 0.01
-    upright_tolerance_deg: float = 15.0
-    # The predicates' thresholds (hmlfd/world/predicates.py).
-    lifted_height: float = 0.05  # m the object's base must be above its support to count as picked
-    held_distance: float = 0.08  # m between the object's origin and the tcp for "in the gripper"
-    resting_tolerance: float = 0.012  # m between an object's base and the surface it rests on
-
-
-def cup_room_in_box(task: TaskConfig, clearance: float = 0.005) -> float:
-    """How far (m, in the box's x or y) the cup's centre may stand from the box's centre and
-    keep `clearance` from its wall."""
-    return task.box_inner_half_size - task.cup_outer_radius - clearance
-
-
-@dataclass
 class JointLimitSet:
     """A named set of joint limits that restricts which IK branch the demonstrator takes."""
 
@@ -109,8 +74,7 @@ class DemonstratorConfig:
     speed_fraction: list[float] = field(default_factory=lambda: [0.35, 0.5])  # of UR10 limits
     approach_height: list[float] = field(default_factory=lambda: [0.08, 0.14])  # m above grasp
     lift_height: list[float] = field(default_factory=lambda: [0.18, 0.26])  # m above grasp
-    box_target_jitter: float = 0.015  # m, where in the box the cup goes
-    drop_clearance: float = 0.03  # m between the nut and the cup rim when it is released
+    drop_clearance: float = 0.03  # m between a dropped object and the rim it drops into when released
     place_clearance: float = 0.01  # m above the support when an object is released
     grasp_choices: int = 3  # pick at random among this many cheapest grasp candidates
     update_period: float = 0.02  # s, how often the demonstrator checks its plan
@@ -123,11 +87,12 @@ class DemonstratorConfig:
     # y, uniform), so the descent onto it comes in at a slant. A learner that arrives beside the
     # cup then has seen the teacher steer in while going down; 0 descends straight.
     approach_jitter: float = 0.0
-    # m: once the nut is in the cup (step 4's retreat starts), the cup and the nut are moved
-    # together sideways in the box by cup_shift/2 to cup_shift in a random direction, as if
-    # knocked, so step 5's pick is seen to follow the cup and not the place the nut was let go
-    # (a learner's drop pushes the cup that far). Recording only; 0 leaves the cup where it is.
-    cup_shift: float = 0.0
+    # m: once the task's first drop into an object is done (its retreat starts; task 2: the nut
+    # into the cup), that container and what is in it are moved together sideways by
+    # container_shift/2 to container_shift in a random direction, as if knocked (kept inside
+    # whatever holds the container), so the next pick is seen to follow the container and not the
+    # place the drop went (a learner's drop pushes it that far). Recording only; 0 leaves it.
+    container_shift: float = 0.0
 
 
 @dataclass
@@ -202,7 +167,10 @@ class StationConfig:
 @dataclass
 class Scenario:
     station: StationConfig = field(default_factory=StationConfig)
-    task: TaskConfig = field(default_factory=TaskConfig)
+    # the task file (relative to diagrams/, or absolute) that load_scenario reads into `task`;
+    # a dataset's copy of the scenario holds the task itself
+    task_file: str = ""
+    task: Task = field(default_factory=Task)
     demonstrator: DemonstratorConfig = field(default_factory=DemonstratorConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     hierarchy: HierarchyConfig = field(default_factory=HierarchyConfig)
@@ -228,94 +196,56 @@ def _one_line_yaml_errors(where: str):
         raise HmlfdError(f"{where}: {detail}") from None
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Loads a scenario YAML file; any problem becomes a one-line HmlfdError."""
+def load_scenario(path: str | Path, task: str | Path | None = None) -> Scenario:
+    """Loads a scenario YAML file and its task: `task` (a task file) when given, else the file its
+    `task_file` names (relative to diagrams/); any problem becomes a one-line HmlfdError."""
     path = Path(path)
-    text = path.read_text() if path.is_file() else ""
-    if path.is_file() and (_is_unsplit(text) or _nest_grasp_motion(text) is not text):  # written before a split
-        with _one_line_yaml_errors(f"scenario {path}"):
-            scenario = scenario_from_yaml(text)
-    else:
-        scenario = load_typed_yaml(path, Scenario, "scenario")
+    if not path.is_file():
+        raise HmlfdError(f"scenario file not found: {path}")
+    with _one_line_yaml_errors(f"scenario {path}"):
+        scenario = scenario_from_yaml(path.read_text())
+    if task is not None:
+        scenario = with_task(scenario, task)
+    elif scenario.task_file and not scenario.task.steps:
+        scenario = with_task(scenario, scenario.task_file)
     check_scenario(scenario, str(path))
     return scenario
+
+
+def with_task(scenario: Scenario, task_file: str | Path) -> Scenario:
+    """The scenario doing the task of `task_file` (relative to diagrams/, or a path)."""
+    from hmlfd import DIAGRAMS_DIR
+
+    path = Path(task_file)
+    if not path.is_absolute() and not path.is_file():
+        path = DIAGRAMS_DIR / path
+    return replace(scenario, task_file=str(task_file), task=load_task(path))
+
+
+def add_scenario_arguments(parser) -> None:
+    """--scenario and --task, as every script that builds the workcell takes them."""
+    from hmlfd import DEFAULT_SCENARIO
+
+    parser.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO,
+                        help="the workcell's scenario YAML (default diagrams/workcell.yaml)")
+    parser.add_argument("--task", type=Path, metavar="FILE",
+                        help="the task file (docs/tasks.md; default: the scenario's task_file, "
+                        "diagrams/tasks/task2.yaml)")
+
+
+def scenario_from_args(args) -> Scenario:
+    return load_scenario(args.scenario, args.task)
 
 
 def scenario_to_yaml(scenario: Scenario) -> str:
     return yaml_dump_typed(scenario)
 
 
-def _unsplit_schema():
-    """The scenario as written before the station was split off (datasets recorded then embed
-    it): the station's fields at the top level, then the others."""
-    def copy(f):
-        default = {"default_factory": f.default_factory} if f.default is MISSING else {"default": f.default}
-        return f.name, f.type, field(**default)
-
-    others = [f for f in fields(Scenario) if f.name != "station"]
-    return make_dataclass("UnsplitScenario", [copy(f) for f in (*fields(StationConfig), *others)])
-
-
-_UnsplitScenario = _unsplit_schema()
-_STATION_KEYS = tuple(f.name for f in fields(StationConfig))
-
-
-def _split(old) -> Scenario:
-    station = StationConfig(**{k: getattr(old, k) for k in _STATION_KEYS})
-    return Scenario(station=station, **{f.name: getattr(old, f.name) for f in fields(Scenario) if f.name != "station"})
-
-
-def _is_unsplit(text: str) -> bool:
-    return any(line.split(":", 1)[0] in _STATION_KEYS for line in text.splitlines() if line[:1].isalpha())
-
-
-# the hierarchy's keys that GraspMotionConfig took over: a file written before held them in the
-# hierarchy block itself
-_GRASP_MOTION_KEYS = tuple(f.name for f in fields(GraspMotionConfig))
-
-
-def _nest_grasp_motion(text: str) -> str:
-    """`text` with a flat hierarchy block's grasp-motion keys moved into `motion:` (block-style
-    YAML as yaml_dump_typed writes it and our files are); `text` itself when there are none."""
-    out, moved, nested, in_hierarchy = [], [], False, False
-    for line in [*text.splitlines(), "end:"]:
-        if line[:1].isalpha():  # a top-level key ends the block before it
-            if moved:
-                out += ["  motion:", *("  " + m for m in moved)]
-                moved, nested = [], True
-            in_hierarchy = line.startswith("hierarchy:")
-        elif in_hierarchy and line[:2] == "  " and line[2:3].isalpha() and line[2:].split(":", 1)[0] in _GRASP_MOTION_KEYS:
-            moved.append(line)
-            continue
-        out.append(line)
-    return "\n".join(out[:-1]) + "\n" if nested else text
-
-
-# hierarchy options taken out (docs/experiments.md), with the value every run since kept: a file
-# written before may still hold them at that value
-_RETIRED_HIERARCHY_KEYS = {"centre_grasps": "true", "hand_back": "hold"}
-
-
-def _drop_retired_keys(text: str) -> str:
-    out, in_hierarchy = [], False
-    for line in text.splitlines():
-        if line[:1].isalpha():
-            in_hierarchy = line.startswith("hierarchy:")
-        key, _, value = line.strip().partition(":")
-        if in_hierarchy and line[:2] == "  " and line[2:3].isalpha() and key in _RETIRED_HIERARCHY_KEYS:
-            if value.strip() != _RETIRED_HIERARCHY_KEYS[key]:
-                raise HmlfdError(f"hierarchy.{key}: {value.strip()} is an option this version of hmlfd no longer has "
-                                 "(docs/experiments.md)")
-            continue
-        out.append(line)
-    return "\n".join(out) + "\n"
-
-
 def scenario_from_yaml(text: str) -> Scenario:
-    text = _drop_retired_keys(_nest_grasp_motion(text))
-    if _is_unsplit(text):
-        return _split(yaml_load_typed(schema=_UnsplitScenario, data=text))
-    return yaml_load_typed(schema=Scenario, data=text)
+    """A scenario from its YAML, as written now or by an earlier version (legacy_scenario.py)."""
+    from hmlfd.world.legacy_scenario import upgraded
+
+    return upgraded(text)
 
 
 def check_scenario(s: Scenario, where: str) -> None:
@@ -325,10 +255,6 @@ def check_scenario(s: Scenario, where: str) -> None:
 
     if len(s.station.arm.kp) != 6 or len(s.station.arm.kd) != 6 or len(s.station.arm.home) != 6:
         bad("station.arm.kp, kd and home need 6 values each")
-    for name in ("cup_region", "nut_region", "place_region"):
-        r = getattr(s.task, name)
-        if len(r.low) != 2 or len(r.high) != 2 or any(h < lo for lo, h in zip(r.low, r.high)):
-            bad(f"task.{name} needs low and high [x, y] with low <= high")
     if not s.demonstrator.joint_limit_sets:
         bad("demonstrator.joint_limit_sets is empty")
     for js in s.demonstrator.joint_limit_sets:
@@ -338,18 +264,13 @@ def check_scenario(s: Scenario, where: str) -> None:
         lo_hi = getattr(s.demonstrator, key)
         if len(lo_hi) != 2 or lo_hi[0] > lo_hi[1] or lo_hi[0] <= 0:
             bad(f"demonstrator.{key} needs [low, high] with 0 < low <= high")
-    for key in ("command_noise", "approach_jitter", "cup_shift", "box_target_jitter"):
+    for key in ("command_noise", "approach_jitter", "container_shift"):
         if getattr(s.demonstrator, key) < 0:
             bad(f"demonstrator.{key} must be >= 0")
-    room = cup_room_in_box(s.task)
-    if s.demonstrator.box_target_jitter > room:
-        bad(f"demonstrator.box_target_jitter {s.demonstrator.box_target_jitter} m puts the cup into the box's wall "
-            f"(at most {room:.4f} m)")
     if s.recorder.rate_hz <= 0:
         bad("recorder.rate_hz must be positive")
-    for key in ("lifted_height", "held_distance", "resting_tolerance"):
-        if getattr(s.task, key) <= 0:
-            bad(f"task.{key} must be positive")
+    if s.task.steps:
+        check_task(s.task, s.task_file or where)
     h = s.hierarchy
     for key in ("support_bin", "self_margin", "next_grasp_wait"):
         if getattr(h, key) <= 0:

@@ -10,9 +10,10 @@ Output ports
   gripper           1   m        measured opening (sum of the two finger strokes)
   ee_pose           7   m, wxyz  pose of the gripper's tcp frame in the world
   body_poses        abstract     every body's RigidTransform (the teacher's view of the world)
-  object_poses      14  m, wxyz  the cup's and the nut's true poses (xyz + wxyz each), when the
-                                 scene holds both: recorded for training and diagnostics only,
-                                 never an input of a deployed policy
+  object_poses      7 x objects  m, wxyz  the task's objects' true poses (xyz + wxyz each, in the
+                                 task's order; task 2: the cup, the nut): recorded for training
+                                 and diagnostics only, never an input of a deployed policy
+  landmark_poses    7 x landmarks  the task's landmarks' true poses (task 2: the box), likewise
   plant_state       nq+nv        full plant state
   query_object      abstract     SceneGraph queries (collision checks)
   <camera ports>    abstract     as named in the scenario (rgb_left, rgb_right, depth, ...)
@@ -49,7 +50,7 @@ from pydrake.systems.sensors import RgbdSensor
 from pydrake.multibody.tree import BodyIndex, JointActuatorIndex, ModelInstanceIndex, PdControllerGains
 
 from hmlfd.errors import HmlfdError
-from hmlfd.world.models import make_parser
+from hmlfd.world.models import make_parser, station_directives, task_body
 from hmlfd.world.scenario import Scenario
 
 ARM_DOF = 6
@@ -118,7 +119,7 @@ def build_station(scenario: Scenario, meshcat=None, visualizer_period: float = 1
     plant, scene_graph = AddMultibodyPlant(scenario.station.plant_config, builder)
     parser = make_parser(plant)
     try:
-        ProcessModelDirectives(ModelDirectives(directives=scenario.station.directives), parser)
+        ProcessModelDirectives(ModelDirectives(directives=station_directives(scenario)), parser)
     except Exception as e:
         raise HmlfdError(f"model directives: {' '.join(str(e).split())}") from None
     arm = _model_instance(plant, scenario.station.arm.model_instance)
@@ -181,14 +182,15 @@ def build_station(scenario: Scenario, meshcat=None, visualizer_period: float = 1
     tcp = plant.GetFrameByName(scenario.station.gripper.tcp_frame, gripper)
     builder.ExportOutput(add_frame_pose(builder, plant, tcp, "ee_pose"), "ee_pose")
     builder.ExportOutput(plant.get_body_poses_output_port(), "body_poses")
-    task_objects = [scenario.task.cup_model, scenario.task.nut_model]
-    if all(plant.NumBodiesWithName(name) == 1 for name in task_objects):  # not a pile of them
-        objects = builder.AddNamedSystem("object_poses", Multiplexer([7] * len(task_objects)))
-        for i, name in enumerate(task_objects):
-            pose = builder.AddNamedSystem(f"{name}_pose", FramePoseSystem(plant.GetBodyByName(name).index(), RigidTransform()))
-            builder.Connect(plant.get_body_poses_output_port(), pose.get_input_port())
-            builder.Connect(pose.get_output_port(), objects.get_input_port(i))
-        builder.ExportOutput(objects.get_output_port(), "object_poses")
+    task = scenario.task
+    for port, names in (("object_poses", task.object_names), ("landmark_poses", task.landmark_names)):
+        if names:  # the task's objects (landmarks) in its order, 7 each
+            poses = builder.AddNamedSystem(port, Multiplexer([7] * len(names)))
+            for i, name in enumerate(names):
+                pose = builder.AddNamedSystem(f"{name}_pose", FramePoseSystem(task_body(plant, name).index(), RigidTransform()))
+                builder.Connect(plant.get_body_poses_output_port(), pose.get_input_port())
+                builder.Connect(pose.get_output_port(), poses.get_input_port(i))
+            builder.ExportOutput(poses.get_output_port(), port)
     builder.ExportOutput(plant.get_state_output_port(), "plant_state")
     builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
 

@@ -1,6 +1,8 @@
-# Task 2 of the thesis: pick the cup, place it upright in the box on the robot's right, pick
-# the nut, drop it into the cup, pick the cup with the nut, place it on the table.
-# Loaded by hmlfd.world.scenario.load_scenario (typed: an unknown key is an error).
+# The workcell: the UR10 with the RG2 on the table, the wrist cameras, the teacher, the recorder and
+# the replay hierarchy. The task it does is a file of its own (task_file, or --task FILE; the
+# objects and landmarks the task names are added to the plant from it): by default task 2 of the
+# thesis, diagrams/tasks/task2.yaml. Loaded by hmlfd.world.scenario.load_scenario (typed: an
+# unknown key is an error).
 # World frame: z up, origin on the table top under the UR10 base; the robot faces +x, so its
 # right is -y. Units: metres, radians unless a key says deg.
 # The station: what a Drake hardware-station scenario holds (plant, models, cameras, drivers).
@@ -19,13 +21,6 @@ station:
       X_PC: {rotation: !Rpy {deg: [0, 0, 180]}}   # DH base frame faces -x; turn it to face +x
   - add_model: {name: rg2, file: package://hmlfd/rg2/rg2.sdf}
   - add_weld: {parent: ur10::tool0, child: rg2::rg2_base}
-  - add_model: {name: box, file: package://hmlfd/objects/box.sdf}
-  - add_weld:
-      parent: table::table
-      child: box::box
-      X_PC: {translation: [0.6, -0.5, 0.0]}
-  - add_model: {name: cup, file: package://hmlfd/objects/cup.sdf}
-  - add_model: {name: nut, file: package://hmlfd/objects/nut.sdf}
   cameras:
   # Wrist stereo pair, one on each side of the gripper (across the finger axis), looking along
   # the approach direction; and a depth camera in the middle, just below the housing.
@@ -64,16 +59,8 @@ station:
     home: [0.0, -1.9, 1.9, -1.571, -1.571, 0.0]
   gripper:
     model_instance: rg2
-# The task, the teacher, the recorder and the replay hierarchy, apart from the station.
-task:
-  cup_region: {low: [0.50, -0.15], high: [0.80, 0.15]}    # 30 cm x 30 cm, random yaw
-  nut_region: {low: [0.45, 0.30], high: [0.65, 0.50]}     # 20 cm x 20 cm, random yaw
-  place_region: {low: [0.35, -0.05], high: [0.55, 0.15]}  # 20 cm x 20 cm, final cup target
-  # the predicates' thresholds (hmlfd/world/predicates.py): picked is held within held_distance
-  # of the tcp and lifted_height above the support; resting is within resting_tolerance of it
-  lifted_height: 0.05
-  held_distance: 0.08
-  resting_tolerance: 0.012
+# The task file (relative to diagrams/), and the teacher, the recorder and the replay hierarchy.
+task_file: tasks/task2.yaml
 demonstrator:
   # Algorithm 1's "joint limits retrieved randomly from a set of predefined valid joint values":
   # each episode draws one set, which decides the wrist branch of every IK solution.
