@@ -25,7 +25,8 @@ from hmlfd.recording.demonstrator import CONTACT_ARRIVAL_TOLERANCE
 from hmlfd.recording.teacher_plans import DONE
 from hmlfd.world.episodes import sample_episode
 from hmlfd.recording.episode import build_record_diagram
-from hmlfd.world.episodes import initial_object_poses
+from hmlfd.world.episodes import set_episode_world
+from hmlfd.world.task import load_shape
 from hmlfd.replay.controller import temporal_ensemble
 from hmlfd.world.models import located_at
 from hmlfd.world.station import set_robot_at_home, station_handles
@@ -40,8 +41,7 @@ def _expert_episode(scenario, seed):
     h = station_handles(rd.station, scenario)
     plant_context = h.plant.GetMyMutableContextFromRoot(context)
     spec = sample_episode(scenario, seed)
-    for name, X in initial_object_poses(spec).items():
-        h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName(name), X)
+    set_episode_world(h.plant, plant_context, scenario.task, spec)
     rd.demonstrator.set_episode(rd.demonstrator.GetMyMutableContextFromRoot(context), spec)
     simulator = Simulator(rd.diagram, context)
     simulator.Initialize()
@@ -142,7 +142,7 @@ def test_expert_lets_the_nut_go_where_it_drops_into_the_cup_before_its_joints_ar
     for aside, above_rim, lets_go in ((0.02, 0.035, False), (0.009, 0.035, False), (0.009, -0.01, True),
                                       (0.0, 0.035, True)):
         h.plant.SetFreeBodyPose(plant_context, cup, RigidTransform(
-            middle - [aside, 0.0, scenario.task.cup_height + above_rim]))
+            middle - [aside, 0.0, load_shape("cup").height + above_rim]))
         assert demo._off_plan(demo_context, plan, context.get_time()) == lets_go  # asked at once, mid-move
         new, _ = demo._expert_check(demo_context, plan, context.get_time())
         assert (new is not None) == lets_go, (aside, above_rim)
@@ -565,7 +565,7 @@ def test_encoder_locates_objects_and_replay_never_feeds_it_their_poses(two_demos
         assert result.locating["cup_remembered"]["ticks_seen"] == result.locating["nut_remembered"]["ticks_seen"] == 4
     record = episode_record(result)
     assert record["locating"] == result.locating
-    located = summarize([record], ["lstm"])["lstm"]["locating"]
+    located = summarize([record], ["lstm"], 6)["lstm"]["locating"]
     assert set(located) == ({"cup", "nut", "cup_remembered", "nut_remembered"} if remembers else {"cup", "nut"})
     assert set(located["cup"]) == {"error_cm", "near_error_cm", "near_bias_cm"}
     assert np.all(np.isfinite(rd.controller.joint_command.Eval(rd.controller.controller.GetMyContextFromRoot(context))))

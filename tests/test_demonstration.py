@@ -10,7 +10,9 @@ from pydrake.math import RigidTransform
 from hmlfd.kinematics.ur10_ik import VELOCITY_LIMITS
 from hmlfd.world.episodes import sample_episode
 from hmlfd.recording.episode import build_record_diagram, run_episode
-from hmlfd.world.predicates import NUM_STEPS, TaskPoses, nut_in_cup, step_passed
+from hmlfd.world.predicates import relation_holds, step_passed
+
+NUM_STEPS = 6  # task 2's
 
 
 @pytest.fixture(scope="module")
@@ -18,12 +20,12 @@ def record_diagram(scenario):
     return build_record_diagram(scenario)
 
 
-CUP_SHIFT = (0.02, -0.015)  # m; the full episode below is knocked once the nut is in the cup
+CUP_SHIFT = (0.02, -0.015)  # m; the full episode below's cup is knocked once the nut is in it (container_shift)
 
 
 @pytest.fixture(scope="module")
 def full_episode(record_diagram, scenario):
-    return run_episode(record_diagram, dataclasses.replace(sample_episode(scenario, 5), cup_shift=CUP_SHIFT))
+    return run_episode(record_diagram, dataclasses.replace(sample_episode(scenario, 5), container_shift=CUP_SHIFT))
 
 
 def test_full_demonstration_passes_all_six_steps(full_episode):
@@ -81,7 +83,7 @@ def test_a_cup_shift_moves_the_cup_with_the_nut_once_and_step_5_picks_it_where_i
 
 
 def test_a_cup_shift_that_would_hit_the_box_wall_is_mirrored(record_diagram, scenario):
-    from hmlfd.recording.episode import inside_the_box
+    from hmlfd.recording.episode import kept_inside
     from hmlfd.world.station import station_handles
 
     plant = station_handles(record_diagram.station, scenario).plant
@@ -90,9 +92,9 @@ def test_a_cup_shift_that_would_hit_the_box_wall_is_mirrored(record_diagram, sce
     near_the_wall = X_WBox @ np.array([0.05, 0.0, 0.01])  # 5 cm from the centre in the box's x; 1.25 cm from the wall
     plant.SetFreeBodyPose(context, plant.GetBodyByName("cup"), RigidTransform(near_the_wall))
     R = X_WBox.rotation()
-    shift = inside_the_box(plant, context, scenario.task, R @ np.array([0.03, 0.01, 0.0]))
+    shift = kept_inside(plant, context, scenario.task, "cup", R @ np.array([0.03, 0.01, 0.0]))
     assert np.allclose(R.inverse() @ shift, [-0.03, 0.01, 0.0])  # away from the wall in x, as drawn in y
-    shift = inside_the_box(plant, context, scenario.task, R @ np.array([-0.03, 0.01, 0.0]))
+    shift = kept_inside(plant, context, scenario.task, "cup", R @ np.array([-0.03, 0.01, 0.0]))
     assert np.allclose(R.inverse() @ shift, [-0.03, 0.01, 0.0])
 
 
@@ -132,9 +134,11 @@ def test_same_objects_different_teacher_randomness_differ(record_diagram, scenar
 
 def test_episode_sampling_covers_the_thesis_regions(scenario):
     specs = [sample_episode(scenario, s) for s in range(300)]
-    cup = np.array([s.cup_pose for s in specs])
-    nut = np.array([s.nut_pose for s in specs])
-    place = np.array([s.place_xy for s in specs])
+    cup = np.array([s.object_poses[0] for s in specs])
+    nut = np.array([s.object_poses[1] for s in specs])
+    place = np.array([s.place_targets[5] for s in specs])
+    box_spot = np.array([s.place_targets[1] for s in specs])
+    assert np.abs(box_spot).max() <= 0.015 and np.ptp(box_spot) > 0.025  # the box step's jitter, from the task file
     assert np.ptp(cup[:, 0]) > 0.28 and np.ptp(cup[:, 1]) > 0.28 and np.ptp(cup[:, 2]) > 5.5
     assert np.ptp(nut[:, 0]) > 0.18 and np.ptp(nut[:, 1]) > 0.18
     assert np.ptp(place[:, 0]) > 0.18 and np.ptp(place[:, 1]) > 0.18
@@ -144,27 +148,34 @@ def test_episode_sampling_covers_the_thesis_regions(scenario):
 
 def test_predicates_reject_wrong_worlds(scenario):
     task = scenario.task
-    box = RigidTransform([0.6, -0.5, 0.0])
-    tcp = RigidTransform([0.0, 0.0, 1.0])
+
+    def world(cup, nut, tcp=RigidTransform([0.0, 0.0, 1.0])):
+        return {"cup": cup, "nut": nut, "box": RigidTransform([0.6, -0.5, 0.0]), "tcp": tcp}
+
     cup_in_box = RigidTransform([0.6, -0.5, 0.01])
     nut_in = RigidTransform([0.6, -0.5, 0.02])
-    ok = TaskPoses(cup=cup_in_box, nut=nut_in, box=box, tcp=tcp)
-    assert step_passed(1, ok, task) and nut_in_cup(ok, task)
-    tipped = TaskPoses(cup=RigidTransform(RigidTransform().rotation().MakeXRotation(0.6), [0.6, -0.5, 0.01]),
-                       nut=nut_in, box=box, tcp=tcp)
-    assert not step_passed(1, tipped, task)
-    nut_outside = TaskPoses(cup=cup_in_box, nut=RigidTransform([0.7, -0.5, 0.0]), box=box, tcp=tcp)
-    assert not step_passed(3, nut_outside, task)
-    on_table_in_box_area = TaskPoses(cup=RigidTransform([0.6, -0.5, 0.0]), nut=nut_in, box=box, tcp=tcp)
-    assert not step_passed(5, on_table_in_box_area, task)
-    assert not step_passed(0, ok, task)  # the cup is not in the gripper
-    # the thresholds are the scenario's: a cup held 6 cm from the tcp is picked under the default
+    ok = world(cup_in_box, nut_in)
+    assert step_passed(task, 1, ok) and relation_holds(task, task.steps[3], ok) and step_passed(task, 3, ok)
+    tipped = world(RigidTransform(RigidTransform().rotation().MakeXRotation(0.6), [0.6, -0.5, 0.01]), nut_in)
+    assert not step_passed(task, 1, tipped)
+    assert not step_passed(task, 3, world(cup_in_box, RigidTransform([0.7, -0.5, 0.0])))
+    # an earlier place whose object was not picked since must still hold: the nut in a tipped cup
+    assert relation_holds(task, task.steps[3], tipped) and not step_passed(task, 3, tipped)
+    assert not step_passed(task, 5, world(RigidTransform([0.6, -0.5, 0.0]), nut_in))  # on the table, in the box's area
+    assert not step_passed(task, 0, ok)  # the cup is not in the gripper
+    # the thresholds are the task's: a cup held 6 cm from the tcp is picked under the default
     # held_distance (8 cm), not under 5 cm; one 4 cm up is not lifted, unless lifted_height is 3 cm
-    held_cup = TaskPoses(cup=RigidTransform([0.3, 0.0, 0.10]), nut=nut_in, box=box, tcp=RigidTransform([0.3, 0.0, 0.16]))
-    assert step_passed(0, held_cup, task)
-    assert not step_passed(0, held_cup, dataclasses.replace(task, held_distance=0.05))
-    low_cup = TaskPoses(cup=RigidTransform([0.3, 0.0, 0.04]), nut=nut_in, box=box, tcp=RigidTransform([0.3, 0.0, 0.09]))
-    assert not step_passed(0, low_cup, task) and step_passed(0, low_cup, dataclasses.replace(task, lifted_height=0.03))
+    held_cup = world(RigidTransform([0.3, 0.0, 0.10]), nut_in, RigidTransform([0.3, 0.0, 0.16]))
+    assert step_passed(task, 0, held_cup)
+    assert not step_passed(dataclasses.replace(task, held_distance=0.05), 0, held_cup)
+    low_cup = world(RigidTransform([0.3, 0.0, 0.04]), nut_in, RigidTransform([0.3, 0.0, 0.09]))
+    assert not step_passed(task, 0, low_cup) and step_passed(dataclasses.replace(task, lifted_height=0.03), 0, low_cup)
+    # the cup with the nut is picked when lifted off the box's floor with the nut still in it
+    lifted_from_box = world(RigidTransform([0.6, -0.5, 0.08]), RigidTransform([0.6, -0.5, 0.09]),
+                            RigidTransform([0.6, -0.5, 0.14]))
+    assert step_passed(task, 4, lifted_from_box)
+    assert not step_passed(task, 4, world(RigidTransform([0.6, -0.5, 0.08]), RigidTransform([0.7, -0.5, 0.0]),
+                                         RigidTransform([0.6, -0.5, 0.14])))
 
 
 def test_command_noise_drives_the_arm_off_plan_and_records_the_plan(record_diagram, scenario):
@@ -195,8 +206,9 @@ def test_record_teacher_flags(tmp_path):
     proc = run_in_process("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path / "d.h5",
                       "--joint-limit-set", "sideways")
     assert proc.returncode == 2 and "sideways" in proc.stderr and "wrist_down" in proc.stderr
-    proc = run_in_process("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path / "d.h5", "--box-jitter", "0.08")
-    assert proc.returncode == 2 and "box_target_jitter 0.08 m puts the cup into the box's wall" in proc.stderr
+    proc = run_in_process("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path / "d.h5",
+                          "--container-shift", "-0.01")
+    assert proc.returncode == 2 and "--container-shift" in proc.stderr
     assert not (tmp_path / "d.h5").exists()
     proc = run_in_process("record_demonstrations.py", "--num-demos", 1, "--out", tmp_path / "d.h5", "--command-noise", "nan")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr

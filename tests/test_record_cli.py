@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 
 from hmlfd.recording.dataset import OBS_KEYS, ROLLOUT_ONLY_OBS_KEYS, load_demo, read_dataset_info
-from hmlfd.world.predicates import STEP_NAMES
 
 from conftest import SCRIPTS, last_json, run_in_process, run_script
 
 
-def test_summary_json(recorded):
+def test_summary_json(recorded, scenario):
     s = recorded["summary"]
     assert s["succeeded"] == 1 and s["attempted"] >= 1
-    assert set(s["step_success"]) == set(STEP_NAMES) and all(v >= 1 for v in s["step_success"].values())
+    assert sorted(s["step_success"]) == sorted(scenario.task.step_names()) and s["task"] == "task2"
+    assert all(v >= 1 for v in s["step_success"].values())
     assert s["wall_s"] > 0
 
 

@@ -56,7 +56,7 @@ def test_a_replay_diagrams_monitor_scores_steps_by_their_predicates(scenario, ti
     X_tcp = h.plant.CalcRelativeTransform(plant_context, h.plant.world_frame(),
                                           h.plant.GetFrameByName(scenario.station.gripper.tcp_frame, h.gripper))
     assert X_tcp.translation()[2] > scenario.task.lifted_height
-    h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName(scenario.task.cup_model), X_tcp)
+    h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName("cup"), X_tcp)
     Simulator(rd.diagram, context).AdvanceTo(0.15)
     scores = rd.monitor.GetOutputPort("step_success").Eval(rd.monitor.GetMyContextFromRoot(context))
     assert scores.tolist() == [1, -1, -1, -1, -1, -1]

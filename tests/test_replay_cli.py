@@ -13,7 +13,7 @@ from hmlfd.world.scenario import scenario_to_yaml
 
 @pytest.fixture(scope="module")
 def nut_only_scenario(scenario, tmp_path_factory):
-    """task2.yaml with one grasp segment handed to a skill: the nut (the tests' tiny skill)."""
+    """workcell.yaml with one grasp segment handed to a skill: the nut (the tests' tiny skill)."""
     s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm"))
     path = tmp_path_factory.mktemp("scenario") / "task2_nut.yaml"
     path.write_text(scenario_to_yaml(s))
@@ -162,7 +162,7 @@ def test_summarize_counts_passed_steps_per_mode():
 
     records = [record("lstm", [1] * 6, 30.0), record("lstm", [1, 1, 0, -1, -1, -1], 50.0),
                record("lstm", [1, -1, -1, -1, -1, -1], 40.0), record("hierarchical", [1, 1, 1, 1, 1, 0], 60.0)]
-    summary = summarize(records, ["lstm", "hierarchical", "privileged"])
+    summary = summarize(records, ["lstm", "hierarchical", "privileged"], 6)
     assert summary["lstm"]["n"] == 3 and summary["lstm"]["success_rate"] == pytest.approx(1 / 3)
     assert summary["lstm"]["step_success"] == pytest.approx([1.0, 2 / 3, 1 / 3, 1 / 3, 1 / 3, 1 / 3])
     assert summary["lstm"]["mean_sim_time"] == pytest.approx(40.0)

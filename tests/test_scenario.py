@@ -29,7 +29,6 @@ def test_a_scenario_written_before_the_station_split_loads_the_same(tmp_path, sc
     old = tmp_path / "unsplit.yaml"
     old.write_text(flat)
     assert scenario_to_yaml(load_scenario(old)) == scenario_to_yaml(scenario)
-    assert scenario_to_yaml(scenario_from_yaml(flat)) == scenario_to_yaml(scenario)
     old.write_text(flat.replace("gripper:\n", "gripper:\n  grip_typo: 1\n", 1))
     with pytest.raises(HmlfdError, match="grip_typo"):
         load_scenario(old)
@@ -94,16 +93,36 @@ def test_bad_values_are_reported(tmp_path):
     bad.write_text(DEFAULT_SCENARIO.read_text().replace("rate_hz: 10.0", "rate_hz: -1.0"))
     with pytest.raises(HmlfdError, match="rate_hz"):
         load_scenario(bad)
-    bad.write_text(DEFAULT_SCENARIO.read_text().replace("recorder:\n", "  cup_shift: -0.01\nrecorder:\n"))
-    with pytest.raises(HmlfdError, match="demonstrator.cup_shift must be >= 0"):
+    bad.write_text(DEFAULT_SCENARIO.read_text().replace("recorder:\n", "  container_shift: -0.01\nrecorder:\n"))
+    with pytest.raises(HmlfdError, match="demonstrator.container_shift must be >= 0"):
         load_scenario(bad)
     bad.write_text(DEFAULT_SCENARIO.read_text().replace("joint_upper: [3.1416, 0.0,", "joint_upper: [3.1416, -4.0,"))
     with pytest.raises(HmlfdError, match="hierarchy.motion.joint_lower and joint_upper"):
         load_scenario(bad)
-    for old, new, message in (("held_distance: 0.08", "held_distance: 0.0", "task.held_distance must be positive"),
-                              ("self_margin: 0.015", "self_margin: -0.01", "hierarchy.self_margin must be positive")):
+    for old, new, message in (("self_margin: 0.015", "self_margin: -0.01", "hierarchy.self_margin must be positive"),
+                              ("task_file: tasks/task2.yaml", "task_file: tasks/missing.yaml", "task file not found")):
         bad.write_text(DEFAULT_SCENARIO.read_text().replace(old, new))
         with pytest.raises(HmlfdError, match=message):
             load_scenario(bad)
     with pytest.raises(HmlfdError, match="not found"):
         load_scenario(tmp_path / "missing.yaml")
+
+
+def test_a_scenario_from_before_task_files_loads_as_task_2(tmp_path, scenario):
+    """Datasets recorded before task files embed a scenario with task 2 written into it (a task
+    block of cup/nut/box keys, the objects and the welded box in the directives, the box jitter
+    and the cup shift in the demonstrator block): it loads as diagrams/tasks/task2.yaml, with
+    the plant's directives and the teacher's values as they were."""
+    from pathlib import Path
+
+    text = (Path(__file__).parent / "data" / "scenario_before_task_files.yaml").read_text()
+    assert "cup_model: cup" in text and "box_target_jitter" in text and "cup_shift: 0.03" in text
+    old = scenario_from_yaml(text)
+    for key in ("objects", "landmarks", "steps", "lifted_height", "held_distance", "resting_tolerance"):
+        assert getattr(old.task, key) == getattr(scenario.task, key), key
+    assert old.task.step_names() == scenario.task.step_names()
+    assert old.demonstrator.container_shift == 0.03
+    assert [d.add_model.name for d in old.station.directives if d.add_model] == ["table", "ur10", "rg2"]
+    from hmlfd.world.models import station_directives
+
+    assert len(station_directives(old)) == len(station_directives(scenario)) == 9  # the box welded, the cup and the nut

@@ -27,11 +27,10 @@ import numpy as np
 from hmlfd.errors import HmlfdError
 from hmlfd.files import write_text_atomically
 from hmlfd.learning.action_types import RELEASE, action_types, segments
-from hmlfd.recording.dataset import read_dataset_info
+from hmlfd.recording.dataset import read_dataset_info, recorded_names
 
 PLACES_FILE = "places.json"
 PLACES_FORMAT = 1
-OBJECTS = ("cup", "nut")  # the order of object_poses in a recording (recording/dataset.py)
 OPEN_THRESHOLD = 0.001  # m of opening beyond the segment's start that marks the fingers starting to open
 STILL_DISTANCE = 0.10  # m: an object that moved less than this during the carry may be a place's frame
 MIN_DEMOS = 2
@@ -84,7 +83,7 @@ def load_place_skills(library: Path) -> PlaceSkills:
     except (ValueError, KeyError, TypeError) as e:
         raise HmlfdError(f"{path}: not a place skills file ({e}); learn them again with learn_places.py") from e
     for p in skills.places:
-        if len(p.offset) != 3 or not np.all(np.isfinite(p.offset)) or p.frame not in ("world", *OBJECTS):
+        if len(p.offset) != 3 or not np.all(np.isfinite(p.offset)) or p.frame not in ("world", *skills.rest_height):
             raise HmlfdError(f"{path}: place of the {p.object} has a bad frame or offset")
         if p.grasped_at is not None and (len(p.grasped_at) != 3 or not np.all(np.isfinite(p.grasped_at))):
             raise HmlfdError(f"{path}: the grasp before the place of the {p.object} has a bad position")
@@ -104,30 +103,33 @@ def release_onsets(gripper: np.ndarray) -> list[int]:
     return onsets
 
 
-def episode_releases(gripper: np.ndarray, object_poses: np.ndarray):
+def episode_releases(gripper: np.ndarray, object_poses: np.ndarray, objects: tuple):
     """[(held object, {object: position (3,)} at the onset, {object: how far it moved since the
     release or start before (m)}, the held object's position (3,) where the grasp before took it:
-    the last sample before it rose)] for each release of one episode."""
-    positions = {o: np.asarray(object_poses)[:, 7 * i:7 * i + 3] for i, o in enumerate(OBJECTS)}
+    the last sample before it rose)] for each release of one episode whose object_poses hold
+    `objects` (the recording's names, in its order)."""
+    objects = objects
+    positions = {o: np.asarray(object_poses)[:, 7 * i:7 * i + 3] for i, o in enumerate(objects)}
     out, since = [], 0
     for i in release_onsets(gripper):
-        moved = {o: float(np.max(np.linalg.norm(positions[o][since:i + 1] - positions[o][since], axis=1))) for o in OBJECTS}
+        moved = {o: float(np.max(np.linalg.norm(positions[o][since:i + 1] - positions[o][since], axis=1))) for o in objects}
         # the held object moved with the tcp; what it carries (the nut in a cup) moved too, and
         # the carrier is the lower of them
         farthest = max(moved.values())
-        carried = [o for o in OBJECTS if moved[o] >= CARRIED_FRACTION * farthest]
+        carried = [o for o in objects if moved[o] >= CARRIED_FRACTION * farthest]
         held = min(carried, key=lambda o: positions[o][i][2])
         z = positions[held][since:i + 1, 2]
         lifted = np.flatnonzero(z > z[0] + LIFTED)
         grasped_at = positions[held][since + max(int(lifted[0]) - 1, 0) if len(lifted) else since]
-        out.append((held, {o: positions[o][i] for o in OBJECTS}, moved, grasped_at))
+        out.append((held, {o: positions[o][i] for o in objects}, moved, grasped_at))
         since = i
     return out
 
 
 def learn_places(paths: list[Path], max_demos: int | None = None) -> PlaceSkills:
     """The place skills of the successful demonstrations in `paths` (recorded with object poses)."""
-    episodes, rest = [], {o: [] for o in OBJECTS}
+    objects = _common_objects(paths)
+    episodes, rest = [], {o: [] for o in objects}
     for path in paths:
         names = read_dataset_info(path)["demos"]  # in order; a file that is not a dataset fails here, in one line
         with h5py.File(path, "r") as f:
@@ -138,8 +140,8 @@ def learn_places(paths: list[Path], max_demos: int | None = None) -> PlaceSkills
                 if "object_poses" not in obs:
                     raise HmlfdError(f"{path}: {n} has no object_poses (recorded before they were stored); record again")
                 poses = obs["object_poses"][:]
-                episodes.append(episode_releases(obs["gripper"][:], poses))
-                for i, o in enumerate(OBJECTS):
+                episodes.append(episode_releases(obs["gripper"][:], poses, objects))
+                for i, o in enumerate(objects):
                     rest[o].append(poses[0, 7 * i + 2])
     if len(episodes) < MIN_DEMOS:
         raise HmlfdError(f"{len(episodes)} successful demonstration(s) in {', '.join(map(str, paths))}: a place's "
@@ -154,7 +156,7 @@ def learn_places(paths: list[Path], max_demos: int | None = None) -> PlaceSkills
         if len(held) != 1:
             raise HmlfdError(f"release {k + 1} lets go of different objects in different demonstrations ({sorted(held)})")
         obj = held.pop()
-        frames = ["world"] + [o for o in OBJECTS if o != obj and all(e[k][2][o] < STILL_DISTANCE for e in episodes)]
+        frames = ["world"] + [o for o in objects if o != obj and all(e[k][2][o] < STILL_DISTANCE for e in episodes)]
         offsets = {fr: np.array([e[k][1][obj] - (0.0 if fr == "world" else e[k][1][fr]) for e in episodes]) for fr in frames}
         spreads = {fr: float(np.linalg.norm(v.std(axis=0))) for fr, v in offsets.items()}
         best = min(frames, key=spreads.get)
@@ -164,6 +166,15 @@ def learn_places(paths: list[Path], max_demos: int | None = None) -> PlaceSkills
                             grasped.mean(axis=0).round(4).tolist(), grasped.std(axis=0).round(4).tolist()))
     return PlaceSkills(places, {o: round(float(np.mean(v)), 4) for o, v in rest.items()}, len(episodes),
                        ", ".join(map(str, paths)))
+
+
+def _common_objects(paths) -> tuple:
+    """The object names of the recordings (object_poses' order), one task's for all of them."""
+    names = {tuple(recorded_names(path)[0]) for path in paths}
+    if len(names) != 1:
+        raise HmlfdError(f"the files record different objects ({' / '.join(', '.join(n) for n in sorted(names))}): "
+                         "learn each task's places from its own demonstrations")
+    return names.pop()
 
 
 def main(argv=None) -> int:

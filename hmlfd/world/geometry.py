@@ -47,14 +47,20 @@ def object_frames(object_poses: np.ndarray, symmetries: tuple[ObjectSymmetry, ..
 
 
 def box_position(scenario) -> tuple:
-    """The box's origin in the world (m): the workcell's fixed landmark, welded in the scenario."""
-    from hmlfd.world.models import scenario_plant
+    """The box's origin in the world (m): the task's first landmark (task 2: its box) where the
+    task file puts it, as the learner's box_in_tcp input reads it. A landmark drawn per episode
+    has no one position: its recorded landmark_poses say where it was."""
+    from hmlfd.world.models import scenario_plant, task_body
 
-    name = scenario.task.box_model
+    task = scenario.task
+    if not task.landmarks:
+        raise HmlfdError(f"task {task.name!r} has no landmark for the learner's box input")
+    if task.landmarks[0].moves:
+        raise HmlfdError(f"task {task.name!r}: the {task.landmarks[0].name} moves between episodes, so the "
+                         "learner's fixed box input (state input box_in_tcp, anchor box) cannot hold it")
     plant, context = scenario_plant(scenario)
-    if not plant.HasBodyNamed(name):
-        raise HmlfdError(f"the scenario has no body named {name!r} (task.box_model)")
-    return tuple(float(v) for v in plant.EvalBodyPoseInWorld(context, plant.GetBodyByName(name)).translation())
+    X = plant.EvalBodyPoseInWorld(context, task_body(plant, task.landmarks[0].name))
+    return tuple(float(v) for v in X.translation())
 
 
 def left_camera_in_tcp(scenario):

@@ -207,19 +207,16 @@ def load_scenario(path: str | Path, task: str | Path | None = None) -> Scenario:
     if task is not None:
         scenario = with_task(scenario, task)
     elif scenario.task_file and not scenario.task.steps:
-        scenario = with_task(scenario, scenario.task_file)
+        from hmlfd import DIAGRAMS_DIR
+
+        scenario = replace(with_task(scenario, DIAGRAMS_DIR / scenario.task_file), task_file=scenario.task_file)
     check_scenario(scenario, str(path))
     return scenario
 
 
 def with_task(scenario: Scenario, task_file: str | Path) -> Scenario:
-    """The scenario doing the task of `task_file` (relative to diagrams/, or a path)."""
-    from hmlfd import DIAGRAMS_DIR
-
-    path = Path(task_file)
-    if not path.is_absolute() and not path.is_file():
-        path = DIAGRAMS_DIR / path
-    return replace(scenario, task_file=str(task_file), task=load_task(path))
+    """The scenario doing the task of the file `task_file`."""
+    return replace(scenario, task_file=str(task_file), task=load_task(task_file))
 
 
 def add_scenario_arguments(parser) -> None:
