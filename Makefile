@@ -17,10 +17,13 @@ TEST_WORKERS ?= 2
 setup: $(STAMP)
 
 # torch==2.13.0 is the CPU build that lies on these machines' disk; the pin in pyproject.toml
-# keeps pip from pulling a multi-GB CUDA build.
+# keeps pip from pulling a multi-GB CUDA build. robomimic comes without its dependencies: the
+# tests open our datasets with its reader (robomimic.utils.dataset), which needs none of them,
+# and its torchvision pin would pull a CUDA torch.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --disable-pip-version-check -e '.[test,bench,segment]'
+	$(BIN)/pip install --quiet --disable-pip-version-check --no-deps robomimic==0.3.0
 	touch $(STAMP)
 
 demo: $(STAMP)

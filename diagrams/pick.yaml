@@ -16,7 +16,7 @@ station:
   - add_weld:
       parent: table::table
       child: ur10::base_link
-      X_PC: {rotation: !Rpy {deg: [0, 0, 180]}}   # face +x, as in task2.yaml
+      X_PC: {rotation: !Rpy {deg: [0, 0, 180]}}   # face +x, as in workcell.yaml
   - add_model: {name: rg2, file: package://hmlfd/rg2/rg2.sdf}
   - add_weld: {parent: ur10::tool0, child: rg2::rg2_base}
   - add_model: {name: bin, file: package://hmlfd/objects/bin.sdf}

@@ -75,11 +75,10 @@ recorder:
   rate_hz: 10.0
 hierarchy:
   # Replay (hmlfd/replay/hierarchy.py): when the LSTM enters its k-th grasp segment, the grasp
-  # skill of grasp_objects[k] takes over. It looks through the wrist depth camera from
+  # skill of the task's k-th pick (its model's) takes over. It looks through the wrist depth camera from
   # search_height above the support, searching +-search_reach around the tcp; looks again from
   # view_height above the best grasp it found; and the arm executes the grasp it proposes then
   # through IK (motion). Control returns to the LSTM at motion.lift_height.
-  grasp_objects: [cup, nut, cup]
   search_height: 0.45
   search_reach: 0.30
   view_height: 0.25

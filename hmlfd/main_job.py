@@ -1,7 +1,7 @@
 """The main job (`make demo`): the whole pipeline on the embedded default scene, into one report
 folder (default runs/demo/).
 
-  demos      record the demonstrations of task 2 (+ MeshCat HTML of the first)
+  demos      record the demonstrations of the task (task 2, or --task FILE; + MeshCat HTML of the first)
   plots      plot them
   nut_piles  generate nut piles (Algorithm 2) and their grasp labels, on the sparse scene the
              task shows its grasp skills (diagrams/piles_sparse.yaml)
@@ -35,6 +35,7 @@ from hmlfd.cli import ArgumentParser, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import write_text_atomically
 from hmlfd.parallel import add_fanout_arguments
+from hmlfd.world.task import load_task
 
 SCRIPTS = REPO_ROOT / "scripts"
 
@@ -77,19 +78,22 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--quick", action="store_true", help="a small size for a first look in minutes "
                    "(3 demonstrations, a few piles, short training, 2 episodes per mode)")
     p.add_argument("--fresh", action="store_true", help="start over: redo every stage")
+    p.add_argument("--task", type=Path, metavar="FILE", help="the task file (docs/tasks.md; default diagrams/tasks/"
+                   "task2.yaml); a report folder holds one task's run")
     add_fanout_arguments(p, default=2, what="simulation worker processes of each stage")  # the stages inherit RAY_ADDRESS
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line at the end")
     return p
 
 
-def stage_commands(out: Path, size: Size, workers: int) -> list[tuple[str, list[list[str]]]]:
+def stage_commands(out: Path, size: Size, workers: int, task: Path | None = None) -> list[tuple[str, list[list[str]]]]:
     w = ["--workers", str(workers)]
+    t = ["--task", str(task)] if task is not None else []  # for the stages that build the workcell
     demos, skills, policy, privileged = out / "demos.h5", out / "skills", out / "policy", out / "privileged"
     policy_size = (["--encoder-epochs", str(size.encoder_epochs)] if size.encoder_epochs else []) + (
         ["--sequence-epochs", str(size.sequence_epochs)] if size.sequence_epochs else [])
     return [
         ("demos", [["record_demonstrations.py", "--num-demos", str(size.demos), "--seed", "0", "--out", str(demos),
-                    "--html", str(out / "demo.html"), "--overwrite", *TEACHER, *w, "--json"]]),
+                    "--html", str(out / "demo.html"), "--overwrite", *TEACHER, *t, *w, "--json"]]),
         ("plots", [["plot_demonstrations.py", "--data", str(demos), "--out", str(out / "plots")]]),
         ("nut_piles", [["generate_piles.py", "--object", "nut", "--num-piles", str(size.nut_piles), "--seed", "10000",
                         *TASK_PILES, "--out", str(out / "piles" / "nut.h5"), "--overwrite", "--figure",
@@ -107,11 +111,11 @@ def stage_commands(out: Path, size: Size, workers: int) -> list[tuple[str, list[
         ("evaluate", [["evaluate_policy.py", "--policy", str(policy), "--skills", str(skills), "--privileged-policy",
                        str(privileged), "--modes", "scripted,lstm,hierarchical,privileged", "--episodes",
                        str(size.episodes), "--seed", str(EVAL_SEED), "--out", str(out / "evaluation.json"),
-                       "--figure", str(out / "plots" / "evaluation.png"), *w, "--json"]]),
+                       "--figure", str(out / "plots" / "evaluation.png"), *t, *w, "--json"]]),
         ("replay", [["replay.py", "--policy", str(policy), "--skills", str(skills), "--seed", str(EVAL_SEED),
-                     "--html", str(out / "replay.html"), "--json"]]),
+                     "--html", str(out / "replay.html"), *t, "--json"]]),
         ("diagrams", [["draw_diagrams.py", "--out-dir", str(out / "diagrams"), "--policy", str(policy),
-                       "--skills", str(skills), "--dot-optional"]]),
+                       "--skills", str(skills), *t, "--dot-optional"]]),
     ]
 
 
@@ -173,6 +177,7 @@ def summarize(out: Path, size_name: str, stages: dict) -> dict:
     policy = result("policy")
     return {
         "size": size_name,
+        "task": result("demos").get("task", "task2"),
         "out": str(out),
         "wall_s": {name: s["wall_s"] for name, s in stages.items()},
         "total_wall_s": round(sum(s["wall_s"] for s in stages.values()), 1),
@@ -202,15 +207,21 @@ def main(argv=None) -> int:
     for folder in (marks, out / "piles", out / "plots", out / "skills", out / "diagrams"):
         folder.mkdir(exist_ok=True)  # the scripts write into existing folders only
     size_mark = marks / "size.json"
-    earlier = json.loads(size_mark.read_text()).get("size") if size_mark.exists() else size_name
+    before = json.loads(size_mark.read_text()) if size_mark.exists() else {"size": size_name}
+    earlier = before.get("size")
     if earlier != size_name and not args.fresh:
         raise HmlfdError(f"{out} holds a {earlier} run; pass --fresh or another --out")
+    task = str(args.task.resolve()) if args.task else None
+    if args.task:
+        load_task(args.task)  # a bad task file fails here, in one line, before any stage or mark is touched
+    if before.get("task") != task and (marks / "demos.json").exists() and not args.fresh:
+        raise HmlfdError(f"{out} holds a run of another task; pass --fresh or another --out")
     if args.fresh:
         for mark in marks.glob("*.json"):
             mark.unlink()
-    write_text_atomically(size_mark, json.dumps({"size": size_name}) + "\n")
+    write_text_atomically(size_mark, json.dumps({"size": size_name, "task": task}) + "\n")
     stages = {}
-    plan = stage_commands(out, size, args.workers)
+    plan = stage_commands(out, size, args.workers, args.task)
     start = time.perf_counter()
     for k, (name, commands) in enumerate(plan):
         mark = marks / f"{name}.json"

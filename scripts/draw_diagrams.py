@@ -8,17 +8,17 @@ import subprocess
 import sys
 from pathlib import Path
 
-from hmlfd import DEFAULT_SCENARIO, DIAGRAMS_DIR
+from hmlfd import DIAGRAMS_DIR
 from hmlfd.cli import ArgumentParser, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import atomic_output, write_text_atomically
 from hmlfd.recording.episode import build_record_diagram
-from hmlfd.world.scenario import load_scenario
+from hmlfd.world.scenario import add_scenario_arguments, scenario_from_args
 
 
 def main(argv=None):
     p = ArgumentParser(prog="draw_diagrams.py", description=__doc__)
-    p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO)
+    add_scenario_arguments(p)
     p.add_argument("--out-dir", type=Path, default=DIAGRAMS_DIR)
     p.add_argument("--depth", type=int, default=1, help="how many levels of subdiagrams to open (default 1)")
     p.add_argument("--policy", type=Path, help="policy bundle: also draw the replay diagram")
@@ -26,7 +26,7 @@ def main(argv=None):
     p.add_argument("--dot-optional", action="store_true",
                    help="without Graphviz, write the .dot files, warn, and succeed (the main job does this)")
     args = p.parse_args(argv)
-    scenario = load_scenario(args.scenario)
+    scenario = scenario_from_args(args)
     rd = build_record_diagram(scenario)
     pictures = {"record_diagram": rd.diagram.GetGraphvizString(max_depth=args.depth),
                 "station_diagram": rd.station.GetGraphvizString(max_depth=1)}

@@ -34,12 +34,13 @@ def test_place_skills_are_learned_from_the_demonstrations_release_segments(three
     assert summary["demos"] == 3 and [p["object"] for p in summary["places"]] == ["cup", "nut", "cup"]
     assert [(p.object, p.frame) for p in places] == [("cup", "world"), ("nut", "cup"), ("cup", "world")]
     task = scenario.task
-    box_xy = np.array([0.6, -0.5])  # where task2.yaml welds the box
-    assert np.all(np.abs(np.array(places[0].offset[:2]) - box_xy) < task.box_inner_half_size)
+    box_xy = np.array([0.6, -0.5])  # where tasks/task2.yaml puts the box
+    assert np.all(np.abs(np.array(places[0].offset[:2]) - box_xy) < 0.10)  # the box's opening (models/objects/box.shape.yaml)
     assert places[0].offset[2] < 0.05  # let go just above the box's floor
     # the nut over the cup's axis, above its rim
     assert np.hypot(*places[1].offset[:2]) < 0.01
-    assert task.cup_height < places[1].offset[2] < task.cup_height + 0.06
+    cup_height = 0.10  # models/objects/cup.shape.yaml
+    assert cup_height < places[1].offset[2] < cup_height + 0.06
     assert places[1].spreads["cup"] < places[1].spreads["world"]
 
 

@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 import pytest
 
-from hmlfd.recording.dataset import OBS_KEYS, ROLLOUT_ONLY_OBS_KEYS, load_demo, read_dataset_info
+from hmlfd.recording.dataset import OBS_KEYS, POSE_KEYS, ROLLOUT_ONLY_OBS_KEYS, load_demo, read_dataset_info
 
 from conftest import SCRIPTS, last_json, run_in_process, run_script
 
@@ -38,6 +38,8 @@ def test_dataset_schema_and_dtypes(recorded, scenario):
                 assert key not in demo["obs"]
                 continue
             ds = demo["obs"][key]
+            if key in POSE_KEYS:  # 7 per object (landmark) of the task: task 2's cup and nut, its box
+                shape = (7 * {"object_poses": 2, "landmark_poses": 1}[key],)
             assert ds.shape == (n,) + shape and ds.dtype == dtype, key
         assert demo.attrs["source"] == "demonstration"
         assert demo["obs"]["rgb_left"].compression == "gzip"
@@ -147,9 +149,9 @@ def test_workers_give_the_same_dataset(recorded, tmp_path):
 def test_failed_attempts_are_reported_and_retried(tmp_path):
     from hmlfd import DEFAULT_SCENARIO
 
-    unreachable = tmp_path / "far_cup.yaml"
-    unreachable.write_text(DEFAULT_SCENARIO.read_text().replace(
-        "cup_region: {low: [0.50, -0.15], high: [0.80, 0.15]}", "cup_region: {low: [2.0, 2.0], high: [2.1, 2.1]}"))
+    # the teacher's joint limits turn the shoulder away from the table: no grasp is reachable
+    unreachable = tmp_path / "backwards.yaml"
+    unreachable.write_text(DEFAULT_SCENARIO.read_text().replace("    lower: [-3.1416,", "    lower: [2.5,"))
     out = tmp_path / "old.h5"
     out.write_bytes(b"an older file that --overwrite replaces only once an episode is ready")
     before = out.read_bytes()

@@ -125,4 +125,4 @@ def test_a_scenario_from_before_task_files_loads_as_task_2(tmp_path, scenario):
     assert [d.add_model.name for d in old.station.directives if d.add_model] == ["table", "ur10", "rg2"]
     from hmlfd.world.models import station_directives
 
-    assert len(station_directives(old)) == len(station_directives(scenario)) == 9  # the box welded, the cup and the nut
+    assert len(station_directives(old)) == len(station_directives(scenario)) == 10  # the station's 6, the box and its weld, the cup, the nut

@@ -28,16 +28,15 @@ from pydrake.systems.framework import LeafSystem
 
 from hmlfd.errors import HmlfdError
 from hmlfd.kinematics.poses import quaternion_matrices
-from hmlfd.world.geometry import OBJECTS, POSE_SIZE, ObjectSymmetry, object_frames, object_symmetries
+from hmlfd.world.geometry import POSE_SIZE, ObjectSymmetry, object_frames, object_symmetries
 
 PER_OBJECT = 9
-PRIVILEGED_FEATURES = PER_OBJECT * len(OBJECTS)
 
 
 def privileged_features(object_poses: np.ndarray, ee_pose: np.ndarray, symmetries: tuple[ObjectSymmetry, ...],
                         box) -> np.ndarray:
-    """(T, 14) true poses (xyz + wxyz per object), (T, 7) tcp poses, the objects' symmetries and
-    the box's position (3) -> (T, 18) features (see the module's docstring)."""
+    """(T, 7 x objects) true poses (xyz + wxyz per object), (T, 7) tcp poses, the objects'
+    symmetries and the box's position (3) -> (T, 9 x objects) features (see the module's docstring)."""
     poses, ee = np.asarray(object_poses, dtype=np.float64), np.asarray(ee_pose, dtype=np.float64)
     if poses.ndim != 2 or poses.shape[1] != POSE_SIZE * len(symmetries) or not np.all(np.isfinite(poses)):
         raise HmlfdError(f"object poses must be a finite (T, {POSE_SIZE * len(symmetries)}) array, got {poses.shape}")
@@ -62,15 +61,16 @@ def privileged_features(object_poses: np.ndarray, ee_pose: np.ndarray, symmetrie
 
 
 class PrivilegedFeatureSystem(LeafSystem):
-    """object_poses (14, the station's true poses), ee_pose (7) -> features (18). Diagnostic only."""
+    """object_poses (7 per object: the station's true poses), ee_pose (7) -> features (9 per
+    object). `objects`: their models, in the port's order. Diagnostic only."""
 
-    def __init__(self, box):
+    def __init__(self, box, objects: tuple):
         super().__init__()
-        self._symmetries = object_symmetries()
+        self._symmetries = object_symmetries(tuple(objects))
         self._box = np.asarray(box, dtype=np.float64)
-        self.DeclareVectorInputPort("object_poses", POSE_SIZE * len(OBJECTS))
+        self.DeclareVectorInputPort("object_poses", POSE_SIZE * len(objects))
         self.DeclareVectorInputPort("ee_pose", POSE_SIZE)
-        self.DeclareVectorOutputPort("features", PRIVILEGED_FEATURES, self._calc)
+        self.DeclareVectorOutputPort("features", PER_OBJECT * len(objects), self._calc)
 
     def _calc(self, context, output):
         poses, ee = self.get_input_port(0).Eval(context), self.get_input_port(1).Eval(context)

@@ -33,7 +33,7 @@ from torch import nn
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.action_types import ACTION_TYPE_NAMES
 from hmlfd.learning.encoder import FEATURES
-from hmlfd.learning.privileged import PER_OBJECT, PRIVILEGED_FEATURES
+from hmlfd.learning.privileged import PER_OBJECT
 from hmlfd.learning.robot_state import STATE_SIZES
 
 MODES = ("segmentation", "controller", "combined")
@@ -42,7 +42,7 @@ STD_FLOOR = 1e-3  # rad, m or feature units
 JOINT_TARGETS = ("offset", "absolute", "tcp")
 ANCHORS = ("cup", "nut", "box")
 LOCATED_SIZE = 4  # per located object: xyz in the tcp frame and the in-view logit
-OBSERVATIONS = {"vision": FEATURES, "privileged": PRIVILEGED_FEATURES}
+OBSERVATIONS = ("vision", "privileged")
 
 
 @dataclass(frozen=True)
@@ -76,6 +76,9 @@ class RecurrentConfig:
     # process std); ()
     # when the LSTM reads the head's sightings as they are
     memory: tuple = ()
+    # the models of the recording's objects, in the order of its object_poses (task 2: the cup's,
+    # the nut's): the privileged features have PER_OBJECT numbers for each
+    objects: tuple = ("cup", "nut")
 
     def __post_init__(self):
         object.__setattr__(self, "state_inputs", tuple(self.state_inputs))  # a saved config holds a list
@@ -83,6 +86,7 @@ class RecurrentConfig:
         object.__setattr__(self, "anchors", tuple(self.anchors))
         object.__setattr__(self, "camera", tuple(float(v) for v in self.camera))
         object.__setattr__(self, "memory", tuple(float(v) for v in self.memory))
+        object.__setattr__(self, "objects", tuple(self.objects))
         if self.mode not in MODES:
             raise HmlfdError(f"unknown recurrent mode {self.mode!r} (choose from {', '.join(MODES)})")
         unknown = [k for k in self.state_inputs if k not in STATE_SIZES]
@@ -119,7 +123,8 @@ class RecurrentConfig:
 
     @property
     def feature_dim(self) -> int:
-        return OBSERVATIONS[self.observation] + LOCATED_SIZE * self.located
+        observed = PER_OBJECT * len(self.objects) if self.observation == "privileged" else FEATURES
+        return observed + LOCATED_SIZE * self.located
 
     @property
     def input_dim(self) -> int:

@@ -20,7 +20,8 @@ def policy_inputs(recurrent: RecurrentConfig, encoder, obs: dict, rate_hz: float
     the observation's features (visual, plus located objects, or the privileged ones), then the
     robot state (its gripper events from the recording's `actions`)."""
     if recurrent.observation == "privileged":
-        features = privileged_features(obs["object_poses"], obs["ee_pose"], object_symmetries(), recurrent.box)
+        features = privileged_features(obs["object_poses"], obs["ee_pose"], object_symmetries(recurrent.objects),
+                                      recurrent.box)
     else:
         features = encode_frames(encoder, obs["rgb_left"], obs["rgb_right"])
         if recurrent.located:

@@ -32,7 +32,7 @@ from hmlfd.learning.encoder import ENCODER_PRESETS, StereoDepthEncoder
 from hmlfd.learning.encoder_training import location_errors, reconstruction_rmse_m, train_encoder
 from hmlfd.learning.object_memory import ObjectMemory
 from hmlfd.learning.offline_evaluation import evaluate, summary_lines, write_figures
-from hmlfd.world.geometry import OBJECTS, box_position, left_camera_in_tcp, stereo_geometry
+from hmlfd.world.geometry import box_position, left_camera_in_tcp, stereo_geometry
 from hmlfd.learning.recipe import CHOICES, RECIPES, TrainingConfig, load_training_config, with_overrides
 from hmlfd.learning.recurrent import PolicyEnsemble, PolicyNormalization, RecurrentConfig
 from hmlfd.learning.sequences import policy_inputs, sequence_batch, train_recurrent
@@ -99,7 +99,8 @@ def train_policy(paths, out_dir, config: TrainingConfig = TrainingConfig(), enco
         _require_object_poses(demos, "locating objects")
         camera = left_camera_in_tcp(scenario)
     kinematics = Ur10Kinematics.from_scenario(scenario) if config.joint_target == "tcp" else None
-    recurrent = replace(recurrent_config(config), box=box_position(scenario))
+    objects = tuple(scenario.task.model_of(name) for name in scenario.task.object_names)  # object_poses' order
+    recurrent = replace(recurrent_config(config), box=box_position(scenario), objects=objects)
     if camera is not None:  # the LSTM reads what the locating head finds, in the tcp frame
         recurrent = replace(recurrent, located=encoder_cfg.locate_objects,
                             camera=tuple(camera[0].GetAsMatrix4().ravel()))
@@ -112,7 +113,7 @@ def train_policy(paths, out_dir, config: TrainingConfig = TrainingConfig(), enco
         recurrent = replace(recurrent, memory=memory.to_vector())
         print("object memory: prior " + ", ".join(
             f"{name} at {np.round(m, 2).tolist()} +- {100 * s:.0f} cm"
-            for name, m, s in zip(OBJECTS, memory.prior_mean, memory.prior_std)))
+            for name, m, s in zip(scenario.task.object_names, memory.prior_mean, memory.prior_std)))
     recurrent.check_sources()
     if encoder is not None and config.encoder_epochs:
         encoder_losses = train_encoder(encoder, train, config, camera)

@@ -235,7 +235,7 @@ def add_learned_controller(builder: DiagramBuilder, bundle: PolicyBundle, name: 
     controller = builder.AddNamedSystem(f"{name}_controller", CombinedLstmControllerSystem(bundle, filter_window))
     rc = bundle.config.recurrent
     if rc.observation == "privileged":
-        encoder = builder.AddNamedSystem(f"{name}_privileged_features", PrivilegedFeatureSystem(rc.box))
+        encoder = builder.AddNamedSystem(f"{name}_privileged_features", PrivilegedFeatureSystem(rc.box, rc.objects))
         # the gripper's own pose, to see the objects from: the caller feeds ee_pose once, to both
         ee_pose = builder.AddNamedSystem(f"{name}_ee_pose", PassThrough(7))
         builder.Connect(ee_pose.get_output_port(), controller.GetInputPort("ee_pose"))

@@ -124,7 +124,9 @@ def grasp_motion_problem(m: GraspMotionConfig, block: str) -> str | None:
 class HierarchyConfig:
     """The hierarchy of replay: which grasp skill takes each grasp segment, and how it moves."""
 
-    grasp_objects: list[str] = field(default_factory=lambda: ["cup", "nut", "cup"])  # skill per grasp segment, in order
+    # the grasp skill (a model's) of each grasp segment, in order; loading a task sets it to the
+    # models of the task's picks (world/scenario.py with_task)
+    grasp_objects: list[str] = field(default_factory=list)
     search_height: float = 0.45  # m of the tcp above the support for the wide first look
     search_reach: float = 0.30  # m around the tcp (x and y) that the first look searches
     view_height: float = 0.25  # m of the tcp above the support for the close look the grasp comes from
@@ -215,8 +217,12 @@ def load_scenario(path: str | Path, task: str | Path | None = None) -> Scenario:
 
 
 def with_task(scenario: Scenario, task_file: str | Path) -> Scenario:
-    """The scenario doing the task of the file `task_file`."""
-    return replace(scenario, task_file=str(task_file), task=load_task(task_file))
+    """The scenario doing the task of the file `task_file`; the hierarchy's grasp skills are those of
+    the task's picks, in order (their models: task 2's cup, nut, cup)."""
+    task = load_task(task_file)
+    grasps = [task.model_of(s.pick) for s in task.steps if s.pick]
+    return replace(scenario, task_file=str(task_file), task=task,
+                   hierarchy=replace(scenario.hierarchy, grasp_objects=grasps))
 
 
 def add_scenario_arguments(parser) -> None:

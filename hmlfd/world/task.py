@@ -360,6 +360,8 @@ def task_directives(task: Task) -> list:
     from pydrake.common.yaml import yaml_load_typed
     from pydrake.multibody.parsing import ModelDirectives
 
+    if not task.objects and not task.landmarks:  # a station without a task (the pick from a pile)
+        return []
     lines = ["directives:"]
     for lm in task.landmarks:
         lines.append(f"- add_model: {{name: {lm.name}, file: 'package://hmlfd/objects/{lm.model}.sdf'}}")
