@@ -12,4 +12,3 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 MODELS_DIR = REPO_ROOT / "models"
 DIAGRAMS_DIR = REPO_ROOT / "diagrams"
 DEFAULT_SCENARIO = DIAGRAMS_DIR / "workcell.yaml"
-DEFAULT_TASK = DIAGRAMS_DIR / "tasks" / "task2.yaml"

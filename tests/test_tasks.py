@@ -24,10 +24,10 @@ from hmlfd.world.task import load_task
 
 TASK_FILES = sorted((DIAGRAMS_DIR / "tasks").glob("*.yaml"))
 
-# A task of the documented format that the repository does not hold: the nut set down on the
-# table beside where it starts, then the cup into the box (the test writes it to a temporary file).
+# A task of the documented format that the repository does not hold: the nut onto a tray, the
+# cup into the box, and the nut back onto the table (the test writes it to a temporary file).
 NEW_TASK = """\
-name: nut_aside
+name: nut_on_tray
 objects:
 - name: nut
   model: nut
@@ -39,14 +39,21 @@ landmarks:
 - name: box
   model: box
   xy: [0.6, -0.5]
+- name: tray
+  model: tray
+  xy: [0.40, -0.25]
 steps:
+- pick: nut
+- place: nut
+  onto: tray
+  jitter: 0.03
+- pick: cup
+- place: cup
+  into: box
 - pick: nut
 - place: nut
   onto: table
   region: {low: [0.40, 0.15], high: [0.50, 0.25]}
-- pick: cup
-- place: cup
-  into: box
 """
 
 
@@ -89,22 +96,23 @@ def test_a_moving_landmark_stands_where_the_episode_draws_it_and_stays(tmp_path)
 
 
 def test_a_task_file_not_in_the_repository_records_evaluates_and_plots(tmp_path):
-    task_file = tmp_path / "nut_aside.yaml"
+    task_file = tmp_path / "nut_on_tray.yaml"
     task_file.write_text(NEW_TASK)
     demos = tmp_path / "demos.h5"
     proc = run_script("record_demonstrations.py", "--task", task_file, "--num-demos", 2, "--seed", 0,
                       "--out", demos, "--json", check=True)
     summary = last_json(proc.stdout)
-    assert summary["succeeded"] == 2 and summary["task"] == "nut_aside"
-    assert sorted(summary["step_success"]) == sorted(["pick_nut", "place_nut_on_table", "pick_cup", "place_cup_in_box"])
+    assert summary["succeeded"] == 2 and summary["task"] == "nut_on_tray"
+    names = ["pick_nut", "place_nut_on_tray", "pick_cup", "place_cup_in_box", "pick_nut", "place_nut_on_table"]
+    assert sorted(summary["step_success"]) == sorted(set(names))
     with h5py.File(demos, "r") as f:
         data = f["data"]
-        assert data.attrs["env"] == "hmlfd-nut_aside"
+        assert data.attrs["env"] == "hmlfd-nut_on_tray"
         assert [n.decode() for n in data.attrs["objects"]] == ["nut", "cup"]
-        assert [n.decode() for n in data.attrs["landmarks"]] == ["box"]
+        assert [n.decode() for n in data.attrs["landmarks"]] == ["box", "tray"]
         demo = data["demo_0"]
-        assert demo.attrs["step_success"].tolist() == [1, 1, 1, 1]
-        assert demo["obs/object_poses"].shape[1] == 14 and demo["obs/landmark_poses"].shape[1] == 7
+        assert demo.attrs["step_success"].tolist() == [1] * 6
+        assert demo["obs/object_poses"].shape[1] == 14 and demo["obs/landmark_poses"].shape[1] == 14
     opened = robomimic_sequences(demos, ("ee_pose", "joints", "gripper", "object_poses", "landmark_poses"),
                                  ("rgb_left",))
     assert opened["obs"]["object_poses"].shape[-1] == 14 and opened["obs"]["rgb_left"].shape[-3:] == (128, 128, 3)
@@ -112,7 +120,7 @@ def test_a_task_file_not_in_the_repository_records_evaluates_and_plots(tmp_path)
     proc = run_script("evaluate_policy.py", "--task", task_file, "--modes", "scripted", "--episodes", 1,
                       "--out", out, "--figure", tmp_path / "evaluation.png", "--json", check=True)
     document = last_json(proc.stdout)
-    assert document["task"] == "nut_aside" and len(document["step_names"]) == 4
+    assert document["task"] == "nut_on_tray" and document["step_names"] == names
     assert document["modes"]["scripted"]["success_rate"] == 1.0 and (tmp_path / "evaluation.png").stat().st_size > 0
     proc = run_script("plot_demonstrations.py", "--data", demos, "--out", tmp_path / "plots", check=True)
     assert (tmp_path / "plots" / "ee_paths_3d.png").stat().st_size > 0
@@ -200,7 +208,8 @@ BAD_TASKS = {
   into: box
 """), "lies in the cup: no top-down grasp reaches it"),
     "a step with neither pick nor place": (NEW_TASK.replace("- pick: cup\n", "- into: box\n"), "needs exactly one of pick"),
-    "a task that ends holding an object": (NEW_TASK.replace("- place: cup\n  into: box\n", ""), "leaves the cup in the gripper"),
+    "a task that ends holding an object": (NEW_TASK[:NEW_TASK.rindex("- place: nut")], "leaves the nut in the gripper"),
+    "a place onto a container's rim": (NEW_TASK.replace("onto: tray", "onto: box"), "nothing stands on its rim"),
 }
 
 
@@ -245,3 +254,30 @@ def test_a_task_file_round_trips_through_a_dataset(tmp_path):
     scenario = load_scenario(DEFAULT_SCENARIO, DIAGRAMS_DIR / "tasks" / "two_nuts.yaml")
     again = scenario_from_yaml(scenario_to_yaml(scenario))
     assert again.task == scenario.task and scenario_to_yaml(again) == scenario_to_yaml(scenario)
+
+
+def test_the_predicate_monitor_records_a_step_reached_out_of_order(scenario):
+    """With no step index to follow (a learned policy's episode), a later step whose predicate
+    holds is scored even though an earlier one never passed: with the cup standing in the box
+    from the start, step 2 passes and step 1 (never seen held) is scored failed."""
+    from pydrake.systems.framework import DiagramBuilder
+
+    from hmlfd.recording.episode import add_task_monitor
+    from hmlfd.world.station import build_station
+
+    builder = DiagramBuilder()
+    station = builder.AddSystem(build_station(scenario))
+    monitor = add_task_monitor(builder, station, scenario)
+    diagram = builder.Build()
+    context = diagram.CreateDefaultContext()
+    station_context = station.GetMyMutableContextFromRoot(context)
+    set_robot_at_home(station, station_context, scenario)
+    station.GetInputPort("joint_command").FixValue(station_context, scenario.station.arm.home)
+    station.GetInputPort("gripper_command").FixValue(station_context, [scenario.station.gripper.max_opening])
+    plant = station_handles(station, scenario).plant
+    plant_context = plant.GetMyMutableContextFromRoot(context)
+    set_episode_world(plant, plant_context, scenario.task, sample_episode(scenario, 1))
+    plant.SetFreeBodyPose(plant_context, task_body(plant, "cup"), RigidTransform([0.6, -0.5, 0.0105]))
+    Simulator(diagram, context).AdvanceTo(0.25)
+    scores = monitor.GetOutputPort("step_success").Eval(monitor.GetMyContextFromRoot(context))
+    assert scores.tolist() == [0, 1, -1, -1, -1, -1]

@@ -74,8 +74,8 @@ class ScriptedDemonstrator(LeafSystem):
     """Inputs: joints (6), body_poses (abstract). Outputs: joint_command (6, rad: the plan),
     driven_joint_command (6, rad: the plan plus the DART-style perturbation, what drives the
     arm; equal to joint_command when demonstrator.command_noise is 0), gripper_command (1, m),
-    step_index (1: 0..steps-1, the task's number of steps when done), status (1: 0 running, 1 done, -1 failed), deviation (1,
-    expert mode: rad off the current move's path), plan_ahead (PLAN_AHEAD_TICKS x 8: the
+    step_index (1: 0..steps-1, the task's number of steps when done), status (1: 0 running, 1 done,
+    -1 failed), deviation (1, expert mode: rad off the current move's path), plan_ahead (PLAN_AHEAD_TICKS x 8: the
     current move at the next recorder ticks, see plan_ahead). The plan lives
     in the context's abstract state; set the episode's randomness with `set_episode` before
     simulating."""

@@ -104,8 +104,9 @@ def kept_inside(plant, plant_context, task: Task, container: str, offset: np.nda
     X_WH = plant.EvalBodyPoseInWorld(plant_context, task_body(plant, holder))
     p_H = X_WH.inverse() @ plant.EvalBodyPoseInWorld(plant_context, task_body(plant, container)).translation()
     d_H = X_WH.rotation().inverse() @ offset
-    opening = load_shape(task.model_of(holder)).opening
-    limit = opening.extent - load_shape(task.model_of(container)).outline.extent - CONTACT_SLACK
+    shape = load_shape(task.model_of(holder))
+    area = shape.opening or shape.outline  # what it stands in, or on
+    limit = area.extent - load_shape(task.model_of(container)).outline.extent - CONTACT_SLACK
     for i in (0, 1):
         if abs(p_H[i] + d_H[i]) > limit:
             d_H[i] = -d_H[i]

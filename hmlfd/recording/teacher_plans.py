@@ -123,9 +123,10 @@ class PhasePlanner:
         elif step.drop:  # above the target's rim, on its axis
             shape = load_shape(self.d._task.model_of(where))
             p = self.pose(where) @ np.array([0.0, 0.0, shape.height + self.cfg.drop_clearance])
-        else:  # onto the target's floor, at the episode's spot
+        else:  # onto the target's floor (into) or its top (onto), at the episode's spot
             shape = load_shape(self.d._task.model_of(where))
-            p = self.pose(where) @ np.array([*self.spec.place_targets[k], shape.floor + self.cfg.place_clearance])
+            surface = shape.floor if step.into else shape.height
+            p = self.pose(where) @ np.array([*self.spec.place_targets[k], surface + self.cfg.place_clearance])
         X_WTarget = RigidTransform(RotationMatrix.MakeZRotation(yaw), np.ravel(p))
         X_release = X_WTarget @ X_OTcp
         q_release = self.ik(X_release, self.last.q1, f"release over the {where}")

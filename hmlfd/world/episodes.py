@@ -19,8 +19,8 @@ class EpisodeSpec:
     seed: int
     object_poses: tuple  # per task object, in the task's order: (x, y, yaw) on the table
     landmark_poses: tuple  # per landmark: (x, y, yaw)
-    # per step: an `into` place's spot, (dx, dy) from the target's middle in its frame; an
-    # `onto: table` place's spot, (x, y); () for a pick or a drop
+    # per step: an `into` or `onto` place's spot, (dx, dy) from the target's middle in its frame;
+    # an `onto: table` place's spot, (x, y); () for a pick or a drop
     place_targets: tuple
     joint_limit_set: int
     speed_fraction: float
@@ -55,7 +55,7 @@ def sample_episode(scenario: Scenario, seed: int) -> EpisodeSpec:
     for k, s in enumerate(task.steps):
         if k in table_spots:
             targets.append(table_spots[k])
-        elif s.kind == PLACE and s.into and not s.drop:
+        elif s.kind == PLACE and not s.drop:
             targets.append(tuple(float(v) for v in teacher.uniform(-s.jitter, s.jitter, 2)))
         else:
             targets.append(())

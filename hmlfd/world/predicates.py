@@ -45,7 +45,11 @@ def relation_holds(task: Task, step: Step, poses: dict) -> bool:
                     for lm in task.landmarks)
         on_table = abs(X_O.translation()[2]) < task.resting_tolerance
         return bool(clear and on_table and is_upright(X_O, task.upright_tolerance_deg))
-    X_T, target = poses[step.into], load_shape(task.model_of(step.into))
+    X_T, target = poses[step.target], load_shape(task.model_of(step.target))
+    if step.onto:  # standing upright on the target's top, its origin over it
+        p = X_T.inverse() @ X_O.translation()
+        on_top = abs(p[2] - target.height) < task.resting_tolerance
+        return bool(target.outline.contains(p) and on_top and is_upright(X_O, task.upright_tolerance_deg))
     if step.drop:  # anywhere inside, at any tilt: its middle within the opening, below the rim
         p = (X_T.inverse() @ (X_O @ located_at(model))).ravel()
         return bool(target.opening.contains(p) and 0.0 < p[2] < target.height)
@@ -57,11 +61,13 @@ def relation_holds(task: Task, step: Step, poses: dict) -> bool:
 
 def support_height(task: Task, k: int, name: str, poses: dict) -> float:
     """Height (m) of the surface object `name` rests on before step k: the floor of what it was
-    placed into, or the table."""
+    placed into, the top of what it was placed onto, or the table."""
     target = task.support(k, name)
     if target == TABLE:
         return 0.0
-    return float(poses[target].translation()[2]) + load_shape(task.model_of(target)).floor
+    shape = load_shape(task.model_of(target))
+    on_top = task.steps[task.standing(k)[name]].onto
+    return float(poses[target].translation()[2]) + (shape.height if on_top else shape.floor)
 
 
 def step_passed(task: Task, k: int, poses: dict) -> bool:

@@ -65,8 +65,9 @@ class Step:
     into: inside a landmark or an object with an opening (its shape file says). Placed, the object
       stands upright on the target's floor, the teacher's spot drawn within +-jitter of its
       middle; with `drop: true` it is let go above the rim and lies inside at any tilt.
-    onto: table: standing upright on the table, clear of every landmark, the teacher's spot
-      drawn in `region`.
+    onto: a landmark or an object with a flat top (no opening, wider than what goes on it):
+      standing upright on its top, the teacher's spot within +-jitter of its middle; or onto:
+      table: standing upright on the table, clear of every landmark, the spot drawn in `region`.
     """
 
     pick: str = ""
@@ -325,8 +326,14 @@ def check_task(task: Task, where: str) -> None:
             if not s.drop and room < s.jitter:
                 bad(f"{where_step}: the {s.place} with jitter {s.jitter} m does not fit into the {s.into}")
         elif s.onto != TABLE:
-            bad(f"{where_step}: onto takes the table only (onto: table); nothing our models hold stands on "
-                f"another (docs/tasks.md)")
+            shape = load_shape(task.model_of(s.onto))
+            if shape.opening is not None:
+                bad(f"{where_step}: the {s.onto} is a container, nothing stands on its rim (into: {s.onto})")
+            room = shape.outline.extent - load_shape(task.model_of(s.place)).outline.extent
+            if room < s.jitter:
+                bad(f"{where_step}: the {s.place} with jitter {s.jitter} m does not fit onto the {s.onto}")
+            if s.region is not None:
+                bad(f"{where_step}: a region is for onto: table (onto the {s.onto}: jitter)")
         elif s.region is None:
             bad(f"{where_step}: onto: table needs a region")
         else:
