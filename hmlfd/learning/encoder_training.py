@@ -37,8 +37,11 @@ class EncoderObjective(torch.nn.Module):
 
 
 def location_targets(demo, encoder_cfg, camera) -> np.ndarray:
-    """(T, objects * 4): each object's position in the left camera's frame (m) and whether it is in view."""
-    positions, in_view = object_locations(demo.obs["ee_pose"], demo.obs["object_poses"], *camera)
+    """(T, objects * 4): each located object's position in the left camera's frame (m) and whether
+    it is in view. `camera`: (X_TcpCamera, tan of half the field of view, the recording's object
+    models in order)."""
+    n = encoder_cfg.locate_objects
+    positions, in_view = object_locations(demo.obs["ee_pose"], demo.obs["object_poses"][:, :7 * n], *camera)
     return np.concatenate([positions, in_view[..., None]], axis=-1).reshape(len(demo), -1)[:, :4 * encoder_cfg.locate_objects]
 
 
@@ -101,7 +104,8 @@ def location_errors(encoder: StereoDepthEncoder, demos, camera, batch: int = 128
     diagnostic tolerates least: evaluate_policy.py --pose-bias); and how often the in-view head is
     right."""
     encoder.eval()
-    names = ("cup", "nut")[:encoder.cfg.locate_objects]
+    models = camera[2][:encoder.cfg.locate_objects]  # the located objects' (the recording's first)
+    names = [m if models.count(m) == 1 else f"{m}_{k}" for k, m in enumerate(models)]
     errors, near, bias = ({n: [] for n in names} for _ in range(3))
     correct, frames = 0, 0
     for d in demos:

@@ -84,15 +84,15 @@ class ObjectMemory:
 
     @classmethod
     def fit(cls, object_poses_at_start: np.ndarray, n: int, X_TcpCamera, tan_half_fov: float,
-            process_std: float = PROCESS_STD_M) -> "ObjectMemory":
-        """The prior from (episodes, 7 x objects) first-frame poses: each object's mean located_at
+            process_std: float = PROCESS_STD_M, models: tuple = OBJECTS) -> "ObjectMemory":
+        """The prior from (episodes, 7 x objects) first-frame poses (their `models` in order): each object's mean located_at
         point and the spread of its x and y (at least MIN_PRIOR_STD_M: a few demonstrations do not
         say more)."""
         starts = np.asarray(object_poses_at_start, dtype=np.float64)
         if starts.ndim != 2 or len(starts) < 1 or starts.shape[1] < 7 * n:
             raise HmlfdError(f"an object memory's prior needs the first poses (7 x {n}) of 1 or more episodes, "
                              f"got shape {starts.shape}")
-        points, _ = object_frames(starts[:, :7 * n], object_symmetries(OBJECTS[:n]))  # (episodes, n, 3)
+        points, _ = object_frames(starts[:, :7 * n], object_symmetries(tuple(models[:n])))  # (episodes, n, 3)
         spread = np.sqrt(points[..., :2].var(axis=0).mean(axis=1))
         return cls(points.mean(axis=0), np.maximum(spread, MIN_PRIOR_STD_M), X_TcpCamera, tan_half_fov, process_std)
 

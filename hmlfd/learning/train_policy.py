@@ -94,12 +94,14 @@ def train_policy(paths, out_dir, config: TrainingConfig = TrainingConfig(), enco
         encoder_cfg = replace(encoder_cfg, **options)
         encoder = StereoDepthEncoder(encoder_cfg)
     t = time.perf_counter()
+    objects = tuple(scenario.task.model_of(name) for name in scenario.task.object_names)  # object_poses' order
     camera = None
     if encoder is not None and encoder.locator is not None:
         _require_object_poses(demos, "locating objects")
-        camera = left_camera_in_tcp(scenario)
+        if encoder_cfg.locate_objects > len(objects):
+            raise HmlfdError(f"the encoder locates {encoder_cfg.locate_objects} objects; the task has {len(objects)}")
+        camera = (*left_camera_in_tcp(scenario), objects)  # it locates the recording's first objects
     kinematics = Ur10Kinematics.from_scenario(scenario) if config.joint_target == "tcp" else None
-    objects = tuple(scenario.task.model_of(name) for name in scenario.task.object_names)  # object_poses' order
     recurrent = replace(recurrent_config(config), box=box_position(scenario), objects=objects)
     if camera is not None:  # the LSTM reads what the locating head finds, in the tcp frame
         recurrent = replace(recurrent, located=encoder_cfg.locate_objects,
@@ -109,7 +111,7 @@ def train_policy(paths, out_dir, config: TrainingConfig = TrainingConfig(), enco
             raise HmlfdError("an object memory carries located objects: a vision policy whose encoder locates them "
                              "(locate_objects, or --encoder with a locating head)")
         memory = ObjectMemory.fit(np.stack([d.obs["object_poses"][0] for d in train]), recurrent.located,
-                                  recurrent.camera, camera[1], config.memory_process_std)
+                                  recurrent.camera, camera[1], config.memory_process_std, objects)
         recurrent = replace(recurrent, memory=memory.to_vector())
         print("object memory: prior " + ", ".join(
             f"{name} at {np.round(m, 2).tolist()} +- {100 * s:.0f} cm"

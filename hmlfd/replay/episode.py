@@ -190,7 +190,7 @@ def add_locating_monitors(builder: DiagramBuilder, station, scenario: Scenario, 
 
     def add(name, features, every_tick):
         monitor = builder.AddNamedSystem(name, LocatingErrorMonitor(
-            rc.located, rc.camera, tan_half_fov, 1.0 / scenario.recorder.rate_hz, every_tick))
+            rc.located, rc.camera, tan_half_fov, 1.0 / scenario.recorder.rate_hz, every_tick, rc.objects))
         builder.Connect(features, monitor.GetInputPort("features"))
         builder.Connect(station.GetOutputPort("ee_pose"), monitor.GetInputPort("ee_pose"))
         builder.Connect(station.GetOutputPort("object_poses"), monitor.GetInputPort("object_poses"))

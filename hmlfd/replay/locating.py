@@ -29,15 +29,18 @@ class LocatingErrorMonitor(LeafSystem):
     tcp-frame xyz and their in-view logits), ee_pose (7), object_poses (7 per object, true).
     The running sums live in discrete state; `summary(context)` reads them."""
 
-    def __init__(self, located: int, X_TcpCamera, tan_half_fov: float, period: float = 0.1, every_tick: bool = False):
+    def __init__(self, located: int, X_TcpCamera, tan_half_fov: float, period: float = 0.1, every_tick: bool = False,
+                 models: tuple = OBJECTS):
+        """`models`: of the station's object_poses, in its order (the bundle's objects)."""
         super().__init__()
         self._located, self._every_tick = int(located), bool(every_tick)
+        self._models = tuple(models)
         self._X_TcpCamera = RigidTransform(np.asarray(X_TcpCamera, dtype=float).reshape(4, 4))
         self._X_CameraTcp = self._X_TcpCamera.inverse()
         self._tan = float(tan_half_fov)
         self.DeclareVectorInputPort("features", FEATURES + 4 * self._located)
         self.DeclareVectorInputPort("ee_pose", 7)
-        self.DeclareVectorInputPort("object_poses", POSE_SIZE * len(OBJECTS))
+        self.DeclareVectorInputPort("object_poses", POSE_SIZE * len(self._models))
         self._sums = self.DeclareDiscreteState(STATS * self._located)
         self.DeclarePeriodicDiscreteUpdateEvent(period, 0.0, self._update)
 
@@ -46,7 +49,8 @@ class LocatingErrorMonitor(LeafSystem):
         features = self.get_input_port(0).Eval(context)
         ee = np.asarray(self.get_input_port(1).Eval(context))[None]
         poses = np.asarray(self.get_input_port(2).Eval(context))[None]
-        truth, seen = object_locations(ee, poses[:, :POSE_SIZE * self._located], self._X_TcpCamera, self._tan)
+        truth, seen = object_locations(ee, poses[:, :POSE_SIZE * self._located], self._X_TcpCamera, self._tan,
+                                       self._models)
         located_tcp = np.asarray(features[FEATURES:FEATURES + 3 * self._located]).reshape(self._located, 3)
         for k in range(self._located):
             if not (seen[0, k] or self._every_tick):
@@ -66,7 +70,7 @@ class LocatingErrorMonitor(LeafSystem):
         None where there were no such ticks."""
         sums = context.get_discrete_state(self._sums).get_value().reshape(self._located, STATS)
         out = {}
-        for k, name in enumerate(OBJECTS[:self._located]):
+        for k, name in enumerate(self._models[:self._located]):
             seen, near = int(sums[k, 0]), int(sums[k, 2])
             out[name] = {
                 "ticks_seen": seen, "ticks_near": near,

@@ -110,17 +110,20 @@ def stereo_geometry(scenario, ports=("rgb_left", "rgb_right")) -> tuple:
 
 
 def object_locations(ee_pose: np.ndarray, object_poses: np.ndarray, X_TcpCamera, tan_half_fov: float,
-                     max_range: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+                     models: tuple = OBJECTS, max_range: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """(T, objects, 3) each object's position (its located_at, as the privileged features read
     it) in the camera's frame (m) and (T, objects) whether it is in the camera's field of view
     (in front, within the frustum, nearer than max_range), from the recorded tcp poses (T, 7)
-    and true object poses (T, 7 x objects: OBJECTS in order)."""
+    and true object poses (T, 7 x objects) of the first objects of a recording, whose `models` (in
+    the recording's order; task 2: cup, nut) give their symmetries."""
     ee, objects = np.asarray(ee_pose, float), np.asarray(object_poses, float)
     n = objects.shape[1] // POSE_SIZE
     R_WT = quaternion_matrices(ee[:, 3:])
     R_WC = R_WT @ X_TcpCamera.rotation().matrix()
     p_WC = ee[:, :3] + R_WT @ X_TcpCamera.translation()
-    points, _ = object_frames(objects, object_symmetries(OBJECTS[:n]))
+    if n > len(models):
+        raise HmlfdError(f"object poses of {n} objects, but the models of {len(models)} ({', '.join(models)})")
+    points, _ = object_frames(objects, object_symmetries(tuple(models[:n])))
     positions = np.einsum("tji,tkj->tki", R_WC, points - p_WC[:, None])  # R_WC^T (p_WO - p_WC)
     z = positions[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
