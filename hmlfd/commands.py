@@ -10,8 +10,9 @@ from hmlfd import cli
 # command -> (module with main(argv), what it does), in the pipeline's order
 COMMANDS = {
     "demo": ("hmlfd.main_job", "the main job: every stage on the default scene (make demo)"),
-    "record": ("hmlfd.recording.record", "record scripted demonstrations of task 2 into HDF5"),
+    "record": ("hmlfd.recording.record", "record scripted demonstrations of a task into HDF5"),
     "plot-demos": ("hmlfd.recording.plots", "plot a demonstration dataset (thesis figures 3.6-3.10)"),
+    "open-with-robomimic": ("hmlfd.recording.robomimic_reader", "open datasets with robomimic's own reader"),
     "piles": ("hmlfd.grasping.generate", "generate piles and their labelled grasps"),
     "relabel-piles": ("hmlfd.grasping.relabel", "label existing piles again with the current grasp labels"),
     "train-gpn": ("hmlfd.grasping.train", "train the grasp proposal network (a grasp skill)"),

@@ -33,7 +33,6 @@ def test_place_skills_are_learned_from_the_demonstrations_release_segments(three
     places = load_place_skills(tmp_path / "library").places
     assert summary["demos"] == 3 and [p["object"] for p in summary["places"]] == ["cup", "nut", "cup"]
     assert [(p.object, p.frame) for p in places] == [("cup", "world"), ("nut", "cup"), ("cup", "world")]
-    task = scenario.task
     box_xy = np.array([0.6, -0.5])  # where tasks/task2.yaml puts the box
     assert np.all(np.abs(np.array(places[0].offset[:2]) - box_xy) < 0.10)  # the box's opening (models/objects/box.shape.yaml)
     assert places[0].offset[2] < 0.05  # let go just above the box's floor

@@ -113,9 +113,11 @@ def test_a_task_file_not_in_the_repository_records_evaluates_and_plots(tmp_path)
         demo = data["demo_0"]
         assert demo.attrs["step_success"].tolist() == [1] * 6
         assert demo["obs/object_poses"].shape[1] == 14 and demo["obs/landmark_poses"].shape[1] == 14
-    opened = robomimic_sequences(demos, ("ee_pose", "joints", "gripper", "object_poses", "landmark_poses"),
-                                 ("rgb_left",))
-    assert opened["obs"]["object_poses"].shape[-1] == 14 and opened["obs"]["rgb_left"].shape[-3:] == (128, 128, 3)
+    proc = run_script("open_with_robomimic.py", demos, check=True)  # robomimic's own reader
+    opened = last_json(proc.stdout)
+    assert opened["task"] == "nut_on_tray" and opened["train"]["demos"] == 2 and opened["valid"]["demos"] == 0
+    assert opened["train"]["obs"]["object_poses"] == [10, 14] and opened["train"]["obs"]["landmark_poses"] == [10, 14]
+    assert opened["train"]["obs"]["rgb_left"] == [10, 128, 128, 3] and opened["train"]["actions"] == [10, 7]
     out = tmp_path / "evaluation.json"
     proc = run_script("evaluate_policy.py", "--task", task_file, "--modes", "scripted", "--episodes", 1,
                       "--out", out, "--figure", tmp_path / "evaluation.png", "--json", check=True)
@@ -124,23 +126,6 @@ def test_a_task_file_not_in_the_repository_records_evaluates_and_plots(tmp_path)
     assert document["modes"]["scripted"]["success_rate"] == 1.0 and (tmp_path / "evaluation.png").stat().st_size > 0
     proc = run_script("plot_demonstrations.py", "--data", demos, "--out", tmp_path / "plots", check=True)
     assert (tmp_path / "plots" / "ee_paths_3d.png").stat().st_size > 0
-
-
-def robomimic_sequences(path, low_dim: tuple, rgb: tuple) -> dict:
-    """The first training sequence of `path` as robomimic's own reader (SequenceDataset) gives it,
-    with the train filter key of our masks."""
-    import robomimic.utils.obs_utils as ObsUtils
-    from robomimic.utils.dataset import SequenceDataset
-
-    ObsUtils.initialize_obs_utils_with_obs_specs({"obs": {"low_dim": list(low_dim), "rgb": list(rgb)}})
-    dataset = SequenceDataset(hdf5_path=str(path), obs_keys=(*low_dim, *rgb), dataset_keys=("actions",),
-                              load_next_obs=False, frame_stack=1, seq_length=10, pad_frame_stack=True,
-                              pad_seq_length=True, get_pad_mask=False, goal_mode=None, hdf5_cache_mode=None,
-                              hdf5_use_swmr=True, hdf5_normalize_obs=False, filter_by_attribute="train")
-    assert len(dataset) > 0
-    item = dataset[0]
-    assert item["actions"].shape == (10, 7)
-    return item
 
 
 def test_the_expert_finishes_another_task_after_the_held_object_was_taken_away():
