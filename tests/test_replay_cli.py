@@ -166,5 +166,7 @@ def test_summarize_counts_passed_steps_per_mode():
     assert summary["lstm"]["n"] == 3 and summary["lstm"]["success_rate"] == pytest.approx(1 / 3)
     assert summary["lstm"]["step_success"] == pytest.approx([1.0, 2 / 3, 1 / 3, 1 / 3, 1 / 3, 1 / 3])
     assert summary["lstm"]["mean_sim_time"] == pytest.approx(40.0)
+    assert summary["lstm"]["mean_success_sim_time"] == pytest.approx(30.0)  # the one that finished
+    assert summary["hierarchical"]["mean_success_sim_time"] is None
     assert summary["hierarchical"]["success_rate"] == 0.0 and summary["hierarchical"]["step_success"] == [1.0] * 5 + [0.0]
     assert summary["privileged"]["n"] == 0 and summary["privileged"]["success_rate"] is None

@@ -127,7 +127,8 @@ def _worker_episode(job):
 
 
 def summarize(records: list[dict], modes: list[str], num_steps: int, pose_error: PoseError = PoseError()) -> dict:
-    """Per mode: n, full-task success rate, per-step success, mean simulated time, from
+    """Per mode: n, full-task success rate, per-step success, the mean simulated time of every
+    episode and of the successful ones (how long the task takes when it is done), from
     `episode_record`s of a task of `num_steps` steps."""
     summary = {}
     for mode in modes:
@@ -139,6 +140,7 @@ def summarize(records: list[dict], modes: list[str], num_steps: int, pose_error:
             "success_rate": float(np.mean([r["success"] for r in mine])) if n else None,
             "step_success": [float(v) for v in (steps == 1).mean(axis=0)] if n else [None] * num_steps,
             "mean_sim_time": float(np.mean([r["sim_time"] for r in mine])) if n else None,
+            "mean_success_sim_time": _mean_or_none([r["sim_time"] for r in mine if r["success"]]),
         }
         located = [r["locating"] for r in mine if r.get("locating")]
         if located:  # the locating head in closed loop: means over the episodes that saw each object
@@ -169,6 +171,10 @@ def print_table(summary: dict, step_names) -> None:
             continue
         steps = " ".join(f"{v * 100:>12.0f}%" for v in s["step_success"])
         print(f"{mode + ('*' if mode in DIAGNOSTIC_MODES else ''):<13} {s['success_rate'] * 100:>6.0f}% {steps}   (n={s['n']})")
+    done = [f"{mode} {s['mean_success_sim_time']:.1f} s" for mode, s in summary.items()
+            if s["n"] and s.get("mean_success_sim_time") is not None]
+    if done:
+        print("mean simulated time of a successful episode: " + ", ".join(done))
     if any(m in DIAGNOSTIC_MODES and s["n"] for m, s in summary.items()):
         print("* a diagnostic, not a vision result: the learner fed the objects' true poses")
     for mode, s in summary.items():
