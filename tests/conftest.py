@@ -310,3 +310,36 @@ def switch_in_a_diagram(scenario, library, X_tcp, action_type: int, gripper: flo
     set_robot_configuration(station, station.GetMyMutableContextFromRoot(context), scenario, q, gripper)
     return SimpleNamespace(diagram=diagram, context=context, station=station, switch=switch, handles=h,
                            kinematics=kin, q=q)
+
+
+def expert_episode(scenario, seed):
+    """The teacher in expert mode (as DAgger asks it) at the start of seed's episode, simulator
+    initialized: (record diagram, context, simulator, station handles, plant context)."""
+    from pydrake.systems.analysis import Simulator
+
+    from hmlfd.recording.episode import build_record_diagram
+    from hmlfd.world.episodes import sample_episode, set_episode_world
+    from hmlfd.world.station import set_robot_at_home, station_handles
+
+    rd = build_record_diagram(scenario, expert=True)
+    context = rd.diagram.CreateDefaultContext()
+    set_robot_at_home(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario)
+    h = station_handles(rd.station, scenario)
+    plant_context = h.plant.GetMyMutableContextFromRoot(context)
+    spec = sample_episode(scenario, seed)
+    set_episode_world(h.plant, plant_context, scenario.task, spec)
+    rd.demonstrator.set_episode(rd.demonstrator.GetMyMutableContextFromRoot(context), spec)
+    simulator = Simulator(rd.diagram, context)
+    simulator.Initialize()
+    return rd, context, simulator, h, plant_context
+
+
+def advance_teacher_while(rd, context, simulator, keep_going, reasons, until=80.0):
+    """Advances in 0.1 s ticks while keep_going(plan) holds, noting each new word of the teacher."""
+    demo_context = rd.demonstrator.GetMyContextFromRoot(context)
+    while context.get_time() < until and rd.demonstrator.plan(demo_context).status == 0 \
+            and keep_going(rd.demonstrator.plan(demo_context)):
+        simulator.AdvanceTo(context.get_time() + 0.1)
+        message = rd.demonstrator.plan(demo_context).message
+        if message and message not in reasons:
+            reasons.append(message)

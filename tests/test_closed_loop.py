@@ -24,43 +24,16 @@ from hmlfd.learning.action_targets import action_targets
 from hmlfd.recording.demonstrator import CONTACT_ARRIVAL_TOLERANCE
 from hmlfd.recording.teacher_plans import DONE
 from hmlfd.world.episodes import sample_episode
-from hmlfd.recording.episode import build_record_diagram
-from hmlfd.world.episodes import set_episode_world
 from hmlfd.world.task import load_shape
 from hmlfd.replay.controller import temporal_ensemble
 from hmlfd.world.models import located_at
-from hmlfd.world.station import set_robot_at_home, station_handles
+from hmlfd.world.station import set_robot_at_home
 
-from conftest import SCRIPTS, made_once, tiny_recipe
-
-
-def _expert_episode(scenario, seed):
-    rd = build_record_diagram(scenario, expert=True)
-    context = rd.diagram.CreateDefaultContext()
-    set_robot_at_home(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario)
-    h = station_handles(rd.station, scenario)
-    plant_context = h.plant.GetMyMutableContextFromRoot(context)
-    spec = sample_episode(scenario, seed)
-    set_episode_world(h.plant, plant_context, scenario.task, spec)
-    rd.demonstrator.set_episode(rd.demonstrator.GetMyMutableContextFromRoot(context), spec)
-    simulator = Simulator(rd.diagram, context)
-    simulator.Initialize()
-    return rd, context, simulator, h, plant_context
-
-
-def _advance_while(rd, context, simulator, keep_going, reasons, until=80.0):
-    """Advances in 0.1 s ticks while keep_going(plan) holds, noting each new word of the teacher."""
-    demo_context = rd.demonstrator.GetMyContextFromRoot(context)
-    while context.get_time() < until and rd.demonstrator.plan(demo_context).status == 0 \
-            and keep_going(rd.demonstrator.plan(demo_context)):
-        simulator.AdvanceTo(context.get_time() + 0.1)
-        message = rd.demonstrator.plan(demo_context).message
-        if message and message not in reasons:
-            reasons.append(message)
+from conftest import SCRIPTS, advance_teacher_while, expert_episode, made_once, tiny_recipe
 
 
 def _finish(rd, context, simulator, reasons):
-    _advance_while(rd, context, simulator, lambda plan: True, reasons)
+    advance_teacher_while(rd, context, simulator, lambda plan: True, reasons)
     demo_context = rd.demonstrator.GetMyContextFromRoot(context)
     return rd.demonstrator.plan(demo_context), rd.monitor.final_scores(rd.monitor.GetMyContextFromRoot(context))
 
@@ -69,7 +42,7 @@ def test_expert_finishes_the_task_after_the_cup_was_moved_and_the_arm_pushed_off
     """Mid-descent the cup is moved 3 cm, and later, in the transit to the box, the arm is
     pushed 0.2 rad off its path: the teacher starts the pick over from where the arm is, replans
     the transit, and still finishes every step."""
-    rd, context, simulator, h, plant_context = _expert_episode(scenario, seed=3)
+    rd, context, simulator, h, plant_context = expert_episode(scenario, seed=3)
     demo_context = rd.demonstrator.GetMyContextFromRoot(context)
     simulator.AdvanceTo(5.0)
     assert (rd.demonstrator.plan(demo_context).step, rd.demonstrator.plan(demo_context).phase) == (0, 1)  # descending
@@ -77,7 +50,7 @@ def test_expert_finishes_the_task_after_the_cup_was_moved_and_the_arm_pushed_off
     X = h.plant.GetFreeBodyPose(plant_context, cup)
     h.plant.SetFreeBodyPose(plant_context, cup, RigidTransform(X.rotation(), X.translation() + [0.03, -0.03, 0.0]))
     reasons = []
-    _advance_while(rd, context, simulator, lambda plan: plan.step < 1, reasons)
+    advance_teacher_while(rd, context, simulator, lambda plan: plan.step < 1, reasons)
     simulator.AdvanceTo(context.get_time() + 0.6)  # carrying the cup towards the box
     q = h.plant.GetPositions(plant_context, h.arm)
     h.plant.SetPositions(plant_context, h.arm, q + np.array([0.2, 0.0, 0.0, 0.0, 0.0, 0.0]))
@@ -89,9 +62,9 @@ def test_expert_finishes_the_task_after_the_cup_was_moved_and_the_arm_pushed_off
 def test_expert_picks_again_when_the_grasp_came_up_empty(scenario):
     """While the cup is lifted, it is put back on the table out of the gripper: the teacher sees
     the grasp came up empty, goes back to the pick, and finishes."""
-    rd, context, simulator, h, plant_context = _expert_episode(scenario, seed=3)
+    rd, context, simulator, h, plant_context = expert_episode(scenario, seed=3)
     reasons = []
-    _advance_while(rd, context, simulator, lambda plan: plan.phase != 3, reasons)  # until the lift
+    advance_teacher_while(rd, context, simulator, lambda plan: plan.phase != 3, reasons)  # until the lift
     simulator.AdvanceTo(context.get_time() + 0.3)
     cup = h.plant.GetBodyByName("cup")
     h.plant.SetFreeBodyPose(plant_context, cup, RigidTransform(RotationMatrix.MakeZRotation(0.3), [0.62, 0.05, 0.0]))
@@ -106,7 +79,7 @@ def test_expert_goes_on_with_a_cup_pinched_by_its_wall(scenario):
     cup comes up with them, 3.4 cm beside the tcp. The teacher takes the cup as in the gripper,
     keeps the gripper closed into the lift, and does not call the lift an empty grasp (before, it
     reopened the fingers and dropped the cup)."""
-    rd, context, simulator, h, plant_context = _expert_episode(scenario, seed=3)
+    rd, context, simulator, h, plant_context = expert_episode(scenario, seed=3)
     simulator.AdvanceTo(5.0)
     demo = rd.demonstrator
     demo_context = demo.GetMyContextFromRoot(context)
@@ -128,10 +101,10 @@ def test_expert_lets_the_nut_go_where_it_drops_into_the_cup_before_its_joints_ar
     right under the nut (its middle on the axis 3.5 cm above the rim, or 9 mm off it 1 cm inside the
     cup) the teacher says "open now", where the arm is; with the cup 9 mm or 2 cm aside above the
     rim it waits for the arm (a learner that lets go there hits the rim)."""
-    rd, context, simulator, h, plant_context = _expert_episode(scenario, seed=3)
+    rd, context, simulator, h, plant_context = expert_episode(scenario, seed=3)
     demo = rd.demonstrator
     demo_context = demo.GetMyContextFromRoot(context)
-    _advance_while(rd, context, simulator, lambda plan: (plan.step, plan.phase) != (3, 1), [])
+    advance_teacher_while(rd, context, simulator, lambda plan: (plan.step, plan.phase) != (3, 1), [])
     plan = demo.plan(demo_context)
     assert (plan.step, plan.phase) == (3, 1)  # lowering the nut towards the cup
     q = h.plant.GetPositions(plant_context, h.arm)

@@ -11,7 +11,7 @@ from pydrake.math import RigidTransform
 from pydrake.multibody.math import SpatialVelocity
 from pydrake.systems.analysis import Simulator
 
-from conftest import last_json, run_in_process, run_script
+from conftest import advance_teacher_while, expert_episode, last_json, run_in_process, run_script
 from hmlfd import DEFAULT_SCENARIO, DIAGRAMS_DIR
 from hmlfd.errors import HmlfdError
 from hmlfd.recording.episode import build_record_diagram, run_episode
@@ -133,34 +133,17 @@ def test_the_expert_finishes_another_task_after_the_held_object_was_taken_away()
     the nut is taken out of the gripper and set down on the table. The teacher reads from the
     task's relations that it was dropped, picks it again, and finishes every step."""
     scenario = load_scenario(DEFAULT_SCENARIO, DIAGRAMS_DIR / "tasks" / "nut_first.yaml")
-    rd = build_record_diagram(scenario, expert=True)
-    context = rd.diagram.CreateDefaultContext()
-    set_robot_at_home(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario)
-    plant = station_handles(rd.station, scenario).plant
-    plant_context = plant.GetMyMutableContextFromRoot(context)
-    spec = sample_episode(scenario, 4)
-    set_episode_world(plant, plant_context, scenario.task, spec)
-    rd.demonstrator.set_episode(rd.demonstrator.GetMyMutableContextFromRoot(context), spec)
-    simulator = Simulator(rd.diagram, context)
-    simulator.Initialize()
+    rd, context, simulator, h, plant_context = expert_episode(scenario, seed=4)
+    plant, spec = h.plant, sample_episode(scenario, 4)
     demo_context = rd.demonstrator.GetMyContextFromRoot(context)
     messages = []
-
-    def advance_while(keep_going, until=90.0):
-        while context.get_time() < until and rd.demonstrator.plan(demo_context).status == 0 \
-                and keep_going(rd.demonstrator.plan(demo_context)):
-            simulator.AdvanceTo(context.get_time() + 0.1)
-            message = rd.demonstrator.plan(demo_context).message
-            if message and message not in messages:
-                messages.append(message)
-
-    advance_while(lambda plan: not (plan.step == 1 and plan.phase == 0 and context.get_time() > 0))
-    advance_while(lambda plan: True, until=context.get_time() + 0.8)  # mid-carry
+    advance_teacher_while(rd, context, simulator, lambda plan: not (plan.step == 1 and plan.phase == 0), messages)
+    advance_teacher_while(rd, context, simulator, lambda plan: True, messages, until=context.get_time() + 0.8)  # mid-carry
     x, y, yaw = spec.object_poses[1]
     nut = task_body(plant, "nut")
     plant.SetFreeBodyPose(plant_context, nut, RigidTransform([x + 0.03, y, 0.0]))
     plant.SetFreeBodySpatialVelocity(plant_context, nut, SpatialVelocity.Zero())
-    advance_while(lambda plan: True)
+    advance_teacher_while(rd, context, simulator, lambda plan: True, messages, until=90.0)
     plan = rd.demonstrator.plan(demo_context)
     assert "the nut was dropped" in messages, messages
     assert plan.status == DONE, plan.message

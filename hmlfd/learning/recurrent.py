@@ -35,6 +35,7 @@ from hmlfd.learning.action_types import ACTION_TYPE_NAMES
 from hmlfd.learning.encoder import FEATURES
 from hmlfd.learning.privileged import PER_OBJECT
 from hmlfd.learning.robot_state import STATE_SIZES
+from hmlfd.world.geometry import OBJECTS
 
 MODES = ("segmentation", "controller", "combined")
 ACTION_DIM = 7  # 6 joint targets + 1 gripper command
@@ -78,7 +79,7 @@ class RecurrentConfig:
     memory: tuple = ()
     # the models of the recording's objects, in the order of its object_poses (task 2: the cup's,
     # the nut's): the privileged features have PER_OBJECT numbers for each
-    objects: tuple = ("cup", "nut")
+    objects: tuple = OBJECTS
 
     def __post_init__(self):
         object.__setattr__(self, "state_inputs", tuple(self.state_inputs))  # a saved config holds a list
