@@ -74,11 +74,13 @@ demonstrator:
 recorder:
   rate_hz: 10.0
 hierarchy:
-  # Replay (hmlfd/replay/hierarchy.py): when the LSTM enters its k-th grasp segment, the grasp
-  # skill of the task's k-th pick (its model's) takes over. It looks through the wrist depth camera from
-  # search_height above the support, searching +-search_reach around the tcp; looks again from
+  # Replay (hmlfd/replay/hierarchy.py), the same for every task: what it does is learned from the
+  # task's demonstrations (learn_places.py), how it finds each object comes from the object's
+  # shape file. A grasp skill looks through the wrist depth camera from search_height above the
+  # support, searching +-search_reach around where the object should be; looks again from
   # view_height above the best grasp it found; and the arm executes the grasp it proposes then
-  # through IK (motion). Control returns to the LSTM at motion.lift_height.
+  # through IK (motion), up to motion.lift_height. A place skill carries the object to its
+  # learned target and lets it go.
   search_height: 0.45
   search_reach: 0.30
   view_height: 0.25
@@ -95,14 +97,8 @@ hierarchy:
   # the camera than self_margin beyond the tcp are the gripper itself
   support_bin: 0.01
   self_margin: 0.015
-  # after each grasp, the place skill of that release carries the object and lets it go
-  # (places.json of the skill library, from learn_places.py); "lstm": the LSTM carries and
-  # its release segment lets go, as in the thesis
-  places: skills
-  # an object is found in the wrist depth image as a circle fitted to the points that rise
-  # locate_rise above the support within locate_reach of where it should be
-  locate_rise: {cup: 0.06, nut: 0.01}
-  locate_reach: {cup: 0.07, nut: 0.035}
-  # after a place skill, with grasps to come, the arm stays where it retreated; the LSTM has
-  # next_grasp_wait seconds to enter its next grasp segment before the hierarchy starts it
+  # grasps of one pick the task controller tries before it gives up on it
+  max_attempts: 3
+  # the hand-written stand-in beside the learned controller (mode fixed_order): the
+  # demonstrated order, each grasp started next_grasp_wait seconds after the last skill ended
   next_grasp_wait: 8.0

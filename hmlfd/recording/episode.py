@@ -78,9 +78,12 @@ def add_task_monitor(builder: DiagramBuilder, station, scenario: Scenario, name:
     return monitor
 
 
-def build_record_diagram(scenario: Scenario, meshcat=None, expert: bool = False) -> RecordDiagram:
+def build_record_diagram(scenario: Scenario, meshcat=None, expert: bool = False,
+                         steps_from_teacher: bool = True) -> RecordDiagram:
     """One function wires the whole record diagram; MeshCat is optional. `expert` makes the
-    demonstrator answer from any state (see ScriptedDemonstrator)."""
+    demonstrator answer from any state (see ScriptedDemonstrator); without `steps_from_teacher`
+    the monitor scores each step by its predicate alone, as for a learned controller (where the
+    world is changed under the teacher, its own step count says less)."""
     builder = DiagramBuilder()
     station = builder.AddSystem(build_station(scenario, meshcat))
     demonstrator = add_teacher(builder, station, scenario, expert=expert)
@@ -88,7 +91,8 @@ def build_record_diagram(scenario: Scenario, meshcat=None, expert: bool = False)
     builder.Connect(demonstrator.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
     recorder = add_recorder(builder, station, demonstrator, scenario)
     monitor = add_task_monitor(builder, station, scenario)
-    builder.Connect(demonstrator.GetOutputPort("step_index"), monitor.GetInputPort("step_index"))
+    if steps_from_teacher:
+        builder.Connect(demonstrator.GetOutputPort("step_index"), monitor.GetInputPort("step_index"))
     diagram = builder.Build()
     diagram.set_name("record_demonstrations")
     return RecordDiagram(scenario, diagram, station, demonstrator, recorder, monitor, meshcat)
@@ -124,6 +128,7 @@ class EpisodeResult:
     data: dict  # key -> array (samples first); see recorder.py
     recorded_meshcat: bool = False  # whether this run is the one in the MeshCat recording
     final_positions: dict = field(default_factory=dict)  # object -> xyz at the end (m)
+    perturbation: str = ""  # what a perturbation did, and when ("" if none)
 
     @property
     def seed(self) -> int:
@@ -151,9 +156,13 @@ def advance_episode(simulator, meshcat, end_time: float, resume=None) -> float:
     return wall
 
 
-def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = False, until: float | None = None) -> EpisodeResult:
+def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = False, until: float | None = None,
+                perturb: str | None = None) -> EpisodeResult:
     """Simulates one demonstration from a fresh context. Ends when the demonstrator is done
-    or fails, or at the scenario's max_episode_time (or `until` seconds, for a partial run)."""
+    or fails, or at the scenario's max_episode_time (or `until` seconds, for a partial run).
+    `perturb` (replay/perturb.py, drawn from the episode's seed) changes the world once on the way."""
+    from hmlfd.replay.perturb import Perturber
+
     scenario = rd.scenario
     context = rd.diagram.CreateDefaultContext()
     station_context = rd.station.GetMyMutableContextFromRoot(context)
@@ -164,6 +173,7 @@ def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = Fal
     rd.demonstrator.set_episode(rd.demonstrator.GetMyMutableContextFromRoot(context), spec)
 
     simulator = Simulator(rd.diagram, context)
+    perturber = Perturber(perturb, scenario.task, plant, rd.monitor, context, spec.seed) if perturb else None
     demo_context = rd.demonstrator.GetMyContextFromRoot(context)
     status_port = rd.demonstrator.GetOutputPort("status")
 
@@ -183,9 +193,13 @@ def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = Fal
             return EventStatus.ReachedTermination(rd.demonstrator, "demonstrator finished")
         if at_shift_point():
             return EventStatus.ReachedTermination(rd.demonstrator, "the container is to be shifted")
+        if perturber is not None and perturber.due(root_context.get_time()):
+            return EventStatus.ReachedTermination(rd.monitor, "perturbed")
         return EventStatus.Succeeded()
 
     def shift_container(root_context):
+        if perturber is not None and perturber.apply(root_context):
+            return True
         if not at_shift_point():
             return False
         shift_pending[0] = False
@@ -219,4 +233,6 @@ def run_episode(rd: RecordDiagram, spec: EpisodeSpec, record_meshcat: bool = Fal
     data = rd.recorder.log(rd.recorder.GetMyContextFromRoot(context)).arrays()
     return EpisodeResult(spec, success, step_success, message, context.get_time(), wall, data,
                          recorded_meshcat=bool(record_meshcat and rd.meshcat is not None),
-                         final_positions=object_positions(plant, plant_context, scenario.task))
+                         final_positions=object_positions(plant, plant_context, scenario.task),
+                         perturbation="" if perturber is None or perturber.record is None else
+                         f"{perturber.record.time:.2f} s: {perturber.record.message}")

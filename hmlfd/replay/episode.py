@@ -2,8 +2,10 @@
 closed-loop episode, in one of the evaluation's modes:
 
 - `lstm`: the combined LSTM alone drives the arm and the gripper;
-- `hierarchical`: the LSTM, with each grasp segment handed to a grasp skill and each carry
-  and release to a place skill (hierarchy.py);
+- `hierarchical`: the task controller learned from the demonstrations chooses each skill from
+  the task state it perceives, and the grasp and place skills carry it out (hierarchy.py);
+- `fixed_order`: the same skills in the hand-written stand-in's order and time (the
+  demonstrated order, a timer; hierarchy.py), beside the learned controller;
 - `scripted`: the demonstrator that recorded the training data (the upper bound), run on the
   record diagram;
 - `privileged`: a diagnostic, not a vision result: the same LSTM and action head fed the
@@ -13,7 +15,7 @@ closed-loop episode, in one of the evaluation's modes:
 The episode's object positions come from the same sampler as the demonstrations
 (`recording.demonstrator.sample_episode`), so held-out seeds are held-out initial states. The
 TaskMonitor, with no step index to read, passes each step the moment its predicate holds, and
-the same predicates judge all three modes. A learned episode ends when all six steps have
+the same predicates judge every mode. A learned episode ends when all the task's steps have
 passed, when no new step has passed for `hierarchy.stall_time`, or at max_episode_time.
 """
 
@@ -31,13 +33,15 @@ from hmlfd.recording.episode import (
     add_task_monitor, advance_episode, build_record_diagram, run_episode)
 from hmlfd.world.geometry import POSE_SIZE
 from hmlfd.replay.controller import LearnedControllerPorts, add_learned_controller
+from hmlfd.replay.perturb import Perturber
 from hmlfd.replay.pose_error import ObjectPoseErrorSystem, PoseError
 from hmlfd.world.predicates import TaskMonitor, object_positions
 from hmlfd.world.scenario import Scenario
 from hmlfd.world.station import build_station, set_robot_at_home, station_handles
 
-MODES = ("scripted", "lstm", "hierarchical", "privileged")
-LEARNED_MODES = ("lstm", "hierarchical", "privileged")
+MODES = ("scripted", "lstm", "hierarchical", "fixed_order", "privileged")
+LEARNED_MODES = ("lstm", "hierarchical", "fixed_order", "privileged")
+HIERARCHY_MODES = ("hierarchical", "fixed_order")  # the skills' hierarchy: a skill library, no policy bundle
 WRIST_DEPTH_PORT = "depth"
 
 
@@ -49,7 +53,7 @@ class ReplayDiagram:
     station: object = None
     controller: LearnedControllerPorts | None = None
     monitor: TaskMonitor | None = None
-    switch: object = None  # HierarchicalSwitch in hierarchical mode
+    switch: object = None  # HierarchicalController in the hierarchy's modes
     record: object = None  # RecordDiagram in scripted mode
     meshcat: object = None
     # DAgger rollouts (replay/dagger.py): the teacher labelling every state, the mixer that lets
@@ -76,13 +80,14 @@ class ReplayResult:
     data: dict | None = None  # a DAgger rollout's recorder log (observations + the teacher's labels)
     expert_message: str = ""  # a DAgger rollout: the teacher's last word (why it went back, or gave up)
     locating: dict | None = None  # a locating vision policy: its head's closed-loop error (replay/locating.py)
+    perturbation: str = ""  # what --perturb did, and when ("" if nothing)
 
 
-def add_hierarchy(builder: DiagramBuilder, station, scenario: Scenario, ports: LearnedControllerPorts, skills: Path):
-    """Adds the HierarchicalSwitch between the learned controller and the station's commands,
-    with the grasp skills of `scenario.hierarchy.grasp_objects` from the skill library `skills`."""
+def add_hierarchy(builder: DiagramBuilder, station, scenario: Scenario, skills: Path, controller: str = "learned"):
+    """Adds the HierarchicalController of the skill library `skills`, wired to the station's
+    joints, finger opening and wrist depth camera; returns it (its commands are for the caller)."""
     from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
-    from hmlfd.replay.hierarchy import grasp_switch
+    from hmlfd.replay.hierarchy import hierarchical_controller
 
     cameras = [c for c in scenario.station.cameras if c.depth_port == WRIST_DEPTH_PORT]
     if not cameras:
@@ -91,16 +96,26 @@ def add_hierarchy(builder: DiagramBuilder, station, scenario: Scenario, ports: L
     h = station_handles(station, scenario)
     kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
                                     scenario.station.gripper.tcp_frame)
-    switch = builder.AddNamedSystem("hierarchical_switch", grasp_switch(
+    switch = builder.AddNamedSystem("hierarchical_controller", hierarchical_controller(
         skills, scenario.hierarchy, kin, camera, scenario.station.gripper.max_opening,
-        DrakeIk(h.plant, h.arm, h.gripper, scenario.station.gripper.tcp_frame)))
-    builder.Connect(ports.action_type, switch.GetInputPort("action_type"))
-    builder.Connect(ports.joint_command, switch.GetInputPort("lstm_joint_command"))
-    builder.Connect(ports.gripper_command, switch.GetInputPort("lstm_gripper_command"))
-    builder.Connect(station.GetOutputPort("joints"), switch.GetInputPort("joints"))
+        DrakeIk(h.plant, h.arm, h.gripper, scenario.station.gripper.tcp_frame), controller))
+    _check_skills_match(switch.kit.places, scenario)
+    for port in ("joints", "gripper"):
+        builder.Connect(station.GetOutputPort(port), switch.GetInputPort(port))
     builder.Connect(station.GetOutputPort(WRIST_DEPTH_PORT), switch.GetInputPort("depth"))
     builder.Connect(station.GetOutputPort(f"{camera.name}_pose"), switch.GetInputPort("depth_camera_pose"))
     return switch
+
+
+def _check_skills_match(places, scenario: Scenario) -> None:
+    scene = {n: scenario.task.model_of(n) for n in (*scenario.task.object_names, *scenario.task.landmark_names)}
+    if places.models != scene:
+        raise HmlfdError(f"the skill library's places.json was learned in a scene of {_scene(places.models)}, this "
+                         f"task's has {_scene(scene)}: learn it from this task's demonstrations (learn_places.py)")
+
+
+def _scene(models: dict) -> str:
+    return ", ".join(f"{n} ({m})" for n, m in models.items())
 
 
 @dataclass
@@ -110,23 +125,20 @@ class PolicyPorts:
     joint_command: object
     gripper_command: object
     controller: LearnedControllerPorts
-    switch: object = None  # HierarchicalSwitch in hierarchical mode
     pose_error: object = None  # ObjectPoseErrorSystem between the true poses and the diagnostic
 
 
 def add_policy(builder: DiagramBuilder, station, scenario: Scenario, mode: str, bundle: PolicyBundle,
                skills: Path | None = None, filter_window: int | None = None,
                pose_error: PoseError | None = None) -> PolicyPorts:
-    """Adds the learned controller of `mode` (lstm, hierarchical or privileged), its observation
-    inputs wired from `station`, and returns its command outputs for the caller to connect.
+    """Adds the learned controller of `mode` (lstm or privileged), its observation inputs wired
+    from `station`, and returns its command outputs for the caller to connect.
     `pose_error` (privileged only) moves the true poses by a perception stage's error first."""
     pose_error = pose_error if pose_error is not None and pose_error.any else None
     if pose_error is not None and mode != "privileged":
         raise HmlfdError(f"a pose error is for the privileged diagnostic, not mode {mode!r}")
     if bundle is None:
         raise HmlfdError(f"mode {mode!r} needs a policy bundle")
-    if mode == "hierarchical" and skills is None:
-        raise HmlfdError("mode 'hierarchical' needs a skill library (--skills)")
     observation = bundle.config.recurrent.observation
     if (mode == "privileged") != (observation == "privileged"):
         wanted = "a privileged bundle (train_policy.py --observation privileged)" if mode == "privileged" else "a vision bundle"
@@ -143,34 +155,43 @@ def add_policy(builder: DiagramBuilder, station, scenario: Scenario, mode: str, 
             builder.Connect(source, error_system.get_input_port())
             source = error_system.get_output_port()
         builder.Connect(source, getattr(ports, name))
-    if mode == "hierarchical":
-        switch = add_hierarchy(builder, station, scenario, ports, skills)
-        return PolicyPorts(switch.GetOutputPort("joint_command"), switch.GetOutputPort("gripper_command"), ports, switch)
     return PolicyPorts(ports.joint_command, ports.gripper_command, ports, pose_error=error_system)
 
 
 def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | None = None,
                          skills: Path | None = None, meshcat=None, filter_window: int | None = None,
-                         pose_error: PoseError | None = None) -> ReplayDiagram:
+                         pose_error: PoseError | None = None, reactive_teacher: bool = False) -> ReplayDiagram:
     """One function wires the closed-loop diagram of each mode (see the module's docstring).
     `filter_window` overrides the bundle's moving-average window (1: no filter); `pose_error`
-    gives the privileged diagnostic located poses instead of true ones (replay/pose_error.py)."""
+    gives the privileged diagnostic located poses instead of true ones (replay/pose_error.py);
+    `reactive_teacher` makes the scripted mode the teacher that answers from any state, judged by
+    the predicates alone (for perturbed episodes)."""
     if mode not in MODES:
         raise HmlfdError(f"unknown replay mode {mode!r} (choose from {', '.join(MODES)})")
     if mode == "scripted":
-        rd = build_record_diagram(scenario, meshcat)
+        rd = build_record_diagram(scenario, meshcat, expert=reactive_teacher, steps_from_teacher=not reactive_teacher)
         return ReplayDiagram(scenario, mode, rd.diagram, rd.station, monitor=rd.monitor, record=rd, meshcat=meshcat)
     builder = DiagramBuilder()
     station = builder.AddSystem(build_station(scenario, meshcat))
+    if mode in HIERARCHY_MODES:
+        if skills is None:
+            raise HmlfdError(f"mode {mode!r} needs a skill library (--skills)")
+        switch = add_hierarchy(builder, station, scenario, skills, "learned" if mode == "hierarchical" else "fixed")
+        for port in ("joint_command", "gripper_command"):
+            builder.Connect(switch.GetOutputPort(port), station.GetInputPort(port))
+        monitor = add_task_monitor(builder, station, scenario)
+        diagram = builder.Build()
+        diagram.set_name(f"replay_{mode}")
+        return ReplayDiagram(scenario, mode, diagram, station, None, monitor, switch, meshcat=meshcat)
     policy = add_policy(builder, station, scenario, mode, bundle, skills, filter_window, pose_error)
     builder.Connect(policy.joint_command, station.GetInputPort("joint_command"))
     builder.Connect(policy.gripper_command, station.GetInputPort("gripper_command"))
-    ports, switch = policy.controller, policy.switch
+    ports = policy.controller
     monitor = add_task_monitor(builder, station, scenario)
     locating, remembering = add_locating_monitors(builder, station, scenario, bundle, ports)
     diagram = builder.Build()
     diagram.set_name(f"replay_{mode}")
-    return ReplayDiagram(scenario, mode, diagram, station, ports, monitor, switch, meshcat=meshcat,
+    return ReplayDiagram(scenario, mode, diagram, station, ports, monitor, meshcat=meshcat,
                          pose_error=policy.pose_error, locating=locating, remembering=remembering)
 
 
@@ -201,16 +222,18 @@ def add_locating_monitors(builder: DiagramBuilder, station, scenario: Scenario, 
 
 
 def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
-                       record_meshcat: bool = False, beta: float = 0.0) -> ReplayResult:
+                       record_meshcat: bool = False, beta: float = 0.0, perturb: str | None = None) -> ReplayResult:
     """Simulates one episode from the initial state of `seed` in the diagram's mode (in a DAgger
-    rollout diagram, the teacher drives with probability `beta`)."""
+    rollout diagram, the teacher drives with probability `beta`), perturbed by `perturb`
+    (replay/perturb.py) if given."""
     scenario = rd.scenario
     spec = replace(sample_episode(scenario, seed), container_shift=(0.0, 0.0))  # a recording knob: replay is the plain task
     end_time = until if until is not None else scenario.max_episode_time
     if rd.mode == "scripted":
-        r = run_episode(rd.record, spec, record_meshcat=record_meshcat, until=end_time)
+        r = run_episode(rd.record, spec, record_meshcat=record_meshcat, until=end_time, perturb=perturb)
         return ReplayResult(seed, rd.mode, r.success, r.step_success, r.sim_time, r.wall_time,
-                            "" if r.success else r.message, final_positions=r.final_positions)
+                            "" if r.success else r.message, final_positions=r.final_positions,
+                            perturbation=r.perturbation)
     context = rd.diagram.CreateDefaultContext()
     set_robot_at_home(rd.station, rd.station.GetMyMutableContextFromRoot(context), scenario)
     plant = station_handles(rd.station, scenario).plant
@@ -222,6 +245,7 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
     if rd.pose_error is not None:
         rd.pose_error.set_episode(rd.pose_error.GetMyMutableContextFromRoot(context), seed)
     simulator = Simulator(rd.diagram, context)
+    perturber = Perturber(perturb, scenario.task, plant, rd.monitor, context, seed) if perturb else None
     monitor_context = rd.monitor.GetMyContextFromRoot(context)
     scores = rd.monitor.GetOutputPort("step_success")
     # the runner's own bookkeeping, not system state
@@ -240,6 +264,8 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
         if rd.expert is not None and rd.expert.GetOutputPort("status").Eval(expert_context)[0] != 0:
             return EventStatus.ReachedTermination(rd.expert, "the teacher finished or gave up")
         t = root_context.get_time()
+        if perturber is not None and perturber.due(t):
+            return EventStatus.ReachedTermination(rd.monitor, "perturbed")
         if passed > progress["passed"]:
             progress.update(passed=passed, since=t)
         elif t - progress["since"] > stall:
@@ -247,7 +273,8 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
         return EventStatus.Succeeded()
 
     simulator.set_monitor(watch)
-    wall = advance_episode(simulator, rd.meshcat if record_meshcat else None, end_time)
+    wall = advance_episode(simulator, rd.meshcat if record_meshcat else None, end_time,
+                           resume=perturber.apply if perturber is not None else None)
     step_success = rd.monitor.final_scores(monitor_context)
     success = bool(np.all(step_success == 1) and len(step_success) == scenario.task.num_steps)
     t = context.get_time()
@@ -267,5 +294,11 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
         locating.update({f"{name}_remembered": v for name, v in
                          rd.remembering.summary(rd.remembering.GetMyContextFromRoot(context)).items()})
     return ReplayResult(seed, rd.mode, success, step_success, t, wall, message, events,
-                        object_positions(plant, plant_context, scenario.task), data, expert_message or "", locating)
+                        object_positions(plant, plant_context, scenario.task), data, expert_message or "", locating,
+                        _perturbation_text(perturber))
+
+
+def _perturbation_text(perturber) -> str:
+    record = None if perturber is None else perturber.record
+    return "" if record is None else f"{record.time:.2f} s: {record.message}"
 

@@ -3,8 +3,10 @@ from held-out initial states, for the modes measured in the same run on the same
 
   scripted      the demonstrator that taught the policy (the upper bound)
   lstm          the combined LSTM alone, on camera images and the robot's own state
-  hierarchical  the LSTM, with each grasp segment handed to the grasp skill of its object, and
-                each carry and release to the place skill learned for it
+  hierarchical  the task controller learned from the demonstrations chooses each grasp and place
+                skill from the task state it perceives (--skills: grasp skills + places.json)
+  fixed_order   the same skills in the hand-written stand-in's order and time: the demonstrated
+                order, each grasp next_grasp_wait after the last skill, no retry
   privileged    a diagnostic: the same learner fed the objects' true poses (--privileged-policy),
                 the learner's upper bound; never a vision result
 
@@ -24,7 +26,8 @@ from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable
 from hmlfd.world.geometry import NEAR_RANGE_M
 from hmlfd.parallel import add_fanout_arguments, worker_pool
-from hmlfd.replay.episode import MODES, ReplayResult, build_replay_diagram, run_replay_episode
+from hmlfd.replay.episode import HIERARCHY_MODES, MODES, ReplayResult, build_replay_diagram, run_replay_episode
+from hmlfd.replay.perturb import PERTURBATIONS
 from hmlfd.replay.pose_error import PoseError
 from hmlfd.resume import ResumableRun, fingerprint, text_fingerprint
 from hmlfd.world.scenario import add_scenario_arguments, scenario_from_args, scenario_from_yaml, scenario_to_yaml
@@ -38,16 +41,17 @@ def make_parser() -> ArgumentParser:
     p = ArgumentParser(
         prog="evaluate_policy.py",
         description="Run a task (task 2 unless --task) in closed loop from held-out initial states for the scripted teacher, the LSTM "
-        "alone and the hierarchy (LSTM + grasp skills), and report full-task and per-step success rates.",
+        "alone, the hierarchy (its learned task controller, grasp and place skills) and its hand-written stand-in, and report "
+        "full-task and per-step success rates.",
         epilog="Episode i uses seed S + i for every mode. An interrupted run (Ctrl-C, kill) reports the episodes "
         "it finished, and --resume goes on with it. Example: evaluate_policy.py --policy runs/demo/policy --skills runs/demo/skills "
         "--episodes 50 --seed 100000 --workers 2 --json",
     )
-    p.add_argument("--policy", type=Path, help="policy bundle folder (train_policy.py --out); needed by lstm, hierarchical")
+    p.add_argument("--policy", type=Path, help="policy bundle folder (train_policy.py --out); needed by lstm")
     p.add_argument("--privileged-policy", type=Path, help="bundle trained with --observation privileged; needed by "
                    "privileged (the diagnostic)")
     p.add_argument("--skills", type=Path, help="skill library (<library>/<object>/gpn.pt, and places.json from learn_places.py); "
-                   "needed by hierarchical")
+                   "needed by hierarchical and fixed_order")
     p.add_argument("--episodes", type=positive_int, default=50, help="episodes per mode (default 50)")
     p.add_argument("--seed", type=non_negative_int, default=DEFAULT_SEED,
                    help=f"seed of the first episode (default {DEFAULT_SEED}); use seeds no demonstration used")
@@ -65,6 +69,10 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--pose-noise", type=non_negative_float, default=0.0, metavar="M",
                    help="privileged mode: and by an error drawn anew every control tick (std per axis, m), as a "
                    "perception stage that jitters (default 0); with both, how well objects must be located")
+    p.add_argument("--perturb", choices=PERTURBATIONS, help="change the world once in each episode, at a moment drawn from "
+                   "its seed (the same for every mode): take_held takes the held object out of the gripper during a "
+                   "carry and sets it down in its start region; move_back moves a placed object back into its start "
+                   "region (replay/perturb.py). The scripted teacher is then the one that answers from any state")
     p.add_argument("--resume", type=Path, metavar="FILE", help="go on with the stopped run whose --out this was: its "
                    "finished episodes are kept, the rest are run, and FILE (or --out) gets the whole; refused if "
                    "the arguments, scenario, policy or skills differ")
@@ -85,15 +93,15 @@ class EpisodeRunner:
     """The diagrams of one process, built once per mode on first use."""
 
     def __init__(self, scenario, policy: Path | None, skills: Path | None, seconds: float | None = None,
-                 privileged_policy: Path | None = None, pose_error: PoseError = PoseError()):
+                 privileged_policy: Path | None = None, pose_error: PoseError = PoseError(), perturb: str | None = None):
         self.scenario, self.policy, self.skills, self.seconds = scenario, policy, skills, seconds
-        self.privileged_policy, self.pose_error = privileged_policy, pose_error
+        self.privileged_policy, self.pose_error, self.perturb = privileged_policy, pose_error, perturb
         self._bundles = {}
         self._diagrams = {}
 
     def bundle(self, mode: str):
         path = self.privileged_policy if mode == "privileged" else self.policy
-        if mode == "scripted":
+        if mode == "scripted" or mode in HIERARCHY_MODES:
             return None
         if path not in self._bundles:
             from hmlfd.learning.bundle import load_bundle
@@ -104,22 +112,24 @@ class EpisodeRunner:
     def diagram(self, mode: str):
         if mode not in self._diagrams:
             self._diagrams[mode] = build_replay_diagram(self.scenario, mode, self.bundle(mode), self.skills,
-                                                        pose_error=self.pose_error if mode == "privileged" else None)
+                                                        pose_error=self.pose_error if mode == "privileged" else None,
+                                                        reactive_teacher=self.perturb is not None)
         return self._diagrams[mode]
 
     def __call__(self, mode: str, seed: int) -> ReplayResult:
-        return run_replay_episode(self.diagram(mode), seed, until=self.seconds)
+        return run_replay_episode(self.diagram(mode), seed, until=self.seconds, perturb=self.perturb)
 
 
 _WORKER_RUNNER = None
 
 
-def _init_worker(scenario_yaml: str, policy, skills, seconds, privileged_policy, pose_error) -> None:
+def _init_worker(scenario_yaml: str, policy, skills, seconds, privileged_policy, pose_error, perturb) -> None:
     import torch
 
     torch.set_num_threads(1)  # one simulation per core; torch's own threads would thrash
     global _WORKER_RUNNER
-    _WORKER_RUNNER = EpisodeRunner(scenario_from_yaml(scenario_yaml), policy, skills, seconds, privileged_policy, pose_error)
+    _WORKER_RUNNER = EpisodeRunner(scenario_from_yaml(scenario_yaml), policy, skills, seconds, privileged_policy, pose_error,
+                                   perturb)
 
 
 def _worker_episode(job):
@@ -141,6 +151,7 @@ def summarize(records: list[dict], modes: list[str], num_steps: int, pose_error:
             "step_success": [float(v) for v in (steps == 1).mean(axis=0)] if n else [None] * num_steps,
             "mean_sim_time": float(np.mean([r["sim_time"] for r in mine])) if n else None,
             "mean_success_sim_time": _mean_or_none([r["sim_time"] for r in mine if r["success"]]),
+            "perturbed": sum(bool(r.get("perturbation")) for r in mine),
         }
         located = [r["locating"] for r in mine if r.get("locating")]
         if located:  # the locating head in closed loop: means over the episodes that saw each object
@@ -218,13 +229,14 @@ def save_figure(summary: dict, path: Path, step_names, title: str = "") -> None:
 def main(argv=None) -> int:
     args = make_parser().parse_args(argv)
     modes = parse_modes(args.modes)
-    learned = [m for m in modes if m in ("lstm", "hierarchical")]
+    learned = [m for m in modes if m == "lstm"]
     if learned and args.policy is None:
         raise HmlfdError(f"--policy is needed for mode {learned[0]}")
     if "privileged" in modes and args.privileged_policy is None:
         raise HmlfdError("--privileged-policy is needed for mode privileged (train_policy.py --observation privileged)")
-    if "hierarchical" in modes and args.skills is None:
-        raise HmlfdError("--skills is needed for mode hierarchical")
+    hierarchy = [m for m in modes if m in HIERARCHY_MODES]
+    if hierarchy and args.skills is None:
+        raise HmlfdError(f"--skills is needed for mode {hierarchy[0]}")
     pose_error = PoseError(args.pose_bias, args.pose_noise)
     if pose_error.any and "privileged" not in modes:
         raise HmlfdError("--pose-bias and --pose-noise are for mode privileged (add it to --modes)")
@@ -233,8 +245,9 @@ def main(argv=None) -> int:
     for path, option in ((args.out, "--out"), (args.resume, "--resume"), (args.figure, "--figure")):
         if path:
             check_writable(path, option)
-    uses = {"policy": bool(learned), "privileged_policy": "privileged" in modes, "skills": "hierarchical" in modes}
+    uses = {"policy": bool(learned), "privileged_policy": "privileged" in modes, "skills": bool(hierarchy)}
     identity = {"modes": modes, "seed": args.seed, "num_episodes": args.episodes, "seconds": args.seconds,
+                **({"perturb": args.perturb} if args.perturb else {}),
                 **({"pose_error": [pose_error.bias, pose_error.noise]} if pose_error.any else {}),
                 "scenario": text_fingerprint(scenario_to_yaml(scenario)),
                 **{k: fingerprint(getattr(args, k)) if used else None for k, used in uses.items()}}
@@ -255,6 +268,7 @@ def main(argv=None) -> int:
             "pose_error": {"bias": pose_error.bias, "noise": pose_error.noise},
             "task": scenario.task.name,
             "task_file": scenario.task_file,
+            "perturb": args.perturb,
             "modes": summarize(records, modes, len(step_names), pose_error),
             "step_names": step_names,
             "episodes": records,
@@ -269,12 +283,13 @@ def main(argv=None) -> int:
 
     _, interrupted, wall = evaluate_episodes(scenario, modes, args.seed, args.episodes, args.workers, args.policy,
                                              args.skills, args.privileged_policy, args.seconds, with_wall=True,
-                                             skip=set(run.finished), on_result=finished, pose_error=pose_error)
+                                             skip=set(run.finished), on_result=finished, pose_error=pose_error,
+                                             perturb=args.perturb)
     out = run.with_identity(document(interrupted))
     records = out["episodes"]
     print(f"{len(records)} of {len(jobs)} episodes, {wall:.0f} s in this run (seeds {args.seed}..{args.seed + args.episodes - 1})"
           + (" - interrupted" if interrupted else ""))
-    print(f"task {scenario.task.name} ({scenario.task_file})")
+    print(f"task {scenario.task.name} ({scenario.task_file})" + (f", perturbed: {args.perturb}" if args.perturb else ""))
     print_table(out["modes"], step_names)
     if args.figure and records:
         save_figure(out["modes"], args.figure, step_names, f"task {scenario.task.name}")
@@ -292,18 +307,20 @@ def episode_record(r: ReplayResult) -> dict:
     return {"mode": r.mode, "seed": int(r.seed), "success": bool(r.success), "step_success": r.step_success.tolist(),
             "sim_time": round(r.sim_time, 2), "wall_time": round(r.wall_time, 2), "message": r.message,
             "events": [[round(t, 2), m] for t, m in r.events], "final_positions": r.final_positions,
+            **({"perturbation": r.perturbation} if r.perturbation else {}),
             **({"locating": r.locating} if r.locating is not None else {})}
 
 
 def evaluate_episodes(scenario, modes, seed: int, episodes: int, workers: int = 1, policy: Path | None = None,
                       skills: Path | None = None, privileged_policy: Path | None = None, seconds: float | None = None,
                       with_wall: bool = False, skip: set = frozenset(), on_result=None,
-                      pose_error: PoseError = PoseError()):
+                      pose_error: PoseError = PoseError(), perturb: str | None = None):
     """Episodes seed .. seed + episodes - 1 of every mode but the (mode, seed) jobs in `skip`,
     with a progress bar: (results, interrupted[, wall seconds]); `on_result(result)` is called
-    as each finishes. A bad bundle or skill library fails in one line before any episode;
+    as each finishes; `perturb` changes each episode's world once (replay/perturb.py). A bad
+    bundle or skill library fails in one line before any episode;
     Ctrl-C stops early and keeps the results so far."""
-    runner = EpisodeRunner(scenario, policy, skills, seconds, privileged_policy, pose_error)
+    runner = EpisodeRunner(scenario, policy, skills, seconds, privileged_policy, pose_error, perturb)
     for mode in modes:
         runner.diagram(mode)
     jobs = [(mode, seed + i) for i in range(episodes) for mode in modes if (mode, seed + i) not in skip]
@@ -321,7 +338,7 @@ def evaluate_episodes(scenario, modes, seed: int, episodes: int, workers: int = 
     try:
         if workers > 1 and jobs:
             with worker_pool(workers, _init_worker, (scenario_to_yaml(scenario), policy, skills, seconds,
-                                                     privileged_policy, pose_error)) as pool:
+                                                     privileged_policy, pose_error, perturb)) as pool:
                 for r in pool.imap(_worker_episode, jobs):
                     finished(r)
         else:

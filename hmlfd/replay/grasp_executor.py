@@ -1,7 +1,7 @@
 """The grasp skill's execution, phase by phase (SKILL_PHASES): search from search_height over
 where the object should be, look again from view_height over the best grasp found, then
 approach, descend, close and lift through IK. Each function takes the plan (`HierarchyState`)
-and returns the next; the switch keeps it in its context."""
+and returns the next; the controller keeps it in its context."""
 
 from dataclasses import replace
 
@@ -9,17 +9,16 @@ import numpy as np
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
 from hmlfd.motion import primitives as motion
-from hmlfd.replay.place_executor import start_place
-from hmlfd.replay.skill_kit import LSTM, SKILL, SKILL_PHASES, HierarchyState, Senses, SkillKit
-from hmlfd.replay.wrist_depth import MIN_LOCATE_POINTS, locate_round, support_height
+from hmlfd.replay.skill_kit import SAME_GUESS, SKILL, SKILL_PHASES, HierarchyState, Senses, SkillKit
+from hmlfd.replay.wrist_depth import MIN_LOCATE_POINTS, find, locate, locate_band, support_height
+from hmlfd.world.task import load_shape
 
 
-def start_grasp(kit: SkillKit, senses: Senses, st: HierarchyState, t: float, late: bool = False) -> HierarchyState:
-    """The next grasp segment's skill takes the arm: to its first look (`late`: the hierarchy
-    started it, the LSTM had not)."""
+
+def start_grasp(kit: SkillKit, senses: Senses, st: HierarchyState, place: int, t: float, why: str) -> HierarchyState:
+    """The grasp skill of the pick before learned place `place` takes the arm, to its first look."""
     cfg = kit.cfg
-    st = replace(st, mode=SKILL, grasps_started=st.grasps_started + 1, armed=False, holding=False, phase=0,
-                 handed_back_at=None)
+    st = replace(st, mode=SKILL, place=place, phase=0, placing=False, held=None, look=0).tried(f"pick {place}")
     obj = kit.object_of(st)
     q0 = np.asarray(senses.joints, float)
     points = senses.seen_points()
@@ -29,38 +28,36 @@ def start_grasp(kit: SkillKit, senses: Senses, st: HierarchyState, t: float, lat
     floor_z = support_height(points, cfg.support_bin) if len(points) else p[2]
     if floor_z >= p[2]:
         floor_z = float(kit.kin.X_WBase.translation()[2])
-    centre, support = search_centre(kit, st, obj, p[:2])
+    centre, support = search_guesses(kit, st, obj)[0]
     if support is not None:  # what the camera sees from here is not what is under the search
         floor_z = support
     q_search, X = kit.look_from(q0, centre, floor_z + cfg.search_height)
     if q_search is None:
-        return kit.grasp_failed(st, t, f"search pose {np.round(X.translation(), 3).tolist()} unreachable")
-    search = motion.free_move(motion.here(q0, senses.gripper_command, t), q_search, t, cfg.motion.speed_fraction,
-                              kit.openings[obj])
-    why = f" (no grasp segment from the LSTM in {cfg.next_grasp_wait:g} s)" if late else ""
+        return kit.grasp_failed(st, t, f"search pose {np.round(X.translation(), 3).tolist()} unreachable", lost=False)
+    search = motion.free_move(st.segment, q_search, t, cfg.motion.speed_fraction, kit.openings[kit.model(obj)])
     return replace(st, segment=search, floor_z=floor_z,
-                   events=kit.event(st, t, f"grasp {st.grasps_started} ({obj}): skill takes over{why}"))
+                   events=kit.event(st, t, f"pick {place + 1} ({obj}): skill takes over ({why})"))
 
 
-def search_centre(kit: SkillKit, st: HierarchyState, obj: str, tcp_xy):
-    """(xy, support z or None) where the first look of a grasp is centred: where the hierarchy
-    let go of this object last; else, with place skills, where the demonstrations' grasp took
-    it; else under the tcp (the support there is what the camera sees)."""
-    remembered = kit.remembered(st, obj)
-    if remembered is not None:
-        return remembered, None  # let go of in the air: the support is seen on the way
-    if kit.places is not None and st.grasps_started <= len(kit.places.places):
-        grasped_at = kit.places.places[st.grasps_started - 1].grasped_at
-        if grasped_at is not None:
-            return np.asarray(grasped_at[:2]), float(grasped_at[2] - kit.rest_height(obj))
-    return np.asarray(tcp_xy), None
+def search_guesses(kit: SkillKit, st: HierarchyState, obj: str) -> list:
+    """[(xy, support z or None)] where the search of a grasp looks, in order: where the hierarchy
+    believes the object is (the support is seen on the way); else where this pick's grasp took it
+    in the demonstrations, then where the object started in them."""
+    believed = st.beliefs.position(obj)
+    if believed is not None:
+        return [(believed[:2], None)]
+    guesses = []
+    for xyz in (kit.places.places[st.place].grasped_at, kit.places.start.get(obj)):
+        if xyz is not None and all(np.linalg.norm(np.asarray(xyz[:2]) - g[:2]) > SAME_GUESS for g, _ in guesses):
+            guesses.append((np.asarray(xyz[:2], float), float(xyz[2] - kit.rest_height(obj))))
+    return guesses
 
 
 def search_reach(kit: SkillKit, st: HierarchyState, obj: str) -> float:
-    """How far around the search's centre the GPN may look: near where the hierarchy let go of
-    the object, if it did (another object's edge nearby must not outscore it), else search_reach."""
-    if kit.remembered(st, obj) is not None:
-        return min(kit.cfg.search_reach, 2 * kit.cfg.locate_reach[obj])
+    """How far around the search's centre the GPN may look: near where the hierarchy believes the
+    object is, if it does (another object's edge nearby must not outscore it), else search_reach."""
+    if st.beliefs.position(obj) is not None:
+        return min(kit.cfg.search_reach, 2 * kit.reach(obj))
     return kit.cfg.search_reach
 
 
@@ -68,18 +65,18 @@ def located_grasp(kit: SkillKit, points, obj: str, X_tcp: RigidTransform, floor_
     """A grasp of the object found nearest below the tcp, from straight above at its grasp
     points' height, or None: where the GPN proposes nothing, an object whose grasps are all
     diameters can still be taken across its located axis."""
-    cfg = kit.cfg
-    rising = points[points[:, 2] > floor_z + cfg.locate_rise[obj]]
+    model = kit.model(obj)
+    rise = locate_band(model)[0]
+    rising = points[points[:, 2] > floor_z + rise]
     distance = np.linalg.norm(rising[:, :2] - X_tcp.translation()[:2], axis=1)
     if not np.any(distance < reach):
         return None
-    nearest = rising[np.argmin(distance), :2]
-    found = locate_round(points, nearest, cfg.locate_reach[obj], floor_z + cfg.locate_rise[obj])
+    found = locate(points, model, rising[np.argmin(distance), :2], floor_z)
     if found is None:
         return None
     yaw = float(RollPitchYaw(X_tcp.rotation()).yaw_angle())
     return RigidTransform(RotationMatrix.MakeZRotation(yaw) @ RotationMatrix.MakeXRotation(np.pi),
-                          [found[0][0], found[0][1], floor_z + kit.rest_height(obj) + kit.axial[obj]])
+                          [found[0][0], found[0][1], floor_z + kit.rest_height(obj) + kit.axial[model]])
 
 
 def held_geometry(kit: SkillKit, points, obj: str, X_grasp: RigidTransform, floor_z: float):
@@ -87,44 +84,84 @@ def held_geometry(kit: SkillKit, points, obj: str, X_grasp: RigidTransform, floo
     object's origin, and where the object's centre lies from the tcp (x, y; zero where it is
     not found in the image)."""
     hang = float(X_grasp.translation()[2] - (floor_z + kit.rest_height(obj)))
-    found = locate_round(points, X_grasp.translation()[:2], kit.cfg.locate_reach[obj], floor_z + kit.cfg.locate_rise[obj])
+    found = locate(points, kit.model(obj), X_grasp.translation()[:2], floor_z)
     offset = (0.0, 0.0) if found is None else tuple(float(v) for v in found[0] - X_grasp.translation()[:2])
     return hang, offset
 
 
-def next_grasp_phase(kit: SkillKit, senses: Senses, st: HierarchyState, t: float) -> HierarchyState:
-    """The plan once the current phase's segment has ended. Lifted, the object's place skill
-    carries it, or (with no place skills) the LSTM, the gripper held closed."""
+def missing_inside(kit: SkillKit, st: HierarchyState, points, obj: str, centre_xy, floor_z: float) -> list[str]:
+    """The objects believed to lie in `obj` (standing at centre_xy on floor_z) that the close
+    look does not see there: nothing rises above its inside floor within its opening."""
+    shape = load_shape(kit.model(obj))
+    if shape.opening is None:
+        return []
+    ring = np.linalg.norm(points[:, :2] - np.asarray(centre_xy), axis=1) < 0.8 * shape.opening.extent
+    missing = []
+    for name, carrier, _ in st.beliefs.inside:
+        if carrier != obj:
+            continue
+        low = floor_z + kit.rest_height(obj) + shape.floor + 0.5 * load_shape(kit.model(name)).height
+        seen = points[ring & (points[:, 2] > low) & (points[:, 2] < floor_z + shape.height - 0.01)]
+        if len(seen) < MIN_LOCATE_POINTS:
+            missing.append(name)
+    return missing
+
+
+def next_grasp_phase(kit: SkillKit, senses: Senses, st: HierarchyState, t: float, learned: bool):
+    """The plan once the current phase's segment has ended; lifted: (plan, True) for the
+    controller to choose the place, else (plan, False)."""
     seg, phase = st.segment, st.phase + 1
     cfg = kit.cfg
-    if phase >= len(SKILL_PHASES):  # lifted: a place skill carries the object, or the LSTM (gripper closed)
-        if kit.places is not None and st.grasps_started <= len(kit.places.places):
-            return start_place(kit, st, t)
-        return replace(st, mode=LSTM, phase=-1, segment=None, holding=True)
-    name = SKILL_PHASES[phase]
     obj = kit.object_of(st)
-    skill = kit.skills[obj]
+    model = kit.model(obj)
+    if phase >= len(SKILL_PHASES):  # lifted
+        if learned and senses.empty:
+            return kit.grasp_failed(st, t, "the fingers closed on nothing"), False
+        beliefs = st.beliefs.at(obj, None)
+        return replace(st, held=obj, beliefs=beliefs, events=kit.event(st, t, f"pick {st.place + 1} ({obj}): lifted")), True
+    name = SKILL_PHASES[phase]
+    skill = kit.skills[model]
+    believed = st.beliefs.position(obj)
     if name == "view":
         points, floor_z = senses.look(st, cfg.support_bin)
         here, reach = kit.kin.tcp_pose(seg.q1), search_reach(kit, st, obj)
-        X_found, score = skill.search(points, here.translation()[:2], floor_z, reach)
+        centre = here.translation()[:2]
+        if believed is None:  # nothing says where it is: find it among what rises here, by its shape
+            found = find(points, model, centre, floor_z, cfg.search_reach)
+            if found is None:
+                guesses = search_guesses(kit, st, obj)
+                if st.look + 1 < len(guesses):
+                    xy, support = guesses[st.look + 1]
+                    q_next, X = kit.look_from(seg.q1, xy, support + cfg.search_height)
+                    if q_next is not None:
+                        return replace(st, phase=phase - 1, look=st.look + 1, segment=motion.free_move(
+                            seg, q_next, t, cfg.motion.speed_fraction), events=kit.event(
+                            st, t, f"pick {st.place + 1}: no {obj} seen near {np.round(centre, 3).tolist()}, "
+                                   f"looking at {np.round(xy, 3).tolist()}")), False
+            else:
+                believed = np.array([found[0][0], found[0][1], found[1] - load_shape(model).height])
+                st = replace(st, beliefs=st.beliefs.at(obj, believed),
+                             events=kit.event(st, t, f"pick {st.place + 1}: the {obj} found at "
+                                                     f"{np.round(found[0], 3).tolist()}"))
+                centre, reach = believed[:2], min(cfg.search_reach, 2 * kit.reach(obj))
+        X_found, score = skill.search(points, centre, floor_z, reach)
         fallback = ""
-        if X_found is None and kit.axial[obj] is not None:
+        if X_found is None and kit.axial[model] is not None:
             X_found = located_grasp(kit, points, obj, here, floor_z, reach)
             fallback = " (the GPN found none over its threshold: the object located nearest)"
         if X_found is None:
-            return kit.grasp_failed(st, t, "the skill found no grasp")
+            return kit.grasp_failed(st, t, "the skill found no grasp"), False
         xy = found_xy = X_found.translation()[:2]
-        remembered, where = kit.remembered(st, obj), ""
-        if remembered is not None:  # the GPN never saw a cup in a box: where the hierarchy let go of it is surer
-            xy, where = remembered, f"; looking again where it was let go, {np.round(remembered, 3).tolist()}"
+        where = ""
+        if believed is not None:  # the GPN never saw a cup in a box: where the hierarchy let go of it is surer
+            xy, where = believed[:2], f"; looking again where it is believed, {np.round(believed[:2], 3).tolist()}"
         q_view, X = kit.look_from(seg.q1, xy, floor_z + cfg.view_height)
         if q_view is None:
-            return kit.grasp_failed(st, t, f"view pose {np.round(X.translation(), 3).tolist()} unreachable")
+            return kit.grasp_failed(st, t, f"view pose {np.round(X.translation(), 3).tolist()} unreachable", lost=False), False
         return replace(st, phase=phase, segment=motion.free_move(seg, q_view, t, cfg.motion.speed_fraction),
                        floor_z=floor_z, X_grasp=X_found,
-                       events=kit.event(st, t, f"grasp {st.grasps_started} ({obj}): found, score {score:.2f} at "
-                                               f"{np.round(found_xy, 3).tolist()}{fallback}{where}"))
+                       events=kit.event(st, t, f"pick {st.place + 1} ({obj}): found, score {score:.2f} at "
+                                               f"{np.round(found_xy, 3).tolist()}{fallback}{where}")), False
     if name == "approach":
         points, floor_z = senses.look(st, cfg.support_bin)
         image, X_WV = skill.virtual_view(points, kit.kin.tcp_pose(seg.q1).translation()[:2], floor_z)
@@ -136,33 +173,37 @@ def next_grasp_phase(kit: SkillKit, senses: Senses, st: HierarchyState, t: float
         # onto the axis of the object located there, for objects whose grasps are all diameters
         # (cup and nut): the GPN's proposal is a few cm off, and a cup pinched by its wall swings
         # and is set down tilted
-        if kit.axial[obj] is not None:
-            reach = cfg.locate_reach[obj]
-            remembered = kit.remembered(st, obj)
-            found = locate_round(points, p[:2] if remembered is None else remembered, reach,
-                                 floor_z + cfg.locate_rise[obj])
+        if kit.axial[model] is not None:
+            reach = kit.reach(obj)
+            found = locate(points, model, p[:2] if believed is None else believed[:2], floor_z)
             if found is not None:  # onto the axis, at the grasp points' height above the support around it
                 ring = np.linalg.norm(points[:, :2] - found[0], axis=1)
                 ring = points[(ring > reach) & (ring < 1.5 * reach)]
                 floor_z = support_height(ring, cfg.support_bin) if len(ring) >= MIN_LOCATE_POINTS else floor_z
                 centred = f", centred {np.linalg.norm(found[0] - p[:2]) * 100:.1f} cm onto the {obj}'s axis"
-                p = np.array([found[0][0], found[0][1], floor_z + kit.rest_height(obj) + kit.axial[obj]])
+                p = np.array([found[0][0], found[0][1], floor_z + kit.rest_height(obj) + kit.axial[model]])
+                if learned and (gone := missing_inside(kit, st, points, obj, found[0], floor_z)):
+                    beliefs = st.beliefs
+                    for name_ in gone:
+                        beliefs = beliefs.at(name_, None)
+                    return kit.idle(st, t, f"pick {st.place + 1} ({obj}): the {', '.join(gone)} no longer in it",
+                                    beliefs=beliefs), False
         X_grasp = RigidTransform(X_grasp.rotation(), [p[0], p[1], max(p[2], floor_z + cfg.motion.min_tcp_height)])
         best = motion.top_down_joints(kit.ik, X_grasp, seg.q1, cfg.motion.approach_height)
         if best is None:
-            return kit.grasp_failed(st, t, f"grasp at {np.round(X_grasp.translation(), 3).tolist()} unreachable")
+            return kit.grasp_failed(st, t, f"grasp at {np.round(X_grasp.translation(), 3).tolist()} unreachable",
+                                    lost=False), False
         q_pre, q_grasp = best
         hang, held_offset = held_geometry(kit, points, obj, X_grasp, floor_z)
         return replace(st, phase=phase, segment=motion.free_move(seg, q_pre, t, cfg.motion.speed_fraction),
                        floor_z=floor_z, q_grasp=q_grasp, X_grasp=X_grasp, hang=hang, held_offset=held_offset,
-                       events=kit.event(st, t, f"grasp {st.grasps_started} ({obj}): score {score:.2f} at "
-                                               f"{np.round(X_grasp.translation(), 3).tolist()}{centred}"))
+                       events=kit.event(st, t, f"pick {st.place + 1} ({obj}): score {score:.2f} at "
+                                               f"{np.round(X_grasp.translation(), 3).tolist()}{centred}")), False
     if name == "descend":
-        return replace(st, phase=phase, segment=motion.contact_move(seg, st.q_grasp, t, cfg.motion.speed_fraction))
+        return replace(st, phase=phase, segment=motion.contact_move(seg, st.q_grasp, t, cfg.motion.speed_fraction)), False
     if name == "close":
-        return replace(st, phase=phase, segment=motion.close(seg, t))
+        return replace(st, phase=phase, segment=motion.close(seg, t)), False
     q_lift = kit.ik(motion.raised(st.X_grasp, cfg.motion.lift_height), seg.q1)
     if q_lift is None:
-        return kit.grasp_failed(st, t, "lift pose unreachable")
-    return replace(st, phase=phase, segment=motion.contact_move(seg, q_lift, t, cfg.motion.speed_fraction))
-
+        return kit.grasp_failed(st, t, "lift pose unreachable", lost=False), False
+    return replace(st, phase=phase, segment=motion.contact_move(seg, q_lift, t, cfg.motion.speed_fraction)), False

@@ -1,7 +1,7 @@
-"""What the hierarchy's switch and its skill executors share: the plan it keeps in its context
-(`HierarchyState`), what the switch senses at an update (`Senses`), and the stateless tools the
-executors plan with (`SkillKit`: the skills, the arm's IK, the place skills, where the hierarchy
-let go of each object)."""
+"""What the hierarchy's controller and its skill executors share: the plan it keeps in its
+context (`HierarchyState`), what it senses at an update (`Senses`), and the stateless tools the
+executors plan with (`SkillKit`: the grasp skills, the arm's IK, the skills learned from the
+demonstrations)."""
 
 from dataclasses import dataclass, replace
 from typing import Callable
@@ -13,42 +13,55 @@ from hmlfd.grasping.proposal import GraspProposal
 from hmlfd.kinematics.motion import Segment
 from hmlfd.kinematics.ur10_ik import Ur10Kinematics
 from hmlfd.learning.places import PlaceSkills
-from hmlfd.replay.wrist_depth import axial_grasps, support_height
+from hmlfd.motion import primitives as motion
+from hmlfd.replay.task_controller import Beliefs
+from hmlfd.replay.wrist_depth import axial_grasps, locate_band, support_height
 from hmlfd.world.scenario import HierarchyConfig
 
-LSTM, SKILL = 0, 1
+IDLE, SKILL, DONE = 0, 1, 2
 SKILL_PHASES = ("search", "view", "approach", "descend", "close", "lift")
 PLACE_PHASES = ("transit", "look", "lower", "open", "retreat")
+SAME_GUESS = 0.03  # m: two guesses of where something is this close are one look
+EMPTY_OPENING = 0.01  # m: fingers closed this far hold nothing (the nut is 36 mm across its flats)
 
 
 @dataclass(frozen=True)
 class HierarchyState:
-    mode: int = LSTM
-    grasps_started: int = 0  # grasp segments handed to a skill so far
-    armed: bool = True  # the LSTM has left its last grasp segment
-    holding: bool = False  # a skill grasped; keep the gripper closed until the LSTM releases
-    phase: int = -1  # index into SKILL_PHASES while mode == SKILL
-    segment: Segment | None = None
+    mode: int = IDLE
+    place: int = -1  # the learned place whose pick (grasp skill) or place (place skill) is under way
+    held: str | None = None  # the object a grasp skill lifted and no place skill has let go of yet
+    beliefs: Beliefs = Beliefs()
+    attempts: tuple = ()  # (label, times started) of each "pick K" / "place K"
+    started: int = 0  # the stand-in's picks started so far
+    idle_since: float = 0.0  # s: when the last skill ended (the stand-in's timer)
+    phase: int = -1  # index into SKILL_PHASES or PLACE_PHASES while mode == SKILL
+    placing: bool = False  # mode SKILL: a place skill moves (phase indexes PLACE_PHASES), not a grasp skill
+    look: int = 0  # the place skill's look at its frame: which of its guesses
+    segment: Segment | None = None  # what the arm and fingers do now (idle: a hold where the last skill ended)
     floor_z: float = 0.0
     q_grasp: np.ndarray | None = None
     X_grasp: RigidTransform | None = None
-    events: tuple = ()  # (time, message) of each skill's start, grasp and failure
-    command: np.ndarray | None = None  # the rate-limited joint command under the LSTM
-    placing: bool = False  # mode SKILL: a place skill moves (phase indexes PLACE_PHASES), not a grasp skill
     hang: float = 0.0  # m of the tcp above the held object's origin, seen at the grasp
     held_offset: tuple = (0.0, 0.0)  # m, the held object's centre less the tcp (x, y), seen at the grasp
-    placed: tuple = ()  # (object, xyz) where each place skill let go of its object
     X_release: RigidTransform | None = None
-    handed_back_at: float | None = None  # s: when the last place skill gave control back to the LSTM
+    frame_xyz: tuple | None = None  # where the place skill found its frame
+    events: tuple = ()  # (time, message) of each decision, skill start, grasp, place and failure
+
+    def tries(self, label: str) -> int:
+        return dict(self.attempts).get(label, 0)
+
+    def tried(self, label: str) -> "HierarchyState":
+        return replace(self, attempts=tuple((k, v) for k, v in self.attempts if k != label)
+                       + ((label, self.tries(label) + 1),))
 
 
 @dataclass(frozen=True)
 class Senses:
-    """What the switch reads at an update: the joints, the LSTM's gripper command, and the world
-    points the wrist depth camera sees beyond the gripper (computed when asked)."""
+    """What the controller reads at an update: the joints, the measured finger opening, and the
+    world points the wrist depth camera sees beyond the gripper (computed when asked)."""
 
     joints: np.ndarray
-    gripper_command: float
+    opening: float
     seen_points: Callable[[], np.ndarray]
 
     def look(self, st: HierarchyState, bin_size: float) -> tuple[np.ndarray, float]:
@@ -56,15 +69,20 @@ class Senses:
         points = self.seen_points()
         return points, support_height(points, bin_size) if len(points) else st.floor_z
 
+    @property
+    def empty(self) -> bool:
+        return self.opening < EMPTY_OPENING
+
 
 class SkillKit:
-    """The grasp skills (GPN proposals) by object, the hierarchy's settings, the arm's kinematics
-    and IK within the skills' joint limits, each object's finger opening, and the place skills."""
+    """The grasp skills (GPN proposals) by model, the hierarchy's settings, the arm's kinematics
+    and IK within the skills' joint limits, each model's finger opening, and the skills learned
+    from the demonstrations (`places`)."""
 
     def __init__(self, skills: dict[str, GraspProposal], config: HierarchyConfig, kinematics: Ur10Kinematics,
-                 openings: dict[str, float], lower, upper, drake_ik=None, places: PlaceSkills | None = None):
+                 openings: dict[str, float], lower, upper, places: PlaceSkills, drake_ik=None):
         self.skills, self.cfg, self.kin, self.openings, self.places = skills, config, kinematics, openings, places
-        self.axial = {o: axial_grasps(o) for o in skills}
+        self.axial = {m: axial_grasps(m) for m in skills}
         self._lower, self._upper, self._drake_ik = np.asarray(lower), np.asarray(upper), drake_ik
 
     def ik(self, X, q_ref):
@@ -78,33 +96,34 @@ class SkillKit:
         X = RigidTransform(RotationMatrix.MakeZRotation(yaw) @ RotationMatrix.MakeXRotation(np.pi), [xy[0], xy[1], height])
         return self.ik(X, q0), X
 
+    def model(self, name: str) -> str:
+        return self.places.models[name]
+
+    def reach(self, name: str) -> float:
+        return locate_band(self.model(name))[1]
+
     def object_of(self, st: HierarchyState) -> str:
-        """The object of the grasp segment under way."""
-        return self.cfg.grasp_objects[st.grasps_started - 1]
+        """The object of the pick or place under way."""
+        return self.places.places[st.place].object
 
-    def rest_height(self, obj: str) -> float:
-        """m of the object's origin above the support it stands on (from the place skills)."""
-        return self.places.rest_height.get(obj, 0.0) if self.places is not None else 0.0
-
-    def placed_at(self, st: HierarchyState, obj: str):
-        """Where the hierarchy last let go of the object's origin (xyz), or None."""
-        placed = [p for o, p in st.placed if o == obj]
-        return np.asarray(placed[-1]) if placed else None
-
-    def remembered(self, st: HierarchyState, obj: str):
-        """Where the hierarchy last let go of the object (x, y), or None."""
-        placed = self.placed_at(st, obj)
-        return None if placed is None else placed[:2]
+    def rest_height(self, name: str) -> float:
+        """m of the object's origin above the support it stands on."""
+        return self.places.rest_height.get(name, 0.0)
 
     def event(self, st: HierarchyState, t: float, message: str) -> tuple:
         return st.events + ((t, message),)
 
-    def grasp_failed(self, st: HierarchyState, t: float, why: str) -> HierarchyState:
-        """Back to the LSTM without a grasp (its grasp segment must end before the next skill)."""
-        return replace(st, mode=LSTM, phase=-1, segment=None, armed=False, holding=False,
-                       events=self.event(st, t, f"grasp {st.grasps_started} ({self.object_of(st)}) failed: {why}"))
+    def idle(self, st: HierarchyState, t: float, message: str, **changes) -> HierarchyState:
+        """Back to idle where the last segment left the arm (the controller decides again)."""
+        return replace(st, mode=IDLE, phase=-1, segment=motion.here(st.segment.q1, st.segment.g1, t), placing=False,
+                       look=0, idle_since=t, events=self.event(st, t, message), **changes)
+
+    def grasp_failed(self, st: HierarchyState, t: float, why: str, lost: bool = True) -> HierarchyState:
+        """No grasp: where the object is is unknown now (`lost`), the controller decides again."""
+        obj = self.object_of(st)
+        beliefs = st.beliefs.at(obj, None) if lost else st.beliefs
+        return self.idle(st, t, f"pick {st.place + 1} ({obj}) failed: {why}", held=None, beliefs=beliefs)
 
     def place_failed(self, st: HierarchyState, t: float, why: str) -> HierarchyState:
-        """Back to the LSTM, still holding: its own release segment lets go."""
-        return replace(st, mode=LSTM, phase=-1, segment=None, placing=False, holding=True,
-                       events=self.event(st, t, f"place {st.grasps_started} ({self.object_of(st)}) failed: {why}"))
+        """Still holding; the controller decides again."""
+        return self.idle(st, t, f"place {st.place + 1} ({self.object_of(st)}) failed: {why}")

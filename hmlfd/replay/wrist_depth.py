@@ -1,6 +1,8 @@
 """Finding things in the wrist depth image, for the hierarchy's skills: the points the camera
-sees beyond the gripper, the support they stand on, and round objects (cup, nut) located as
-circles fitted to the points that rise above it."""
+sees beyond the gripper, the support they stand on, and objects and landmarks located among the
+points that rise above it: a round one (cup, nut) as the circle fitted to them, a rectangular one
+(box, tray) as the middle of their extent. How far above the support and how far around its
+expected place an object is looked for comes from its model's shape file (`locate_band`)."""
 
 import numpy as np
 from pydrake.math import RigidTransform
@@ -9,8 +11,69 @@ from pydrake.systems.sensors import ImageDepth32F
 from hmlfd.grasping.labels import depth_points
 from hmlfd.world.models import load_grasp_points
 from hmlfd.world.scenario import HierarchyConfig
+from hmlfd.world.task import load_shape
 
 MIN_LOCATE_POINTS = 20  # seen points an object must show to be located
+RISE_FRACTION = 0.6  # of its height: the points of an object are those this high above its support
+REACH_FACTOR = 1.8  # of its outline's extent: how far from where it should be its points may lie
+HEIGHT_TOLERANCE = 0.3  # of its height: how far the top of what is found may be from the model's
+
+
+def locate_band(model: str) -> tuple[float, float, float]:
+    """(rise, reach, height) of a model, from its shape file: its points rise `rise` above the
+    support it stands on, up to `height`, within `reach` of its middle."""
+    shape = load_shape(model)
+    return RISE_FRACTION * shape.height, REACH_FACTOR * shape.outline.extent, shape.height
+
+
+def locate(points_W: np.ndarray, model: str, near_xy, floor_z: float, reach: float | None = None,
+           high_z: float = np.inf):
+    """(centre xy, top z) of the object of `model` standing on the support at floor_z nearest
+    `near_xy` (within `reach`, by default its own), or None; points above high_z are ignored (a
+    held object)."""
+    rise, own_reach, height = locate_band(model)
+    reach = own_reach if reach is None else reach
+    if load_shape(model).outline.radius > 0:
+        return locate_round(points_W, near_xy, reach, floor_z + rise, high_z)
+    return locate_rectangle(points_W, near_xy, reach, floor_z + rise, min(high_z, floor_z + height + 0.01), own_reach)
+
+
+def find(points_W: np.ndarray, model: str, near_xy, floor_z: float, reach: float, high_z: float = np.inf,
+         candidates: int = 6):
+    """(centre xy, top z) of an object of `model` standing on the support at floor_z within
+    `reach` of near_xy, found where nothing says where it is: the rising points nearest near_xy
+    are located as that model, and taken where their top stands at its height (so a nut is not
+    a cup); otherwise those points are set aside and the next nearest tried. None if none is."""
+    rise, own_reach, height = locate_band(model)
+    rising = points_W[(points_W[:, 2] > floor_z + rise) & (points_W[:, 2] < high_z)]
+    rising = rising[np.linalg.norm(rising[:, :2] - np.asarray(near_xy)[:2], axis=1) < reach]
+    for _ in range(candidates):
+        if len(rising) < MIN_LOCATE_POINTS:
+            return None
+        seed = rising[np.argmin(np.linalg.norm(rising[:, :2] - np.asarray(near_xy)[:2], axis=1)), :2]
+        found = locate(points_W, model, seed, floor_z, high_z=high_z)
+        if found is not None and abs(found[1] - floor_z - height) < HEIGHT_TOLERANCE * height + 0.005:
+            return found
+        centre = seed if found is None else found[0]
+        rising = rising[np.linalg.norm(rising[:, :2] - centre, axis=1) > own_reach]
+    return None
+
+
+def locate_rectangle(points_W: np.ndarray, near_xy, reach: float, low_z: float, high_z: float, own_reach: float,
+                     rounds: int = 3):
+    """(centre xy, top z) of a rectangular object seen from above: the middle of the extent in x
+    and y of the points between low_z and high_z (its walls' tops: a centrally symmetric outline
+    has its middle there, however it is turned, where the mean would lean to the walls the
+    camera sees more of), re-centred `rounds` times within `own_reach`; None when fewer than
+    MIN_LOCATE_POINTS are there."""
+    band = points_W[(points_W[:, 2] > low_z) & (points_W[:, 2] < high_z)]
+    centre, radius = np.asarray(near_xy, float)[:2], reach
+    for _ in range(rounds):
+        near = band[np.linalg.norm(band[:, :2] - centre, axis=1) < radius]
+        if len(near) < MIN_LOCATE_POINTS:
+            return None
+        centre, radius = (near[:, :2].min(axis=0) + near[:, :2].max(axis=0)) / 2, own_reach
+    return centre, float(np.percentile(near[:, 2], 95))
 
 
 def support_height(points_W: np.ndarray, bin_size: float = HierarchyConfig.support_bin) -> float:

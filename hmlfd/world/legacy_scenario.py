@@ -188,17 +188,26 @@ def _nest_grasp_motion(text: str) -> str:
 
 # hierarchy options taken out (docs/experiments.md), with the value every run since kept: a file
 # written before may still hold them at that value
-_RETIRED_HIERARCHY_KEYS = {"centre_grasps": "true", "hand_back": "hold"}
+_RETIRED_HIERARCHY_KEYS = {"centre_grasps": "true", "hand_back": "hold", "places": "skills"}
+# hierarchy options the hierarchy now learns from the demonstrations or reads from the models'
+# shape files, whatever a file written before says (each with the lines nested under it)
+_LEARNED_HIERARCHY_KEYS = ("grasp_objects", "locate_rise", "locate_reach")
 
 
 def _drop_retired_keys(text: str) -> str:
-    out = []
+    out, dropping = [], False
     for line, direct in _block_lines(text, "hierarchy"):
         key, _, value = line.strip().partition(":")
+        if dropping and line.startswith("    "):
+            continue
+        dropping = False
         if direct and key in _RETIRED_HIERARCHY_KEYS:
             if value.strip() != _RETIRED_HIERARCHY_KEYS[key]:
                 raise HmlfdError(f"hierarchy.{key}: {value.strip()} is an option this version of hmlfd no longer has "
                                  "(docs/experiments.md)")
+            continue
+        if direct and key in _LEARNED_HIERARCHY_KEYS:
+            dropping = True
             continue
         out.append(line)
     return "\n".join(out) + "\n"

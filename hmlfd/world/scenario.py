@@ -122,30 +122,22 @@ def grasp_motion_problem(m: GraspMotionConfig, block: str) -> str | None:
 
 @dataclass
 class HierarchyConfig:
-    """The hierarchy of replay: which grasp skill takes each grasp segment, and how it moves."""
+    """The hierarchy of replay: how its skills look and move. What it does (which object each
+    grasp takes, where each goes, what comes next) is learned from the demonstrations
+    (learning/places.py); how an object is found comes from its model's shape file."""
 
-    # the grasp skill (a model's) of each grasp segment, in order; loading a task sets it to the
-    # models of the task's picks (world/scenario.py with_task)
-    grasp_objects: list[str] = field(default_factory=list)
     search_height: float = 0.45  # m of the tcp above the support for the wide first look
     search_reach: float = 0.30  # m around the tcp (x and y) that the first look searches
     view_height: float = 0.25  # m of the tcp above the support for the close look the grasp comes from
-    # the grasp itself; control returns to the LSTM at its lift_height
+    # the grasp itself, up to its lift_height
     motion: GraspMotionConfig = field(default_factory=lambda: GraspMotionConfig(speed_fraction=0.4))
     stall_time: float = 20.0  # s: an episode with no new step passed for this long has failed
     support_bin: float = 0.01  # m: the support is the most populated height bin of the seen points
     self_margin: float = 0.015  # m beyond the tcp along the camera axis: nearer points are the gripper itself
-    # "skills": after each grasp the place skill of that release (the library's places.json,
-    # learn_places.py) carries the object and lets it go; "lstm": the LSTM carries, and its
-    # release segment lets go (the thesis' hierarchy)
-    places: str = "skills"
-    # how an object is found in the wrist depth image (a circle fitted to the points that rise
-    # above the support by locate_rise, within locate_reach of where it should be)
-    locate_rise: dict[str, float] = field(default_factory=lambda: {"cup": 0.06, "nut": 0.01})
-    locate_reach: dict[str, float] = field(default_factory=lambda: {"cup": 0.07, "nut": 0.035})
-    # with place skills: after one hands back, the LSTM has this long to enter its next grasp
-    # segment before the hierarchy starts it (the demonstrations went from a release to the
-    # next grasp segment in 3-5 s)
+    max_attempts: int = 3  # grasps of one pick before the task controller gives up on it
+    # the hand-written stand-in (mode fixed_order): the demonstrated order of skills, each grasp
+    # started this long after the last skill ended (the demonstrations went from a release to
+    # the next grasp segment in 3-5 s), a failed one not tried again
     next_grasp_wait: float = 8.0
 
 
@@ -217,12 +209,8 @@ def load_scenario(path: str | Path, task: str | Path | None = None) -> Scenario:
 
 
 def with_task(scenario: Scenario, task_file: str | Path) -> Scenario:
-    """The scenario doing the task of the file `task_file`; the hierarchy's grasp skills are those of
-    the task's picks, in order (their models: task 2's cup, nut, cup)."""
-    task = load_task(task_file)
-    grasps = [task.model_of(s.pick) for s in task.steps if s.pick]
-    return replace(scenario, task_file=str(task_file), task=task,
-                   hierarchy=replace(scenario.hierarchy, grasp_objects=grasps))
+    """The scenario doing the task of the file `task_file`."""
+    return replace(scenario, task_file=str(task_file), task=load_task(task_file))
 
 
 def add_scenario_arguments(parser) -> None:
@@ -280,12 +268,8 @@ def check_scenario(s: Scenario, where: str) -> None:
             bad(f"hierarchy.{key} must be positive")
     if problem := grasp_motion_problem(h.motion, "hierarchy.motion"):
         bad(problem)
-    if h.places not in ("skills", "lstm"):
-        bad(f"hierarchy.places must be skills or lstm, not {h.places!r}")
-    for key in ("locate_rise", "locate_reach"):
-        values = getattr(h, key)
-        if any(o not in values for o in h.grasp_objects) or any(not v > 0 for v in values.values()):
-            bad(f"hierarchy.{key} needs a positive value for each of {sorted(set(h.grasp_objects))}")
+    if h.max_attempts < 1:
+        bad("hierarchy.max_attempts must be at least 1")
     ports = [p for c in s.station.cameras for p in (c.rgb_port, c.depth_port, c.label_port) if p]
     if len(ports) != len(set(ports)):
         bad("two cameras export the same port name")
