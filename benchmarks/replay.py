@@ -145,14 +145,14 @@ def main():
     figures = {"real_time_factor": rtf, "step_ms": step_ms, "loop_ms_per_step": total,
                "preset": bundle.config.preset, "chunk": chunk, "simulated_s": result.sim_time}
     if args.skills:
-        rd_h = build_replay_diagram(scenario, "hierarchical", bundle, args.skills)
+        rd_h = build_replay_diagram(scenario, "hierarchical", skills=args.skills)
         run_replay_episode(rd_h, args.seed, until=0.2)
         result_h = run_replay_episode(rd_h, args.seed, until=args.seconds)
         figures["hierarchical_real_time_factor"] = result_h.sim_time / result_h.wall_time
         figures["hierarchical_skill_events"] = len(result_h.events)
         print(f"hierarchical: {result_h.sim_time:.1f} s simulated in {result_h.wall_time:.1f} s, real-time factor "
               f"{figures['hierarchical_real_time_factor']:.2f} ({len(result_h.events)} skill events), "
-              f"{figures['hierarchical_real_time_factor'] / rtf:.2f}x the LSTM alone")
+              f"{figures['hierarchical_real_time_factor'] / rtf:.2f}x the LSTM alone's")
     if args.json:
         print(json.dumps(figures, sort_keys=True))
 

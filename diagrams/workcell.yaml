@@ -87,7 +87,7 @@ hierarchy:
   motion:
     approach_height: 0.10
     lift_height: 0.20
-    speed_fraction: 0.4
+    speed_fraction: 0.5
     min_tcp_height: 0.012
     # the joint limits the skills' IK solves within: both of the teacher's wrist branches
     joint_lower: [-3.1416, -3.1416, -3.1416, -6.2832, -3.1416, -6.2832]

@@ -7,13 +7,19 @@ folder (default runs/demo/).
              task shows its grasp skills (diagrams/piles_sparse.yaml)
   cup_piles  the same for cups
   skills     train the two grasp skills (GPN) into the skill library
-  places     learn the hierarchy's place skills from the demonstrations into the same library
+  places     learn the hierarchy's task from the demonstrations (which object each grasp takes,
+             where it goes, what comes next) into the same library
   policy     train the encoder and the combined LSTM (Algorithm 3) on the vision recipe
              (learning/recipe.py; the bundle keeps it in training.yaml)
   privileged the same learner on the objects' true poses, the privileged recipe: the
              diagnostic upper bound
-  evaluate   closed-loop episodes from held-out seeds: scripted, lstm, hierarchical, privileged
+  evaluate   closed-loop episodes from held-out seeds: scripted, lstm, hierarchical (the learned
+             task controller), fixed_order (its hand-written stand-in), privileged
   replay     MeshCat HTML of one hierarchical episode
+
+A task with a landmark drawn anew per episode (the moving box) has no fixed box frame for the
+LSTM's features: the policy and privileged stages are left out, and the evaluation runs the
+scripted teacher and the hierarchy.
   diagrams   pictures of the record, station and replay diagrams
   summary    summary.json: every stage's figures and wall time
 
@@ -86,12 +92,15 @@ def make_parser() -> ArgumentParser:
 
 
 def stage_commands(out: Path, size: Size, workers: int, task: Path | None = None) -> list[tuple[str, list[list[str]]]]:
+    from hmlfd import DIAGRAMS_DIR
+
+    lstm = not any(lm.moves for lm in load_task(task or DIAGRAMS_DIR / "tasks" / "task2.yaml").landmarks)
     w = ["--workers", str(workers)]
     t = ["--task", str(task)] if task is not None else []  # for the stages that build the workcell
     demos, skills, policy, privileged = out / "demos.h5", out / "skills", out / "policy", out / "privileged"
     policy_size = (["--encoder-epochs", str(size.encoder_epochs)] if size.encoder_epochs else []) + (
         ["--sequence-epochs", str(size.sequence_epochs)] if size.sequence_epochs else [])
-    return [
+    stages = [
         ("demos", [["record_demonstrations.py", "--num-demos", str(size.demos), "--seed", "0", "--out", str(demos),
                     "--html", str(out / "demo.html"), "--overwrite", *TEACHER, *t, *w, "--json"]]),
         ("plots", [["plot_demonstrations.py", "--data", str(demos), "--out", str(out / "plots")]]),
@@ -108,15 +117,17 @@ def stage_commands(out: Path, size: Size, workers: int, task: Path | None = None
         ("privileged", [["train_policy.py", "--data", str(demos), "--out", str(privileged), "--observation",
                          "privileged", "--no-figures",
                          *(["--sequence-epochs", str(size.sequence_epochs)] if size.sequence_epochs else []), "--json"]]),
-        ("evaluate", [["evaluate_policy.py", "--policy", str(policy), "--skills", str(skills), "--privileged-policy",
-                       str(privileged), "--modes", "scripted,lstm,hierarchical,privileged", "--episodes",
-                       str(size.episodes), "--seed", str(EVAL_SEED), "--out", str(out / "evaluation.json"),
+        ("evaluate", [["evaluate_policy.py", "--skills", str(skills), "--modes",
+                       "scripted,lstm,hierarchical,fixed_order,privileged" if lstm else "scripted,hierarchical,fixed_order",
+                       *(["--policy", str(policy), "--privileged-policy", str(privileged)] if lstm else []),
+                       "--episodes", str(size.episodes), "--seed", str(EVAL_SEED), "--out", str(out / "evaluation.json"),
                        "--figure", str(out / "plots" / "evaluation.png"), *t, *w, "--json"]]),
-        ("replay", [["replay.py", "--policy", str(policy), "--skills", str(skills), "--seed", str(EVAL_SEED),
+        ("replay", [["replay.py", "--skills", str(skills), "--seed", str(EVAL_SEED),
                      "--html", str(out / "replay.html"), *t, "--json"]]),
-        ("diagrams", [["draw_diagrams.py", "--out-dir", str(out / "diagrams"), "--policy", str(policy),
-                       "--skills", str(skills), *t, "--dot-optional"]]),
+        ("diagrams", [["draw_diagrams.py", "--out-dir", str(out / "diagrams"), "--skills", str(skills), *t,
+                       "--dot-optional"]]),
     ]
+    return stages if lstm else [(name, c) for name, c in stages if name not in ("policy", "privileged")]
 
 
 STAGE_NAMES = [name for name, _ in stage_commands(Path("."), SIZES["quick"], 1)] + ["summary"]
@@ -174,7 +185,7 @@ def summarize(out: Path, size_name: str, stages: dict) -> dict:
                              "run the main job with --fresh")
         return {key: figures[key] for key in keys}
 
-    policy = result("policy")
+    policy = result("policy") if "policy" in stages else None
     return {
         "size": size_name,
         "task": result("demos").get("task", "task2"),
@@ -185,9 +196,10 @@ def summarize(out: Path, size_name: str, stages: dict) -> dict:
         "piles": {o: pick(f"{o}_piles", ("num_piles", "settled_fraction", "mean_positive_cells")) for o in ("nut", "cup")},
         "skills": {o: pick("skills", ("train_piles", "train_s", "valid"), i) for i, o in enumerate(("nut", "cup"))},
         "places": [{key: p[key] for key in ("object", "frame", "offset")} for p in pick("places", ("places",))["places"]],
-        "policy": {**pick("policy", ("action_type_macro_f1", "joint_rmse", "gripper_rmse_mm", "train_s", "chunk")),
-                   "held_out_locations": (policy.get("encoder") or {}).get("held_out_locations")},
-        "privileged_policy": pick("privileged", ("joint_rmse", "train_s", "chunk")),
+        "policy": None if policy is None else {
+            **pick("policy", ("action_type_macro_f1", "joint_rmse", "gripper_rmse_mm", "train_s", "chunk")),
+            "held_out_locations": (policy.get("encoder") or {}).get("held_out_locations")},
+        "privileged_policy": pick("privileged", ("joint_rmse", "train_s", "chunk")) if policy is not None else None,
         "evaluation": pick("evaluate", ("modes", "num_episodes", "seed")),
         "files": {
             "demonstrations": "demos.h5", "demonstration_html": "demo.html", "replay_html": "replay.html",

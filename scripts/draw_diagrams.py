@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Draw the record diagram (station, demonstrator, recorder, task monitor) and the station
 inside it from diagram.GetGraphvizString() into diagrams/{record,station}_diagram.{dot,svg};
-with --policy (and --skills) also the closed-loop replay diagram, replay_diagram.{dot,svg}.
+with --skills (the hierarchy) or --policy (the LSTM) also the closed-loop replay diagram, replay_diagram.{dot,svg}.
 SVG needs Graphviz's `dot` (Debian package graphviz)."""
 import shutil
 import subprocess
@@ -21,7 +21,7 @@ def main(argv=None):
     add_scenario_arguments(p)
     p.add_argument("--out-dir", type=Path, default=DIAGRAMS_DIR)
     p.add_argument("--depth", type=int, default=1, help="how many levels of subdiagrams to open (default 1)")
-    p.add_argument("--policy", type=Path, help="policy bundle: also draw the replay diagram")
+    p.add_argument("--policy", type=Path, help="policy bundle: also draw the LSTM's replay diagram")
     p.add_argument("--skills", type=Path, help="skill library (grasp skills, places.json): draw the hierarchical replay diagram")
     p.add_argument("--dot-optional", action="store_true",
                    help="without Graphviz, write the .dot files, warn, and succeed (the main job does this)")
@@ -30,12 +30,12 @@ def main(argv=None):
     rd = build_record_diagram(scenario)
     pictures = {"record_diagram": rd.diagram.GetGraphvizString(max_depth=args.depth),
                 "station_diagram": rd.station.GetGraphvizString(max_depth=1)}
-    if args.policy:
+    if args.policy or args.skills:
         from hmlfd.learning.bundle import load_bundle
         from hmlfd.replay.episode import build_replay_diagram
 
-        replay = build_replay_diagram(scenario, "hierarchical" if args.skills else "lstm", load_bundle(args.policy),
-                                      args.skills)
+        replay = (build_replay_diagram(scenario, "hierarchical", skills=args.skills) if args.skills
+                  else build_replay_diagram(scenario, "lstm", load_bundle(args.policy)))
         pictures["replay_diagram"] = replay.diagram.GetGraphvizString(max_depth=args.depth)
     have_dot = shutil.which("dot") is not None
     for name, dot_text in pictures.items():

@@ -276,18 +276,34 @@ def in_ci() -> bool:
     return os.environ.get("CI", "").lower() in ("1", "true", "yes")
 
 
-def switch_in_a_diagram(scenario, library, X_tcp, action_type: int, gripper: float):
-    """The station and the hierarchy's switch in a diagram of their own, the 'LSTM' a constant
-    action type (joints and gripper commands held where the arm starts), the arm at the tcp pose
-    X_tcp and its fingers at `gripper`. A namespace: diagram, context, station, switch, handles,
-    kinematics, q (the start joints)."""
+def nut_place_library(skill_library, out, target=(0.45, 0.15, 0.02)):
+    """A skill library of the grasp skill `skill_library` (a nut's) and hand-written place skills
+    for the task 2 scene: one pick of the nut, let go at `target` in the world frame, and the
+    decisions "pick 0" with nothing placed, "place 0" holding the nut, "done" once it is there.
+    Returns its folder."""
+    import shutil
+
+    from hmlfd.learning.places import Place, PlaceSkills
+
+    shutil.copytree(skill_library, out)
+    place = Place("nut", "world", list(target), [0.0] * 3, grasped_at=[0.55, 0.40, 0.0], grasped_spread=[0.0] * 3,
+                  settled=list(target), tolerance=[0.02, 0.02])
+    PlaceSkills([place], {"cup": 0.0, "nut": 0.0}, demos=2, models={"cup": "cup", "nut": "nut", "box": "box"},
+                start={"cup": [0.65, 0.0, 0.0], "nut": [0.55, 0.40, 0.0], "box": [0.6, -0.5, 0.0]},
+                start_spread={"cup": 0.1, "nut": 0.05, "box": 0.0},
+                decisions=[[[0], None, "pick 0"], [[0], "nut", "place 0"], [[1], None, "done"]]).save(out)
+    return out
+
+
+def hierarchy_in_a_diagram(scenario, library, X_tcp, gripper: float, controller: str = "learned"):
+    """The station and the HierarchicalController of `library` in a diagram of their own, the arm
+    at the tcp pose X_tcp and its fingers at `gripper`. A namespace: diagram, context, station,
+    switch (the controller), handles, kinematics, q (the start joints)."""
     from types import SimpleNamespace
 
     from pydrake.systems.framework import DiagramBuilder
-    from pydrake.systems.primitives import ConstantVectorSource
 
     from hmlfd.kinematics.ur10_ik import Ur10Kinematics
-    from hmlfd.replay.controller import LearnedControllerPorts
     from hmlfd.replay.episode import add_hierarchy
     from hmlfd.world.station import build_station, set_robot_configuration, station_handles
 
@@ -297,12 +313,7 @@ def switch_in_a_diagram(scenario, library, X_tcp, action_type: int, gripper: flo
     kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
                                     scenario.station.gripper.tcp_frame)
     q = kin.solve(X_tcp, scenario.station.arm.home).q
-    sources = {name: builder.AddSystem(ConstantVectorSource(value)) for name, value in
-               (("action_type", [action_type]), ("joints", q), ("gripper", [gripper]))}
-    ports = LearnedControllerPorts(None, None, None, None, None, sources["joints"].get_output_port(),
-                                   sources["gripper"].get_output_port(), sources["action_type"].get_output_port(),
-                                   None, None)
-    switch = add_hierarchy(builder, station, scenario, ports, library)
+    switch = add_hierarchy(builder, station, scenario, library, controller)
     builder.Connect(switch.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
     builder.Connect(switch.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
     diagram = builder.Build()

@@ -279,18 +279,19 @@ def _sources_of(diagram, system):
 
 
 def test_no_replay_diagram_but_the_privileged_diagnostic_gives_the_policy_an_object_pose(scenario, tiny_policy,
-                                                                                      tiny_nut_skill):
+                                                                                      tiny_nut_skill, tmp_path):
+    from conftest import nut_place_library
     from hmlfd.replay.episode import build_replay_diagram
 
-    nut_only = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm"))
     bundle = load_bundle(tiny_policy[0])
-    for mode in ("lstm", "hierarchical"):
-        rd = build_replay_diagram(nut_only, mode, bundle, tiny_nut_skill[0])
-        learned = [rd.controller.encoder, rd.controller.controller] + ([rd.switch] if rd.switch is not None else [])
+    library = nut_place_library(tiny_nut_skill[0], tmp_path / "library")
+    for mode in ("lstm", "hierarchical", "fixed_order"):
+        rd = build_replay_diagram(scenario, mode, bundle if mode == "lstm" else None, library)
+        learned = [rd.controller.encoder, rd.controller.controller] if mode == "lstm" else [rd.switch]
         fed = set().union(*(_sources_of(rd.diagram, s) for s in learned))
         station = {port for name, port in fed if name == rd.station.get_name()}
-        assert station and not station & {"object_poses", "body_poses", "plant_state"}, (mode, station)
-        assert "rgb_left" in station and "rgb_right" in station
+        assert station and not station & {"object_poses", "landmark_poses", "body_poses", "plant_state"}, (mode, station)
+        assert ("rgb_left" in station and "rgb_right" in station) if mode == "lstm" else "depth" in station
     # the diagnostic does read them, and says it needs a privileged bundle
     with pytest.raises(Exception, match="privileged bundle"):
         build_replay_diagram(scenario, "privileged", bundle)

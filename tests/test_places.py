@@ -2,7 +2,6 @@
 camera's view of a cup and a nut located, and the place skill moving the simulated arm."""
 
 import dataclasses
-import shutil
 
 import numpy as np
 import pytest
@@ -10,9 +9,9 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
-from conftest import last_json, made_once, run_script, switch_in_a_diagram
+from conftest import last_json, made_once, run_script
 from hmlfd.errors import HmlfdError
-from hmlfd.learning.places import Place, PlaceSkills, learn_places, load_place_skills
+from hmlfd.learning.places import learn_places, load_place_skills
 from hmlfd.world.station import build_station, set_robot_configuration, station_handles
 
 
@@ -30,22 +29,38 @@ def three_demos(tmp_path_factory):
 def test_place_skills_are_learned_from_the_demonstrations_release_segments(three_demos, scenario, tmp_path):
     proc = run_script("learn_places.py", "--data", three_demos, "--out", tmp_path / "library", "--json", check=True)
     summary = last_json(proc.stdout)
-    places = load_place_skills(tmp_path / "library").places
-    assert summary["demos"] == 3 and [p["object"] for p in summary["places"]] == ["cup", "nut", "cup"]
+    skills = load_place_skills(tmp_path / "library")
+    places = skills.places
+    assert summary["demos"] == 3 and summary["sequence"] == ["cup", "nut", "cup"]
+    # the box never moved between demonstrations: agreeing in its frame says nothing the world's does not
     assert [(p.object, p.frame) for p in places] == [("cup", "world"), ("nut", "cup"), ("cup", "world")]
     box_xy = np.array([0.6, -0.5])  # where tasks/task2.yaml puts the box
     assert np.all(np.abs(np.array(places[0].offset[:2]) - box_xy) < 0.10)  # the box's opening (models/objects/box.shape.yaml)
     assert places[0].offset[2] < 0.05  # let go just above the box's floor
-    # the nut over the cup's axis, above its rim
+    # the nut over the cup's axis, above its rim; it falls to the cup's floor (8 mm)
     assert np.hypot(*places[1].offset[:2]) < 0.01
     cup_height = 0.10  # models/objects/cup.shape.yaml
     assert cup_height < places[1].offset[2] < cup_height + 0.06
+    assert abs(places[1].settled[2] - 0.008) < 0.006
     assert places[1].spreads["cup"] < places[1].spreads["world"]
+    assert skills.models == {"cup": "cup", "nut": "nut", "box": "box"}
+    # what comes next, in the states the demonstrations went through
+    labels = {(tuple(h), held): label for h, held, label in skills.decisions}
+    assert labels[(1, 0, 0), None] == "pick 1" and labels[(1, 1, 0), None] == "pick 2"
+    assert labels[(0, 0, 0), "cup"] == "place 0" and labels[(1, 0, 0), "nut"] == "place 1"
+    assert labels[(0, 1, 1), None] == "done"
+
+
+def test_one_demonstration_frames_each_release_by_what_it_lies_over(recorded):
+    """With a single demonstration no frame can agree better than another: the nut is let go over
+    the cup, the cup over the box (a landmark), and the last cup over nothing but the table."""
+    skills = learn_places([recorded["h5"]])
+    assert skills.demos == 1
+    assert [(p.object, p.frame) for p in skills.places] == [("cup", "box"), ("nut", "cup"), ("cup", "world")]
+    assert np.hypot(*skills.places[0].offset[:2]) < 0.03  # about the box's middle
 
 
 def test_place_skills_refuse_what_cannot_teach_them(recorded, tmp_path):
-    with pytest.raises(HmlfdError, match="at least 2"):
-        learn_places([recorded["h5"]])
     not_a_dataset = tmp_path / "bad.h5"
     not_a_dataset.write_bytes(b"not hdf5")
     proc = run_script("learn_places.py", "--data", not_a_dataset, "--out", tmp_path / "library")
@@ -53,8 +68,16 @@ def test_place_skills_refuse_what_cannot_teach_them(recorded, tmp_path):
     with pytest.raises(HmlfdError, match="no place skills"):
         load_place_skills(tmp_path / "library")
     (tmp_path / "library").mkdir()
-    (tmp_path / "library" / "places.json").write_text('{"format": 1, "places": [{"object": "cup"}]}')
+    (tmp_path / "library" / "places.json").write_text('{"format": 2, "places": [{"object": "cup"}]}')
     with pytest.raises(HmlfdError, match="not a place skills file"):
+        load_place_skills(tmp_path / "library")
+    (tmp_path / "library" / "places.json").write_text('{"format": 1, "places": []}')
+    with pytest.raises(HmlfdError, match="format 1, expected 2; learn them again"):
+        load_place_skills(tmp_path / "library")
+    skills = learn_places([recorded["h5"]])
+    skills.decisions[0][2] = "pick 7"
+    skills.save(tmp_path / "library")
+    with pytest.raises(HmlfdError, match="a bad decision example"):
         load_place_skills(tmp_path / "library")
 
 
@@ -84,7 +107,7 @@ def test_a_round_object_is_located_in_the_wrist_depth_image(scenario, name, wher
     view_height with the camera a few cm off the object's axis: the fitted circle's centre is
     within 5 mm of the object's true axis."""
     from hmlfd.replay.episode import WRIST_DEPTH_PORT
-    from hmlfd.replay.wrist_depth import locate_round, support_height, wrist_points
+    from hmlfd.replay.wrist_depth import locate, support_height, wrist_points
 
     cfg = scenario.hierarchy
     X_tcp = RigidTransform(RotationMatrix.MakeXRotation(np.pi),
@@ -98,99 +121,96 @@ def test_a_round_object_is_located_in_the_wrist_depth_image(scenario, name, wher
                           station.GetOutputPort(f"{camera.name}_pose").Eval(station_context), K, X_tcp, cfg.self_margin)
     floor = support_height(points, cfg.support_bin)
     guess = np.array(where[:2]) + [0.025, -0.02]  # where the hierarchy last let it go: a few cm off
-    found = locate_round(points, guess, cfg.locate_reach[name], floor + cfg.locate_rise[name])
+    found = locate(points, name, guess, floor)  # how high and how far: from models/objects/<name>.shape.yaml
     assert found is not None
     assert np.linalg.norm(found[0] - where[:2]) < 0.005, found
-    assert locate_round(points, [0.2, 0.6], cfg.locate_reach[name], floor + cfg.locate_rise[name]) is None  # bare table
+    assert locate(points, name, [0.2, 0.6], floor) is None  # bare table
 
 
-def test_a_place_skill_carries_to_its_target_lets_go_and_hands_back(scenario, tiny_nut_skill, tmp_path):
-    """The switch in a diagram of its own, just after a grasp skill lifted (its state set so):
-    the library's place skill for the nut moves the arm to above the world-frame target, lowers
-    the tcp to where the held nut's origin would be at it, opens, retreats, and hands control back
-    to the LSTM, remembering where it let go. A grasp is still to come, so the arm then stays
-    where the skill retreated, not where the 'LSTM' commands it."""
-    from hmlfd.learning.action_types import NON_GRIPPER
+def test_a_place_skill_carries_to_its_target_and_lets_go(scenario, tiny_nut_skill, tmp_path):
+    """The controller in a diagram of its own, just after a grasp skill lifted the nut (its state
+    set so; the stand-in's controller, which does not check the fingers, since no nut is really
+    in them): the place skill moves the arm above the world-frame target, lowers the tcp to where
+    the held nut's origin would be at it, opens and retreats, and the hierarchy believes the nut
+    where it let go; the demonstrated order is through, so the arm stays where it retreated."""
+    from conftest import hierarchy_in_a_diagram, nut_place_library
     from hmlfd.motion import primitives as motion
-    from hmlfd.replay.skill_kit import LSTM, PLACE_PHASES, SKILL, SKILL_PHASES
+    from hmlfd.replay.skill_kit import DONE, PLACE_PHASES, SKILL, SKILL_PHASES
 
-    library = tmp_path / "library"
-    shutil.copytree(tiny_nut_skill[0], library)
     target = [0.45, 0.15, 0.02]
-    PlaceSkills([Place("nut", "world", target, [0.0] * 3)], {"nut": 0.0, "cup": 0.0}, demos=2).save(library)
-    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut", "nut"]))
+    library = nut_place_library(tiny_nut_skill[0], tmp_path / "library", target)
     X_lifted = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.55, 0.40, 0.22])
-    rig = switch_in_a_diagram(s, library, X_lifted, NON_GRIPPER, 0.0)
+    rig = hierarchy_in_a_diagram(scenario, library, X_lifted, 0.0, controller="fixed")
     diagram, context, station, switch, kin, q_lifted = rig.diagram, rig.context, rig.station, rig.switch, \
         rig.kinematics, rig.q
     simulator = Simulator(diagram, context)
     simulator.Initialize()
     switch_context = switch.GetMyMutableContextFromRoot(context)
     hang = 0.03
-    lifted = dataclasses.replace(switch.state(switch_context), mode=SKILL, phase=len(SKILL_PHASES) - 1,
-                                 segment=motion.here(q_lifted, 0.0, 0.0), grasps_started=1, holding=False,
-                                 X_grasp=X_lifted, hang=hang, held_offset=(0.0, 0.0))
+    lifted = dataclasses.replace(switch.state(switch_context), mode=SKILL, phase=len(SKILL_PHASES) - 1, place=0,
+                                 started=1, segment=motion.here(q_lifted, 0.0, 0.0), X_grasp=X_lifted, hang=hang,
+                                 held_offset=(0.0, 0.0))
     switch_context.get_mutable_abstract_state(0).set_value(lifted)
     phases, retreat_openings = set(), []
-    for _ in range(150):
+    for _ in range(250):
         simulator.AdvanceTo(context.get_time() + 0.1)
         phases.add(int(switch.GetOutputPort("place_phase").Eval(switch_context)[0]))
         if PLACE_PHASES[max(phases)] == "retreat" and switch.state(switch_context).mode == SKILL:
             retreat_openings.append(station.GetOutputPort("gripper").Eval(station.GetMyContextFromRoot(context))[0])
-        if switch.state(switch_context).mode == LSTM:
+        if switch.state(switch_context).mode == DONE:
             break
     st = switch.state(switch_context)
-    assert st.mode == LSTM and not st.placing and not st.holding
+    assert st.mode == DONE and st.held is None
     names = {PLACE_PHASES[p] for p in phases if p >= 0}
     assert names == {"transit", "lower", "open", "retreat"}, names  # a world-frame place has nothing to look at
-    assert st.events[-1][1] == "place 1 (nut, world frame): skill takes over"
+    messages = [m for _, m in st.events]
+    assert messages == ["pick 1 (nut): lifted", "place 1 (nut, world frame): skill takes over", "place 1 (nut): let go",
+                        "the demonstrated order is through"], messages
     np.testing.assert_allclose(st.X_release.translation(), [target[0], target[1], target[2] + hang], atol=1e-9)
-    assert st.placed == (("nut", pytest.approx(tuple(target), abs=1e-9)),)
+    np.testing.assert_allclose(st.beliefs.position("nut"), target, atol=1e-9)  # where it comes to rest (learned)
     # the arm let go there: its tcp ended straight above the target, the fingers opened
     station_context = station.GetMyContextFromRoot(context)
-    q_now = station.GetOutputPort("joints").Eval(station_context)
-    p_now = kin.tcp_pose(q_now).translation()
+    p_now = kin.tcp_pose(station.GetOutputPort("joints").Eval(station_context)).translation()
     assert np.linalg.norm(p_now[:2] - target[:2]) < 0.01
-    assert retreat_openings and min(retreat_openings) > 0.02  # (then the LSTM's gripper command holds: here, closed)
-    # the 'LSTM' commands the joints it started at (the tcp 0.3 m away), but the arm holds
-    simulator.AdvanceTo(context.get_time() + 2.0)
-    assert switch.state(switch_context).mode == LSTM and switch.state(switch_context).grasps_started == 1
+    assert retreat_openings and min(retreat_openings) > 0.02
+    simulator.AdvanceTo(context.get_time() + 1.0)  # done: the arm holds where it retreated
     p_held = kin.tcp_pose(station.GetOutputPort("joints").Eval(station_context)).translation()
     assert np.linalg.norm(p_held - p_now) < 0.005
-    assert np.linalg.norm(kin.tcp_pose(q_lifted).translation() - p_held) > 0.2
 
 
-def test_a_hierarchy_with_place_skills_needs_them_in_its_library(scenario, tiny_policy, tiny_nut_skill, tmp_path):
-    from hmlfd.learning.bundle import load_bundle
+def test_the_hierarchy_needs_place_skills_of_this_scene_in_its_library(scenario, tiny_nut_skill, tmp_path):
+    from conftest import nut_place_library
     from hmlfd.replay.episode import build_replay_diagram
 
-    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"]))
     with pytest.raises(HmlfdError, match="no place skills in this library; learn them with learn_places.py"):
-        build_replay_diagram(s, "hierarchical", load_bundle(tiny_policy[0]), tiny_nut_skill[0])
-    library = tmp_path / "library"
-    shutil.copytree(tiny_nut_skill[0], library)
-    PlaceSkills([Place("cup", "world", [0.6, -0.5, 0.02], [0.0] * 3)], {"cup": 0.0, "nut": 0.0}, demos=2).save(library)
-    with pytest.raises(HmlfdError, match=r"let go of \['cup'\], but the hierarchy grasps \['nut'\]"):
-        build_replay_diagram(s, "hierarchical", load_bundle(tiny_policy[0]), library)
+        build_replay_diagram(scenario, "hierarchical", skills=tiny_nut_skill[0])
+    library = nut_place_library(tiny_nut_skill[0], tmp_path / "library")
+    skills = load_place_skills(library)
+    skills.models = {"nut": "nut", "tray": "tray"}
+    skills.save(library)
+    with pytest.raises(HmlfdError, match=r"learned in a scene of nut \(nut\), tray \(tray\), this task's has cup"):
+        build_replay_diagram(scenario, "hierarchical", skills=library)
 
 
-def test_where_the_gpn_proposes_nothing_the_switch_grasps_the_located_axis(scenario, tiny_nut_skill):
+def test_where_the_gpn_proposes_nothing_the_grasp_skill_takes_the_located_axis(scenario, tiny_nut_skill, tmp_path):
     """The fallback grasp of a round object: from the rendered wrist depth image of a nut on the
     table seen from search height, the grasp straight down across the nut's located axis at its
     grasp points' height (12 mm), the tcp's yaw kept."""
+    from conftest import nut_place_library
     from hmlfd.replay.episode import WRIST_DEPTH_PORT
     from hmlfd.replay.grasp_executor import located_grasp
-    from hmlfd.replay.hierarchy import grasp_switch
+    from hmlfd.replay.hierarchy import hierarchical_controller
     from hmlfd.replay.wrist_depth import support_height, wrist_points
 
-    cfg = dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm")
+    cfg = scenario.hierarchy
     nut = [0.56, 0.38, 0.0]
     X_tcp = RigidTransform(RotationMatrix.MakeZRotation(0.3) @ RotationMatrix.MakeXRotation(np.pi),
                            [nut[0] + 0.06, nut[1] - 0.05, cfg.search_height])
     station, station_context, kin, _ = _station_with_arm_over(
         scenario, X_tcp, {"nut": RigidTransform(nut), "cup": RigidTransform([0.75, 0.0, 0.0])})
     camera = next(c.config for c in scenario.station.cameras if c.depth_port == WRIST_DEPTH_PORT)
-    switch = grasp_switch(tiny_nut_skill[0], cfg, kin, camera, scenario.station.gripper.max_opening)
+    switch = hierarchical_controller(nut_place_library(tiny_nut_skill[0], tmp_path / "library"), cfg, kin, camera,
+                                     scenario.station.gripper.max_opening)
     K = np.array(camera.MakeCameras()[1].core().intrinsics().intrinsic_matrix())
     points = wrist_points(station.GetOutputPort(WRIST_DEPTH_PORT).Eval(station_context),
                           station.GetOutputPort(f"{camera.name}_pose").Eval(station_context), K, X_tcp, cfg.self_margin)

@@ -62,83 +62,85 @@ def test_a_replay_diagrams_monitor_scores_steps_by_their_predicates(scenario, ti
     assert scores.tolist() == [1, -1, -1, -1, -1, -1]
 
 
-def test_hierarchy_hands_a_grasp_segment_to_the_skill_and_back(scenario, tiny_nut_skill):
-    """The switch in a diagram of its own: the 'LSTM' says grasp (a constant source) while the
-    arm hovers over a nut; the nut skill takes over, looks, proposes (or finds nothing), and
-    hands control back."""
-    import dataclasses
-
+def test_the_task_controller_starts_the_grasp_skill_of_the_first_pick_and_it_lifts_the_nut(scenario, tiny_nut_skill,
+                                                                                          tmp_path):
+    """The controller in a diagram of its own, the arm hovering over a nut: from the task state
+    it perceives (nothing placed, nothing held) the learned decisions say "pick 0", the nut's
+    grasp skill takes over at once (no clock starts it), looks, grasps the located nut and lifts
+    it; the pick step passes by its predicate, and the place skill takes over."""
     from pydrake.math import RigidTransform, RotationMatrix
 
-    from conftest import switch_in_a_diagram
-    from hmlfd.learning.action_types import GRASP
-    from hmlfd.replay.skill_kit import LSTM, SKILL
+    from conftest import hierarchy_in_a_diagram, nut_place_library
+    from hmlfd.replay.skill_kit import IDLE, SKILL
+    from hmlfd.world.models import task_body
+    from hmlfd.world.predicates import step_passed
 
-    library, _ = tiny_nut_skill
-    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm"))
+    library = nut_place_library(tiny_nut_skill[0], tmp_path / "library")
     nut_xy = [0.55, 0.40]
     X_hover = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [*nut_xy, 0.30])
-    rig = switch_in_a_diagram(s, library, X_hover, GRASP, s.station.gripper.max_opening)
+    rig = hierarchy_in_a_diagram(scenario, library, X_hover, scenario.station.gripper.max_opening)
     diagram, context, switch, h = rig.diagram, rig.context, rig.switch, rig.handles
     plant_context = h.plant.GetMyMutableContextFromRoot(context)
-    h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName("nut"), RigidTransform([*nut_xy, 0.0]))
-    h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName("cup"), RigidTransform([0.65, -0.1, 0.0]))
+    h.plant.SetFreeBodyPose(plant_context, task_body(h.plant, "nut"), RigidTransform([*nut_xy, 0.0]))
+    h.plant.SetFreeBodyPose(plant_context, task_body(h.plant, "cup"), RigidTransform([0.65, -0.1, 0.0]))
     simulator = Simulator(diagram, context)
     simulator.Initialize()
     switch_context = switch.GetMyContextFromRoot(context)
-    simulator.AdvanceTo(0.1)
-    assert switch.state(switch_context).mode == SKILL and switch.state(switch_context).grasps_started == 1
-    for _ in range(120):  # search, view, approach, descend, close, lift, or a failure: at most 12 s
+    simulator.AdvanceTo(0.05)
+    st = switch.state(switch_context)
+    assert st.mode == SKILL and st.place == 0 and not st.placing
+    assert st.events[0][1] == "pick 1 (nut): skill takes over (decided pick 0: the places that hold [0])"
+    lifted = False
+    for _ in range(150):  # search, view, approach, descend, close, lift: at most 15 s
         simulator.AdvanceTo(context.get_time() + 0.1)
         assert np.all(np.isfinite(switch.GetOutputPort("joint_command").Eval(switch_context)))
-        if switch.state(switch_context).mode == LSTM:
+        st = switch.state(switch_context)
+        if st.held == "nut":
+            lifted = True
             break
-    st = switch.state(switch_context)
-    assert st.mode == LSTM and not st.armed  # back to the LSTM, which must leave its grasp segment first
-    messages = [m for _, m in st.events]
-    assert messages[0] == "grasp 1 (nut): skill takes over"
-    assert "failed" in messages[-1] or ("found" in messages[1] and "score" in messages[2]), messages
-    simulator.AdvanceTo(context.get_time() + 0.2)  # the action type still says grasp: no second skill
-    assert switch.state(switch_context).grasps_started == 1
+        assert st.mode in (IDLE, SKILL)
+    assert lifted, [m for _, m in st.events]
+    poses = {name: h.plant.EvalBodyPoseInWorld(plant_context, task_body(h.plant, name)) for name in ("cup", "nut")}
+    poses["tcp"] = rig.kinematics.tcp_pose(h.plant.GetPositions(plant_context, h.arm))
+    assert step_passed(scenario.task, 2, poses)  # task 2's step 3, "pick nut": held, lifted off the table
+    assert st.mode == SKILL and st.placing and st.events[-1][1] == "place 1 (nut, world frame): skill takes over"
 
 
-def test_short_hierarchical_episode(scenario, tiny_policy, tiny_nut_skill):
-    import dataclasses
-
+def test_short_hierarchical_episode(scenario, tiny_nut_skill, tmp_path):
+    from conftest import nut_place_library
     from hmlfd.replay.episode import build_replay_diagram, run_replay_episode
 
-    library, _ = tiny_nut_skill
-    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm"))
-    rd = build_replay_diagram(s, "hierarchical", load_bundle(tiny_policy[0]), library)
-    result = run_replay_episode(rd, seed=5, until=1.0)
-    assert result.mode == "hierarchical" and result.sim_time == pytest.approx(1.0)
-    assert not result.success and len(result.step_success) == 6
+    library = nut_place_library(tiny_nut_skill[0], tmp_path / "library")
+    for mode in ("hierarchical", "fixed_order"):
+        rd = build_replay_diagram(scenario, mode, skills=library)
+        result = run_replay_episode(rd, seed=5, until=1.0)
+        assert result.mode == mode and result.sim_time == pytest.approx(1.0)
+        assert not result.success and len(result.step_success) == 6
+    assert result.events == []  # the stand-in's timer has not started its first grasp yet
 
 
-def test_hierarchical_controller_is_the_replay_hierarchy_as_one_system(scenario, tiny_policy, tiny_nut_skill):
+def test_hierarchical_controller_is_the_replay_hierarchy_as_one_system(scenario, tiny_nut_skill, tmp_path):
     """HierarchicalController, wired to the station as a diagram of your own would wire it, gives
     the same commands as the replay diagram's hierarchical mode from the same state, and reports
-    who drives (mode)."""
-    import dataclasses
-
+    what it does (mode)."""
+    from conftest import nut_place_library
     from hmlfd.errors import HmlfdError
     from hmlfd.kinematics.ur10_ik import DrakeIk, Ur10Kinematics
     from hmlfd.replay.episode import WRIST_DEPTH_PORT, build_replay_diagram
-    from hmlfd.replay.hierarchy import HIERARCHICAL_INPUTS, HIERARCHICAL_OUTPUTS, HierarchicalController
+    from hmlfd.replay.hierarchy import HIERARCHICAL_INPUTS, HIERARCHICAL_OUTPUTS, hierarchical_controller
+    from hmlfd.replay.skill_kit import SKILL
     from hmlfd.world.station import station_handles
 
-    library, _ = tiny_nut_skill
-    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm"))
-    bundle = load_bundle(tiny_policy[0])
-    depth_camera = next(c.config for c in s.station.cameras if c.depth_port == WRIST_DEPTH_PORT)
+    library = nut_place_library(tiny_nut_skill[0], tmp_path / "library")
+    depth_camera = next(c.config for c in scenario.station.cameras if c.depth_port == WRIST_DEPTH_PORT)
     builder = DiagramBuilder()
-    station = builder.AddSystem(build_station(s))
-    h = station_handles(station, s)
+    station = builder.AddSystem(build_station(scenario))
+    h = station_handles(station, scenario)
     kinematics = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
-                                           s.station.gripper.tcp_frame)
-    controller = builder.AddSystem(HierarchicalController(
-        bundle, library, s.hierarchy, kinematics, depth_camera, s.station.gripper.max_opening,
-        DrakeIk(h.plant, h.arm, h.gripper, s.station.gripper.tcp_frame)))
+                                           scenario.station.gripper.tcp_frame)
+    controller = builder.AddSystem(hierarchical_controller(
+        library, scenario.hierarchy, kinematics, depth_camera, scenario.station.gripper.max_opening,
+        DrakeIk(h.plant, h.arm, h.gripper, scenario.station.gripper.tcp_frame)))
     assert [controller.get_input_port(i).get_name() for i in range(controller.num_input_ports())] == list(HIERARCHICAL_INPUTS)
     assert [controller.get_output_port(i).get_name() for i in range(controller.num_output_ports())] == list(HIERARCHICAL_OUTPUTS)
     sources = {"depth": WRIST_DEPTH_PORT, "depth_camera_pose": f"{depth_camera.name}_pose"}
@@ -147,25 +149,21 @@ def test_hierarchical_controller_is_the_replay_hierarchy_as_one_system(scenario,
     for port in ("joint_command", "gripper_command"):
         builder.Connect(controller.GetOutputPort(port), station.GetInputPort(port))
     diagram = builder.Build()
-    replay = build_replay_diagram(s, "hierarchical", bundle, library)
+    replay = build_replay_diagram(scenario, "hierarchical", skills=library)
     commands = []
     for d, st in ((diagram, station), (replay.diagram, replay.station)):
         context = d.CreateDefaultContext()
-        set_robot_at_home(st, st.GetMyMutableContextFromRoot(context), s)
+        set_robot_at_home(st, st.GetMyMutableContextFromRoot(context), scenario)
         Simulator(d, context).AdvanceTo(0.35)
         station_context = st.GetMyContextFromRoot(context)
         commands.append(np.concatenate([st.GetInputPort(p).Eval(station_context) for p in ("joint_command", "gripper_command")]))
         if d is diagram:
             mode = controller.GetOutputPort("mode").Eval(controller.GetMyContextFromRoot(context))
-            assert mode[0] == controller.switch.state(controller.switch.GetMyContextFromRoot(context)).mode
-            assert controller.samples_taken(context) == 4  # ticks at 0, 0.1, 0.2, 0.3 s
+            assert mode[0] == SKILL == controller.state(controller.GetMyContextFromRoot(context)).mode
     assert np.all(np.isfinite(commands[0])) and np.allclose(commands[0], commands[1], atol=1e-9)
-    assert controller.cameras == bundle.config.cameras and len(controller.cameras) == 2
-    privileged = dataclasses.replace(bundle, config=dataclasses.replace(
-        bundle.config, recurrent=dataclasses.replace(bundle.config.recurrent, observation="privileged")))
-    with pytest.raises(HmlfdError, match="drives a vision bundle"):
-        HierarchicalController(privileged, library, s.hierarchy, kinematics, depth_camera,
-                               s.station.gripper.max_opening)
+    with pytest.raises(HmlfdError, match="is learned or fixed"):
+        hierarchical_controller(library, scenario.hierarchy, kinematics, depth_camera,
+                                scenario.station.gripper.max_opening, controller="by heart")
 
 
 def test_locating_monitor_scores_the_head_against_the_true_poses(scenario):
@@ -211,9 +209,9 @@ def test_replay_modes_need_their_inputs(scenario, tiny_policy, tmp_path):
     with pytest.raises(HmlfdError, match="needs a policy bundle"):
         build_replay_diagram(scenario, "lstm")
     with pytest.raises(HmlfdError, match="needs a skill library"):
-        build_replay_diagram(scenario, "hierarchical", load_bundle(tiny_policy[0]))
-    with pytest.raises(HmlfdError, match="no grasp skill for 'cup'"):
-        build_replay_diagram(scenario, "hierarchical", load_bundle(tiny_policy[0]), tmp_path)
+        build_replay_diagram(scenario, "hierarchical")
+    with pytest.raises(HmlfdError, match="no place skills in this library"):
+        build_replay_diagram(scenario, "fixed_order", skills=tmp_path)
 
 
 def test_support_height_is_the_table_top_even_near_its_edge(scenario):
@@ -296,46 +294,6 @@ def test_the_offset_filter_averages_offsets_and_adds_the_joints_of_now(scenario,
     averaged_targets = np.array([np.vstack([np.tile(q[0], (9, 1)), q + offsets])[k:k + 10].mean(axis=0)
                                  for k in range(ticks)])
     assert np.abs(np.array(commands) - averaged_targets).max() > 0.03
-
-
-def test_under_the_lstm_the_switch_moves_at_its_speed_limit_from_where_a_skill_left_the_arm(scenario):
-    """The hand-back: the LSTM's command, predicted while a skill moved the arm, lies 0.5 rad from
-    where the skill left it; the switch's command goes there at speed_fraction of the UR10's
-    joint speed limits (one clipped step per 20 ms update), not in a jump, and then holds it."""
-    import dataclasses
-
-    from pydrake.math import RigidTransform
-    from pydrake.systems.sensors import ImageDepth32F
-
-    from hmlfd.kinematics.ur10_ik import VELOCITY_LIMITS, Ur10Kinematics
-    from hmlfd.learning.action_types import NON_GRIPPER
-    from hmlfd.replay.hierarchy import HierarchicalSwitch
-    from hmlfd.replay.skill_kit import LSTM, HierarchyState
-
-    config = dataclasses.replace(scenario.hierarchy, grasp_objects=[])  # no skill may start: the LSTM drives
-    kinematics = Ur10Kinematics.from_scenario(scenario)
-    switch = HierarchicalSwitch({}, config, kinematics, np.eye(3), {}, -np.full(6, 6.3), np.full(6, 6.3))
-    context = switch.CreateDefaultContext()
-    left_at = np.array(scenario.station.arm.home)
-    lstm_says = left_at + np.array([0.5, -0.5, 0.2, 0.0, 0.0, -0.05])
-    for port, value in (("action_type", [NON_GRIPPER]), ("lstm_joint_command", lstm_says),
-                        ("lstm_gripper_command", [0.08]), ("joints", left_at)):
-        switch.GetInputPort(port).FixValue(context, value)
-    switch.GetInputPort("depth").FixValue(context, ImageDepth32F(4, 4))
-    switch.GetInputPort("depth_camera_pose").FixValue(context, RigidTransform())
-    simulator = Simulator(switch, context)
-    simulator.Initialize()
-    # as _update leaves it when a skill hands back: under the LSTM, the command where the arm is
-    context.get_mutable_abstract_state(0).set_value(HierarchyState(mode=LSTM, command=left_at))
-    step = config.motion.speed_fraction * VELOCITY_LIMITS * 0.02
-    for updates in (1, 5, 10, 30):
-        simulator.AdvanceTo(0.02 * updates - 0.01)  # updates at 0.02, ..., 0.02 * updates
-        command = switch.GetOutputPort("joint_command").Eval(context)
-        expected = left_at + np.clip(lstm_says - left_at, -updates * step, updates * step)
-        assert np.allclose(command, expected, atol=1e-9), updates
-    assert np.allclose(command, lstm_says)  # arrived within 0.6 s, and holds
-    assert switch.GetOutputPort("gripper_command").Eval(context)[0] == pytest.approx(0.08)
-    assert switch.GetOutputPort("mode").Eval(context)[0] == LSTM
 
 
 def test_replay_diagram_reruns_the_same_episode_in_a_reused_simulator_and_a_cloned_context(scenario, tiny_policy):

@@ -12,28 +12,27 @@ from hmlfd.world.scenario import scenario_to_yaml
 
 
 @pytest.fixture(scope="module")
-def nut_only_scenario(scenario, tmp_path_factory):
-    """workcell.yaml with one grasp segment handed to a skill: the nut (the tests' tiny skill)."""
-    s = dataclasses.replace(scenario, hierarchy=dataclasses.replace(scenario.hierarchy, grasp_objects=["nut"], places="lstm"))
-    path = tmp_path_factory.mktemp("scenario") / "task2_nut.yaml"
-    path.write_text(scenario_to_yaml(s))
-    return path
+def nut_library(tiny_nut_skill, tmp_path_factory):
+    """The tests' tiny nut skill, with hand-written place skills of one nut pick (conftest)."""
+    from conftest import nut_place_library
+
+    return nut_place_library(tiny_nut_skill[0], tmp_path_factory.mktemp("library") / "library")
 
 
-def test_evaluate_policy_reports_three_modes_on_the_same_seeds(tiny_policy, tiny_nut_skill, nut_only_scenario, tmp_path):
-    library, _ = tiny_nut_skill
+def test_evaluate_policy_reports_its_modes_on_the_same_seeds(tiny_policy, nut_library, tmp_path):
     out = tmp_path / "eval.json"
-    proc = run_script("evaluate_policy.py", "--policy", tiny_policy[0], "--skills", library, "--episodes", 2,
-                      "--seed", 100000, "--seconds", 0.6, "--scenario", nut_only_scenario, "--out", out,
+    modes = ("scripted", "lstm", "hierarchical", "fixed_order")
+    proc = run_script("evaluate_policy.py", "--policy", tiny_policy[0], "--skills", nut_library, "--episodes", 2,
+                      "--seed", 100000, "--seconds", 0.6, "--modes", ",".join(modes), "--out", out,
                       "--figure", tmp_path / "eval.png", "--json", check=True)
     summary = last_json(proc.stdout)
     assert summary == json.loads(out.read_text())
-    assert set(summary["modes"]) == {"scripted", "lstm", "hierarchical"}
+    assert set(summary["modes"]) == set(modes)
     for mode, s in summary["modes"].items():
         assert s["n"] == 2 and s["success_rate"] == 0.0  # 0.6 s cannot finish the task
         assert s["step_success"] == [0.0] * 6  # nor can it pass a step
     assert sorted((e["mode"], e["seed"]) for e in summary["episodes"]) == sorted(
-        (m, seed) for m in ("scripted", "lstm", "hierarchical") for seed in (100000, 100001))
+        (m, seed) for m in modes for seed in (100000, 100001))
     assert all(e["sim_time"] == pytest.approx(0.6) for e in summary["episodes"])
     assert (tmp_path / "eval.png").stat().st_size > 10_000
     assert "hierarchical" in proc.stdout and "task" in proc.stdout  # the table
@@ -47,10 +46,12 @@ def test_evaluate_policy_bad_inputs(tiny_policy, tmp_path):
     (junk / "policy.pt").write_bytes(b"not a checkpoint")
     proc = run_in_process("evaluate_policy.py", "--policy", junk, "--modes", "lstm")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and "policy.pt" in proc.stderr
-    proc = run_in_process("evaluate_policy.py", "--policy", tiny_policy[0], "--modes", "hierarchical")
+    proc = run_in_process("evaluate_policy.py", "--modes", "hierarchical")
     assert proc.returncode == 2 and "--skills" in proc.stderr
-    proc = run_in_process("evaluate_policy.py", "--policy", tiny_policy[0], "--skills", tmp_path, "--modes", "hierarchical")
-    assert proc.returncode == 2 and "no grasp skill for 'cup'" in proc.stderr
+    proc = run_in_process("evaluate_policy.py", "--skills", tmp_path, "--modes", "fixed_order")
+    assert proc.returncode == 2 and "no place skills in this library" in proc.stderr
+    proc = run_in_process("evaluate_policy.py", "--modes", "scripted", "--perturb", "shake")
+    assert proc.returncode == 2 and "--perturb" in proc.stderr
     proc = run_in_process("evaluate_policy.py", "--modes", "lstm,flying")
     assert proc.returncode == 2 and "flying" in proc.stderr
     proc = run_in_process("evaluate_policy.py", "--policy", tiny_policy[0], "--modes", "lstm", "--pose-noise", "0.01")

@@ -46,7 +46,7 @@ def test_a_hierarchy_block_written_before_its_motion_block_loads_the_same(tmp_pa
     old = tmp_path / "flat_hierarchy.yaml"
     old.write_text(flat.replace("  lift_height: 0.2\n", "  lift_height: 0.25\n"))
     assert load_scenario(old).hierarchy.motion.lift_height == 0.25
-    old.write_text(flat.replace("  speed_fraction: 0.4\n", "  speed_fraction: 0.4\n  speed_typo: 1\n"))
+    old.write_text(flat.replace("  speed_fraction: 0.5\n", "  speed_fraction: 0.5\n  speed_typo: 1\n"))
     with pytest.raises(HmlfdError, match="speed_typo"):
         load_scenario(old)
 

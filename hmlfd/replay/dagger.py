@@ -29,7 +29,7 @@ from hmlfd.replay.episode import ReplayDiagram, add_policy
 from hmlfd.world.scenario import Scenario
 from hmlfd.world.station import build_station
 
-ROLLOUT_MODES = ("lstm", "hierarchical", "privileged")
+ROLLOUT_MODES = ("lstm", "privileged")  # the learners DAgger retrains (the hierarchy has no LSTM to aggregate for)
 SWITCH_PERIOD = 1.0  # s: who drives (teacher or learner) is drawn anew this often
 INTERVENE_DEVIATION = 0.08  # rad off the teacher's path at which it takes the arm for a window
 ARM_DOF = 6
@@ -101,8 +101,7 @@ def _vector(values):
     return BasicVector(np.asarray(values, dtype=float))
 
 
-def build_dagger_diagram(scenario: Scenario, mode: str, bundle, skills: Path | None = None,
-                         intervene: float = INTERVENE_DEVIATION) -> ReplayDiagram:
+def build_dagger_diagram(scenario: Scenario, mode: str, bundle, intervene: float = INTERVENE_DEVIATION) -> ReplayDiagram:
     """One function wires a DAgger rollout: station, the learned controller of `mode`, the
     teacher in expert mode beside it, the mixer between them and the station (`intervene` rad
     off the path hands the arm to the teacher; 0: never), the recorder of observations + the
@@ -111,7 +110,7 @@ def build_dagger_diagram(scenario: Scenario, mode: str, bundle, skills: Path | N
         raise HmlfdError(f"DAgger rolls out {', '.join(ROLLOUT_MODES)}, not {mode!r}")
     builder = DiagramBuilder()
     station = builder.AddSystem(build_station(scenario))
-    policy = add_policy(builder, station, scenario, mode, bundle, skills)
+    policy = add_policy(builder, station, scenario, mode, bundle)
     expert = add_teacher(builder, station, scenario, name="expert", expert=True)
     mixer = builder.AddNamedSystem("command_mixer", CommandMixer(intervene=intervene, rate_hz=scenario.recorder.rate_hz))
     builder.Connect(expert.GetOutputPort("deviation"), mixer.GetInputPort("expert_deviation"))
@@ -130,7 +129,7 @@ def build_dagger_diagram(scenario: Scenario, mode: str, bundle, skills: Path | N
     monitor = add_task_monitor(builder, station, scenario)
     diagram = builder.Build()
     diagram.set_name(f"dagger_{mode}")
-    return ReplayDiagram(scenario, mode, diagram, station, policy.controller, monitor, policy.switch,
+    return ReplayDiagram(scenario, mode, diagram, station, policy.controller, monitor,
                          expert=expert, mixer=mixer, recorder=recorder)
 
 
@@ -145,12 +144,11 @@ def beta_schedule(rounds: int, beta0: float) -> list[float]:
 class DaggerSettings:
     data: tuple  # demonstration files
     policy: Path  # the starting bundle (round 0 rolls it out)
-    skills: Path | None
     rounds: int
     episodes: int  # rollouts per round and mode
     seed: int  # rollout seeds: seed + round * episodes + i
     out: Path
-    modes: tuple = ("lstm", "hierarchical")
+    modes: tuple = ("lstm",)
     beta0: float = 0.5
     eval_episodes: int = 10
     eval_seed: int = 100_000
@@ -164,14 +162,14 @@ class DaggerSettings:
 _WORKER = {}
 
 
-def _init_rollout_worker(scenario_yaml: str, skills, intervene: float, seconds: float | None = None) -> None:
+def _init_rollout_worker(scenario_yaml: str, intervene: float, seconds: float | None = None) -> None:
     import torch
 
     from hmlfd.world.scenario import scenario_from_yaml
 
     torch.set_num_threads(1)
     _WORKER.clear()
-    _WORKER.update(scenario=scenario_from_yaml(scenario_yaml), skills=skills, diagrams={}, intervene=intervene,
+    _WORKER.update(scenario=scenario_from_yaml(scenario_yaml), diagrams={}, intervene=intervene,
                    seconds=seconds)
 
 
@@ -182,12 +180,12 @@ def _rollout(job):
     mode, policy, seed, beta = job
     key = (mode, str(policy))
     if key not in _WORKER["diagrams"]:
-        _WORKER["diagrams"] = {key: build_dagger_diagram(_WORKER["scenario"], mode, load_bundle(policy), _WORKER["skills"],
+        _WORKER["diagrams"] = {key: build_dagger_diagram(_WORKER["scenario"], mode, load_bundle(policy),
                                                          _WORKER["intervene"])}
     return run_replay_episode(_WORKER["diagrams"][key], seed, until=_WORKER["seconds"], beta=beta)
 
 
-def roll_out(scenario: Scenario, jobs: list, skills, workers: int, on_result, intervene: float = INTERVENE_DEVIATION,
+def roll_out(scenario: Scenario, jobs: list, workers: int, on_result, intervene: float = INTERVENE_DEVIATION,
              seconds: float | None = None) -> None:
     """Runs (mode, policy, seed, beta) rollouts, in order, calling on_result(job, result) as each ends."""
     from hmlfd.parallel import worker_pool
@@ -195,11 +193,11 @@ def roll_out(scenario: Scenario, jobs: list, skills, workers: int, on_result, in
 
     if workers > 1:
         with worker_pool(workers, _init_rollout_worker,
-                         (scenario_to_yaml(scenario), skills, intervene, seconds)) as pool:
+                         (scenario_to_yaml(scenario), intervene, seconds)) as pool:
             for job, result in zip(jobs, pool.imap(_rollout, jobs)):
                 on_result(job, result)
     else:
-        _init_rollout_worker(scenario_to_yaml(scenario), skills, intervene, seconds)
+        _init_rollout_worker(scenario_to_yaml(scenario), intervene, seconds)
         for job in jobs:
             on_result(job, _rollout(job))
 
@@ -220,7 +218,7 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
     privileged = start_bundle.config.recurrent.observation == "privileged"
     modes = tuple(settings.modes)
     if privileged != (modes == ("privileged",)):
-        raise HmlfdError("a privileged bundle rolls out --modes privileged alone, a vision bundle lstm and/or hierarchical")
+        raise HmlfdError("a privileged bundle rolls out --modes privileged, a vision bundle lstm")
     if start_bundle.training is None:
         raise HmlfdError(f"{settings.policy} keeps no training recipe (a bundle from before recipes were saved): "
                          "train it again with scripts/train_policy.py, so that DAgger retrains on its recipe")
@@ -250,7 +248,7 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
             progress(f"round {r} {mode} seed {seed}: {int(np.sum(result.step_success == 1))}/{len(result.step_success)} steps, {n} labelled "
                      f"steps{'; teacher: ' + result.expert_message if result.expert_message else ''}")
 
-        roll_out(scenario, jobs, settings.skills, settings.workers, store, settings.intervene, settings.seconds)
+        roll_out(scenario, jobs, settings.workers, store, settings.intervene, settings.seconds)
         rollout_s = time.perf_counter() - t0
         policy = out / f"round_{r}" / "policy"
         t1 = time.perf_counter()
@@ -261,7 +259,7 @@ def run_dagger(settings: DaggerSettings, scenario: Scenario, progress=print) -> 
         train_s = time.perf_counter() - t1
         results, interrupted = evaluate_episodes(scenario, modes, settings.eval_seed, settings.eval_episodes,
                                                  settings.workers, policy=None if privileged else policy,
-                                                 skills=settings.skills, privileged_policy=policy if privileged else None,
+                                                 privileged_policy=policy if privileged else None,
                                                  seconds=settings.seconds)
         evaluation = summarize([episode_record(r) for r in results], list(modes), scenario.task.num_steps)
         summary["demonstrations"] = metrics["demos"]
@@ -326,17 +324,16 @@ def main(argv=None) -> int:
         epilog="Round r rolls out seeds S + r*N .. S + r*N + N - 1 in each mode; the evaluation uses --eval-seed "
         "and up, which no rollout uses. Files in --out: dagger.h5, round_<r>/policy, dagger.json, "
         "success_by_round.png, each written atomically (a killed run keeps what it finished). Example: dagger.py "
-        "--data runs/demo/demos.h5 --policy runs/demo/policy --skills runs/demo/skills --rounds 3 --episodes 10 "
+        "--data runs/demo/demos.h5 --policy runs/demo/policy --rounds 3 --episodes 10 "
         "--seed 200000 --out runs/dagger --workers 2 --json")
     p.add_argument("--data", type=Path, action="append", required=True, help="demonstration file (repeatable)")
     p.add_argument("--policy", type=Path, required=True, help="the bundle to start from (train_policy.py --out); a "
                    "privileged bundle (the diagnostic) goes with --modes privileged")
-    p.add_argument("--skills", type=Path, help="skill library (grasp skills, and places.json from learn_places.py); needed for the hierarchical mode")
     p.add_argument("--rounds", type=positive_int, default=3, help="DAgger rounds (default 3)")
     p.add_argument("--episodes", type=positive_int, default=10, help="rollouts per round and mode (default 10)")
     p.add_argument("--seed", type=non_negative_int, default=200_000, help="seed of the first rollout (default 200000)")
     p.add_argument("--out", type=Path, required=True, help="folder for the rollouts, policies and summary")
-    p.add_argument("--modes", default="lstm,hierarchical", help="learned modes to roll out: lstm and/or hierarchical, or privileged alone (default lstm,hierarchical)")
+    p.add_argument("--modes", default="lstm", help="learned mode to roll out: lstm, or privileged (default lstm)")
     p.add_argument("--beta", type=non_negative_float, default=0.5, help="probability that the teacher drives in round 0 "
                    "(default 0.5; 0 in the last round)")
     p.add_argument("--intervene", type=non_negative_float, default=INTERVENE_DEVIATION, metavar="RAD",
@@ -362,8 +359,6 @@ def main(argv=None) -> int:
     unknown = [m for m in modes if m not in ROLLOUT_MODES]
     if unknown or not modes:
         raise HmlfdError(f"--modes: unknown {', '.join(unknown) or '(none)'} (choose from {', '.join(ROLLOUT_MODES)})")
-    if "hierarchical" in modes and args.skills is None:
-        raise HmlfdError("--skills is needed for the hierarchical mode (or pass --modes lstm)")
     if not args.beta <= 1:
         raise HmlfdError(f"--beta must be in [0, 1], got {args.beta}")
     if args.out.exists() and not args.out.is_dir():
@@ -373,7 +368,7 @@ def main(argv=None) -> int:
     for path in args.data:
         if not path.is_file():
             raise HmlfdError(f"--data {path}: no such file")
-    settings = DaggerSettings(tuple(args.data), args.policy, args.skills, args.rounds, args.episodes, args.seed,
+    settings = DaggerSettings(tuple(args.data), args.policy, args.rounds, args.episodes, args.seed,
                               args.out, modes, args.beta, args.eval_episodes, args.eval_seed, args.workers,
                               args.sequence_epochs, args.encoder_epochs, args.intervene, args.seconds)
     scenario = load_scenario(args.scenario, args.task) if args.scenario else recorded_scenario(args.data[0])

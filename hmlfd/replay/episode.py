@@ -129,8 +129,7 @@ class PolicyPorts:
 
 
 def add_policy(builder: DiagramBuilder, station, scenario: Scenario, mode: str, bundle: PolicyBundle,
-               skills: Path | None = None, filter_window: int | None = None,
-               pose_error: PoseError | None = None) -> PolicyPorts:
+               filter_window: int | None = None, pose_error: PoseError | None = None) -> PolicyPorts:
     """Adds the learned controller of `mode` (lstm or privileged), its observation inputs wired
     from `station`, and returns its command outputs for the caller to connect.
     `pose_error` (privileged only) moves the true poses by a perception stage's error first."""
@@ -183,7 +182,7 @@ def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | N
         diagram = builder.Build()
         diagram.set_name(f"replay_{mode}")
         return ReplayDiagram(scenario, mode, diagram, station, None, monitor, switch, meshcat=meshcat)
-    policy = add_policy(builder, station, scenario, mode, bundle, skills, filter_window, pose_error)
+    policy = add_policy(builder, station, scenario, mode, bundle, filter_window, pose_error)
     builder.Connect(policy.joint_command, station.GetInputPort("joint_command"))
     builder.Connect(policy.gripper_command, station.GetInputPort("gripper_command"))
     ports = policy.controller

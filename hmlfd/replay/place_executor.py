@@ -21,6 +21,7 @@ from hmlfd.world.task import load_shape
 # m (x, y) of the tcp beside a prior guess of where the frame is, one look each: towards the
 # robot first (the nearest to reach), then to either side
 PRIOR_LOOK_OFFSETS = ((-0.2, 0.0), (0.0, 0.2), (0.0, -0.2))
+BELIEVED_LOOK_OFFSETS = ((-0.1, 0.0), (0.0, 0.1))
 
 
 def release_pose(st: HierarchyState, X_tcp: RigidTransform, p_object) -> RigidTransform:
@@ -31,15 +32,16 @@ def release_pose(st: HierarchyState, X_tcp: RigidTransform, p_object) -> RigidTr
 
 def frame_guesses(kit: SkillKit, st: HierarchyState) -> list[tuple[np.ndarray, float, bool, tuple]]:
     """[(xyz, reach, believed, tcp offset)] where the place's frame is looked for, in order: where
-    the hierarchy believes it is (from straight above); where it stood in the demonstrations at
-    this release, then where it started in them (each prior's reach widened by twice its spread),
-    each from PRIOR_LOOK_OFFSETS beside it in turn: straight above, the held object hides a cone
-    of 0.3 rad around the camera's axis, where the frame most likely is."""
+    the hierarchy believes it is (from view_height, BELIEVED_LOOK_OFFSETS beside it); where it
+    stood in the demonstrations at this release, then where it started in them (each prior's
+    reach widened by twice its spread; from search_height, PRIOR_LOOK_OFFSETS beside it). Never
+    from straight above: there the held object hides a cone of about 0.3 rad around the camera's
+    axis, where the frame most likely is (measured: a nut held over the cup hid it)."""
     place = kit.places.places[st.place]
     guesses = []
     believed = st.beliefs.position(place.frame, st.held)
     if believed is not None:
-        guesses.append((believed, kit.reach(place.frame), True, (0.0, 0.0)))
+        guesses += [(believed, kit.reach(place.frame), True, offset) for offset in BELIEVED_LOOK_OFFSETS]
     for prior, spread in ((place.frame_at, place.frame_spread),
                           (kit.places.start.get(place.frame), kit.places.start_spread.get(place.frame, 0.0))):
         if prior is not None and all(np.linalg.norm(np.asarray(prior)[:2] - g[0][:2]) > SAME_GUESS for g in guesses):

@@ -8,7 +8,7 @@ import numpy as np
 from hmlfd.cli import ArgumentParser, non_negative_int, print_json, run
 from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable, write_text_atomically
-from hmlfd.replay.episode import MODES, build_replay_diagram, run_replay_episode
+from hmlfd.replay.episode import HIERARCHY_MODES, MODES, build_replay_diagram, run_replay_episode
 from hmlfd.viewer import add_meshcat_arguments, meshcat_from_args
 from hmlfd.world.scenario import add_scenario_arguments, scenario_from_args
 
@@ -16,11 +16,11 @@ from hmlfd.world.scenario import add_scenario_arguments, scenario_from_args
 def make_parser() -> ArgumentParser:
     p = ArgumentParser(
         prog="replay.py",
-        description="Run one episode of task 2 in closed loop: the learned controller (with the grasp skills "
-        "when --skills is given) drives the UR10 from camera images and its own state.",
-        epilog="Example: replay.py --policy runs/demo/policy --skills runs/demo/skills --seed 100000 --html replay.html",
+        description="Run one episode of a task (task 2 unless --task) in closed loop: the hierarchy (its task controller "
+        "learned from the demonstrations, grasp and place skills; --skills) or the LSTM alone (--policy) drives the UR10.",
+        epilog="Example: replay.py --skills runs/demo/skills --seed 100000 --html replay.html",
     )
-    p.add_argument("--policy", type=Path, help="policy bundle folder (train_policy.py --out)")
+    p.add_argument("--policy", type=Path, help="policy bundle folder (train_policy.py --out), for lstm and privileged")
     p.add_argument("--skills", type=Path, help="skill library (grasp skills, and places.json from learn_places.py); with it the default mode is hierarchical")
     p.add_argument("--seed", type=non_negative_int, default=100_000, help="initial state's seed (default 100000)")
     p.add_argument("--mode", choices=MODES, help="default: hierarchical with --skills, else lstm")
@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     if args.html:
         check_writable(args.html, "--html")
     bundle = None
-    if mode != "scripted":
+    if mode not in ("scripted", *HIERARCHY_MODES):
         if args.policy is None:
             raise HmlfdError(f"mode {mode} needs --policy")
         from hmlfd.learning.bundle import load_bundle

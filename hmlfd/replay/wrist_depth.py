@@ -16,6 +16,8 @@ from hmlfd.world.task import load_shape
 MIN_LOCATE_POINTS = 20  # seen points an object must show to be located
 RISE_FRACTION = 0.6  # of its height: the points of an object are those this high above its support
 REACH_FACTOR = 1.8  # of its outline's extent: how far from where it should be its points may lie
+EDGE_STRIP = 0.025  # m inside a rectangular object's outline: the strip along each edge its middle is taken from
+TOP_BAND = 0.008  # m below a rectangular object's top: its walls' tops, where it is located
 HEIGHT_TOLERANCE = 0.3  # of its height: how far the top of what is found may be from the model's
 
 
@@ -35,7 +37,10 @@ def locate(points_W: np.ndarray, model: str, near_xy, floor_z: float, reach: flo
     reach = own_reach if reach is None else reach
     if load_shape(model).outline.radius > 0:
         return locate_round(points_W, near_xy, reach, floor_z + rise, high_z)
-    return locate_rectangle(points_W, near_xy, reach, floor_z + rise, min(high_z, floor_z + height + 0.01), own_reach)
+    # only its top: the outer faces of the walls nearest the camera would widen the extent on one side
+    low = floor_z + max(rise, height - TOP_BAND)
+    return locate_rectangle(points_W, near_xy, reach, low, min(high_z, floor_z + height + 0.01),
+                            load_shape(model).outline.half_size)
 
 
 def find(points_W: np.ndarray, model: str, near_xy, floor_z: float, reach: float, high_z: float = np.inf,
@@ -59,21 +64,41 @@ def find(points_W: np.ndarray, model: str, near_xy, floor_z: float, reach: float
     return None
 
 
-def locate_rectangle(points_W: np.ndarray, near_xy, reach: float, low_z: float, high_z: float, own_reach: float,
+def locate_rectangle(points_W: np.ndarray, near_xy, reach: float, low_z: float, high_z: float, half_size,
                      rounds: int = 3):
-    """(centre xy, top z) of a rectangular object seen from above: the middle of the extent in x
-    and y of the points between low_z and high_z (its walls' tops: a centrally symmetric outline
-    has its middle there, however it is turned, where the mean would lean to the walls the
-    camera sees more of), re-centred `rounds` times within `own_reach`; None when fewer than
-    MIN_LOCATE_POINTS are there."""
+    """(centre xy, top z) of a rectangular object of outer `half_size` seen from above, from the
+    points between low_z and high_z (its top): first the middle of their extent in x and y,
+    re-centred `rounds` times within its own reach (a centrally symmetric outline has its middle
+    there, however it is turned); then, turned to the yaw at which their bounding rectangle is
+    smallest, the mean of the two opposite edge strips along each side, whose middle is the centre
+    to within a fraction of a pixel (the extent alone is a pixel's width, 6 mm at 0.5 m, off).
+    None when fewer than MIN_LOCATE_POINTS are there."""
     band = points_W[(points_W[:, 2] > low_z) & (points_W[:, 2] < high_z)]
+    half = np.asarray(half_size, float)
+    own_reach = REACH_FACTOR * float(half.max())
     centre, radius = np.asarray(near_xy, float)[:2], reach
     for _ in range(rounds):
         near = band[np.linalg.norm(band[:, :2] - centre, axis=1) < radius]
         if len(near) < MIN_LOCATE_POINTS:
             return None
         centre, radius = (near[:, :2].min(axis=0) + near[:, :2].max(axis=0)) / 2, own_reach
-    return centre, float(np.percentile(near[:, 2], 95))
+    xy = near[:, :2] - centre
+    yaws = np.radians(np.arange(0.0, 90.0, 1.0))
+    areas = [np.prod(np.ptp(xy @ _rotation(-a).T, axis=0)) for a in yaws]
+    R = _rotation(yaws[int(np.argmin(areas))])
+    u = xy @ R  # in the rectangle's axes
+    middle = np.zeros(2)
+    for axis in (0, 1):
+        strip = half[axis] - EDGE_STRIP
+        plus, minus = u[u[:, axis] > strip, axis], u[u[:, axis] < -strip, axis]
+        if len(plus) >= 3 and len(minus) >= 3:
+            middle[axis] = (plus.mean() + minus.mean()) / 2
+    return centre + R @ middle, float(np.percentile(near[:, 2], 95))
+
+
+def _rotation(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s], [s, c]])
 
 
 def support_height(points_W: np.ndarray, bin_size: float = HierarchyConfig.support_bin) -> float:
