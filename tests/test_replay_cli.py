@@ -1,6 +1,5 @@
 """The replay commands as a user runs them: evaluate_policy.py, replay.py, embed_controller.py."""
 
-import dataclasses
 import json
 import shutil
 
@@ -8,7 +7,6 @@ import numpy as np
 import pytest
 
 from conftest import last_json, run_in_process, run_script, stop_after_first, without_wall_times
-from hmlfd.world.scenario import scenario_to_yaml
 
 
 @pytest.fixture(scope="module")
