@@ -1,6 +1,7 @@
-"""The grasp skill's execution, phase by phase (SKILL_PHASES): search from search_height over
-where the object should be, look again from view_height over the best grasp found, then
-approach, descend, close and lift through IK. Each function takes the plan (`HierarchyState`)
+"""The grasp skill's execution, phase by phase (SKILL_PHASES): survey for the frame of where the
+object goes where that is not known, search from search_height over where the object should be,
+look again from view_height over the best grasp found, then approach, descend, close and lift
+through IK. Each function takes the plan (`HierarchyState`)
 and returns the next; the controller keeps it in its context."""
 
 from dataclasses import replace
@@ -8,6 +9,7 @@ from dataclasses import replace
 import numpy as np
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
+from hmlfd.learning.places import WORLD
 from hmlfd.motion import primitives as motion
 from hmlfd.replay.skill_kit import SAME_GUESS, SKILL, SKILL_PHASES, HierarchyState, Senses, SkillKit
 from hmlfd.replay.wrist_depth import MIN_LOCATE_POINTS, find, locate, locate_band, support_height
@@ -16,11 +18,68 @@ from hmlfd.world.task import load_shape
 
 
 def start_grasp(kit: SkillKit, senses: Senses, st: HierarchyState, place: int, t: float, why: str) -> HierarchyState:
-    """The grasp skill of the pick before learned place `place` takes the arm, to its first look."""
-    cfg = kit.cfg
+    """The grasp skill of the pick before learned place `place` takes the arm: first, where that
+    place's frame (an object or landmark) is not known, to a survey of where it should be (while
+    the gripper is empty: a held cup hides everything below it), then to its first look."""
     st = replace(st, mode=SKILL, place=place, phase=0, placing=False, held=None, look=0).tried(f"pick {place}")
     obj = kit.object_of(st)
-    q0 = np.asarray(senses.joints, float)
+    st = replace(st, events=kit.event(st, t, f"pick {place + 1} ({obj}): skill takes over ({why})"))
+    guesses = survey_guesses(kit, st)
+    if guesses:
+        started = _survey_move(kit, senses, st, guesses[0], t)
+        if started is not None:
+            return started
+    return _search_move(kit, senses, replace(st, phase=1), t)
+
+
+def survey_guesses(kit: SkillKit, st: HierarchyState) -> list:
+    """[(xyz, reach)] where the frame of the pick's place is surveyed for, in order (none where it
+    is the world, or known): where it stood at this release in the demonstrations, then where it
+    started (each reach widened by twice that spread)."""
+    place = kit.places.places[st.place]
+    if place.frame == WORLD or place.frame == place.object or st.beliefs.position(place.frame) is not None:
+        return []
+    guesses = []
+    for prior, spread in ((place.frame_at, place.frame_spread),
+                          (kit.places.start.get(place.frame), kit.places.start_spread.get(place.frame, 0.0))):
+        if prior is not None and all(np.linalg.norm(np.asarray(prior)[:2] - g[:2]) > SAME_GUESS for g, _ in guesses):
+            guesses.append((np.asarray(prior, float), kit.reach(place.frame) + 2 * spread))
+    return guesses
+
+
+def _survey_move(kit: SkillKit, senses: Senses, st: HierarchyState, guess, t: float):
+    q, _ = kit.look_from(np.asarray(senses.joints if st.segment is None else st.segment.q1, float), guess[0][:2],
+                         guess[0][2] + kit.cfg.search_height)
+    if q is None:
+        return None
+    return replace(st, phase=0, segment=motion.free_move(st.segment, q, t, kit.cfg.motion.speed_fraction,
+                                                         kit.openings[kit.model(kit.object_of(st))]))
+
+
+def _surveyed(kit: SkillKit, senses: Senses, st: HierarchyState, t: float) -> HierarchyState:
+    """The survey's segment ended: the frame found where the camera looks (believed from now on),
+    else the next guess surveyed; then on to the search."""
+    frame = kit.places.places[st.place].frame
+    guesses = survey_guesses(kit, st)
+    xyz, reach = guesses[st.look]
+    found = find(senses.seen_points(), kit.model(frame), xyz[:2], xyz[2], reach)
+    if found is not None:
+        p = np.array([found[0][0], found[0][1], found[1] - load_shape(kit.model(frame)).height])
+        st = replace(st, beliefs=st.beliefs.at(frame, p),
+                     events=kit.event(st, t, f"pick {st.place + 1}: surveyed, the {frame} found at "
+                                             f"{np.round(found[0], 3).tolist()}"))
+    elif st.look + 1 < len(guesses):
+        started = _survey_move(kit, senses, replace(st, look=st.look + 1), guesses[st.look + 1], t)
+        if started is not None:
+            return started
+    return _search_move(kit, senses, replace(st, phase=1, look=0), t)
+
+
+def _search_move(kit: SkillKit, senses: Senses, st: HierarchyState, t: float) -> HierarchyState:
+    """To the search's first look, search_height over where the object should be."""
+    cfg = kit.cfg
+    obj = kit.object_of(st)
+    q0 = np.asarray(st.segment.q1, float)
     points = senses.seen_points()
     p = kit.kin.tcp_pose(q0).translation()
     # With no support below the tcp in sight (the camera looks up or sideways), search above
@@ -35,8 +94,7 @@ def start_grasp(kit: SkillKit, senses: Senses, st: HierarchyState, place: int, t
     if q_search is None:
         return kit.grasp_failed(st, t, f"search pose {np.round(X.translation(), 3).tolist()} unreachable", lost=False)
     search = motion.free_move(st.segment, q_search, t, cfg.motion.speed_fraction, kit.openings[kit.model(obj)])
-    return replace(st, segment=search, floor_z=floor_z,
-                   events=kit.event(st, t, f"pick {place + 1} ({obj}): skill takes over ({why})"))
+    return replace(st, phase=1, segment=search, floor_z=floor_z)
 
 
 def search_guesses(kit: SkillKit, st: HierarchyState, obj: str) -> list:
@@ -120,6 +178,8 @@ def next_grasp_phase(kit: SkillKit, senses: Senses, st: HierarchyState, t: float
         beliefs = st.beliefs.at(obj, None)
         return replace(st, held=obj, beliefs=beliefs, events=kit.event(st, t, f"pick {st.place + 1} ({obj}): lifted")), True
     name = SKILL_PHASES[phase]
+    if name == "search":  # the survey ended
+        return _surveyed(kit, senses, st, t), False
     skill = kit.skills[model]
     believed = st.beliefs.position(obj)
     if name == "view":

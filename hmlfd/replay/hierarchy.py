@@ -71,6 +71,7 @@ class HierarchicalController(LeafSystem):
             raise HmlfdError(f"no grasp skill given for {', '.join(missing)}")
         self.kit = SkillKit(skills, config, kinematics, openings, lower, upper, places, drake_ik)
         self._cfg, self._K, self._learned = config, np.asarray(depth_K), controller == LEARNED
+        self._tan_half_fov = float(self._K[0, 2] / self._K[0, 0])  # half the image width over the focal length
         for name in HIERARCHICAL_INPUTS[:2]:
             self.DeclareVectorInputPort(name, 6 if name == "joints" else 1)
         self.DeclareAbstractInputPort("depth", AbstractValue.Make(ImageDepth32F()))
@@ -100,9 +101,10 @@ class HierarchicalController(LeafSystem):
 
     def _senses(self, context) -> Senses:
         q = np.asarray(self.get_input_port(0).Eval(context), float)
+        X_WC, X_WTcp = self.get_input_port(3).Eval(context), self.kit.kin.tcp_pose(q)
         return Senses(q, float(self.get_input_port(1).Eval(context)[0]), lambda: wrist_points(
-            self.get_input_port(2).Eval(context), self.get_input_port(3).Eval(context), self._K,
-            self.kit.kin.tcp_pose(q), self._cfg.self_margin))
+            self.get_input_port(2).Eval(context), X_WC, self._K, X_WTcp, self._cfg.self_margin),
+            float(np.linalg.norm(X_WC.translation() - X_WTcp.translation())), self._tan_half_fov)
 
     def _update(self, context, state):
         st, t = self.state(context), context.get_time()
@@ -125,7 +127,7 @@ class HierarchicalController(LeafSystem):
         kit = self.kit
         if not self._learned:
             if st.held is not None and st.mode == SKILL:  # lifted: the place of this pick
-                return start_place(kit, st, st.place, t)
+                return start_place(kit, senses, st, st.place, t)
             if t - st.idle_since < self._cfg.next_grasp_wait:
                 return st
             label = fixed_next(kit.places, st.started)
@@ -142,7 +144,7 @@ class HierarchicalController(LeafSystem):
             return replace(st, mode=DONE, events=kit.event(st, t, f"gave up: {label} tried {st.tries(label)} times"))
         kind, k = label.split()
         if kind == "place":
-            return start_place(kit, st, int(k), t)
+            return start_place(kit, senses, st, int(k), t)
         if st.held is not None:  # the demonstrations never picked while holding: nothing better to do
             return replace(st, mode=DONE, events=kit.event(st, t, f"gave up: {label} while holding the {st.held}"))
         return start_grasp(kit, senses, st, int(k), t, f"decided {state}")

@@ -50,13 +50,21 @@ def frame_guesses(kit: SkillKit, st: HierarchyState) -> list[tuple[np.ndarray, f
     return guesses
 
 
-def start_place(kit: SkillKit, st: HierarchyState, place: int, t: float) -> HierarchyState:
+def start_place(kit: SkillKit, senses: Senses, st: HierarchyState, place: int, t: float) -> HierarchyState:
     st = replace(st, mode=SKILL, placing=True, phase=0, look=0, place=place, frame_xyz=None).tried(f"place {place}")
     p = kit.places.places[place]
     seg, cfg = st.segment, kit.cfg
     X_tcp = kit.kin.tcp_pose(seg.q1)
+    believed = None if p.frame == WORLD else st.beliefs.position(p.frame, st.held)
+    frame_xyz, how = None, ""
     if p.frame == WORLD:
         X_release = release_pose(st, X_tcp, p.offset)
+        X_goal, what = motion.raised(X_release, cfg.motion.approach_height), "release"
+    elif senses.blinded_by(kit.model(p.object), st.hang):  # nothing to see past the held object: go by the belief
+        if believed is None:
+            return kit.place_failed(st, t, f"the {p.object} hides the view, and where the {p.frame} is is not known")
+        frame_xyz, how = tuple(believed), f", where the {p.frame} was seen (the {p.object} hides the view)"
+        X_release = release_pose(st, X_tcp, believed + np.asarray(p.offset))
         X_goal, what = motion.raised(X_release, cfg.motion.approach_height), "release"
     else:
         X_release = None
@@ -67,7 +75,8 @@ def start_place(kit: SkillKit, st: HierarchyState, place: int, t: float) -> Hier
     if q_goal is None:
         return kit.place_failed(st, t, f"{what} pose {np.round(X_goal.translation(), 3).tolist()} unreachable")
     return replace(st, segment=motion.free_move(seg, q_goal, t, cfg.motion.speed_fraction), X_release=X_release,
-                   events=kit.event(st, t, f"place {place + 1} ({p.object}, {p.frame} frame): skill takes over"))
+                   frame_xyz=frame_xyz,
+                   events=kit.event(st, t, f"place {place + 1} ({p.object}, {p.frame} frame): skill takes over{how}"))
 
 
 def _look_pose(kit: SkillKit, st: HierarchyState, X_tcp: RigidTransform, k: int):
@@ -101,7 +110,7 @@ def next_place_phase(kit: SkillKit, senses: Senses, st: HierarchyState, t: float
     name = PLACE_PHASES[phase]
     X_tcp = kit.kin.tcp_pose(seg.q1)
     if name == "look":
-        if st.X_release is not None:  # a world-frame place: nothing to look at
+        if st.X_release is not None:  # a world-frame place, or one going by the belief: nothing to look at
             return replace(st, phase=phase, segment=motion.hold(seg, 0.0, t))
         points = senses.seen_points()
         xyz, reach, believed, _ = frame_guesses(kit, st)[st.look]

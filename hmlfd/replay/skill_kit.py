@@ -17,9 +17,10 @@ from hmlfd.motion import primitives as motion
 from hmlfd.replay.task_controller import Beliefs
 from hmlfd.replay.wrist_depth import axial_grasps, locate_band, support_height
 from hmlfd.world.scenario import HierarchyConfig
+from hmlfd.world.task import load_shape
 
 IDLE, SKILL, DONE = 0, 1, 2
-SKILL_PHASES = ("search", "view", "approach", "descend", "close", "lift")
+SKILL_PHASES = ("survey", "search", "view", "approach", "descend", "close", "lift")
 PLACE_PHASES = ("transit", "look", "lower", "open", "retreat")
 SAME_GUESS = 0.03  # m: two guesses of where something is this close are one look
 EMPTY_OPENING = 0.01  # m: fingers closed this far hold nothing (the nut is 36 mm across its flats)
@@ -57,12 +58,22 @@ class HierarchyState:
 
 @dataclass(frozen=True)
 class Senses:
-    """What the controller reads at an update: the joints, the measured finger opening, and the
-    world points the wrist depth camera sees beyond the gripper (computed when asked)."""
+    """What the controller reads at an update: the joints, the measured finger opening, the world
+    points the wrist depth camera sees beyond the gripper (computed when asked), how far the
+    camera is from the tcp and the tangent of its half field of view."""
 
     joints: np.ndarray
     opening: float
     seen_points: Callable[[], np.ndarray]
+    camera_to_tcp: float = 0.0
+    tan_half_fov: float = 1.0
+
+    def blinded_by(self, model: str, hang: float) -> bool:
+        """Whether an object of `model` held `hang` below the tcp fills the camera's view (the cup
+        does: its rim is 4 cm from the lens and 7.5 cm across)."""
+        shape = load_shape(model)
+        distance = self.camera_to_tcp - (shape.height - hang)  # from the camera to the held object's top
+        return distance <= 0 or shape.outline.extent / distance >= self.tan_half_fov
 
     def look(self, st: HierarchyState, bin_size: float) -> tuple[np.ndarray, float]:
         """(points, floor_z) the wrist depth camera sees now (the last floor where it sees none)."""
