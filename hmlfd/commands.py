@@ -23,6 +23,7 @@ COMMANDS = {
     "segment-baselines": ("hmlfd.learning.segment_baselines", "statistical segmentation baselines for the action types"),
     "replay": ("hmlfd.replay.replay_episode", "one closed-loop episode of a policy, with a MeshCat replay"),
     "evaluate": ("hmlfd.replay.evaluate", "closed-loop evaluation of the modes on held-out seeds"),
+    "demonstration-curve": ("hmlfd.replay.demonstration_curve", "the hierarchy's success against its number of demonstrations"),
     "dagger": ("hmlfd.replay.dagger", "DAgger rounds: roll out, label with the teacher, retrain, evaluate"),
     "diagnose-grasps": ("hmlfd.replay.diagnose", "where the learned pick closes, relative to the cup"),
 }

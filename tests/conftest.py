@@ -298,7 +298,7 @@ def nut_place_library(skill_library, out, target=(0.45, 0.15, 0.02)):
 def hierarchy_in_a_diagram(scenario, library, X_tcp, gripper: float, controller: str = "learned"):
     """The station and the HierarchicalController of `library` in a diagram of their own, the arm
     at the tcp pose X_tcp and its fingers at `gripper`. A namespace: diagram, context, station,
-    switch (the controller), handles, kinematics, q (the start joints)."""
+    controller, handles, kinematics, q (the start joints)."""
     from types import SimpleNamespace
 
     from pydrake.systems.framework import DiagramBuilder
@@ -313,13 +313,13 @@ def hierarchy_in_a_diagram(scenario, library, X_tcp, gripper: float, controller:
     kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
                                     scenario.station.gripper.tcp_frame)
     q = kin.solve(X_tcp, scenario.station.arm.home).q
-    switch = add_hierarchy(builder, station, scenario, library, controller)
-    builder.Connect(switch.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
-    builder.Connect(switch.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
+    hierarchy = add_hierarchy(builder, station, scenario, library, controller)
+    builder.Connect(hierarchy.GetOutputPort("joint_command"), station.GetInputPort("joint_command"))
+    builder.Connect(hierarchy.GetOutputPort("gripper_command"), station.GetInputPort("gripper_command"))
     diagram = builder.Build()
     context = diagram.CreateDefaultContext()
     set_robot_configuration(station, station.GetMyMutableContextFromRoot(context), scenario, q, gripper)
-    return SimpleNamespace(diagram=diagram, context=context, station=station, switch=switch, handles=h,
+    return SimpleNamespace(diagram=diagram, context=context, station=station, controller=hierarchy, handles=h,
                            kinematics=kin, q=q)
 
 

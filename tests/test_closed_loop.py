@@ -287,7 +287,7 @@ def test_no_replay_diagram_but_the_privileged_diagnostic_gives_the_policy_an_obj
     library = nut_place_library(tiny_nut_skill[0], tmp_path / "library")
     for mode in ("lstm", "hierarchical", "fixed_order"):
         rd = build_replay_diagram(scenario, mode, bundle if mode == "lstm" else None, library)
-        learned = [rd.controller.encoder, rd.controller.controller] if mode == "lstm" else [rd.switch]
+        learned = [rd.controller.encoder, rd.controller.controller] if mode == "lstm" else [rd.hierarchy]
         fed = set().union(*(_sources_of(rd.diagram, s) for s in learned))
         station = {port for name, port in fed if name == rd.station.get_name()}
         assert station and not station & {"object_poses", "landmark_poses", "body_poses", "plant_state"}, (mode, station)

@@ -37,3 +37,20 @@ def test_a_summary_missing_a_figure_names_it(tmp_path):
     stages["policy"]["results"] = [None]
     with pytest.raises(HmlfdError, match="stage policy left no JSON summary"):
         summarize(tmp_path, "quick", stages)
+
+
+def test_the_main_job_runs_any_task(tmp_path):
+    """Every stage of a task file takes it; the hierarchy and its stand-in are evaluated on each.
+    A task whose landmark is drawn anew per episode has no fixed box frame for the LSTM's
+    features: it goes without the policy stages, and evaluates the teacher and the hierarchy."""
+    from hmlfd import DIAGRAMS_DIR
+
+    moving = DIAGRAMS_DIR / "tasks" / "moving_box.yaml"
+    for task, lstm in ((DIAGRAMS_DIR / "tasks" / "nut_first.yaml", True), (moving, False)):
+        plan = dict(stage_commands(tmp_path, SIZES["quick"], 1, task))
+        assert ("policy" in plan and "privileged" in plan) == lstm
+        evaluate = plan["evaluate"][0]
+        modes = evaluate[evaluate.index("--modes") + 1].split(",")
+        assert {"scripted", "hierarchical", "fixed_order"} <= set(modes) and ("lstm" in modes) == lstm
+        for name in ("demos", "evaluate", "replay", "diagrams"):
+            assert plan[name][0][plan[name][0].index("--task") + 1] == str(task), name

@@ -141,7 +141,7 @@ def test_a_place_skill_carries_to_its_target_and_lets_go(scenario, tiny_nut_skil
     library = nut_place_library(tiny_nut_skill[0], tmp_path / "library", target)
     X_lifted = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [0.55, 0.40, 0.22])
     rig = hierarchy_in_a_diagram(scenario, library, X_lifted, 0.0, controller="fixed")
-    diagram, context, station, switch, kin, q_lifted = rig.diagram, rig.context, rig.station, rig.switch, \
+    diagram, context, station, switch, kin, q_lifted = rig.diagram, rig.context, rig.station, rig.controller, \
         rig.kinematics, rig.q
     simulator = Simulator(diagram, context)
     simulator.Initialize()

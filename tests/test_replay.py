@@ -79,7 +79,7 @@ def test_the_task_controller_starts_the_grasp_skill_of_the_first_pick_and_it_lif
     nut_xy = [0.55, 0.40]
     X_hover = RigidTransform(RotationMatrix.MakeXRotation(np.pi), [*nut_xy, 0.30])
     rig = hierarchy_in_a_diagram(scenario, library, X_hover, scenario.station.gripper.max_opening)
-    diagram, context, switch, h = rig.diagram, rig.context, rig.switch, rig.handles
+    diagram, context, switch, h = rig.diagram, rig.context, rig.controller, rig.handles
     plant_context = h.plant.GetMyMutableContextFromRoot(context)
     h.plant.SetFreeBodyPose(plant_context, task_body(h.plant, "nut"), RigidTransform([*nut_xy, 0.0]))
     h.plant.SetFreeBodyPose(plant_context, task_body(h.plant, "cup"), RigidTransform([0.65, -0.1, 0.0]))

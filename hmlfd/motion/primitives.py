@@ -11,7 +11,7 @@ gripper ramp) from where the last one ended:
 - `top_down_joints`: the pre-grasp and grasp joints of a grasp from straight above.
 
 The demonstrator (recording/demonstrator.py), PickController (grasping/pick.py) and
-HierarchicalSwitch (replay/hierarchy.py) use these and no timings of their own, so the learner
+HierarchicalController (replay/hierarchy.py) use these and no timings of their own, so the learner
 sees the same close and the same descent from the teacher as from the skills.
 """
 

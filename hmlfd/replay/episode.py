@@ -53,7 +53,7 @@ class ReplayDiagram:
     station: object = None
     controller: LearnedControllerPorts | None = None
     monitor: TaskMonitor | None = None
-    switch: object = None  # HierarchicalController in the hierarchy's modes
+    hierarchy: object = None  # HierarchicalController in the hierarchy's modes
     record: object = None  # RecordDiagram in scripted mode
     meshcat: object = None
     # DAgger rollouts (replay/dagger.py): the teacher labelling every state, the mixer that lets
@@ -96,15 +96,15 @@ def add_hierarchy(builder: DiagramBuilder, station, scenario: Scenario, skills: 
     h = station_handles(station, scenario)
     kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
                                     scenario.station.gripper.tcp_frame)
-    switch = builder.AddNamedSystem("hierarchical_controller", hierarchical_controller(
+    hierarchy = builder.AddNamedSystem("hierarchical_controller", hierarchical_controller(
         skills, scenario.hierarchy, kin, camera, scenario.station.gripper.max_opening,
         DrakeIk(h.plant, h.arm, h.gripper, scenario.station.gripper.tcp_frame), controller))
-    _check_skills_match(switch.kit.places, scenario)
+    _check_skills_match(hierarchy.kit.places, scenario)
     for port in ("joints", "gripper"):
-        builder.Connect(station.GetOutputPort(port), switch.GetInputPort(port))
-    builder.Connect(station.GetOutputPort(WRIST_DEPTH_PORT), switch.GetInputPort("depth"))
-    builder.Connect(station.GetOutputPort(f"{camera.name}_pose"), switch.GetInputPort("depth_camera_pose"))
-    return switch
+        builder.Connect(station.GetOutputPort(port), hierarchy.GetInputPort(port))
+    builder.Connect(station.GetOutputPort(WRIST_DEPTH_PORT), hierarchy.GetInputPort("depth"))
+    builder.Connect(station.GetOutputPort(f"{camera.name}_pose"), hierarchy.GetInputPort("depth_camera_pose"))
+    return hierarchy
 
 
 def _check_skills_match(places, scenario: Scenario) -> None:
@@ -175,13 +175,13 @@ def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | N
     if mode in HIERARCHY_MODES:
         if skills is None:
             raise HmlfdError(f"mode {mode!r} needs a skill library (--skills)")
-        switch = add_hierarchy(builder, station, scenario, skills, "learned" if mode == "hierarchical" else "fixed")
+        hierarchy = add_hierarchy(builder, station, scenario, skills, "learned" if mode == "hierarchical" else "fixed")
         for port in ("joint_command", "gripper_command"):
-            builder.Connect(switch.GetOutputPort(port), station.GetInputPort(port))
+            builder.Connect(hierarchy.GetOutputPort(port), station.GetInputPort(port))
         monitor = add_task_monitor(builder, station, scenario)
         diagram = builder.Build()
         diagram.set_name(f"replay_{mode}")
-        return ReplayDiagram(scenario, mode, diagram, station, None, monitor, switch, meshcat=meshcat)
+        return ReplayDiagram(scenario, mode, diagram, station, None, monitor, hierarchy, meshcat=meshcat)
     policy = add_policy(builder, station, scenario, mode, bundle, filter_window, pose_error)
     builder.Connect(policy.joint_command, station.GetInputPort("joint_command"))
     builder.Connect(policy.gripper_command, station.GetInputPort("gripper_command"))
@@ -283,7 +283,8 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
         message = f"no step passed for {stall:.0f} s after step {progress['passed']}"
     else:
         message = f"stopped at {t:.0f} s after step {progress['passed']}"
-    events = list(rd.switch.state(rd.switch.GetMyContextFromRoot(context)).events) if rd.switch is not None else []
+    events = (list(rd.hierarchy.state(rd.hierarchy.GetMyContextFromRoot(context)).events)
+              if rd.hierarchy is not None else [])
     data = expert_message = None
     if rd.recorder is not None:
         data = rd.recorder.log(rd.recorder.GetMyContextFromRoot(context)).arrays()
