@@ -15,6 +15,8 @@ from hmlfd.replay.skill_kit import SAME_GUESS, SKILL, SKILL_PHASES, HierarchySta
 from hmlfd.replay.wrist_depth import MIN_LOCATE_POINTS, find, locate, locate_band, support_height
 from hmlfd.world.task import load_shape
 
+FIND_SPREADS = 2.5  # an object found where nothing says where it is lies this many spreads from where it was
+
 
 
 def start_grasp(kit: SkillKit, senses: Senses, st: HierarchyState, place: int, t: float, why: str) -> HierarchyState:
@@ -87,7 +89,7 @@ def _search_move(kit: SkillKit, senses: Senses, st: HierarchyState, t: float) ->
     floor_z = support_height(points, cfg.support_bin) if len(points) else p[2]
     if floor_z >= p[2]:
         floor_z = float(kit.kin.X_WBase.translation()[2])
-    centre, support = search_guesses(kit, st, obj)[0]
+    centre, support, _ = search_guesses(kit, st, obj)[0]
     if support is not None:  # what the camera sees from here is not what is under the search
         floor_z = support
     q_search, X = kit.look_from(q0, centre, floor_z + cfg.search_height)
@@ -98,16 +100,21 @@ def _search_move(kit: SkillKit, senses: Senses, st: HierarchyState, t: float) ->
 
 
 def search_guesses(kit: SkillKit, st: HierarchyState, obj: str) -> list:
-    """[(xy, support z or None)] where the search of a grasp looks, in order: where the hierarchy
-    believes the object is (the support is seen on the way); else where this pick's grasp took it
-    in the demonstrations, then where the object started in them."""
+    """[(xy, support z or None, how far from xy the object may be)] where the search of a grasp
+    looks, in order: where the hierarchy believes the object is (the support is seen on the way);
+    else where this pick's grasp took it in the demonstrations, then where the object started in
+    them (as far off as FIND_SPREADS of the demonstrations' spread there: another instance of the
+    model beyond that is not this one)."""
     believed = st.beliefs.position(obj)
     if believed is not None:
-        return [(believed[:2], None)]
+        return [(believed[:2], None, kit.reach(obj))]
+    place = kit.places.places[st.place]
     guesses = []
-    for xyz in (kit.places.places[st.place].grasped_at, kit.places.start.get(obj)):
-        if xyz is not None and all(np.linalg.norm(np.asarray(xyz[:2]) - g[:2]) > SAME_GUESS for g, _ in guesses):
-            guesses.append((np.asarray(xyz[:2], float), float(xyz[2] - kit.rest_height(obj))))
+    for xyz, spread in ((place.grasped_at, np.linalg.norm(place.grasped_spread[:2])),
+                        (kit.places.start.get(obj), kit.places.start_spread.get(obj, 0.0))):
+        if xyz is not None and all(np.linalg.norm(np.asarray(xyz[:2]) - g[:2]) > SAME_GUESS for g, _, _ in guesses):
+            guesses.append((np.asarray(xyz[:2], float), float(xyz[2] - kit.rest_height(obj)),
+                            min(kit.cfg.search_reach, kit.reach(obj) + FIND_SPREADS * float(spread))))
     return guesses
 
 
@@ -187,11 +194,11 @@ def next_grasp_phase(kit: SkillKit, senses: Senses, st: HierarchyState, t: float
         here, reach = kit.kin.tcp_pose(seg.q1), search_reach(kit, st, obj)
         centre = here.translation()[:2]
         if believed is None:  # nothing says where it is: find it among what rises here, by its shape
-            found = find(points, model, centre, floor_z, cfg.search_reach)
+            guesses = search_guesses(kit, st, obj)
+            found = find(points, model, guesses[st.look][0], floor_z, guesses[st.look][2])
             if found is None:
-                guesses = search_guesses(kit, st, obj)
                 if st.look + 1 < len(guesses):
-                    xy, support = guesses[st.look + 1]
+                    xy, support, _ = guesses[st.look + 1]
                     q_next, X = kit.look_from(seg.q1, xy, support + cfg.search_height)
                     if q_next is not None:
                         return replace(st, phase=phase - 1, look=st.look + 1, segment=motion.free_move(

@@ -14,6 +14,9 @@ from hmlfd.world.scenario import HierarchyConfig
 from hmlfd.world.task import load_shape
 
 MIN_LOCATE_POINTS = 20  # seen points an object must show to be located
+# ... to be found where nothing says where it is: fewer, since its height must match too (a nut
+# seen from search height shows about 20 points above its half height)
+MIN_FIND_POINTS = 8
 RISE_FRACTION = 0.6  # of its height: the points of an object are those this high above its support
 REACH_FACTOR = 1.8  # of its outline's extent: how far from where it should be its points may lie
 EDGE_STRIP = 0.025  # m inside a rectangular object's outline: the strip along each edge its middle is taken from
@@ -29,18 +32,18 @@ def locate_band(model: str) -> tuple[float, float, float]:
 
 
 def locate(points_W: np.ndarray, model: str, near_xy, floor_z: float, reach: float | None = None,
-           high_z: float = np.inf):
+           high_z: float = np.inf, min_points: int = MIN_LOCATE_POINTS):
     """(centre xy, top z) of the object of `model` standing on the support at floor_z nearest
     `near_xy` (within `reach`, by default its own), or None; points above high_z are ignored (a
     held object)."""
     rise, own_reach, height = locate_band(model)
     reach = own_reach if reach is None else reach
     if load_shape(model).outline.radius > 0:
-        return locate_round(points_W, near_xy, reach, floor_z + rise, high_z)
+        return locate_round(points_W, near_xy, reach, floor_z + rise, high_z, min_points=min_points)
     # only its top: the outer faces of the walls nearest the camera would widen the extent on one side
     low = floor_z + max(rise, height - TOP_BAND)
     return locate_rectangle(points_W, near_xy, reach, low, min(high_z, floor_z + height + 0.01),
-                            load_shape(model).outline.half_size)
+                            load_shape(model).outline.half_size, min_points=min_points)
 
 
 def find(points_W: np.ndarray, model: str, near_xy, floor_z: float, reach: float, high_z: float = np.inf,
@@ -53,10 +56,10 @@ def find(points_W: np.ndarray, model: str, near_xy, floor_z: float, reach: float
     rising = points_W[(points_W[:, 2] > floor_z + rise) & (points_W[:, 2] < high_z)]
     rising = rising[np.linalg.norm(rising[:, :2] - np.asarray(near_xy)[:2], axis=1) < reach]
     for _ in range(candidates):
-        if len(rising) < MIN_LOCATE_POINTS:
+        if len(rising) < MIN_FIND_POINTS:
             return None
         seed = rising[np.argmin(np.linalg.norm(rising[:, :2] - np.asarray(near_xy)[:2], axis=1)), :2]
-        found = locate(points_W, model, seed, floor_z, high_z=high_z)
+        found = locate(points_W, model, seed, floor_z, high_z=high_z, min_points=MIN_FIND_POINTS)
         if found is not None and abs(found[1] - floor_z - height) < HEIGHT_TOLERANCE * height + 0.005:
             return found
         centre = seed if found is None else found[0]
@@ -65,21 +68,21 @@ def find(points_W: np.ndarray, model: str, near_xy, floor_z: float, reach: float
 
 
 def locate_rectangle(points_W: np.ndarray, near_xy, reach: float, low_z: float, high_z: float, half_size,
-                     rounds: int = 3):
+                     rounds: int = 3, min_points: int = MIN_LOCATE_POINTS):
     """(centre xy, top z) of a rectangular object of outer `half_size` seen from above, from the
     points between low_z and high_z (its top): first the middle of their extent in x and y,
     re-centred `rounds` times within its own reach (a centrally symmetric outline has its middle
     there, however it is turned); then, turned to the yaw at which their bounding rectangle is
     smallest, the mean of the two opposite edge strips along each side, whose middle is the centre
     to within a fraction of a pixel (the extent alone is a pixel's width, 6 mm at 0.5 m, off).
-    None when fewer than MIN_LOCATE_POINTS are there."""
+    None when fewer than `min_points` are there."""
     band = points_W[(points_W[:, 2] > low_z) & (points_W[:, 2] < high_z)]
     half = np.asarray(half_size, float)
     own_reach = REACH_FACTOR * float(half.max())
     centre, radius = np.asarray(near_xy, float)[:2], reach
     for _ in range(rounds):
         near = band[np.linalg.norm(band[:, :2] - centre, axis=1) < radius]
-        if len(near) < MIN_LOCATE_POINTS:
+        if len(near) < min_points:
             return None
         centre, radius = (near[:, :2].min(axis=0) + near[:, :2].max(axis=0)) / 2, own_reach
     xy = near[:, :2] - centre
@@ -132,16 +135,17 @@ def axial_grasps(object_name: str) -> float | None:
     return None
 
 
-def locate_round(points_W: np.ndarray, near_xy, reach: float, low_z: float, high_z: float = np.inf, rounds: int = 3):
+def locate_round(points_W: np.ndarray, near_xy, reach: float, low_z: float, high_z: float = np.inf, rounds: int = 3,
+                 min_points: int = MIN_LOCATE_POINTS):
     """(centre xy, top z) of a round object (cup, nut) seen from above: the circle fitted (Kasa's
     algebraic fit) to the points between low_z and high_z within `reach` of near_xy, re-centred
-    `rounds` times; or None when fewer than MIN_LOCATE_POINTS are there. A circle, not the
+    `rounds` times; or None when fewer than `min_points` are there. A circle, not the
     points' mean, since a camera beside the axis sees more of the wall on its own side."""
     centre = np.asarray(near_xy, float)[:2]
     band = points_W[(points_W[:, 2] > low_z) & (points_W[:, 2] < high_z)]
     for _ in range(rounds):
         near = band[np.linalg.norm(band[:, :2] - centre, axis=1) < reach]
-        if len(near) < MIN_LOCATE_POINTS:
+        if len(near) < min_points:
             return None
         x, y = near[:, 0] - centre[0], near[:, 1] - centre[1]
         A = np.column_stack([x, y, np.ones_like(x)])
