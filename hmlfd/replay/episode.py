@@ -16,7 +16,8 @@ The episode's object positions come from the same sampler as the demonstrations
 (`recording.demonstrator.sample_episode`), so held-out seeds are held-out initial states. The
 TaskMonitor, with no step index to read, passes each step the moment its predicate holds, and
 the same predicates judge every mode. A learned episode ends when all the task's steps have
-passed, when no new step has passed for `hierarchy.stall_time`, or at max_episode_time.
+passed, when no new step has passed for `hierarchy.stall_time` (counted again from a
+perturbation, replay/perturb.py), or at max_episode_time.
 """
 
 from dataclasses import dataclass, field, replace
@@ -272,8 +273,14 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
         return EventStatus.Succeeded()
 
     simulator.set_monitor(watch)
+    def perturb_now(root_context) -> bool:
+        applied = perturber.apply(root_context)
+        if applied:  # the world changed: the stall clock starts again
+            progress["since"] = root_context.get_time()
+        return applied
+
     wall = advance_episode(simulator, rd.meshcat if record_meshcat else None, end_time,
-                           resume=perturber.apply if perturber is not None else None)
+                           resume=perturb_now if perturber is not None else None)
     step_success = rd.monitor.final_scores(monitor_context)
     success = bool(np.all(step_success == 1) and len(step_success) == scenario.task.num_steps)
     t = context.get_time()

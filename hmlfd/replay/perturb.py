@@ -1,9 +1,10 @@
 """Perturbations of a closed-loop episode (evaluate_policy.py --perturb NAME): the world changed
 under the robot once, at a moment drawn from the episode's seed, the same draw for every mode.
 
-- `take_held`: during a carry (of one of the task's picks, drawn per episode), 0.3-2.0 s (drawn)
-  after that pick passed, the held object is taken out of the gripper and set down upright at a
-  free spot of its start region; whatever lies in it moves along.
+- `take_held`: during a carry (of one of the task's picks, drawn per episode; not one whose place
+  is `onto: table`, which setting it down would do), 0.3-2.0 s (drawn) after that pick passed,
+  the held object is taken out of the gripper and set down upright at a free spot of its start
+  region; whatever lies in it moves along.
 - `move_back`: 0-3 s (drawn) after one of the task's places passed (drawn among all but the last,
   which ends the task), its object is moved back to a free spot of its start region with whatever
   lies in it, at the first moment no gripper holds it.
@@ -22,7 +23,7 @@ from pydrake.multibody.math import SpatialVelocity
 from hmlfd.errors import HmlfdError
 from hmlfd.world.models import task_body
 from hmlfd.world.predicates import held
-from hmlfd.world.task import PICK, PLACE, Task, load_shape
+from hmlfd.world.task import PICK, PLACE, TABLE, Task, load_shape
 
 PERTURBATIONS = ("take_held", "move_back")
 PERTURB_STREAM = 7  # the episode seed's random stream of the perturbation (0, 1: world, teacher)
@@ -53,7 +54,10 @@ class Perturber:
         self.rng = np.random.default_rng([seed, PERTURB_STREAM])
         kind = PICK if name == "take_held" else PLACE
         steps = [k for k, s in enumerate(task.steps) if s.kind == kind]
-        steps = steps if kind == PICK else steps[:-1]
+        if kind == PICK:  # setting the object down on the table would do a place onto it
+            steps = [k for k in steps if not _placed_onto_table(task, k)]
+        else:
+            steps = steps[:-1]
         if not steps:
             raise HmlfdError(f"--perturb {name}: task {task.name} has no step to perturb")
         self.step = int(self.rng.choice(steps))
@@ -116,6 +120,12 @@ class Perturber:
             if all(np.linalg.norm(xy - p) > radius + r + CLEARANCE for p, r in others):
                 return np.array([xy[0], xy[1], yaw])
         return np.array([*self.rng.uniform(low, high), yaw])  # a crowded region: somewhere in it
+
+
+def _placed_onto_table(task: Task, pick: int) -> bool:
+    """Whether the place that follows step `pick` sets its object onto the table."""
+    place = next((s for s in task.steps[pick + 1:] if s.kind == PLACE and s.place == task.steps[pick].pick), None)
+    return place is not None and place.onto == TABLE
 
 
 def _lies_in(task: Task, container: str, X_container: RigidTransform, X_other: RigidTransform) -> bool:
