@@ -15,7 +15,6 @@ from hmlfd.replay.skill_kit import SAME_GUESS, SKILL, SKILL_PHASES, HierarchySta
 from hmlfd.replay.wrist_depth import MIN_LOCATE_POINTS, find, locate, locate_band, support_height
 from hmlfd.world.task import load_shape
 
-FIND_SPREADS = 2.5  # an object found where nothing says where it is lies this many spreads from where it was
 
 
 
@@ -37,7 +36,7 @@ def start_grasp(kit: SkillKit, senses: Senses, st: HierarchyState, place: int, t
 def survey_guesses(kit: SkillKit, st: HierarchyState) -> list:
     """[(xyz, reach)] where the frame of the pick's place is surveyed for, in order (none where it
     is the world, or known): where it stood at this release in the demonstrations, then where it
-    started (each reach widened by twice that spread)."""
+    started (as far off as `kit.prior_reach` says)."""
     place = kit.places.places[st.place]
     if place.frame == WORLD or place.frame == place.object or st.beliefs.position(place.frame) is not None:
         return []
@@ -45,7 +44,7 @@ def survey_guesses(kit: SkillKit, st: HierarchyState) -> list:
     for prior, spread in ((place.frame_at, place.frame_spread),
                           (kit.places.start.get(place.frame), kit.places.start_spread.get(place.frame, 0.0))):
         if prior is not None and all(np.linalg.norm(np.asarray(prior)[:2] - g[:2]) > SAME_GUESS for g, _ in guesses):
-            guesses.append((np.asarray(prior, float), kit.reach(place.frame) + 2 * spread))
+            guesses.append((np.asarray(prior, float), kit.prior_reach(place.frame, spread)))
     return guesses
 
 
@@ -103,8 +102,8 @@ def search_guesses(kit: SkillKit, st: HierarchyState, obj: str) -> list:
     """[(xy, support z or None, how far from xy the object may be)] where the search of a grasp
     looks, in order: where the hierarchy believes the object is (the support is seen on the way);
     else where this pick's grasp took it in the demonstrations, then where the object started in
-    them (as far off as FIND_SPREADS of the demonstrations' spread there: another instance of the
-    model beyond that is not this one)."""
+    them (as far off as `kit.prior_reach` says: another instance of the model beyond that is not
+    this one)."""
     believed = st.beliefs.position(obj)
     if believed is not None:
         return [(believed[:2], None, kit.reach(obj))]
@@ -114,7 +113,7 @@ def search_guesses(kit: SkillKit, st: HierarchyState, obj: str) -> list:
                         (kit.places.start.get(obj), kit.places.start_spread.get(obj, 0.0))):
         if xyz is not None and all(np.linalg.norm(np.asarray(xyz[:2]) - g[:2]) > SAME_GUESS for g, _, _ in guesses):
             guesses.append((np.asarray(xyz[:2], float), float(xyz[2] - kit.rest_height(obj)),
-                            min(kit.cfg.search_reach, kit.reach(obj) + FIND_SPREADS * float(spread))))
+                            kit.prior_reach(obj, spread)))
     return guesses
 
 

@@ -33,8 +33,8 @@ def release_pose(st: HierarchyState, X_tcp: RigidTransform, p_object) -> RigidTr
 def frame_guesses(kit: SkillKit, st: HierarchyState) -> list[tuple[np.ndarray, float, bool, tuple]]:
     """[(xyz, reach, believed, tcp offset)] where the place's frame is looked for, in order: where
     the hierarchy believes it is (from view_height, BELIEVED_LOOK_OFFSETS beside it); where it
-    stood in the demonstrations at this release, then where it started in them (each prior's
-    reach widened by twice its spread; from search_height, PRIOR_LOOK_OFFSETS beside it). Never
+    stood in the demonstrations at this release, then where it started in them (as far off as
+    `kit.prior_reach` says; from search_height, PRIOR_LOOK_OFFSETS beside it). Never
     from straight above: there the held object hides a cone of about 0.3 rad around the camera's
     axis, where the frame most likely is (measured: a nut held over the cup hid it)."""
     place = kit.places.places[st.place]
@@ -45,7 +45,7 @@ def frame_guesses(kit: SkillKit, st: HierarchyState) -> list[tuple[np.ndarray, f
     for prior, spread in ((place.frame_at, place.frame_spread),
                           (kit.places.start.get(place.frame), kit.places.start_spread.get(place.frame, 0.0))):
         if prior is not None and all(np.linalg.norm(np.asarray(prior)[:2] - g[0][:2]) > SAME_GUESS for g in guesses):
-            guesses += [(np.asarray(prior, float), kit.reach(place.frame) + 2 * spread, False, offset)
+            guesses += [(np.asarray(prior, float), kit.prior_reach(place.frame, spread), False, offset)
                         for offset in PRIOR_LOOK_OFFSETS]
     return guesses
 

@@ -22,6 +22,8 @@ from hmlfd.world.task import load_shape
 IDLE, SKILL, DONE = 0, 1, 2
 SKILL_PHASES = ("survey", "search", "view", "approach", "descend", "close", "lift")
 PLACE_PHASES = ("transit", "look", "lower", "open", "retreat")
+PRIOR_SPREADS = 2.5  # what is looked for where the demonstrations had it lies this many of their spreads off
+SPREAD_DEMOS = 3  # demonstrations it takes to tell a spread (from fewer, the whole first look is searched)
 SAME_GUESS = 0.03  # m: two guesses of where something is this close are one look
 EMPTY_OPENING = 0.01  # m: fingers closed this far hold nothing (the nut is 36 mm across its flats)
 
@@ -112,6 +114,15 @@ class SkillKit:
 
     def reach(self, name: str) -> float:
         return locate_band(self.model(name))[1]
+
+    def prior_reach(self, name: str, spread: float) -> float:
+        """How far from where the demonstrations had `name` (their spread there: `spread`) it is
+        looked for when nothing else says where it is: PRIOR_SPREADS spreads beyond its own
+        reach, at most search_reach; search_reach where fewer than SPREAD_DEMOS demonstrations
+        could tell a spread."""
+        if self.places.demos < SPREAD_DEMOS:
+            return self.cfg.search_reach
+        return min(self.cfg.search_reach, self.reach(name) + PRIOR_SPREADS * float(spread))
 
     def object_of(self, st: HierarchyState) -> str:
         """The object of the pick or place under way."""
