@@ -219,3 +219,28 @@ def test_where_the_gpn_proposes_nothing_the_grasp_skill_takes_the_located_axis(s
     assert X is not None
     np.testing.assert_allclose(X.translation(), [nut[0], nut[1], 0.012], atol=0.005)
     np.testing.assert_allclose(X.rotation().matrix(), X_tcp.rotation().matrix(), atol=1e-9)
+
+
+def test_the_task_controller_decides_from_the_perceived_state_not_a_count(three_demos):
+    """The decisions learned from three task 2 demonstrations, asked about states the hierarchy
+    can believe it is in: after each place the next pick; the cup lost on the way to the box, or
+    the nut no longer in the cup, the pick that puts it back; everything in place, done."""
+    from hmlfd.replay.task_controller import Beliefs, decide
+
+    skills = learn_places([three_demos])
+    box, start = np.array(skills.places[0].offset), np.array(skills.start["cup"])
+    nothing = Beliefs()
+    cup_in_box = nothing.at("cup", box - [0, 0, skills.places[0].offset[2] - skills.places[0].settled[2]])
+    nut_in_cup = cup_in_box.put_in("nut", "cup", skills.places[1].settled)
+    assert decide(skills, nothing, None) == "pick 0"
+    assert decide(skills, nothing, "cup") == "place 0"
+    assert decide(skills, cup_in_box, None) == "pick 1"
+    assert decide(skills, cup_in_box, "nut") == "place 1"
+    assert decide(skills, nut_in_cup, None) == "pick 2"
+    assert decide(skills, nut_in_cup, "cup") == "place 2"
+    on_table = nut_in_cup.at("cup", skills.places[2].settled)
+    assert decide(skills, on_table, None) == "done"
+    # the nut dropped on the way to the cup (where it fell is unknown): pick it again
+    assert decide(skills, cup_in_box.at("nut", None), None) == "pick 1"
+    # the nut taken out of the cup after it was placed: pick it again, not the cup
+    assert decide(skills, nut_in_cup.at("nut", start + [0.0, 0.4, 0.0]), None) == "pick 1"

@@ -136,10 +136,10 @@ class HierarchicalController(LeafSystem):
             return start_grasp(kit, senses, replace(st, started=st.started + 1), int(label.split()[1]), t,
                                f"{self._cfg.next_grasp_wait:g} s after the last skill")
         label = decide(kit.places, st.beliefs, st.held)
-        state = f"{label}: the places that hold {perceived_holds(kit.places, st.beliefs, st.held)}" + (
+        perceived = f"the places that hold {perceived_holds(kit.places, st.beliefs, st.held)}" + (
             f", holding the {st.held}" if st.held else "")
         if label == DONE_LABEL:
-            return replace(st, mode=DONE, events=kit.event(st, t, f"done ({state[6:]})"))
+            return replace(st, mode=DONE, events=kit.event(st, t, f"done ({perceived})"))
         if st.tries(label) >= self._cfg.max_attempts:
             return replace(st, mode=DONE, events=kit.event(st, t, f"gave up: {label} tried {st.tries(label)} times"))
         kind, k = label.split()
@@ -147,7 +147,7 @@ class HierarchicalController(LeafSystem):
             return start_place(kit, senses, st, int(k), t)
         if st.held is not None:  # the demonstrations never picked while holding: nothing better to do
             return replace(st, mode=DONE, events=kit.event(st, t, f"gave up: {label} while holding the {st.held}"))
-        return start_grasp(kit, senses, st, int(k), t, f"decided {state}")
+        return start_grasp(kit, senses, st, int(k), t, f"decided {label}: {perceived}")
 
 
 def hierarchical_controller(library: Path, config: HierarchyConfig, kinematics: Ur10Kinematics,
