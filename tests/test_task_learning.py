@@ -4,6 +4,8 @@ repository), a landmark found in the wrist depth image, and closed-loop episodes
 learned controller's skills lift and place an object, and pick it again after it was taken out of
 the gripper."""
 
+import json
+
 import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RotationMatrix
@@ -116,6 +118,28 @@ def test_the_learned_hierarchy_lifts_and_places_and_picks_again_after_a_drop(tra
     lost = messages.index("place 1 (nut): the fingers closed on nothing, the nut is lost")
     assert messages[lost + 1].startswith("pick 1 (nut): skill takes over (decided pick 0"), messages
     assert episode["success"] and episode["step_success"] == [1, 1], messages
+
+
+def test_the_demonstration_curve_learns_from_the_first_n_and_runs_the_hierarchy(tray_task, tmp_path):
+    """demonstration_curve.py on the tray task: the task learned from the first 1 and 2
+    demonstrations, each in a library of its own beside the same grasp skill, one held-out episode
+    each; bad counts and modes are refused in one line."""
+    from conftest import run_in_process
+
+    task_file, library, _ = tray_task
+    out = tmp_path / "curve.json"
+    proc = run_script("demonstration_curve.py", "--data", library.parent / "demos.h5", "--skills", library, "--task",
+                      task_file, "--demos", "2,1", "--episodes", 1, "--out", out, "--figure", tmp_path / "curve.png",
+                      "--json", check=True)
+    curve = last_json(proc.stdout)
+    assert [c["demos"] for c in curve["counts"]] == [1, 2] and curve == json.loads(out.read_text())
+    assert all(c["sequence"] == ["nut"] and c["hierarchical"]["n"] == 1 for c in curve["counts"])
+    assert (tmp_path / "curve.png").stat().st_size > 0
+    for bad, message in ((["--demos", "0"], "counts of at least 1"), (["--demos", "a"], "whole numbers"),
+                         (["--modes", "lstm"], "hierarchical and/or fixed_order")):
+        proc = run_in_process("demonstration_curve.py", "--data", library.parent / "demos.h5", "--skills", library,
+                              "--out", tmp_path / "bad.json", *bad)
+        assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
 
 
 def test_a_landmark_is_found_in_the_depth_image_within_a_centimetre(scenario):
