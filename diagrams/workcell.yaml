@@ -92,6 +92,8 @@ hierarchy:
     # the joint limits the skills' IK solves within: both of the teacher's wrist branches
     joint_lower: [-3.1416, -3.1416, -3.1416, -6.2832, -3.1416, -6.2832]
     joint_upper: [3.1416, 0.0, 3.1416, 6.2832, 3.1416, 6.2832]
+  # an evaluated episode ends as failed when for stall_time seconds no new step passed and no
+  # step's predicate came to hold or ceased to (a recovery does steps again)
   stall_time: 20.0
   # the support is the most populated support_bin of the seen points' heights; points nearer
   # the camera than self_margin beyond the tcp are the gripper itself

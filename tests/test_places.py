@@ -224,8 +224,9 @@ def test_where_the_gpn_proposes_nothing_the_grasp_skill_takes_the_located_axis(s
 def test_the_task_controller_decides_from_the_perceived_state_not_a_count(three_demos):
     """The decisions learned from three task 2 demonstrations, asked about states the hierarchy
     can believe it is in: after each place the next pick; the cup lost on the way to the box, or
-    the nut no longer in the cup, the pick that puts it back; everything in place, done."""
-    from hmlfd.replay.task_controller import Beliefs, decide
+    the nut no longer in the cup, the pick that puts it back; a place whose preconditions are
+    gone, set down; everything in place, done."""
+    from hmlfd.replay.task_controller import SET_DOWN, Beliefs, decide, preconditions
 
     skills = learn_places([three_demos])
     box, start = np.array(skills.places[0].offset), np.array(skills.start["cup"])
@@ -244,3 +245,12 @@ def test_the_task_controller_decides_from_the_perceived_state_not_a_count(three_
     assert decide(skills, cup_in_box.at("nut", None), None) == "pick 1"
     # the nut taken out of the cup after it was placed: pick it again, not the cup
     assert decide(skills, nut_in_cup.at("nut", start + [0.0, 0.4, 0.0]), None) == "pick 1"
+    # the cup moved back out of the box while the nut is carried: the nut may not go into it
+    # there (in every demonstration the cup stood in the box then), so it is set down, and the
+    # cup goes back into the box first
+    assert preconditions(skills)["place 1"] == {0}
+    cup_back = nothing.at("cup", start)
+    assert decide(skills, cup_back, "nut") == SET_DOWN
+    assert decide(skills, cup_back.at("nut", start + [0.0, 0.4, 0.0]), None) == "pick 0"
+    # the cup carried onto the table without the nut (taken out of it on the way): not done
+    assert decide(skills, on_table.at("nut", None), None) != "done"

@@ -16,8 +16,9 @@ The episode's object positions come from the same sampler as the demonstrations
 (`recording.demonstrator.sample_episode`), so held-out seeds are held-out initial states. The
 TaskMonitor, with no step index to read, passes each step the moment its predicate holds, and
 the same predicates judge every mode. A learned episode ends when all the task's steps have
-passed, when no new step has passed for `hierarchy.stall_time` (counted again from a
-perturbation, replay/perturb.py), or at max_episode_time.
+passed, when for `hierarchy.stall_time` no new step has passed and no step's predicate has come
+to hold or ceased to (counted again from a perturbation, replay/perturb.py), or at
+max_episode_time.
 """
 
 from dataclasses import dataclass, field, replace
@@ -36,7 +37,7 @@ from hmlfd.world.geometry import POSE_SIZE
 from hmlfd.replay.controller import LearnedControllerPorts, add_learned_controller
 from hmlfd.replay.perturb import Perturber
 from hmlfd.replay.pose_error import ObjectPoseErrorSystem, PoseError
-from hmlfd.world.predicates import TaskMonitor, object_positions
+from hmlfd.world.predicates import TaskMonitor, object_positions, step_passed
 from hmlfd.world.scenario import Scenario
 from hmlfd.world.station import build_station, set_robot_at_home, station_handles
 
@@ -249,7 +250,7 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
     monitor_context = rd.monitor.GetMyContextFromRoot(context)
     scores = rd.monitor.GetOutputPort("step_success")
     # the runner's own bookkeeping, not system state
-    progress = {"passed": 0, "since": 0.0, "next_look": 0.0}
+    progress = {"passed": 0, "since": 0.0, "next_look": 0.0, "holding": ()}
     stall = scenario.hierarchy.stall_time
     expert_context = rd.expert.GetMyContextFromRoot(context) if rd.expert is not None else None
 
@@ -266,8 +267,12 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
         t = root_context.get_time()
         if perturber is not None and perturber.due(t):
             return EventStatus.ReachedTermination(rd.monitor, "perturbed")
-        if passed > progress["passed"]:
-            progress.update(passed=passed, since=t)
+        # progress: a new step passed, or the world changed in a way the task's steps tell (an
+        # object lifted or set down), as a recovery that does some steps again does
+        holding = tuple(step_passed(scenario.task, k, rd.monitor.poses(monitor_context))
+                        for k in range(scenario.task.num_steps))
+        if passed > progress["passed"] or holding != progress["holding"]:
+            progress.update(passed=passed, since=t, holding=holding)
         elif t - progress["since"] > stall:
             return EventStatus.ReachedTermination(rd.monitor, "stalled")
         return EventStatus.Succeeded()
@@ -287,7 +292,7 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
     if success:
         message = ""
     elif t - progress["since"] > stall:
-        message = f"no step passed for {stall:.0f} s after step {progress['passed']}"
+        message = f"nothing the steps tell changed for {stall:.0f} s after step {progress['passed']}"
     else:
         message = f"stopped at {t:.0f} s after step {progress['passed']}"
     events = (list(rd.hierarchy.state(rd.hierarchy.GetMyContextFromRoot(context)).events)

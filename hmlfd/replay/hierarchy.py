@@ -16,7 +16,10 @@ learned apart: docs/closed_loop.md).
     place K -> the learned place (place_executor.py, places.json): transit above its target,
               in the world frame or over the object or landmark it is relative to, found in the
               wrist depth image; lower, open, retreat. The held object gone from the fingers on
-              the way: the controller decides again
+              the way: the controller decides again; the frame found moved: it decides there
+    set down -> the held object back where it was taken, where none of its places may be done
+              now (their preconditions, learned: places that held whenever the demonstrations
+              did them, no longer hold)
 
 With `controller="fixed"` the hand-written stand-in decides instead (mode fixed_order): the
 demonstrated order, each grasp started `next_grasp_wait` after the last skill ended, a failed one
@@ -43,9 +46,9 @@ from hmlfd.learning.places import DONE as DONE_LABEL
 from hmlfd.learning.places import PlaceSkills, load_place_skills
 from hmlfd.motion import primitives as motion
 from hmlfd.replay.grasp_executor import next_grasp_phase, start_grasp
-from hmlfd.replay.place_executor import next_place_phase, start_place
+from hmlfd.replay.place_executor import next_place_phase, start_place, start_set_down
 from hmlfd.replay.skill_kit import DONE, SKILL, HierarchyState, Senses, SkillKit
-from hmlfd.replay.task_controller import FIXED, LEARNED, decide, fixed_next, perceived_holds
+from hmlfd.replay.task_controller import FIXED, LEARNED, SET_DOWN, decide, fixed_next, perceived_holds
 from hmlfd.replay.wrist_depth import wrist_points
 from hmlfd.world.scenario import HierarchyConfig
 
@@ -142,6 +145,8 @@ class HierarchicalController(LeafSystem):
             return replace(st, mode=DONE, events=kit.event(st, t, f"done ({perceived})"))
         if st.tries(label) >= self._cfg.max_attempts:
             return replace(st, mode=DONE, events=kit.event(st, t, f"gave up: {label} tried {st.tries(label)} times"))
+        if label == SET_DOWN:
+            return start_set_down(kit, st, t, f"no place of the {st.held} may be done now: {perceived}")
         kind, k = label.split()
         if kind == "place":
             return start_place(kit, senses, st, int(k), t)

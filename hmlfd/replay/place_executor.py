@@ -2,7 +2,10 @@
 learned place (places.json) carries the object above its target, in the world frame or over an
 object or landmark found in the wrist depth image (where the hierarchy believes it is, else
 where it stood in the demonstrations at this release, else where it started), lowers it, opens
-and retreats; then the controller decides again. Each function takes the plan
+and retreats; then the controller decides again. A frame found elsewhere than believed (someone
+moved it) makes the controller decide again there: where the place may no longer be done (its
+preconditions gone), the object is set down where it was taken instead. After a retreat, what
+should lie in the object let go is checked in the depth image. Each function takes the plan
 (`HierarchyState`) and returns the next."""
 
 from dataclasses import replace
@@ -12,11 +15,11 @@ from pydrake.math import RigidTransform
 
 from hmlfd.learning.places import WORLD
 from hmlfd.motion import primitives as motion
+from hmlfd.replay.grasp_executor import missing_inside
 from hmlfd.replay.skill_kit import SAME_GUESS, PLACE_PHASES, SKILL, HierarchyState, Senses, SkillKit
+from hmlfd.replay.task_controller import SET_DOWN, decide
 from hmlfd.replay.wrist_depth import find, locate
 from hmlfd.world.task import load_shape
-
-
 
 # m (x, y) of the tcp beside a prior guess of where the frame is, one look each: towards the
 # robot first (the nearest to reach), then to either side
@@ -79,6 +82,24 @@ def start_place(kit: SkillKit, senses: Senses, st: HierarchyState, place: int, t
                    events=kit.event(st, t, f"place {place + 1} ({p.object}, {p.frame} frame): skill takes over{how}"))
 
 
+def taken_from(st: HierarchyState) -> np.ndarray:
+    """World xyz of the held object's origin where the grasp took it."""
+    return st.X_grasp.translation() + [st.held_offset[0], st.held_offset[1], -st.hang]
+
+
+def start_set_down(kit: SkillKit, st: HierarchyState, t: float, why: str) -> HierarchyState:
+    """The held object back where the grasp took it, the grasp undone (above it, lower, open,
+    retreat): the controller has no place it may go to now."""
+    st = replace(st, mode=SKILL, placing=True, setting_down=True, look=0, frame_xyz=None).tried(SET_DOWN)
+    q_above = kit.ik(motion.raised(st.X_grasp, kit.cfg.motion.approach_height), st.segment.q1)
+    if q_above is None:
+        return kit.place_failed(st, t, f"setting the {st.held} down: above where it was taken, "
+                                       f"{np.round(st.X_grasp.translation(), 3).tolist()}, unreachable")
+    return replace(st, phase=PLACE_PHASES.index("look"), X_release=st.X_grasp,
+                   segment=motion.free_move(st.segment, q_above, t, kit.cfg.motion.speed_fraction),
+                   events=kit.event(st, t, f"{SET_DOWN}: the {st.held} back where it was taken ({why})"))
+
+
 def _look_pose(kit: SkillKit, st: HierarchyState, X_tcp: RigidTransform, k: int):
     """The tcp pose of the k-th look at the frame: view_height above a believed one, search_height
     above a prior (it may be farther off), or None past the last guess."""
@@ -102,11 +123,21 @@ def next_place_phase(kit: SkillKit, senses: Senses, st: HierarchyState, t: float
         return kit.idle(st, t, f"place {st.place + 1} ({obj}): the fingers closed on nothing, the {obj} is lost",
                         held=None, beliefs=st.beliefs.at(obj, None))
     if phase >= len(PLACE_PHASES):  # retreated
+        if st.setting_down:
+            return kit.idle(st, t, f"{SET_DOWN}: the {obj} let go", held=None, beliefs=st.beliefs.at(obj, taken_from(st)))
         p_frame = np.zeros(3) if place.frame == WORLD else np.asarray(st.frame_xyz)
         rest = p_frame + np.asarray(place.settled)
         beliefs = (st.beliefs.put_in(obj, place.frame, place.settled) if place.frame in kit.places.rest_height
                    else st.beliefs.at(obj, rest))
-        return kit.idle(st, t, f"place {st.place + 1} ({obj}): let go", held=None, beliefs=beliefs)
+        message = f"place {st.place + 1} ({obj}): let go"
+        # what was carried in it may have been taken out on the way (the held object hid it)
+        at = beliefs.position(obj)
+        if learned and at is not None and (gone := missing_inside(
+                kit, replace(st, beliefs=beliefs), senses.seen_points(), obj, at[:2], at[2] - kit.rest_height(obj))):
+            for name_ in gone:
+                beliefs = beliefs.at(name_, None)
+            message += f"; the {', '.join(gone)} no longer in it"
+        return kit.idle(st, t, message, held=None, beliefs=beliefs)
     name = PLACE_PHASES[phase]
     X_tcp = kit.kin.tcp_pose(seg.q1)
     if name == "look":
@@ -137,6 +168,11 @@ def next_place_phase(kit: SkillKit, senses: Senses, st: HierarchyState, t: float
                                            f"{np.round(X_release.translation(), 3).tolist()} unreachable")
         beliefs = st.beliefs if place.frame in kit.places.rest_height and st.beliefs.carrier(place.frame) \
             else st.beliefs.at(place.frame, p_frame)
+        if learned and not believed:  # not where it was believed to be: may it still go there?
+            label = decide(kit.places, beliefs, st.held)
+            if label != f"place {st.place}":
+                return start_set_down(kit, replace(st, beliefs=beliefs), t, f"the {place.frame} found at "
+                                      f"{np.round(found[0], 3).tolist()}: decided {label}")
         return replace(st, phase=phase, segment=motion.free_move(seg, q_above, t, cfg.motion.speed_fraction),
                        X_release=X_release, frame_xyz=tuple(p_frame), beliefs=beliefs,
                        events=kit.event(st, t, f"place {st.place + 1}: the {place.frame} found at "

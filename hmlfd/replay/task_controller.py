@@ -10,9 +10,12 @@ and the fingers closing on nothing (the held object is gone).
 `decide` turns the beliefs into the state the demonstrations were labelled in (which places hold,
 what is held) and answers with the label of the nearest demonstrated state (Hamming distance over
 the places, the held object equal; the most frequent label among the nearest, the earliest in the
-demonstrated order on a tie): "pick K", "place K" or "done". No clock and no counter of grasps
-starts a skill, so an object that slipped out, or that someone moved back, is picked again
-(`max_attempts` grasps of one pick at most).
+demonstrated order on a tie): "pick K", "place K" or "done". Only a label whose preconditions hold
+is chosen: the places that held in every demonstrated state it was given in (the nut goes into
+the cup only while the cup is in the box). Holding an object none of whose labels may be chosen,
+the answer is "set down" (where it was taken). No clock and no counter of grasps starts a skill,
+so an object that slipped out, or that someone moved back, is picked again (`max_attempts`
+grasps of one pick at most).
 
 `fixed_next` is the hand-written stand-in it is measured against (mode fixed_order): the
 demonstrated order, each grasp started `next_grasp_wait` after the last skill ended, a failed one
@@ -27,6 +30,7 @@ import numpy as np
 from hmlfd.learning.places import DONE, WORLD, PlaceSkills, holds_vector
 
 LEARNED, FIXED = "learned", "fixed"
+SET_DOWN = "set down"
 
 
 @dataclass(frozen=True)
@@ -75,14 +79,30 @@ def perceived_holds(skills: PlaceSkills, beliefs: Beliefs, held: str | None) -> 
     return holds
 
 
+def preconditions(skills: PlaceSkills) -> dict[str, set[int]]:
+    """label -> the places that held in every demonstrated state it was given in."""
+    held_in: dict[str, np.ndarray] = {}
+    for h, _, label in skills.decisions:
+        h = np.asarray(h, bool)
+        held_in[label] = held_in[label] & h if label in held_in else h
+    return {label: set(np.flatnonzero(h).tolist()) for label, h in held_in.items()}
+
+
 def decide(skills: PlaceSkills, beliefs: Beliefs, held: str | None) -> str:
-    """The label of the nearest demonstrated task state: "pick K", "place K" or "done"."""
+    """The label of the nearest demonstrated task state whose preconditions hold now: "pick K",
+    "place K", "done", or SET_DOWN where something is held and none may be chosen."""
     holds = np.array(perceived_holds(skills, beliefs, held))
     examples = [(np.array(h), label) for h, h_held, label in skills.decisions if h_held == held]
     if not examples:  # holding something no demonstration held: the place of its first release
         return next((f"place {k}" for k, p in enumerate(skills.places) if p.object == held), DONE)
-    distance = np.array([int(np.sum(h != holds)) for h, _ in examples])
-    nearest = Counter(label for (_, label), d in zip(examples, distance) if d == distance.min())
+    required = preconditions(skills)
+    allowed = [(h, label) for h, label in examples if all(holds[k] for k in required[label])]
+    if not allowed:
+        if held is not None:
+            return SET_DOWN
+        allowed = examples  # nothing demonstrated fits: the nearest all the same
+    distance = np.array([int(np.sum(h != holds)) for h, _ in allowed])
+    nearest = Counter(label for (_, label), d in zip(allowed, distance) if d == distance.min())
     top = max(nearest.values())
     return min((label for label, c in nearest.items() if c == top), key=_order)
 

@@ -131,7 +131,7 @@ class HierarchyConfig:
     view_height: float = 0.25  # m of the tcp above the support for the close look the grasp comes from
     # the grasp itself, up to its lift_height
     motion: GraspMotionConfig = field(default_factory=GraspMotionConfig)
-    stall_time: float = 20.0  # s: an episode with no new step passed for this long has failed
+    stall_time: float = 20.0  # s: an episode in which nothing its steps tell changed for this long has failed
     support_bin: float = 0.01  # m: the support is the most populated height bin of the seen points
     self_margin: float = 0.015  # m beyond the tcp along the camera axis: nearer points are the gripper itself
     max_attempts: int = 3  # grasps of one pick before the task controller gives up on it
