@@ -103,14 +103,17 @@ def search_guesses(kit: SkillKit, st: HierarchyState, obj: str) -> list:
     looks, in order: where the hierarchy believes the object is (the support is seen on the way);
     else where this pick's grasp took it in the demonstrations, then where the object started in
     them (as far off as `kit.prior_reach` says: another instance of the model beyond that is not
-    this one)."""
+    this one); then where each other instance of its model started, that is believed to lie in
+    something (of two alike, the look inside cannot tell which one is gone)."""
     believed = st.beliefs.position(obj)
     if believed is not None:
         return [(believed[:2], None, kit.reach(obj))]
     place = kit.places.places[st.place]
+    alike = [n for n in kit.places.start if n != obj and kit.model(n) == kit.model(obj) and st.beliefs.carrier(n)]
     guesses = []
     for xyz, spread in ((place.grasped_at, np.linalg.norm(place.grasped_spread[:2])),
-                        (kit.places.start.get(obj), kit.places.start_spread.get(obj, 0.0))):
+                        (kit.places.start.get(obj), kit.places.start_spread.get(obj, 0.0)),
+                        *((kit.places.start[n], kit.places.start_spread.get(n, 0.0)) for n in alike)):
         if xyz is not None and all(np.linalg.norm(np.asarray(xyz[:2]) - g[:2]) > SAME_GUESS for g, _, _ in guesses):
             guesses.append((np.asarray(xyz[:2], float), float(xyz[2] - kit.rest_height(obj)),
                             kit.prior_reach(obj, spread)))
@@ -155,16 +158,19 @@ def held_geometry(kit: SkillKit, points, obj: str, X_grasp: RigidTransform, floo
 
 def missing_inside(kit: SkillKit, st: HierarchyState, points, obj: str, centre_xy, floor_z: float) -> list[str]:
     """The objects believed to lie in `obj` (standing at centre_xy on floor_z) that the close
-    look does not see there: nothing rises above its inside floor within its opening."""
+    look does not see there: nothing rises within its opening to half the object's height above
+    where it is believed to lie in it. (Of two alike, one on the other, the one on top is missed
+    when either is gone: which is which, the search tells, search_guesses.)"""
     shape = load_shape(kit.model(obj))
     if shape.opening is None:
         return []
     ring = np.linalg.norm(points[:, :2] - np.asarray(centre_xy), axis=1) < 0.8 * shape.opening.extent
     missing = []
-    for name, carrier, _ in st.beliefs.inside:
+    for name, carrier, offset in st.beliefs.inside:
         if carrier != obj:
             continue
-        low = floor_z + kit.rest_height(obj) + shape.floor + 0.5 * load_shape(kit.model(name)).height
+        bottom = max(offset[2] - kit.rest_height(name), shape.floor)  # of the object, above the carrier's origin
+        low = floor_z + kit.rest_height(obj) + bottom + 0.5 * load_shape(kit.model(name)).height
         seen = points[ring & (points[:, 2] > low) & (points[:, 2] < floor_z + shape.height - 0.01)]
         if len(seen) < MIN_LOCATE_POINTS:
             missing.append(name)
@@ -179,6 +185,8 @@ def next_grasp_phase(kit: SkillKit, senses: Senses, st: HierarchyState, t: float
     obj = kit.object_of(st)
     model = kit.model(obj)
     if phase >= len(SKILL_PHASES):  # lifted
+        if st.backing_off:
+            return kit.idle(st, t, f"pick {st.place + 1} ({obj}): backed off"), False
         if learned and senses.empty:
             return kit.grasp_failed(st, t, "the fingers closed on nothing"), False
         beliefs = st.beliefs.at(obj, None)
@@ -268,6 +276,18 @@ def next_grasp_phase(kit: SkillKit, senses: Senses, st: HierarchyState, t: float
     if name == "descend":
         return replace(st, phase=phase, segment=motion.contact_move(seg, st.q_grasp, t, cfg.motion.speed_fraction)), False
     if name == "close":
+        # the last look before the fingers close: what should lie in it may have been taken out since
+        if learned and (gone := missing_inside(kit, st, senses.seen_points(), obj, st.X_grasp.translation()[:2],
+                                               st.floor_z)):
+            beliefs = st.beliefs
+            for name_ in gone:
+                beliefs = beliefs.at(name_, None)
+            q_up = kit.ik(motion.raised(st.X_grasp, cfg.motion.approach_height), seg.q1)
+            return replace(st, phase=SKILL_PHASES.index("lift"), backing_off=True, beliefs=beliefs,
+                           segment=motion.contact_move(seg, seg.q1 if q_up is None else q_up, t,
+                                                       cfg.motion.speed_fraction),
+                           events=kit.event(st, t, f"pick {st.place + 1} ({obj}): the {', '.join(gone)} no longer in "
+                                                   f"it, backing off")), False
         return replace(st, phase=phase, segment=motion.close(seg, t)), False
     q_lift = kit.ik(motion.raised(st.X_grasp, cfg.motion.lift_height), seg.q1)
     if q_lift is None:

@@ -40,6 +40,7 @@ class HierarchyState:
     phase: int = -1  # index into SKILL_PHASES or PLACE_PHASES while mode == SKILL
     placing: bool = False  # mode SKILL: a place skill moves (phase indexes PLACE_PHASES), not a grasp skill
     setting_down: bool = False  # placing: the held object goes back where it was taken, not to its place
+    backing_off: bool = False  # a grasp skill's lift without a grasp: what should lie in the object is gone
     look: int = 0  # the place skill's look at its frame: which of its guesses
     segment: Segment | None = None  # what the arm and fingers do now (idle: a hold where the last skill ended)
     floor_z: float = 0.0
@@ -139,7 +140,7 @@ class SkillKit:
     def idle(self, st: HierarchyState, t: float, message: str, **changes) -> HierarchyState:
         """Back to idle where the last segment left the arm (the controller decides again)."""
         return replace(st, mode=IDLE, phase=-1, segment=motion.here(st.segment.q1, st.segment.g1, t), placing=False,
-                       setting_down=False, look=0, idle_since=t, events=self.event(st, t, message), **changes)
+                       setting_down=False, backing_off=False, look=0, idle_since=t, events=self.event(st, t, message), **changes)
 
     def grasp_failed(self, st: HierarchyState, t: float, why: str, lost: bool = True) -> HierarchyState:
         """No grasp: where the object is is unknown now (`lost`), the controller decides again."""
