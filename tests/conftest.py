@@ -295,6 +295,47 @@ def nut_place_library(skill_library, out, target=(0.45, 0.15, 0.02)):
     return out
 
 
+def station_with_arm_over(scenario, X_tcp, objects: dict | None = None):
+    """The station alone in a diagram, the arm at the tcp pose X_tcp, the fingers open, each
+    body of `objects` (name -> RigidTransform) posed. A namespace: station, context (the
+    diagram's), station_context, handles, kinematics, q, and points() (the world points the
+    wrist depth camera sees beyond the gripper now, as the hierarchy reads them)."""
+    from types import SimpleNamespace
+
+    import numpy as np
+    from pydrake.systems.framework import DiagramBuilder
+
+    from hmlfd.kinematics.ur10_ik import Ur10Kinematics
+    from hmlfd.replay.episode import WRIST_DEPTH_PORT
+    from hmlfd.replay.wrist_depth import wrist_points
+    from hmlfd.world.models import task_body
+    from hmlfd.world.station import build_station, set_robot_configuration, station_handles
+
+    builder = DiagramBuilder()
+    station = builder.AddSystem(build_station(scenario))
+    diagram = builder.Build()
+    h = station_handles(station, scenario)
+    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
+                                    scenario.station.gripper.tcp_frame)
+    q = kin.solve(X_tcp, scenario.station.arm.home).q
+    context = diagram.CreateDefaultContext()
+    station_context = station.GetMyMutableContextFromRoot(context)
+    set_robot_configuration(station, station_context, scenario, q, scenario.station.gripper.max_opening)
+    plant_context = h.plant.GetMyMutableContextFromRoot(context)
+    for name, X in (objects or {}).items():
+        h.plant.SetFreeBodyPose(plant_context, task_body(h.plant, name), X)
+    camera = next(c.config for c in scenario.station.cameras if c.depth_port == WRIST_DEPTH_PORT)
+    K = np.array(camera.MakeCameras()[1].core().intrinsics().intrinsic_matrix())
+
+    def points():
+        return wrist_points(station.GetOutputPort(WRIST_DEPTH_PORT).Eval(station_context),
+                            station.GetOutputPort(f"{camera.name}_pose").Eval(station_context), K, X_tcp,
+                            scenario.hierarchy.self_margin)
+
+    return SimpleNamespace(station=station, context=context, station_context=station_context, handles=h,
+                           kinematics=kin, q=q, camera=camera, points=points)
+
+
 def hierarchy_in_a_diagram(scenario, library, X_tcp, gripper: float, controller: str = "learned"):
     """The station and the HierarchicalController of `library` in a diagram of their own, the arm
     at the tcp pose X_tcp and its fingers at `gripper`. A namespace: diagram, context, station,

@@ -7,12 +7,10 @@ import numpy as np
 import pytest
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.systems.analysis import Simulator
-from pydrake.systems.framework import DiagramBuilder
 
 from conftest import last_json, made_once, run_script
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.places import learn_places, load_place_skills
-from hmlfd.world.station import build_station, set_robot_configuration, station_handles
 
 
 @pytest.fixture(scope="module")
@@ -81,44 +79,21 @@ def test_place_skills_refuse_what_cannot_teach_them(recorded, tmp_path):
         load_place_skills(tmp_path / "library")
 
 
-def _station_with_arm_over(scenario, X_tcp, objects: dict):
-    from hmlfd.kinematics.ur10_ik import Ur10Kinematics
-
-    builder = DiagramBuilder()
-    station = builder.AddSystem(build_station(scenario))
-    diagram = builder.Build()
-    h = station_handles(station, scenario)
-    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
-                                    scenario.station.gripper.tcp_frame)
-    q = kin.solve(X_tcp, scenario.station.arm.home).q
-    context = diagram.CreateDefaultContext()
-    station_context = station.GetMyMutableContextFromRoot(context)
-    set_robot_configuration(station, station_context, scenario, q, scenario.station.gripper.max_opening)
-    plant_context = h.plant.GetMyMutableContextFromRoot(context)
-    for name, X in objects.items():
-        h.plant.SetFreeBodyPose(plant_context, h.plant.GetBodyByName(name), X)
-    return station, station_context, kin, q
-
-
 @pytest.mark.parametrize("name, where, tcp_offset", [("cup", [0.62, -0.47, 0.01], [0.03, 0.02]),
                                                      ("nut", [0.55, 0.40, 0.0], [-0.02, 0.01])])
 def test_a_round_object_is_located_in_the_wrist_depth_image(scenario, name, where, tcp_offset):
     """The rendered wrist depth image of a cup in the box, and of a nut on the table, seen from
     view_height with the camera a few cm off the object's axis: the fitted circle's centre is
     within 5 mm of the object's true axis."""
-    from hmlfd.replay.episode import WRIST_DEPTH_PORT
-    from hmlfd.replay.wrist_depth import locate, support_height, wrist_points
+    from conftest import station_with_arm_over
+    from hmlfd.replay.wrist_depth import locate, support_height
 
     cfg = scenario.hierarchy
     X_tcp = RigidTransform(RotationMatrix.MakeXRotation(np.pi),
                            [where[0] + tcp_offset[0], where[1] + tcp_offset[1], where[2] + cfg.view_height])
     others = {"cup": RigidTransform([0.7, 0.1, 0.0]), "nut": RigidTransform([0.5, 0.45, 0.0])}
     others[name] = RigidTransform(RotationMatrix.MakeZRotation(0.4), where)
-    station, station_context, _, _ = _station_with_arm_over(scenario, X_tcp, others)
-    camera = next(c.config for c in scenario.station.cameras if c.depth_port == WRIST_DEPTH_PORT)
-    K = np.array(camera.MakeCameras()[1].core().intrinsics().intrinsic_matrix())
-    points = wrist_points(station.GetOutputPort(WRIST_DEPTH_PORT).Eval(station_context),
-                          station.GetOutputPort(f"{camera.name}_pose").Eval(station_context), K, X_tcp, cfg.self_margin)
+    points = station_with_arm_over(scenario, X_tcp, others).points()
     floor = support_height(points, cfg.support_bin)
     guess = np.array(where[:2]) + [0.025, -0.02]  # where the hierarchy last let it go: a few cm off
     found = locate(points, name, guess, floor)  # how high and how far: from models/objects/<name>.shape.yaml
@@ -196,24 +171,19 @@ def test_where_the_gpn_proposes_nothing_the_grasp_skill_takes_the_located_axis(s
     """The fallback grasp of a round object: from the rendered wrist depth image of a nut on the
     table seen from search height, the grasp straight down across the nut's located axis at its
     grasp points' height (12 mm), the tcp's yaw kept."""
-    from conftest import nut_place_library
-    from hmlfd.replay.episode import WRIST_DEPTH_PORT
+    from conftest import nut_place_library, station_with_arm_over
     from hmlfd.replay.grasp_executor import located_grasp
     from hmlfd.replay.hierarchy import hierarchical_controller
-    from hmlfd.replay.wrist_depth import support_height, wrist_points
+    from hmlfd.replay.wrist_depth import support_height
 
     cfg = scenario.hierarchy
     nut = [0.56, 0.38, 0.0]
     X_tcp = RigidTransform(RotationMatrix.MakeZRotation(0.3) @ RotationMatrix.MakeXRotation(np.pi),
                            [nut[0] + 0.06, nut[1] - 0.05, cfg.search_height])
-    station, station_context, kin, _ = _station_with_arm_over(
-        scenario, X_tcp, {"nut": RigidTransform(nut), "cup": RigidTransform([0.75, 0.0, 0.0])})
-    camera = next(c.config for c in scenario.station.cameras if c.depth_port == WRIST_DEPTH_PORT)
-    switch = hierarchical_controller(nut_place_library(tiny_nut_skill[0], tmp_path / "library"), cfg, kin, camera,
-                                     scenario.station.gripper.max_opening)
-    K = np.array(camera.MakeCameras()[1].core().intrinsics().intrinsic_matrix())
-    points = wrist_points(station.GetOutputPort(WRIST_DEPTH_PORT).Eval(station_context),
-                          station.GetOutputPort(f"{camera.name}_pose").Eval(station_context), K, X_tcp, cfg.self_margin)
+    rig = station_with_arm_over(scenario, X_tcp, {"nut": RigidTransform(nut), "cup": RigidTransform([0.75, 0.0, 0.0])})
+    switch = hierarchical_controller(nut_place_library(tiny_nut_skill[0], tmp_path / "library"), cfg, rig.kinematics,
+                                     rig.camera, scenario.station.gripper.max_opening)
+    points = rig.points()
     floor = support_height(points, cfg.support_bin)
     X = located_grasp(switch.kit, points, "nut", X_tcp, floor, cfg.search_reach)
     assert X is not None

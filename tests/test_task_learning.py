@@ -1,10 +1,11 @@
 """The hierarchy learns each task from its demonstrations alone: the sequence of skills and each
 place's frame from real recordings of every task file (and of one written here, not in the
-repository), a landmark found in the wrist depth image, and closed-loop episodes in which the
-learned controller's skills lift and place an object, and pick it again after it was taken out of
-the gripper."""
+repository), a landmark found in the wrist depth image, which of two nuts in the cup is gone, and
+closed-loop episodes in which the learned controller's skills lift and place an object, and pick
+it again after it was taken out of the gripper."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -142,45 +143,65 @@ def test_the_demonstration_curve_learns_from_the_first_n_and_runs_the_hierarchy(
         assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
 
 
-def test_a_landmark_is_found_in_the_depth_image_within_a_centimetre(scenario):
+def test_a_landmark_is_found_in_the_depth_image_within_a_centimetre():
     """The box of moving_box where an episode drew it (off its place, turned), seen from the
     hierarchy's first look beside where the demonstrations had it: the middle of its walls' extent
     lies within 1 cm of its true middle."""
-    from hmlfd.kinematics.ur10_ik import Ur10Kinematics
-    from hmlfd.replay.episode import WRIST_DEPTH_PORT
+    from conftest import station_with_arm_over
     from hmlfd.replay.place_executor import PRIOR_LOOK_OFFSETS
-    from hmlfd.replay.wrist_depth import find, locate_band, wrist_points
+    from hmlfd.replay.wrist_depth import find, locate_band
     from hmlfd.world.episodes import sample_episode, set_episode_world
-    from hmlfd.world.station import build_station, set_robot_configuration, station_handles
-    from pydrake.systems.framework import DiagramBuilder
 
     moving = load_scenario(DEFAULT_SCENARIO, DIAGRAMS_DIR / "tasks" / "moving_box.yaml")
-    builder = DiagramBuilder()
-    station = builder.AddSystem(build_station(moving))
-    diagram = builder.Build()
-    h = station_handles(station, moving)
-    kin = Ur10Kinematics.from_plant(h.plant, h.plant.CreateDefaultContext(), h.arm, h.gripper,
-                                    moving.station.gripper.tcp_frame)
-    camera = next(c.config for c in moving.station.cameras if c.depth_port == WRIST_DEPTH_PORT)
-    K = np.array(camera.MakeCameras()[1].core().intrinsics().intrinsic_matrix())
+    prior = np.array([0.6, -0.5])  # where the demonstrations' box stood on average
+    rig = station_with_arm_over(moving, RigidTransform(
+        RotationMatrix.MakeXRotation(np.pi), [prior[0] + PRIOR_LOOK_OFFSETS[0][0], prior[1] + PRIOR_LOOK_OFFSETS[0][1],
+                                              moving.hierarchy.search_height]))
     errors = []
     for seed in (1, 2, 3):
         spec = sample_episode(moving, seed)
         x, y, yaw = spec.landmark_poses[0]
-        prior = np.array([0.6, -0.5])  # where the demonstrations' box stood on average
-        X_tcp = RigidTransform(RotationMatrix.MakeXRotation(np.pi),
-                               [prior[0] + PRIOR_LOOK_OFFSETS[0][0], prior[1] + PRIOR_LOOK_OFFSETS[0][1],
-                                moving.hierarchy.search_height])
-        q = kin.solve(X_tcp, moving.station.arm.home).q
-        context = diagram.CreateDefaultContext()
-        station_context = station.GetMyMutableContextFromRoot(context)
-        set_robot_configuration(station, station_context, moving, q, moving.station.gripper.max_opening)
-        set_episode_world(h.plant, h.plant.GetMyMutableContextFromRoot(context), moving.task, spec)
-        points = wrist_points(station.GetOutputPort(WRIST_DEPTH_PORT).Eval(station_context),
-                              station.GetOutputPort(f"{camera.name}_pose").Eval(station_context), K, X_tcp,
-                              moving.hierarchy.self_margin)
-        found = find(points, "box", prior, 0.0, locate_band("box")[1] + 0.2)
+        set_episode_world(rig.handles.plant, rig.handles.plant.GetMyMutableContextFromRoot(rig.context), moving.task,
+                          spec)
+        found = find(rig.points(), "box", prior, 0.0, locate_band("box")[1] + 0.2)
         assert found is not None, seed
         errors.append(float(np.linalg.norm(found[0] - [x, y])))
         assert abs(found[1] - 0.05) < 0.01  # its walls' top, 50 mm (models/objects/box.shape.yaml)
     assert max(errors) < 0.01, errors
+
+
+def test_a_nut_taken_out_of_the_cup_is_missed_there_and_looked_for_where_the_other_started(task_demos):
+    """Two nuts in the cup as two_nuts' demonstrations left them (nut_b on nut_a), seen from the
+    grasp skill's close look: both there, nothing missed. nut_b taken out: nut_b missed. nut_a
+    taken out (nut_b falls to the floor): one of the two is missed, the one believed on top; the
+    search for it then also looks where the other one started. Both out: both missed."""
+    from conftest import station_with_arm_over
+    from hmlfd.replay.grasp_executor import missing_inside, search_guesses
+    from hmlfd.replay.skill_kit import HierarchyState, SkillKit
+    from hmlfd.replay.task_controller import Beliefs
+
+    two_nuts = load_scenario(DEFAULT_SCENARIO, DIAGRAMS_DIR / "tasks" / "two_nuts.yaml")
+    skills = learn_places([task_demos["two_nuts"]])
+    into = {p.object: p.settled for p in skills.places if p.frame == "cup"}
+    assert into["nut_b"][2] > into["nut_a"][2] + 0.015, into  # the second nut lies on the first
+    cup = np.array([0.62, 0.0, 0.0])
+    beliefs = Beliefs().at("cup", cup).put_in("nut_a", "cup", into["nut_a"]).put_in("nut_b", "cup", into["nut_b"])
+    state = HierarchyState(beliefs=beliefs, place=2)  # nut_b's pick, for the search below
+    out_a, out_b = RigidTransform([0.45, 0.40, 0.0]), RigidTransform([0.66, 0.40, 0.0])
+    nut_on_floor = RigidTransform(cup + [into["nut_a"][0], into["nut_a"][1], 0.008])
+    X_tcp = RigidTransform(RotationMatrix.MakeXRotation(np.pi), cup + [0.03, 0.02, two_nuts.hierarchy.view_height])
+    cases = {
+        "both in": ({"nut_a": nut_on_floor, "nut_b": RigidTransform(cup + into["nut_b"])}, []),
+        "nut_b out": ({"nut_a": nut_on_floor, "nut_b": out_b}, ["nut_b"]),
+        "nut_a out": ({"nut_a": out_a, "nut_b": nut_on_floor}, ["nut_b"]),
+        "both out": ({"nut_a": out_a, "nut_b": out_b}, ["nut_a", "nut_b"]),
+    }
+    for case, (nuts, missed) in cases.items():
+        rig = station_with_arm_over(two_nuts, X_tcp, {"cup": RigidTransform(cup), **nuts})
+        kit = SkillKit({}, two_nuts.hierarchy, rig.kinematics, {}, two_nuts.hierarchy.motion.joint_lower,
+                       two_nuts.hierarchy.motion.joint_upper, skills)
+        assert missing_inside(kit, state, rig.points(), "cup", cup[:2], 0.0) == missed, case
+    # nut_b missed: its pick (place 2) looks where it was taken, where it started, then where nut_a started
+    lost = replace(state, beliefs=beliefs.at("nut_b", None))
+    guesses = [g[0] for g in search_guesses(kit, lost, "nut_b")]
+    assert np.linalg.norm(guesses[-1] - np.asarray(skills.start["nut_a"][:2])) < 1e-9, guesses
