@@ -269,8 +269,8 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
             return EventStatus.ReachedTermination(rd.monitor, "perturbed")
         # progress: a new step passed, or the world changed in a way the task's steps tell (an
         # object lifted or set down), as a recovery that does some steps again does
-        holding = tuple(step_passed(scenario.task, k, rd.monitor.poses(monitor_context))
-                        for k in range(scenario.task.num_steps))
+        poses = rd.monitor.poses(monitor_context)
+        holding = tuple(step_passed(scenario.task, k, poses) for k in range(scenario.task.num_steps))
         if passed > progress["passed"] or holding != progress["holding"]:
             progress.update(passed=passed, since=t, holding=holding)
         elif t - progress["since"] > stall:

@@ -257,11 +257,8 @@ def next_grasp_phase(kit: SkillKit, senses: Senses, st: HierarchyState, t: float
                 centred = f", centred {np.linalg.norm(found[0] - p[:2]) * 100:.1f} cm onto the {obj}'s axis"
                 p = np.array([found[0][0], found[0][1], floor_z + kit.rest_height(obj) + kit.axial[model]])
                 if learned and (gone := missing_inside(kit, st, points, obj, found[0], floor_z)):
-                    beliefs = st.beliefs
-                    for name_ in gone:
-                        beliefs = beliefs.at(name_, None)
                     return kit.idle(st, t, f"pick {st.place + 1} ({obj}): the {', '.join(gone)} no longer in it",
-                                    beliefs=beliefs), False
+                                    beliefs=st.beliefs.lost(gone)), False
         X_grasp = RigidTransform(X_grasp.rotation(), [p[0], p[1], max(p[2], floor_z + cfg.motion.min_tcp_height)])
         best = motion.top_down_joints(kit.ik, X_grasp, seg.q1, cfg.motion.approach_height)
         if best is None:
@@ -279,11 +276,8 @@ def next_grasp_phase(kit: SkillKit, senses: Senses, st: HierarchyState, t: float
         # the last look before the fingers close: what should lie in it may have been taken out since
         if learned and (gone := missing_inside(kit, st, senses.seen_points(), obj, st.X_grasp.translation()[:2],
                                                st.floor_z)):
-            beliefs = st.beliefs
-            for name_ in gone:
-                beliefs = beliefs.at(name_, None)
             q_up = kit.ik(motion.raised(st.X_grasp, cfg.motion.approach_height), seg.q1)
-            return replace(st, phase=SKILL_PHASES.index("lift"), backing_off=True, beliefs=beliefs,
+            return replace(st, phase=SKILL_PHASES.index("lift"), backing_off=True, beliefs=st.beliefs.lost(gone),
                            segment=motion.contact_move(seg, seg.q1 if q_up is None else q_up, t,
                                                        cfg.motion.speed_fraction),
                            events=kit.event(st, t, f"pick {st.place + 1} ({obj}): the {', '.join(gone)} no longer in "

@@ -134,8 +134,7 @@ def next_place_phase(kit: SkillKit, senses: Senses, st: HierarchyState, t: float
         at = beliefs.position(obj)
         if learned and at is not None and (gone := missing_inside(
                 kit, replace(st, beliefs=beliefs), senses.seen_points(), obj, at[:2], at[2] - kit.rest_height(obj))):
-            for name_ in gone:
-                beliefs = beliefs.at(name_, None)
+            beliefs = beliefs.lost(gone)
             message += f"; the {', '.join(gone)} no longer in it"
         return kit.idle(st, t, message, held=None, beliefs=beliefs)
     name = PLACE_PHASES[phase]

@@ -62,6 +62,13 @@ class Beliefs:
             where += ((name, tuple(float(v) for v in xyz)),)
         return Beliefs(where, tuple(i for i in self.inside if i[0] != name))
 
+    def lost(self, names) -> "Beliefs":
+        """Each of `names` no longer where it was believed to be (nor in anything)."""
+        b = self
+        for name in names:
+            b = b.at(name, None)
+        return b
+
     def put_in(self, name: str, carrier: str, offset) -> "Beliefs":
         """`name` lies in `carrier` at `offset` from it (and moves with it)."""
         b = self.at(name, None)
