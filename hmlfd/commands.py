@@ -26,6 +26,9 @@ COMMANDS = {
     "demonstration-curve": ("hmlfd.replay.demonstration_curve", "the hierarchy's success against its number of demonstrations"),
     "dagger": ("hmlfd.replay.dagger", "DAgger rounds: roll out, label with the teacher, retrain, evaluate"),
     "diagnose-grasps": ("hmlfd.replay.diagnose", "where the learned pick closes, relative to the cup"),
+    "export-robomimic": ("hmlfd.peers.commands:export_robomimic_main", "export demonstrations for robomimic's trainer"),
+    "export-lerobot": ("hmlfd.peers.commands:export_lerobot_main", "export demonstrations as a LeRobot v3.0 dataset"),
+    "train-peer": ("hmlfd.peers.commands:train_main", "train robomimic's BC-RNN or LeRobot's ACT on an export (make peers)"),
 }
 
 
@@ -46,8 +49,9 @@ def main(argv=None) -> None:
         print(f"hmlfd: error: unknown command {name!r} (choose from {', '.join(COMMANDS)}; see hmlfd --help)",
               file=sys.stderr)
         sys.exit(2)
-    module = importlib.import_module(COMMANDS[name][0])
+    module_name, _, function = COMMANDS[name][0].partition(":")  # "module" (its main) or "module:function"
+    module = importlib.import_module(module_name)
     prog = f"hmlfd {name}"
     sys.argv[0] = prog  # the one-line errors name the command as the user typed it
     cli.set_command_name(prog)
-    cli.run(module.main, rest)
+    cli.run(getattr(module, function or "main"), rest)

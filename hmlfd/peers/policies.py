@@ -1,0 +1,163 @@
+"""A peer's trained policy, loaded from its library's checkpoint by the library's own loader, as
+one interface: `act(observation) -> action` (7: absolute joint targets and gripper command),
+`reset()` at an episode's start, and `memory()` / `restore(memory)`, the policy's episode state
+(BC-RNN's LSTM state and step count; ACT's temporal ensemble), so that the replay's LeafSystem
+keeps it in the Drake context rather than in the library's object.
+
+- robomimic: `FileUtils.policy_from_checkpoint` on the checkpoint dict, which we read with
+  `torch.load(weights_only=True)`; a `RolloutPolicy` that steps without any environment.
+- LeRobot: `ACTPolicy.from_pretrained` (safetensors) and the pre/post-processor pipelines saved
+  beside the weights (normalization lives there).
+"""
+
+import copy
+import json
+from collections import deque
+import os
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from hmlfd.errors import HmlfdError
+from hmlfd.peers.export import unscale_robomimic_action
+from hmlfd.peers.imports import import_peer
+from hmlfd.peers.train import CHECKPOINT, TRAINING_RECORD
+
+PEER_MODES = {"bc_rnn": "robomimic", "act": "lerobot"}  # evaluate_policy.py's mode -> library
+
+
+def _copied(value):
+    """A copy of a policy's episode state that shares nothing with the library's object."""
+    import torch
+
+    if isinstance(value, torch.Tensor):
+        return value.detach().clone()
+    if isinstance(value, (tuple, list, deque)):
+        items = [_copied(v) for v in value]
+        return deque(items, maxlen=value.maxlen) if isinstance(value, deque) else type(value)(items)
+    return copy.copy(value)
+
+
+def load_robomimic_checkpoint(path: Path) -> dict:
+    import torch
+
+    try:
+        return torch.load(Path(path), map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise HmlfdError(f"{path}: no robomimic checkpoint there (train_peer.py --library robomimic writes one)") from None
+    except Exception as e:  # a truncated file or a pickle that is more than weights
+        raise HmlfdError(f"{path} is not a loadable robomimic checkpoint ({' '.join(str(e).split())[:200]})") from None
+
+
+def training_record(folder: Path) -> dict:
+    path = Path(folder) / TRAINING_RECORD
+    if not path.exists():
+        raise HmlfdError(f"{folder} is not a peer's training folder (no {TRAINING_RECORD}; train_peer.py writes one)")
+    return json.loads(path.read_text())
+
+
+class RobomimicPolicy:
+    library = "robomimic"
+
+    def __init__(self, folder: Path, seed: int = 0):
+        folder = Path(folder)
+        record = training_record(folder)
+        if record.get("library") != "robomimic":
+            raise HmlfdError(f"{folder} holds a {record.get('library')} policy, not robomimic's")
+        FileUtils = import_peer("robomimic.utils.file_utils")
+        ckpt = load_robomimic_checkpoint(folder / CHECKPOINT["robomimic"])
+        self._policy, _ = FileUtils.policy_from_checkpoint(ckpt_dict=ckpt, device="cpu", verbose=False)
+        data = Path(record["data"])
+        try:
+            with h5py.File(data, "r") as f:
+                self._low, self._high = (np.asarray(f["data"].attrs[k], dtype=np.float64)
+                                         for k in ("hmlfd_action_low", "hmlfd_action_high"))
+        except (OSError, KeyError):
+            raise HmlfdError(f"{data}: the export this policy was trained on is gone or has no action scale; "
+                             "its [-1, 1] actions cannot be turned back into joint targets") from None
+        self._seed = seed
+        self.reset()
+
+    def reset(self):
+        import torch
+
+        torch.manual_seed(self._seed)  # the GMM head samples
+        self._policy.start_episode()
+
+    def memory(self):
+        algo = self._policy.policy
+        return _copied((algo._rnn_hidden_state, algo._rnn_counter))
+
+    def restore(self, memory):
+        algo = self._policy.policy
+        algo._rnn_hidden_state, algo._rnn_counter = _copied(memory)
+
+    def act(self, obs: dict) -> np.ndarray:
+        import torch
+
+        with torch.no_grad():
+            action = np.asarray(self._policy({k: np.asarray(v, dtype=np.float32) for k, v in obs.items()}), dtype=np.float64)
+        return unscale_robomimic_action(action, self._low, self._high, np.asarray(obs["robot_state"][5:11], dtype=np.float64))
+
+
+class LerobotPolicy:
+    library = "lerobot"
+
+    def __init__(self, folder: Path, seed: int = 0):
+        os.environ.setdefault("HF_HUB_OFFLINE", "1")
+        folder = Path(folder)
+        record = training_record(folder)
+        if record.get("library") != "lerobot":
+            raise HmlfdError(f"{folder} holds a {record.get('library')} policy, not LeRobot's")
+        checkpoint = folder / record["checkpoint"]
+        if not (checkpoint / "model.safetensors").exists():
+            raise HmlfdError(f"{checkpoint}: no LeRobot checkpoint there (model.safetensors)")
+        ACTPolicy = import_peer("lerobot.policies.act.modeling_act").ACTPolicy
+        factory = import_peer("lerobot.policies.factory")
+        self._policy = ACTPolicy.from_pretrained(str(checkpoint)).eval()
+        self._pre, self._post = factory.make_pre_post_processors(self._policy.config, pretrained_path=str(checkpoint))
+        self._seed = seed
+        self.reset()
+
+    def reset(self):
+        import torch
+
+        torch.manual_seed(self._seed)
+        self._policy.reset()
+
+    def _holder(self):
+        p = self._policy
+        return (p.temporal_ensembler, ("ensembled_actions", "ensembled_actions_count")) \
+            if p.config.temporal_ensemble_coeff is not None else (p, ("_action_queue",))
+
+    def memory(self):
+        holder, names = self._holder()
+        return _copied(tuple(getattr(holder, n) for n in names))
+
+    def restore(self, memory):
+        holder, names = self._holder()
+        for n, v in zip(names, _copied(memory)):
+            setattr(holder, n, v)
+
+    def act(self, obs: dict) -> np.ndarray:
+        import torch
+
+        batch = {"observation.state": torch.as_tensor(obs["robot_state"], dtype=torch.float32)[None],
+                 "observation.environment_state": torch.as_tensor(obs["privileged"], dtype=torch.float32)[None]}
+        with torch.no_grad():
+            action = self._post(self._policy.select_action(self._pre(batch)))
+        return np.asarray(action, dtype=np.float64).reshape(-1)[:7]
+
+
+def load_peer_policy(mode: str, folder: Path, seed: int = 0):
+    if mode not in PEER_MODES:
+        raise HmlfdError(f"unknown peer mode {mode!r} (choose from {', '.join(PEER_MODES)})")
+    return (RobomimicPolicy if PEER_MODES[mode] == "robomimic" else LerobotPolicy)(folder, seed)
+
+
+def timed_act(policy, obs: dict) -> tuple[np.ndarray, float]:
+    start = time.perf_counter()
+    action = policy.act(obs)
+    return action, time.perf_counter() - start
