@@ -1,6 +1,6 @@
 """A peer's trained policy, loaded from its library's checkpoint by the library's own loader, as
 one interface: `act(observation) -> action` (7: absolute joint targets and gripper command),
-`reset()` at an episode's start, and `memory()` / `restore(memory)`, the policy's episode state
+`reset(seed)` at an episode's start, and `memory()` / `restore(memory)`, the policy's episode state
 (BC-RNN's LSTM state and step count; ACT's temporal ensemble), so that the replay's LeafSystem
 keeps it in the Drake context rather than in the library's object.
 
@@ -17,7 +17,6 @@ import os
 import time
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from hmlfd.errors import HmlfdError
@@ -61,7 +60,7 @@ def training_record(folder: Path) -> dict:
 class RobomimicPolicy:
     library = "robomimic"
 
-    def __init__(self, folder: Path, seed: int = 0):
+    def __init__(self, folder: Path):
         folder = Path(folder)
         record = training_record(folder)
         if record.get("library") != "robomimic":
@@ -69,21 +68,18 @@ class RobomimicPolicy:
         FileUtils = import_peer("robomimic.utils.file_utils")
         ckpt = load_robomimic_checkpoint(folder / CHECKPOINT["robomimic"])
         self._policy, _ = FileUtils.policy_from_checkpoint(ckpt_dict=ckpt, device="cpu", verbose=False)
-        data = Path(record["data"])
+        scale = record.get("action_scale", {})
         try:
-            with h5py.File(data, "r") as f:
-                self._low, self._high = (np.asarray(f["data"].attrs[k], dtype=np.float64)
-                                         for k in ("hmlfd_action_low", "hmlfd_action_high"))
-        except (OSError, KeyError):
-            raise HmlfdError(f"{data}: the export this policy was trained on is gone or has no action scale; "
-                             "its [-1, 1] actions cannot be turned back into joint targets") from None
-        self._seed = seed
+            self._low, self._high = (np.asarray(scale[k], dtype=np.float64).reshape(7) for k in ("low", "high"))
+        except (KeyError, ValueError):
+            raise HmlfdError(f"{folder}: its {TRAINING_RECORD} has no action scale (7 lows and highs), so its "
+                             "[-1, 1] actions cannot be turned back into joint targets; train it again") from None
         self.reset()
 
-    def reset(self):
+    def reset(self, seed: int = 0):
         import torch
 
-        torch.manual_seed(self._seed)  # the GMM head samples
+        torch.manual_seed(seed)  # the GMM head samples
         self._policy.start_episode()
 
     def memory(self):
@@ -105,7 +101,7 @@ class RobomimicPolicy:
 class LerobotPolicy:
     library = "lerobot"
 
-    def __init__(self, folder: Path, seed: int = 0):
+    def __init__(self, folder: Path):
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         folder = Path(folder)
         record = training_record(folder)
@@ -118,13 +114,12 @@ class LerobotPolicy:
         factory = import_peer("lerobot.policies.factory")
         self._policy = ACTPolicy.from_pretrained(str(checkpoint)).eval()
         self._pre, self._post = factory.make_pre_post_processors(self._policy.config, pretrained_path=str(checkpoint))
-        self._seed = seed
         self.reset()
 
-    def reset(self):
+    def reset(self, seed: int = 0):
         import torch
 
-        torch.manual_seed(self._seed)
+        torch.manual_seed(seed)  # the VAE's prior is its mean at inference; seeded all the same
         self._policy.reset()
 
     def _holder(self):
@@ -151,10 +146,10 @@ class LerobotPolicy:
         return np.asarray(action, dtype=np.float64).reshape(-1)[:7]
 
 
-def load_peer_policy(mode: str, folder: Path, seed: int = 0):
+def load_peer_policy(mode: str, folder: Path):
     if mode not in PEER_MODES:
         raise HmlfdError(f"unknown peer mode {mode!r} (choose from {', '.join(PEER_MODES)})")
-    return (RobomimicPolicy if PEER_MODES[mode] == "robomimic" else LerobotPolicy)(folder, seed)
+    return (RobomimicPolicy if PEER_MODES[mode] == "robomimic" else LerobotPolicy)(folder)
 
 
 def timed_act(policy, obs: dict) -> tuple[np.ndarray, float]:

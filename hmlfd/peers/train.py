@@ -101,6 +101,8 @@ def train_robomimic(data: Path, out: Path, epochs: int = 20, steps_per_epoch: in
         if "env_args" not in f["data"].attrs:
             raise HmlfdError(f"{data} is not a robomimic export (no data.attrs['env_args']; export_robomimic.py writes one)")
         demos = {k: [n.decode() for n in f[f"mask/{k}"][()]] for k in ("train", "valid")}
+        # the way back from [-1, 1], kept with the policy so that it needs no export to run
+        scale = {k: [float(v) for v in f["data"].attrs[f"hmlfd_action_{k}"]] for k in ("low", "high")}
     out = _fresh_out(out)
     config = bc_rnn_config(data, out, epochs, steps_per_epoch, seed)
     train = import_peer("robomimic.scripts.train").train
@@ -118,7 +120,8 @@ def train_robomimic(data: Path, out: Path, epochs: int = 20, steps_per_epoch: in
     record = {"library": "robomimic", "version": _version("robomimic"), "algorithm": "bc_rnn",
               "config": json.loads(config.dump()), "data": str(data), "demos": demos,
               "gradient_steps": epochs * steps_per_epoch, "wall_s": round(wall, 1),
-              "losses": losses, "checkpoint": CHECKPOINT["robomimic"], "parameters": _robomimic_parameters(out)}
+              "losses": losses, "checkpoint": CHECKPOINT["robomimic"], "parameters": _robomimic_parameters(out),
+              "action_scale": scale}
     write_text_atomically(out / TRAINING_RECORD, json.dumps(record, indent=1))
     return record
 

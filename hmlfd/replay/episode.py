@@ -10,7 +10,10 @@ closed-loop episode, in one of the evaluation's modes:
   record diagram;
 - `privileged`: a diagnostic, not a vision result: the same LSTM and action head fed the
   objects' true poses (the station's object_poses) instead of camera features, by a bundle
-  trained with `--observation privileged`. No other mode wires object_poses to the policy.
+  trained with `--observation privileged`;
+- `bc_rnn`, `act`: the peer learners, robomimic's BC-RNN and LeRobot's ACT trained by their own
+  code on the same demonstrations (peers/), fed the same true poses: diagnostics like
+  `privileged`. No other mode wires object_poses to a policy.
 
 The episode's object positions come from the same sampler as the demonstrations
 (`recording.demonstrator.sample_episode`), so held-out seeds are held-out initial states. The
@@ -41,8 +44,9 @@ from hmlfd.world.predicates import TaskMonitor, object_positions, step_passed
 from hmlfd.world.scenario import Scenario
 from hmlfd.world.station import build_station, set_robot_at_home, station_handles
 
-MODES = ("scripted", "lstm", "hierarchical", "fixed_order", "privileged")
-LEARNED_MODES = ("lstm", "hierarchical", "fixed_order", "privileged")
+PEER_MODES = ("bc_rnn", "act")  # the peer learners (peers/policies.py), each from its library's checkpoint
+MODES = ("scripted", "lstm", "hierarchical", "fixed_order", "privileged", *PEER_MODES)
+LEARNED_MODES = ("lstm", "hierarchical", "fixed_order", "privileged", *PEER_MODES)
 HIERARCHY_MODES = ("hierarchical", "fixed_order")  # the skills' hierarchy: a skill library, no policy bundle
 WRIST_DEPTH_PORT = "depth"
 
@@ -66,6 +70,7 @@ class ReplayDiagram:
     pose_error: object = None  # ObjectPoseErrorSystem, when the privileged diagnostic sees located poses
     locating: object = None  # LocatingErrorMonitor, for a vision policy whose encoder locates objects
     remembering: object = None  # the same over every tick, of the object memory's output (if the policy has one)
+    peer: object = None  # PeerPolicySystem in the peers' modes
 
 
 @dataclass
@@ -83,6 +88,7 @@ class ReplayResult:
     expert_message: str = ""  # a DAgger rollout: the teacher's last word (why it went back, or gave up)
     locating: dict | None = None  # a locating vision policy: its head's closed-loop error (replay/locating.py)
     perturbation: str = ""  # what --perturb did, and when ("" if nothing)
+    policy_latency_s: float | None = None  # a peer: the mean seconds its policy took a tick
 
 
 def add_hierarchy(builder: DiagramBuilder, station, scenario: Scenario, skills: Path, controller: str = "learned"):
@@ -161,12 +167,14 @@ def add_policy(builder: DiagramBuilder, station, scenario: Scenario, mode: str, 
 
 def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | None = None,
                          skills: Path | None = None, meshcat=None, filter_window: int | None = None,
-                         pose_error: PoseError | None = None, reactive_teacher: bool = False) -> ReplayDiagram:
+                         pose_error: PoseError | None = None, reactive_teacher: bool = False,
+                         peer=None) -> ReplayDiagram:
     """One function wires the closed-loop diagram of each mode (see the module's docstring).
     `filter_window` overrides the bundle's moving-average window (1: no filter); `pose_error`
     gives the privileged diagnostic located poses instead of true ones (replay/pose_error.py);
     `reactive_teacher` makes the scripted mode the teacher that answers from any state, judged by
-    the predicates alone (for perturbed episodes)."""
+    the predicates alone (for perturbed episodes); `peer` is the peers' modes' policy
+    (peers/policies.py `load_peer_policy`)."""
     if mode not in MODES:
         raise HmlfdError(f"unknown replay mode {mode!r} (choose from {', '.join(MODES)})")
     if mode == "scripted":
@@ -184,6 +192,12 @@ def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | N
         diagram = builder.Build()
         diagram.set_name(f"replay_{mode}")
         return ReplayDiagram(scenario, mode, diagram, station, None, monitor, hierarchy, meshcat=meshcat)
+    if mode in PEER_MODES:
+        system = add_peer(builder, station, scenario, mode, peer)
+        monitor = add_task_monitor(builder, station, scenario)
+        diagram = builder.Build()
+        diagram.set_name(f"replay_{mode}")
+        return ReplayDiagram(scenario, mode, diagram, station, None, monitor, meshcat=meshcat, peer=system)
     policy = add_policy(builder, station, scenario, mode, bundle, filter_window, pose_error)
     builder.Connect(policy.joint_command, station.GetInputPort("joint_command"))
     builder.Connect(policy.gripper_command, station.GetInputPort("gripper_command"))
@@ -194,6 +208,23 @@ def build_replay_diagram(scenario: Scenario, mode: str, bundle: PolicyBundle | N
     diagram.set_name(f"replay_{mode}")
     return ReplayDiagram(scenario, mode, diagram, station, ports, monitor, meshcat=meshcat,
                          pose_error=policy.pose_error, locating=locating, remembering=remembering)
+
+
+def add_peer(builder: DiagramBuilder, station, scenario: Scenario, mode: str, peer):
+    """Adds the PeerPolicySystem of `peer` (the mode's loaded policy), fed the station's true
+    object poses and robot state, driving the station's joints and gripper; returns it."""
+    from hmlfd.peers.observation import PeerObservation
+    from hmlfd.peers.system import PeerPolicySystem
+
+    if peer is None:
+        raise HmlfdError(f"mode {mode!r} needs its peer's trained policy (evaluate_policy.py --{mode.replace('_', '-')} DIR)")
+    system = builder.AddNamedSystem(f"{mode}_policy", PeerPolicySystem(peer, PeerObservation(scenario),
+                                                                     scenario.recorder.rate_hz))
+    for name in ("object_poses", "ee_pose", "joints", "gripper"):
+        builder.Connect(station.GetOutputPort(name), system.GetInputPort(name))
+    for name in ("joint_command", "gripper_command"):
+        builder.Connect(system.GetOutputPort(name), station.GetInputPort(name))
+    return system
 
 
 def add_locating_monitors(builder: DiagramBuilder, station, scenario: Scenario, bundle: PolicyBundle,
@@ -245,6 +276,8 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
         rd.mixer.set_episode(rd.mixer.GetMyMutableContextFromRoot(context), seed, beta)
     if rd.pose_error is not None:
         rd.pose_error.set_episode(rd.pose_error.GetMyMutableContextFromRoot(context), seed)
+    if rd.peer is not None:
+        rd.peer.set_episode(rd.peer.GetMyMutableContextFromRoot(context), seed)
     simulator = Simulator(rd.diagram, context)
     perturber = Perturber(perturb, scenario.task, plant, rd.monitor, context, seed) if perturb else None
     monitor_context = rd.monitor.GetMyContextFromRoot(context)
@@ -305,9 +338,10 @@ def run_replay_episode(rd: ReplayDiagram, seed: int, until: float | None = None,
     if rd.remembering is not None:  # the memory, every tick: "cup_remembered", ...
         locating.update({f"{name}_remembered": v for name, v in
                          rd.remembering.summary(rd.remembering.GetMyContextFromRoot(context)).items()})
+    latency = rd.peer.latency(rd.peer.GetMyContextFromRoot(context))[1] if rd.peer is not None else None
     return ReplayResult(seed, rd.mode, success, step_success, t, wall, message, events,
                         object_positions(plant, plant_context, scenario.task), data, expert_message or "", locating,
-                        _perturbation_text(perturber))
+                        _perturbation_text(perturber), latency)
 
 
 def _perturbation_text(perturber) -> str:

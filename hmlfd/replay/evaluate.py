@@ -9,6 +9,8 @@ from held-out initial states, for the modes measured in the same run on the same
                 order, each grasp next_grasp_wait after the last skill, no retry
   privileged    a diagnostic: the same learner fed the objects' true poses (--privileged-policy),
                 the learner's upper bound; never a vision result
+  bc_rnn, act   the peer learners on the same true poses (diagnostics too): robomimic's BC-RNN
+                (--bc-rnn) and LeRobot's ACT (--act), trained by their own code (train_peer.py)
 
 Episode i uses seed S + i (object placement as in recording, so seeds the demonstrations never
 used are initial states the policy never saw). The same task predicates judge every mode.
@@ -26,7 +28,8 @@ from hmlfd.errors import HmlfdError
 from hmlfd.files import check_writable
 from hmlfd.world.geometry import NEAR_RANGE_M
 from hmlfd.parallel import add_fanout_arguments, worker_pool
-from hmlfd.replay.episode import HIERARCHY_MODES, MODES, ReplayResult, build_replay_diagram, run_replay_episode
+from hmlfd.replay.episode import (
+    HIERARCHY_MODES, MODES, PEER_MODES, ReplayResult, build_replay_diagram, run_replay_episode)
 from hmlfd.replay.perturb import PERTURBATIONS
 from hmlfd.replay.pose_error import PoseError
 from hmlfd.resume import ResumableRun, fingerprint, text_fingerprint
@@ -34,7 +37,8 @@ from hmlfd.world.scenario import add_scenario_arguments, scenario_from_args, sce
 
 DEFAULT_SEED = 100_000  # far from the demonstrations' seeds (0 and up)
 DEFAULT_MODES = ("scripted", "lstm", "hierarchical")
-DIAGNOSTIC_MODES = ("privileged",)
+DIAGNOSTIC_MODES = ("privileged", *PEER_MODES)
+PEER_OPTIONS = {mode: f"--{mode.replace('_', '-')}" for mode in PEER_MODES}  # bc_rnn: --bc-rnn
 
 
 def make_parser() -> ArgumentParser:
@@ -50,6 +54,10 @@ def make_parser() -> ArgumentParser:
     p.add_argument("--policy", type=Path, help="policy bundle folder (train_policy.py --out); needed by lstm")
     p.add_argument("--privileged-policy", type=Path, help="bundle trained with --observation privileged; needed by "
                    "privileged (the diagnostic)")
+    p.add_argument("--bc-rnn", type=Path, metavar="DIR", help="robomimic BC-RNN folder (train_peer.py --library "
+                   "robomimic --out); needed by bc_rnn (a diagnostic: true poses)")
+    p.add_argument("--act", type=Path, metavar="DIR", help="LeRobot ACT folder (train_peer.py --library lerobot "
+                   "--out); needed by act (a diagnostic: true poses)")
     p.add_argument("--skills", type=Path, help="skill library (<library>/<object>/gpn.pt, and places.json from learn_places.py); "
                    "needed by hierarchical and fixed_order")
     p.add_argument("--episodes", type=positive_int, default=50, help="episodes per mode (default 50)")
@@ -93,15 +101,17 @@ class EpisodeRunner:
     """The diagrams of one process, built once per mode on first use."""
 
     def __init__(self, scenario, policy: Path | None, skills: Path | None, seconds: float | None = None,
-                 privileged_policy: Path | None = None, pose_error: PoseError = PoseError(), perturb: str | None = None):
+                 privileged_policy: Path | None = None, pose_error: PoseError = PoseError(), perturb: str | None = None,
+                 peers: dict | None = None):
         self.scenario, self.policy, self.skills, self.seconds = scenario, policy, skills, seconds
         self.privileged_policy, self.pose_error, self.perturb = privileged_policy, pose_error, perturb
+        self.peers = dict(peers or {})  # peer mode -> its training folder
         self._bundles = {}
         self._diagrams = {}
 
     def bundle(self, mode: str):
         path = self.privileged_policy if mode == "privileged" else self.policy
-        if mode == "scripted" or mode in HIERARCHY_MODES:
+        if mode == "scripted" or mode in HIERARCHY_MODES or mode in PEER_MODES:
             return None
         if path not in self._bundles:
             from hmlfd.learning.bundle import load_bundle
@@ -111,9 +121,16 @@ class EpisodeRunner:
 
     def diagram(self, mode: str):
         if mode not in self._diagrams:
+            peer = None
+            if mode in PEER_MODES:
+                from hmlfd.peers.policies import load_peer_policy
+
+                if self.peers.get(mode) is None:
+                    raise HmlfdError(f"{PEER_OPTIONS[mode]} is needed for mode {mode} (train_peer.py --out)")
+                peer = load_peer_policy(mode, self.peers[mode])
             self._diagrams[mode] = build_replay_diagram(self.scenario, mode, self.bundle(mode), self.skills,
                                                         pose_error=self.pose_error if mode == "privileged" else None,
-                                                        reactive_teacher=self.perturb is not None)
+                                                        reactive_teacher=self.perturb is not None, peer=peer)
         return self._diagrams[mode]
 
     def __call__(self, mode: str, seed: int) -> ReplayResult:
@@ -123,13 +140,13 @@ class EpisodeRunner:
 _WORKER_RUNNER = None
 
 
-def _init_worker(scenario_yaml: str, policy, skills, seconds, privileged_policy, pose_error, perturb) -> None:
+def _init_worker(scenario_yaml: str, policy, skills, seconds, privileged_policy, pose_error, perturb, peers) -> None:
     import torch
 
     torch.set_num_threads(1)  # one simulation per core; torch's own threads would thrash
     global _WORKER_RUNNER
     _WORKER_RUNNER = EpisodeRunner(scenario_from_yaml(scenario_yaml), policy, skills, seconds, privileged_policy, pose_error,
-                                   perturb)
+                                   perturb, peers)
 
 
 def _worker_episode(job):
@@ -153,6 +170,9 @@ def summarize(records: list[dict], modes: list[str], num_steps: int, pose_error:
             "mean_success_sim_time": _mean_or_none([r["sim_time"] for r in mine if r["success"]]),
             "perturbed": sum(bool(r.get("perturbation")) for r in mine),
         }
+        if mode in PEER_MODES and n:  # the peer's policy alone, a tick, in the evaluation's process
+            summary[mode]["policy_latency_ms"] = _mean_or_none([1000 * r["policy_latency_s"] for r in mine
+                                                                if r.get("policy_latency_s") is not None])
         located = [r["locating"] for r in mine if r.get("locating")]
         if located:  # the locating head in closed loop: means over the episodes that saw each object
             summary[mode]["locating"] = {
@@ -234,6 +254,10 @@ def main(argv=None) -> int:
         raise HmlfdError(f"--policy is needed for mode {learned[0]}")
     if "privileged" in modes and args.privileged_policy is None:
         raise HmlfdError("--privileged-policy is needed for mode privileged (train_policy.py --observation privileged)")
+    peers = {m: getattr(args, m) for m in PEER_MODES if m in modes}
+    for mode, path in peers.items():
+        if path is None:
+            raise HmlfdError(f"{PEER_OPTIONS[mode]} is needed for mode {mode} (train_peer.py --out)")
     hierarchy = [m for m in modes if m in HIERARCHY_MODES]
     if hierarchy and args.skills is None:
         raise HmlfdError(f"--skills is needed for mode {hierarchy[0]}")
@@ -245,7 +269,8 @@ def main(argv=None) -> int:
     for path, option in ((args.out, "--out"), (args.resume, "--resume"), (args.figure, "--figure")):
         if path:
             check_writable(path, option)
-    uses = {"policy": bool(learned), "privileged_policy": "privileged" in modes, "skills": bool(hierarchy)}
+    uses = {"policy": bool(learned), "privileged_policy": "privileged" in modes, "skills": bool(hierarchy),
+            **{mode: mode in peers for mode in PEER_MODES}}
     identity = {"modes": modes, "seed": args.seed, "num_episodes": args.episodes, "seconds": args.seconds,
                 **({"perturb": args.perturb} if args.perturb else {}),
                 **({"pose_error": [pose_error.bias, pose_error.noise]} if pose_error.any else {}),
@@ -265,6 +290,7 @@ def main(argv=None) -> int:
             "policy": str(args.policy) if args.policy else None,
             "privileged_policy": str(args.privileged_policy) if args.privileged_policy else None,
             "skills": str(args.skills) if args.skills else None,
+            **{mode: str(path) for mode, path in peers.items()},
             "pose_error": {"bias": pose_error.bias, "noise": pose_error.noise},
             "task": scenario.task.name,
             "task_file": scenario.task_file,
@@ -284,7 +310,7 @@ def main(argv=None) -> int:
     _, interrupted, wall = evaluate_episodes(scenario, modes, args.seed, args.episodes, args.workers, args.policy,
                                              args.skills, args.privileged_policy, args.seconds, with_wall=True,
                                              skip=set(run.finished), on_result=finished, pose_error=pose_error,
-                                             perturb=args.perturb)
+                                             perturb=args.perturb, peers=peers)
     out = run.with_identity(document(interrupted))
     records = out["episodes"]
     print(f"{len(records)} of {len(jobs)} episodes, {wall:.0f} s in this run (seeds {args.seed}..{args.seed + args.episodes - 1})"
@@ -308,19 +334,20 @@ def episode_record(r: ReplayResult) -> dict:
             "sim_time": round(r.sim_time, 2), "wall_time": round(r.wall_time, 2), "message": r.message,
             "events": [[round(t, 2), m] for t, m in r.events], "final_positions": r.final_positions,
             **({"perturbation": r.perturbation} if r.perturbation else {}),
-            **({"locating": r.locating} if r.locating is not None else {})}
+            **({"locating": r.locating} if r.locating is not None else {}),
+            **({"policy_latency_s": round(r.policy_latency_s, 5)} if r.policy_latency_s is not None else {})}
 
 
 def evaluate_episodes(scenario, modes, seed: int, episodes: int, workers: int = 1, policy: Path | None = None,
                       skills: Path | None = None, privileged_policy: Path | None = None, seconds: float | None = None,
                       with_wall: bool = False, skip: set = frozenset(), on_result=None,
-                      pose_error: PoseError = PoseError(), perturb: str | None = None):
+                      pose_error: PoseError = PoseError(), perturb: str | None = None, peers: dict | None = None):
     """Episodes seed .. seed + episodes - 1 of every mode but the (mode, seed) jobs in `skip`,
     with a progress bar: (results, interrupted[, wall seconds]); `on_result(result)` is called
     as each finishes; `perturb` changes each episode's world once (replay/perturb.py). A bad
     bundle or skill library fails in one line before any episode;
     Ctrl-C stops early and keeps the results so far."""
-    runner = EpisodeRunner(scenario, policy, skills, seconds, privileged_policy, pose_error, perturb)
+    runner = EpisodeRunner(scenario, policy, skills, seconds, privileged_policy, pose_error, perturb, peers)
     for mode in modes:
         runner.diagram(mode)
     jobs = [(mode, seed + i) for i in range(episodes) for mode in modes if (mode, seed + i) not in skip]
@@ -338,7 +365,7 @@ def evaluate_episodes(scenario, modes, seed: int, episodes: int, workers: int = 
     try:
         if workers > 1 and jobs:
             with worker_pool(workers, _init_worker, (scenario_to_yaml(scenario), policy, skills, seconds,
-                                                     privileged_policy, pose_error, perturb)) as pool:
+                                                     privileged_policy, pose_error, perturb, peers)) as pool:
                 for r in pool.imap(_worker_episode, jobs):
                     finished(r)
         else:
