@@ -3,6 +3,8 @@
 #               (make demo QUICK=1: a small size for a first look in minutes)
 #   make test   set up .venv (first time) and run the test suite
 #               (make test TEST_WORKERS=1: in one process)
+#   make peers  install the peer learners (robomimic's trainer, LeRobot) into .venv; optional:
+#               the tests of their bridges skip without it (CI installs it)
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -12,7 +14,9 @@ QUICK  ?=
 # test processes (pytest-xdist): most tests simulate on one core, so two share a 2-core machine
 TEST_WORKERS ?= 2
 
-.PHONY: demo test bench setup clean-runs
+PEERS  := $(VENV)/.peers-installed
+
+.PHONY: demo test bench setup peers clean-runs
 
 setup: $(STAMP)
 
@@ -25,6 +29,18 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet --disable-pip-version-check -e '.[test,bench,segment]'
 	$(BIN)/pip install --quiet --disable-pip-version-check --no-deps robomimic==0.3.0
 	touch $(STAMP)
+
+# torchvision 0.28 is the one made for torch 2.13; its compiled operators still fail to load beside
+# our CPU build, which hmlfd/peers/imports.py works around. lerobot 0.4.4 is the newest for
+# Python 3.11; its metadata pins torch<2.11, so it comes without its dependencies (pyproject's
+# `peers` extra lists what it imports).
+peers: $(PEERS)
+
+$(PEERS): $(STAMP) pyproject.toml
+	$(BIN)/pip install --quiet --disable-pip-version-check -e '.[test,bench,segment,peers]'
+	$(BIN)/pip install --quiet --disable-pip-version-check --no-deps torchvision==0.28.0 lerobot==0.4.4
+	$(BIN)/python -c "from hmlfd.peers.imports import peers_installed; assert peers_installed(), 'the peers do not import'"
+	touch $(PEERS)
 
 demo: $(STAMP)
 	$(BIN)/python scripts/main_job.py --out $(RUN) $(if $(QUICK),--quick)

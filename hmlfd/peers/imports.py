@@ -8,7 +8,9 @@ the two schemas first and let the import go on. We chose this over torch 2.14 wi
 torchvision, a 5.5 GB CUDA build, which would swap the torch every other part of hmlfd runs on.
 """
 
+import contextlib
 import importlib
+import io
 import warnings
 
 from hmlfd.errors import HmlfdError
@@ -42,8 +44,9 @@ def import_peer(module: str):
     """Imports `module` of a peer library (e.g. 'robomimic.utils.file_utils'), with a clear
     error that says how to install it when it is missing."""
     _declare_missing_torchvision_schemas()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # torchvision's "failed to load image extension"
+    # torchvision's "failed to load image extension" and robomimic's "no private macro file"
+    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+        warnings.simplefilter("ignore")
         try:
             return importlib.import_module(module)
         except ImportError as e:

@@ -1,7 +1,7 @@
 """A peer's trained policy, loaded from its library's checkpoint by the library's own loader, as
 one interface: `act(observation) -> action` (7: absolute joint targets and gripper command),
 `reset(seed)` at an episode's start, and `memory()` / `restore(memory)`, the policy's episode state
-(BC-RNN's LSTM state and step count; ACT's temporal ensemble), so that the replay's LeafSystem
+(BC-RNN's LSTM state and step count; ACT's temporal ensemble; torch's random state for both), so that the replay's LeafSystem
 keeps it in the Drake context rather than in the library's object.
 
 - robomimic: `FileUtils.policy_from_checkpoint` on the checkpoint dict, which we read with
@@ -37,6 +37,21 @@ def _copied(value):
         items = [_copied(v) for v in value]
         return deque(items, maxlen=value.maxlen) if isinstance(value, deque) else type(value)(items)
     return copy.copy(value)
+
+
+def _with_random_state(state: tuple) -> tuple:
+    """The episode state and torch's random state (the GMM head samples): both belong to the
+    episode, so a context cloned mid-episode draws what the original draws."""
+    import torch
+
+    return (torch.random.get_rng_state(), *_copied(state))
+
+
+def _restored_random_state(memory: tuple) -> tuple:
+    import torch
+
+    torch.random.set_rng_state(memory[0])
+    return _copied(memory[1:])
 
 
 def load_robomimic_checkpoint(path: Path) -> dict:
@@ -84,11 +99,11 @@ class RobomimicPolicy:
 
     def memory(self):
         algo = self._policy.policy
-        return _copied((algo._rnn_hidden_state, algo._rnn_counter))
+        return _with_random_state((algo._rnn_hidden_state, algo._rnn_counter))
 
     def restore(self, memory):
         algo = self._policy.policy
-        algo._rnn_hidden_state, algo._rnn_counter = _copied(memory)
+        algo._rnn_hidden_state, algo._rnn_counter = _restored_random_state(memory)
 
     def act(self, obs: dict) -> np.ndarray:
         import torch
@@ -129,11 +144,11 @@ class LerobotPolicy:
 
     def memory(self):
         holder, names = self._holder()
-        return _copied(tuple(getattr(holder, n) for n in names))
+        return _with_random_state(tuple(getattr(holder, n) for n in names))
 
     def restore(self, memory):
         holder, names = self._holder()
-        for n, v in zip(names, _copied(memory)):
+        for n, v in zip(names, _restored_random_state(memory)):
             setattr(holder, n, v)
 
     def act(self, obs: dict) -> np.ndarray:

@@ -14,10 +14,12 @@ LOW_DIM = ("ee_pose", "joints", "gripper", "object_poses", "landmark_poses")
 RGB = ("rgb_left", "rgb_right")
 
 
-def robomimic_view(path: Path, filter_key: str, low_dim=LOW_DIM, rgb=RGB, seq_length: int = 10) -> dict:
+def robomimic_view(path: Path, filter_key: str, low_dim=LOW_DIM, rgb=RGB, seq_length: int = 10,
+                   hmlfd_dataset: bool = True) -> dict:
     """What robomimic's SequenceDataset reads from `path` under `filter_key`: its demos, its
     sequences, and the shapes of the last sequence's observations and actions (none for a mask
-    that holds no demo)."""
+    that holds no demo). `hmlfd_dataset`: `path` is a demonstration dataset (checked first);
+    False for a peer's export (peers/export.py), which has other keys."""
     try:
         import robomimic.utils.obs_utils as ObsUtils
         from robomimic.utils.dataset import SequenceDataset
@@ -26,7 +28,8 @@ def robomimic_view(path: Path, filter_key: str, low_dim=LOW_DIM, rgb=RGB, seq_le
                          "(pip install --no-deps robomimic==0.3.0 termcolor)") from None
     from hmlfd.recording.dataset import read_dataset_info
 
-    read_dataset_info(Path(path))  # not an hmlfd dataset: one line, before robomimic's own errors
+    if hmlfd_dataset:
+        read_dataset_info(Path(path))  # not an hmlfd dataset: one line, before robomimic's own errors
     import h5py
 
     with h5py.File(path, "r") as f:
