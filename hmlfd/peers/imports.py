@@ -11,6 +11,7 @@ torchvision, a 5.5 GB CUDA build, which would swap the torch every other part of
 import contextlib
 import importlib
 import io
+import os
 import warnings
 
 from hmlfd.errors import HmlfdError
@@ -21,7 +22,6 @@ _schemas = []  # the torch.library.Library that holds the declared schemas lives
 
 def _declare_missing_torchvision_schemas() -> None:
     import importlib.util
-    import os
 
     import torch
 
@@ -43,6 +43,8 @@ def _declare_missing_torchvision_schemas() -> None:
 def import_peer(module: str):
     """Imports `module` of a peer library (e.g. 'robomimic.utils.file_utils'), with a clear
     error that says how to install it when it is missing."""
+    # offline by design: every dataset and checkpoint is local (read before the hub's client imports)
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
     _declare_missing_torchvision_schemas()
     # torchvision's "failed to load image extension" and robomimic's "no private macro file"
     with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):

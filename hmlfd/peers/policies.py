@@ -13,7 +13,6 @@ keeps it in the Drake context rather than in the library's object.
 import copy
 import json
 from collections import deque
-import os
 import time
 from pathlib import Path
 
@@ -117,7 +116,6 @@ class LerobotPolicy:
     library = "lerobot"
 
     def __init__(self, folder: Path):
-        os.environ.setdefault("HF_HUB_OFFLINE", "1")
         folder = Path(folder)
         record = training_record(folder)
         if record.get("library") != "lerobot":

@@ -185,7 +185,6 @@ def _lerobot_losses(log: str) -> list[float]:
 
 def train_lerobot(data: Path, out: Path, steps: int = 2000, batch_size: int = 8, seed: int = 1000) -> dict:
     """ACT on the LeRobot export `data` into `out` (a new folder); returns the training record."""
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
     data, out = Path(data).resolve(), Path(out).resolve()
     if out.exists() and any(out.iterdir()):
         raise HmlfdError(f"{out} exists and is not empty: a peer's training writes a new folder (choose another --out)")
