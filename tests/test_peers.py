@@ -164,6 +164,14 @@ def test_peer_bad_inputs_get_one_line(two_demos, trained, exports, tmp_path):
     assert proc.returncode == 2 and "not a robomimic export" in proc.stderr
     proc = run_script("export_lerobot.py", "--data", two_demos, "--out", exports[1])
     assert proc.returncode == 2 and "exists" in proc.stderr
+    truncated = tmp_path / "truncated.h5"
+    truncated.write_bytes(two_demos.read_bytes()[:4096])
+    for library in ("robomimic", "lerobot"):
+        proc = run_script(f"export_{library}.py", "--data", truncated, "--out", tmp_path / f"out_{library}")
+        assert proc.returncode == 2 and "not a readable HDF5 dataset" in proc.stderr, proc.stderr
+        assert not (tmp_path / f"out_{library}").exists()
+    proc = run_script("train_peer.py", "--library", "robomimic", "--data", truncated, "--out", tmp_path / "y")
+    assert proc.returncode == 2 and "not a readable robomimic export" in proc.stderr
     with pytest.raises(HmlfdError, match="not empty"):
         train_robomimic(exports[0], trained[0])
     broken = tmp_path / "broken"

@@ -36,6 +36,7 @@ LEROBOT_MAP = "meta/hmlfd.json"
 
 
 def _masks(path: Path) -> tuple[list[str], list[str]]:
+    read_dataset_info(path)  # not a readable dataset: one line
     with h5py.File(path, "r") as f:
         if "mask" not in f:
             raise HmlfdError(f"{path} has no train/valid masks (mask/train, mask/valid)")

@@ -97,12 +97,16 @@ def train_robomimic(data: Path, out: Path, epochs: int = 20, steps_per_epoch: in
     import torch
 
     data = Path(data).resolve()
-    with h5py.File(data, "r") as f:
-        if "env_args" not in f["data"].attrs:
-            raise HmlfdError(f"{data} is not a robomimic export (no data.attrs['env_args']; export_robomimic.py writes one)")
-        demos = {k: [n.decode() for n in f[f"mask/{k}"][()]] for k in ("train", "valid")}
-        # the way back from [-1, 1], kept with the policy so that it needs no export to run
-        scale = {k: [float(v) for v in f["data"].attrs[f"hmlfd_action_{k}"]] for k in ("low", "high")}
+    try:
+        with h5py.File(data, "r") as f:
+            if "data" not in f or "env_args" not in f["data"].attrs:
+                raise HmlfdError(f"{data} is not a robomimic export (no data.attrs['env_args']; export_robomimic.py "
+                                 "writes one)")
+            demos = {k: [n.decode() for n in f[f"mask/{k}"][()]] for k in ("train", "valid")}
+            # the way back from [-1, 1], kept with the policy so that it needs no export to run
+            scale = {k: [float(v) for v in f["data"].attrs[f"hmlfd_action_{k}"]] for k in ("low", "high")}
+    except (OSError, KeyError) as e:
+        raise HmlfdError(f"{data} is not a readable robomimic export ({' '.join(str(e).split())})") from None
     out = _fresh_out(out)
     config = bc_rnn_config(data, out, epochs, steps_per_epoch, seed)
     train = import_peer("robomimic.scripts.train").train
