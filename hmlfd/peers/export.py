@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from hmlfd.errors import HmlfdError
 from hmlfd.files import atomic_output
-from hmlfd.peers.observation import IMAGE_KEYS, PeerObservation
+from hmlfd.peers.observation import IMAGE_KEYS, JOINTS, PeerObservation
 from hmlfd.recording.dataset import load_demo, read_dataset_info, recorded_scenario
 
 ACTION_NAMES = [f"joint_{i}" for i in range(6)] + ["gripper"]
@@ -80,7 +80,7 @@ def export_robomimic(data: Path, out: Path, progress: bool = True) -> dict:
     demos = list(tqdm(peer_demos(data), desc="reading demos", unit="demo", disable=not progress))
     if not demos:
         raise HmlfdError(f"{data} holds no demonstrations to export")
-    deltas = {name: delta_actions(a, obs["robot_state"][:, 5:11]) for name, _, obs, a in demos}
+    deltas = {name: delta_actions(a, obs["robot_state"][:, JOINTS]) for name, _, obs, a in demos}
     fitted = np.concatenate([deltas[n] for n in train if n in deltas] or list(deltas.values()))
     low, high = fitted.min(axis=0), fitted.max(axis=0)
     high = np.where(high - low < 1e-9, low + 1e-9, high)

@@ -19,6 +19,7 @@ from hmlfd.world.geometry import box_position, object_symmetries
 
 ROBOT_STATE = ("box_in_tcp", "tcp_height", "gripper", "joints")
 ROBOT_STATE_SIZE = 11
+JOINTS = slice(5, 11)  # the joints' place in robot_state
 LOW_DIM_KEYS = ("privileged", "robot_state")
 IMAGE_KEYS = ("rgb_left", "rgb_right")  # the wrist's stereo pair, exported for image learners
 

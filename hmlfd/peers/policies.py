@@ -13,7 +13,6 @@ keeps it in the Drake context rather than in the library's object.
 import copy
 import json
 from collections import deque
-import time
 from pathlib import Path
 
 import numpy as np
@@ -21,9 +20,10 @@ import numpy as np
 from hmlfd.errors import HmlfdError
 from hmlfd.peers.export import unscale_robomimic_action
 from hmlfd.peers.imports import import_peer
+from hmlfd.peers.observation import JOINTS
 from hmlfd.peers.train import CHECKPOINT, TRAINING_RECORD
 
-PEER_MODES = {"bc_rnn": "robomimic", "act": "lerobot"}  # evaluate_policy.py's mode -> library
+PEER_LIBRARIES = {"bc_rnn": "robomimic", "act": "lerobot"}  # evaluate_policy.py's mode -> library
 
 
 def _copied(value):
@@ -71,14 +71,38 @@ def training_record(folder: Path) -> dict:
     return json.loads(path.read_text())
 
 
-class RobomimicPolicy:
-    library = "robomimic"
+class PeerPolicy:
+    """What both libraries' policies share: the training folder of `library` they load from,
+    and a reset that seeds torch first. A subclass loads its policy (`_load`), starts its
+    episode (`_start`), names its episode state (`_state`, `_set_state`) and acts (`act`)."""
+
+    library = ""
 
     def __init__(self, folder: Path):
         folder = Path(folder)
         record = training_record(folder)
-        if record.get("library") != "robomimic":
-            raise HmlfdError(f"{folder} holds a {record.get('library')} policy, not robomimic's")
+        if record.get("library") != self.library:
+            raise HmlfdError(f"{folder} holds a {record.get('library')} policy, not {self.library}'s")
+        self._load(folder, record)
+        self.reset()
+
+    def reset(self, seed: int = 0):
+        import torch
+
+        torch.manual_seed(seed)  # BC-RNN's GMM head samples; ACT's VAE prior is its mean, seeded all the same
+        self._start()
+
+    def memory(self):
+        return _with_random_state(self._state())
+
+    def restore(self, memory):
+        self._set_state(_restored_random_state(memory))
+
+
+class RobomimicPolicy(PeerPolicy):
+    library = "robomimic"
+
+    def _load(self, folder: Path, record: dict):
         FileUtils = import_peer("robomimic.utils.file_utils")
         ckpt = load_robomimic_checkpoint(folder / CHECKPOINT["robomimic"])
         self._policy, _ = FileUtils.policy_from_checkpoint(ckpt_dict=ckpt, device="cpu", verbose=False)
@@ -88,38 +112,30 @@ class RobomimicPolicy:
         except (KeyError, ValueError):
             raise HmlfdError(f"{folder}: its {TRAINING_RECORD} has no action scale (7 lows and highs), so its "
                              "[-1, 1] actions cannot be turned back into joint targets; train it again") from None
-        self.reset()
 
-    def reset(self, seed: int = 0):
-        import torch
-
-        torch.manual_seed(seed)  # the GMM head samples
+    def _start(self):
         self._policy.start_episode()
 
-    def memory(self):
+    def _state(self) -> tuple:
         algo = self._policy.policy
-        return _with_random_state((algo._rnn_hidden_state, algo._rnn_counter))
+        return algo._rnn_hidden_state, algo._rnn_counter
 
-    def restore(self, memory):
+    def _set_state(self, state: tuple):
         algo = self._policy.policy
-        algo._rnn_hidden_state, algo._rnn_counter = _restored_random_state(memory)
+        algo._rnn_hidden_state, algo._rnn_counter = state
 
     def act(self, obs: dict) -> np.ndarray:
         import torch
 
         with torch.no_grad():
             action = np.asarray(self._policy({k: np.asarray(v, dtype=np.float32) for k, v in obs.items()}), dtype=np.float64)
-        return unscale_robomimic_action(action, self._low, self._high, np.asarray(obs["robot_state"][5:11], dtype=np.float64))
+        return unscale_robomimic_action(action, self._low, self._high, np.asarray(obs["robot_state"][JOINTS], dtype=np.float64))
 
 
-class LerobotPolicy:
+class LerobotPolicy(PeerPolicy):
     library = "lerobot"
 
-    def __init__(self, folder: Path):
-        folder = Path(folder)
-        record = training_record(folder)
-        if record.get("library") != "lerobot":
-            raise HmlfdError(f"{folder} holds a {record.get('library')} policy, not LeRobot's")
+    def _load(self, folder: Path, record: dict):
         checkpoint = folder / record["checkpoint"]
         if not (checkpoint / "model.safetensors").exists():
             raise HmlfdError(f"{checkpoint}: no LeRobot checkpoint there (model.safetensors)")
@@ -127,12 +143,8 @@ class LerobotPolicy:
         factory = import_peer("lerobot.policies.factory")
         self._policy = ACTPolicy.from_pretrained(str(checkpoint)).eval()
         self._pre, self._post = factory.make_pre_post_processors(self._policy.config, pretrained_path=str(checkpoint))
-        self.reset()
 
-    def reset(self, seed: int = 0):
-        import torch
-
-        torch.manual_seed(seed)  # the VAE's prior is its mean at inference; seeded all the same
+    def _start(self):
         self._policy.reset()
 
     def _holder(self):
@@ -140,13 +152,13 @@ class LerobotPolicy:
         return (p.temporal_ensembler, ("ensembled_actions", "ensembled_actions_count")) \
             if p.config.temporal_ensemble_coeff is not None else (p, ("_action_queue",))
 
-    def memory(self):
+    def _state(self) -> tuple:
         holder, names = self._holder()
-        return _with_random_state(tuple(getattr(holder, n) for n in names))
+        return tuple(getattr(holder, n) for n in names)
 
-    def restore(self, memory):
+    def _set_state(self, state: tuple):
         holder, names = self._holder()
-        for n, v in zip(names, _restored_random_state(memory)):
+        for n, v in zip(names, state):
             setattr(holder, n, v)
 
     def act(self, obs: dict) -> np.ndarray:
@@ -159,13 +171,10 @@ class LerobotPolicy:
         return np.asarray(action, dtype=np.float64).reshape(-1)[:7]
 
 
-def load_peer_policy(mode: str, folder: Path):
-    if mode not in PEER_MODES:
-        raise HmlfdError(f"unknown peer mode {mode!r} (choose from {', '.join(PEER_MODES)})")
-    return (RobomimicPolicy if PEER_MODES[mode] == "robomimic" else LerobotPolicy)(folder)
-
-
-def timed_act(policy, obs: dict) -> tuple[np.ndarray, float]:
-    start = time.perf_counter()
-    action = policy.act(obs)
-    return action, time.perf_counter() - start
+def load_peer_policy(mode: str, folder: Path | None) -> PeerPolicy:
+    if mode not in PEER_LIBRARIES:
+        raise HmlfdError(f"unknown peer mode {mode!r} (choose from {', '.join(PEER_LIBRARIES)})")
+    if folder is None:
+        raise HmlfdError(f"mode {mode} needs its trained policy (evaluate_policy.py --{mode.replace('_', '-')} DIR, "
+                         "from train_peer.py --out)")
+    return (RobomimicPolicy if PEER_LIBRARIES[mode] == "robomimic" else LerobotPolicy)(folder)

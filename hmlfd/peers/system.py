@@ -11,11 +11,12 @@ the next sample, replay as the teacher's continuous command did. The initializat
 the policy, seeded by the episode's seed (`set_episode`), and holds the arm where it stands.
 """
 
+import time
+
 import numpy as np
 from pydrake.common.value import AbstractValue
 from pydrake.systems.framework import BasicVector, LeafSystem
 
-from hmlfd.peers.policies import timed_act
 from hmlfd.world.geometry import POSE_SIZE
 
 ARM_DOF = 6
@@ -68,7 +69,9 @@ class PeerPolicySystem(LeafSystem):
         ports = [self.get_input_port(i).Eval(context)[None] for i in range(4)]
         obs = {k: v[0] for k, v in self._observe(*ports).items()}
         self._policy.restore(context.get_abstract_state(self._memory).get_value())
-        action, seconds = timed_act(self._policy, obs)
+        start = time.perf_counter()
+        action = self._policy.act(obs)
+        seconds = time.perf_counter() - start
         state.get_mutable_abstract_state(self._memory).set_value(self._policy.memory())
         v = self._vector(context)
         now = self._command_now(context, v)

@@ -189,11 +189,9 @@ def _lerobot_losses(log: str) -> list[float]:
 
 def train_lerobot(data: Path, out: Path, steps: int = 2000, batch_size: int = 8, seed: int = 1000) -> dict:
     """ACT on the LeRobot export `data` into `out` (a new folder); returns the training record."""
-    data, out = Path(data).resolve(), Path(out).resolve()
-    if out.exists() and any(out.iterdir()):
-        raise HmlfdError(f"{out} exists and is not empty: a peer's training writes a new folder (choose another --out)")
-    if out.exists():
-        out.rmdir()  # LeRobot's trainer refuses a folder that exists
+    data = Path(data).resolve()
+    out = _fresh_out(out)
+    out.rmdir()  # LeRobot's trainer refuses a folder that exists
     cfg, train_episodes = act_config(data, out, steps, batch_size, seed)
     train = import_peer("lerobot.scripts.lerobot_train").train
     log = io.StringIO()

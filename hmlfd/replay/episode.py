@@ -33,6 +33,7 @@ from pydrake.systems.framework import DiagramBuilder, EventStatus
 
 from hmlfd.errors import HmlfdError
 from hmlfd.learning.bundle import PolicyBundle
+from hmlfd.peers.policies import PEER_LIBRARIES
 from hmlfd.world.episodes import sample_episode, set_episode_world
 from hmlfd.recording.episode import (
     add_task_monitor, advance_episode, build_record_diagram, run_episode)
@@ -44,7 +45,7 @@ from hmlfd.world.predicates import TaskMonitor, object_positions, step_passed
 from hmlfd.world.scenario import Scenario
 from hmlfd.world.station import build_station, set_robot_at_home, station_handles
 
-PEER_MODES = ("bc_rnn", "act")  # the peer learners (peers/policies.py), each from its library's checkpoint
+PEER_MODES = tuple(PEER_LIBRARIES)  # the peer learners, each from its library's checkpoint
 MODES = ("scripted", "lstm", "hierarchical", "fixed_order", "privileged", *PEER_MODES)
 LEARNED_MODES = ("lstm", "hierarchical", "fixed_order", "privileged", *PEER_MODES)
 HIERARCHY_MODES = ("hierarchical", "fixed_order")  # the skills' hierarchy: a skill library, no policy bundle

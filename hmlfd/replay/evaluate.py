@@ -125,9 +125,7 @@ class EpisodeRunner:
             if mode in PEER_MODES:
                 from hmlfd.peers.policies import load_peer_policy
 
-                if self.peers.get(mode) is None:
-                    raise HmlfdError(f"{PEER_OPTIONS[mode]} is needed for mode {mode} (train_peer.py --out)")
-                peer = load_peer_policy(mode, self.peers[mode])
+                peer = load_peer_policy(mode, self.peers.get(mode))
             self._diagrams[mode] = build_replay_diagram(self.scenario, mode, self.bundle(mode), self.skills,
                                                         pose_error=self.pose_error if mode == "privileged" else None,
                                                         reactive_teacher=self.perturb is not None, peer=peer)
