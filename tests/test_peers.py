@@ -164,6 +164,8 @@ def test_peer_bad_inputs_get_one_line(two_demos, trained, exports, tmp_path):
     assert proc.returncode == 2 and "not a robomimic export" in proc.stderr
     proc = run_script("export_lerobot.py", "--data", two_demos, "--out", exports[1])
     assert proc.returncode == 2 and "exists" in proc.stderr
+    proc = run_script("export_robomimic.py", "--data", two_demos, "--out", tmp_path / "one.h5", "--max-demos", 1)
+    assert proc.returncode == 2 and "need at least one training and one held-out" in proc.stderr, proc.stderr
     truncated = tmp_path / "truncated.h5"
     truncated.write_bytes(two_demos.read_bytes()[:4096])
     for library in ("robomimic", "lerobot"):

@@ -11,7 +11,8 @@ import h5py
 import numpy as np
 
 from hmlfd.errors import HmlfdError
-from hmlfd.recording.dataset import IMAGE_KEYS, OBS_KEYS, OPTIONAL_OBS_KEYS, POSE_KEYS, load_demo, read_dataset_info
+from hmlfd.recording.dataset import (IMAGE_KEYS, OBS_KEYS, OPTIONAL_OBS_KEYS, POSE_KEYS, held_out_demos, load_demo,
+                                    read_dataset_info)
 
 
 @dataclass
@@ -28,13 +29,9 @@ class Demonstration:
         return len(self.actions)
 
 
-def _split_and_rate(path: Path, names: list[str]) -> tuple[set[str], float]:
+def _rate(path: Path) -> float:
     with h5py.File(path, "r") as f:
-        valid = {n.decode() for n in f["mask/valid"][()]} if "mask/valid" in f else set()
-        rate = float(f["data"].attrs.get("rate_hz", 10.0))
-    if not valid & set(names):
-        valid = {names[-1]}
-    return valid, rate
+        return float(f["data"].attrs.get("rate_hz", 10.0))
 
 
 def check_demonstration(demo: Demonstration, image_size: int) -> None:
@@ -70,7 +67,7 @@ def load_demonstrations(paths, image_size: int = 128, max_demos: int | None = No
         if not info["demos"]:
             raise HmlfdError(f"{path} holds no demonstrations")
         names = info["demos"][:max_demos]
-        valid, rate = _split_and_rate(path, names)
+        valid, rate = held_out_demos(path, names), _rate(path)
         for name in names:
             raw = load_demo(path, name)
             kind = str(raw["attrs"].get("source", "demonstration"))

@@ -25,8 +25,12 @@ def export_main(library: str, argv=None) -> int:
     p.add_argument("--data", type=Path, required=True, help="demonstrations (record_demonstrations.py --out)")
     p.add_argument("--out", type=Path, required=True, help="the export to write (replaced atomically for robomimic; "
                    "a new folder for LeRobot)")
+    p.add_argument("--max-demos", type=positive_int,
+                   help="export only the file's first N demonstrations (as train_policy.py --max-demos takes them, "
+                        "with the same split)")
     args = p.parse_args(argv)
-    summary = (export.export_robomimic if library == "robomimic" else export.export_lerobot)(args.data, args.out)
+    export_file = export.export_robomimic if library == "robomimic" else export.export_lerobot
+    summary = export_file(args.data, args.out, max_demos=args.max_demos)
     print(json.dumps({"library": library, **summary}), flush=True)
     return 0
 

@@ -28,31 +28,39 @@ from tqdm import tqdm
 from hmlfd.errors import HmlfdError
 from hmlfd.files import atomic_output
 from hmlfd.peers.observation import IMAGE_KEYS, JOINTS, PeerObservation
-from hmlfd.recording.dataset import load_demo, read_dataset_info, recorded_scenario
+from hmlfd.recording.dataset import held_out_demos, load_demo, read_dataset_info, recorded_scenario
 
 ACTION_NAMES = [f"joint_{i}" for i in range(6)] + ["gripper"]
 LEROBOT_REPO_ID = "hmlfd/{task}"
 LEROBOT_MAP = "meta/hmlfd.json"
 
 
-def _masks(path: Path) -> tuple[list[str], list[str]]:
-    read_dataset_info(path)  # not a readable dataset: one line
+def _split(path: Path, max_demos: int | None) -> tuple[list[str], list[str]]:
+    """(train, valid) demo names of the file's first `max_demos` demos (all: None), split as
+    policy training splits them (recording/dataset.py held_out_demos)."""
+    names = read_dataset_info(path)["demos"][:max_demos]  # not a readable dataset: one line
     with h5py.File(path, "r") as f:
         if "mask" not in f:
             raise HmlfdError(f"{path} has no train/valid masks (mask/train, mask/valid)")
-        return [n.decode() for n in f["mask/train"][()]], [n.decode() for n in f["mask/valid"][()]]
+    valid = held_out_demos(path, names)
+    train = [n for n in names if n not in valid]
+    if not train:
+        raise HmlfdError(f"{path}: need at least one training and one held-out demonstration, got {len(names)} in all "
+                         "(record more, or raise --max-demos)")
+    return train, [n for n in names if n in valid]
 
 
-def peer_demos(path: Path, images: bool = True):
-    """Yields (name, seed, observation dict, absolute actions (T, 7)) for every demonstration of
-    `path` (DAgger rollouts, if any, are left out: a peer learns from the teacher's demos)."""
+def peer_demos(path: Path, images: bool = True, max_demos: int | None = None):
+    """Yields (name, seed, observation dict, absolute actions (T, 7)) for every successful
+    demonstration of `path`, or of its first `max_demos` (DAgger rollouts, if any, are left out:
+    a peer learns from the teacher's demos)."""
     path = Path(path)
     info = read_dataset_info(path)
     scenario = recorded_scenario(path)
     observe = PeerObservation(scenario)
-    for name, seed in zip(info["demos"], info["seeds"]):
+    for name, seed in list(zip(info["demos"], info["seeds"]))[:max_demos]:
         demo = load_demo(path, name)
-        if demo["attrs"].get("source", "demonstration") != "demonstration":
+        if demo["attrs"].get("source", "demonstration") != "demonstration" or not demo["attrs"].get("success", True):
             continue
         if "object_poses" not in demo["obs"]:
             raise HmlfdError(f"{path}: {name} has no object_poses (recorded before them): a peer needs the true poses")
@@ -73,11 +81,12 @@ def delta_actions(actions: np.ndarray, joints: np.ndarray) -> np.ndarray:
     return out
 
 
-def export_robomimic(data: Path, out: Path, progress: bool = True) -> dict:
-    """Writes the robomimic HDF5 (see the module's docstring) atomically; returns its summary."""
+def export_robomimic(data: Path, out: Path, progress: bool = True, max_demos: int | None = None) -> dict:
+    """Writes the robomimic HDF5 (see the module's docstring) of the file's demos (or its first
+    `max_demos`) atomically; returns its summary."""
     data, out = Path(data), Path(out)
-    train, valid = _masks(data)
-    demos = list(tqdm(peer_demos(data), desc="reading demos", unit="demo", disable=not progress))
+    train, valid = _split(data, max_demos)
+    demos = list(tqdm(peer_demos(data, max_demos=max_demos), desc="reading demos", unit="demo", disable=not progress))
     if not demos:
         raise HmlfdError(f"{data} holds no demonstrations to export")
     deltas = {name: delta_actions(a, obs["robot_state"][:, JOINTS]) for name, _, obs, a in demos}
@@ -133,9 +142,10 @@ def lerobot_features(privileged_size: int, image_shape=(128, 128, 3)) -> dict:
     }
 
 
-def export_lerobot(data: Path, out: Path, progress: bool = True) -> dict:
-    """Writes the LeRobot v3.0 dataset (see the module's docstring) into the new folder `out`,
-    built beside it and moved into place when complete; returns its summary."""
+def export_lerobot(data: Path, out: Path, progress: bool = True, max_demos: int | None = None) -> dict:
+    """Writes the LeRobot v3.0 dataset (see the module's docstring) of the file's demos (or its
+    first `max_demos`) into the new folder `out`, built beside it and moved into place when
+    complete; returns its summary."""
     from hmlfd.peers.imports import import_peer
 
     LeRobotDataset = import_peer("lerobot.datasets.lerobot_dataset").LeRobotDataset
@@ -143,7 +153,7 @@ def export_lerobot(data: Path, out: Path, progress: bool = True) -> dict:
     if out.exists():
         raise HmlfdError(f"{out} exists: the LeRobot export writes a new folder (remove it or choose another --out)")
     out.parent.mkdir(parents=True, exist_ok=True)
-    train, valid = _masks(data)
+    train, valid = _split(data, max_demos)
     scenario = recorded_scenario(data)
     observe = PeerObservation(scenario)
     building = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
@@ -153,7 +163,7 @@ def export_lerobot(data: Path, out: Path, progress: bool = True) -> dict:
                                    features=lerobot_features(observe.privileged_size), root=building,
                                    robot_type="ur10_rg2", use_videos=False)
         episodes = []
-        for name, seed, obs, actions in tqdm(peer_demos(data), desc="exporting demos", unit="demo", disable=not progress):
+        for name, seed, obs, actions in tqdm(peer_demos(data, max_demos=max_demos), desc="exporting demos", unit="demo", disable=not progress):
             for t in range(len(actions)):
                 ds.add_frame({"observation.state": obs["robot_state"][t],
                               "observation.environment_state": obs["privileged"][t],

@@ -168,6 +168,14 @@ def _write_masks(f, names) -> None:
     mask.create_dataset("valid", data=np.array(valid, dtype="S"))
 
 
+def held_out_demos(path: Path, names: list[str]) -> set[str]:
+    """The demos of `names` held out from training: those in the file's mask/valid, or, when
+    `names` (a file's first N demos, say) holds none of them, its last demo."""
+    with h5py.File(path, "r") as f:
+        valid = {n.decode() for n in f["mask/valid"][()]} if "mask/valid" in f else set()
+    return (valid & set(names)) or ({names[-1]} if names else set())
+
+
 def load_demo(path: Path, name: str, keys=None) -> dict:
     """Reads one demo into memory: {'obs': {key: array}, 'actions', 'dones', 'attrs'}."""
     try:
