@@ -224,7 +224,7 @@ def save_figure(summary: dict, path: Path, step_names, title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 4))
+    fig, ax = plt.subplots(figsize=(10, 4))
     modes = [m for m, s in summary.items() if s["n"]]
     width = 0.8 / max(len(modes), 1)
     x = np.arange(len(step_names) + 1)
@@ -237,7 +237,7 @@ def save_figure(summary: dict, path: Path, step_names, title: str = "") -> None:
         ax.set_title(title, fontsize=9, loc="left")
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate")
-    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(modes), fontsize=8, frameon=False)  # above the bars
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)  # beside the bars, clear of the title
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
