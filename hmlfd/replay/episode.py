@@ -79,7 +79,7 @@ class ReplayResult:
     seed: int
     mode: str
     success: bool
-    step_success: np.ndarray  # (6,) 1 passed, -1 never reached (0 failed, scripted only)
+    step_success: np.ndarray  # one per step: 1 passed, 0 failed (or skipped: TaskMonitor), -1 never reached
     sim_time: float
     wall_time: float
     message: str = ""
