@@ -35,30 +35,30 @@ LEROBOT_REPO_ID = "hmlfd/{task}"
 LEROBOT_MAP = "meta/hmlfd.json"
 
 
-def _split(path: Path, max_demos: int | None) -> tuple[list[str], list[str]]:
-    """(train, valid) demo names of the file's first `max_demos` demos (all: None), split as
+def _split(path: Path, max_demos: int | None) -> tuple[list[str], set[str]]:
+    """The file's first `max_demos` demo names (all: None) and those of them held out, split as
     policy training splits them (recording/dataset.py held_out_demos)."""
     names = read_dataset_info(path)["demos"][:max_demos]  # not a readable dataset: one line
     with h5py.File(path, "r") as f:
         if "mask" not in f:
             raise HmlfdError(f"{path} has no train/valid masks (mask/train, mask/valid)")
     valid = held_out_demos(path, names)
-    train = [n for n in names if n not in valid]
-    if not train:
+    if len(valid) == len(names):
         raise HmlfdError(f"{path}: need at least one training and one held-out demonstration, got {len(names)} in all "
                          "(record more, or raise --max-demos)")
-    return train, [n for n in names if n in valid]
+    return names, valid
 
 
-def peer_demos(path: Path, images: bool = True, max_demos: int | None = None):
+def peer_demos(path: Path, names: list[str] | None = None, images: bool = True):
     """Yields (name, seed, observation dict, absolute actions (T, 7)) for every successful
-    demonstration of `path`, or of its first `max_demos` (DAgger rollouts, if any, are left out:
-    a peer learns from the teacher's demos)."""
+    demonstration of `path` among `names` (all: None); DAgger rollouts, if any, are left out: a
+    peer learns from the teacher's demos."""
     path = Path(path)
     info = read_dataset_info(path)
-    scenario = recorded_scenario(path)
-    observe = PeerObservation(scenario)
-    for name, seed in list(zip(info["demos"], info["seeds"]))[:max_demos]:
+    observe = PeerObservation(recorded_scenario(path))
+    for name, seed in zip(info["demos"], info["seeds"]):
+        if names is not None and name not in names:
+            continue
         demo = load_demo(path, name)
         if demo["attrs"].get("source", "demonstration") != "demonstration" or not demo["attrs"].get("success", True):
             continue
@@ -85,8 +85,9 @@ def export_robomimic(data: Path, out: Path, progress: bool = True, max_demos: in
     """Writes the robomimic HDF5 (see the module's docstring) of the file's demos (or its first
     `max_demos`) atomically; returns its summary."""
     data, out = Path(data), Path(out)
-    train, valid = _split(data, max_demos)
-    demos = list(tqdm(peer_demos(data, max_demos=max_demos), desc="reading demos", unit="demo", disable=not progress))
+    names, valid = _split(data, max_demos)
+    train = [n for n in names if n not in valid]
+    demos = list(tqdm(peer_demos(data, names), desc="reading demos", unit="demo", disable=not progress))
     if not demos:
         raise HmlfdError(f"{data} holds no demonstrations to export")
     deltas = {name: delta_actions(a, obs["robot_state"][:, JOINTS]) for name, _, obs, a in demos}
@@ -117,11 +118,11 @@ def export_robomimic(data: Path, out: Path, progress: bool = True, max_demos: in
         g.attrs["hmlfd_action_form"] = "joint change (6, rad) + gripper command (1, m), scaled to [-1, 1]"
         g.attrs["hmlfd_source"] = str(data)
         g.attrs["scenario"] = read_dataset_info(data)["scenario"]
-        names = {n for n, *_ in demos}
-        f.create_dataset("mask/train", data=np.array([n for n in train if n in names], dtype="S"))
-        f.create_dataset("mask/valid", data=np.array([n for n in valid if n in names], dtype="S"))
-    return {"out": str(out), "demos": len(demos), "train": len([n for n in train if n in names]),
-            "valid": len([n for n in valid if n in names]), "samples": total}
+        exported = [n for n, *_ in demos]
+        train, valid = [n for n in exported if n not in valid], [n for n in exported if n in valid]
+        f.create_dataset("mask/train", data=np.array(train, dtype="S"))
+        f.create_dataset("mask/valid", data=np.array(valid, dtype="S"))
+    return {"out": str(out), "demos": len(demos), "train": len(train), "valid": len(valid), "samples": total}
 
 
 def unscale_robomimic_action(action: np.ndarray, low: np.ndarray, high: np.ndarray, joints: np.ndarray) -> np.ndarray:
@@ -153,7 +154,7 @@ def export_lerobot(data: Path, out: Path, progress: bool = True, max_demos: int 
     if out.exists():
         raise HmlfdError(f"{out} exists: the LeRobot export writes a new folder (remove it or choose another --out)")
     out.parent.mkdir(parents=True, exist_ok=True)
-    train, valid = _split(data, max_demos)
+    names, valid = _split(data, max_demos)
     scenario = recorded_scenario(data)
     observe = PeerObservation(scenario)
     building = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
@@ -163,7 +164,7 @@ def export_lerobot(data: Path, out: Path, progress: bool = True, max_demos: int 
                                    features=lerobot_features(observe.privileged_size), root=building,
                                    robot_type="ur10_rg2", use_videos=False)
         episodes = []
-        for name, seed, obs, actions in tqdm(peer_demos(data, max_demos=max_demos), desc="exporting demos", unit="demo", disable=not progress):
+        for name, seed, obs, actions in tqdm(peer_demos(data, names), desc="exporting demos", unit="demo", disable=not progress):
             for t in range(len(actions)):
                 ds.add_frame({"observation.state": obs["robot_state"][t],
                               "observation.environment_state": obs["privileged"][t],
