@@ -85,13 +85,14 @@ def export_robomimic(data: Path, out: Path, progress: bool = True, max_demos: in
     """Writes the robomimic HDF5 (see the module's docstring) of the file's demos (or its first
     `max_demos`) atomically; returns its summary."""
     data, out = Path(data), Path(out)
-    names, valid = _split(data, max_demos)
-    train = [n for n in names if n not in valid]
+    names, held_out = _split(data, max_demos)
     demos = list(tqdm(peer_demos(data, names), desc="reading demos", unit="demo", disable=not progress))
     if not demos:
         raise HmlfdError(f"{data} holds no demonstrations to export")
+    exported = [n for n, *_ in demos]  # a failed demo is not exported: the masks name only these
+    train, valid = [n for n in exported if n not in held_out], [n for n in exported if n in held_out]
     deltas = {name: delta_actions(a, obs["robot_state"][:, JOINTS]) for name, _, obs, a in demos}
-    fitted = np.concatenate([deltas[n] for n in train if n in deltas] or list(deltas.values()))
+    fitted = np.concatenate([deltas[n] for n in train] or list(deltas.values()))
     low, high = fitted.min(axis=0), fitted.max(axis=0)
     high = np.where(high - low < 1e-9, low + 1e-9, high)
     scenario = recorded_scenario(data)
@@ -118,8 +119,6 @@ def export_robomimic(data: Path, out: Path, progress: bool = True, max_demos: in
         g.attrs["hmlfd_action_form"] = "joint change (6, rad) + gripper command (1, m), scaled to [-1, 1]"
         g.attrs["hmlfd_source"] = str(data)
         g.attrs["scenario"] = read_dataset_info(data)["scenario"]
-        exported = [n for n, *_ in demos]
-        train, valid = [n for n in exported if n not in valid], [n for n in exported if n in valid]
         f.create_dataset("mask/train", data=np.array(train, dtype="S"))
         f.create_dataset("mask/valid", data=np.array(valid, dtype="S"))
     return {"out": str(out), "demos": len(demos), "train": len(train), "valid": len(valid), "samples": total}
